@@ -1,0 +1,110 @@
+"""Design model of the paper, equations (4)-(11), in the paper frame.
+
+State x (12), paper frame (x north, y west, z up; body forward-left-up):
+    [x m, vx m/s, y m, vy m/s, z m, vz m/s, phi rad, p rad/s, theta rad, q rad/s,
+     psi rad, r rad/s]
+Input u (4): motor PWM commands u_c1..u_c4 in [0, pwm_max]. The synthesis works in the
+scaled input v = u / pwm_max in [0, 1] (PAPER-NOTES defect 9); `scaled=True` selects it.
+Augmented state x_a (16) = [integrals of (y_ref - [x, y, z, psi]) ; x], equation (10).
+
+Motor numbering, fixed here and nowhere else (PAPER-NOTES defect 4, worked out in the
+paper frame): motor 1 rear, motor 2 front (the pitch pair, spinning clockwise), motor 3
+left, motor 4 right (the roll pair, counter-clockwise). From (2):
+    u_z = u1 + u2 + u3 + u4,  u_theta = L (u1 - u2),  u_phi = L (u3 - u4),
+    u_psi = Cm (u1 + u2 - u3 - u4)
+so more thrust on motor 2 gives theta_ddot < 0: the nose goes up.
+
+Wrench order used throughout: [u_z N, u_theta N.m, u_phi N.m, u_psi N.m].
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .config import Airframe, N_MOTORS, N_STATES
+
+N_INTEGRALS = 4
+N_AUG = N_INTEGRALS + N_STATES
+# Indices into the 12-state vector.
+IX, IVX, IY, IVY, IZ, IVZ, IPHI, IP, ITHETA, IQ, IPSI, IR = range(N_STATES)
+TRACKED = (IX, IY, IZ, IPSI)        # S_r C: the outputs with integral action
+DYNAMIC_ROWS = (IVZ, IQ, IP, IR)    # rows of B that carry the input, in wrench order
+
+MOTOR_NAMES = ("rear (1, CW)", "front (2, CW)", "left (3, CCW)", "right (4, CCW)")
+
+
+def mixer(af: Airframe) -> np.ndarray:
+    """Mix (4x4): wrench [u_z, u_theta, u_phi, u_psi] = Mix @ thrusts_n, equation (2)."""
+    L, cm = af.arm_m, af.cm_m
+    return np.array([[1.0, 1.0, 1.0, 1.0],
+                     [L, -L, 0.0, 0.0],
+                     [0.0, 0.0, L, -L],
+                     [cm, cm, -cm, -cm]])
+
+
+def wrench_to_accel(af: Airframe, mass_kg: float) -> np.ndarray:
+    """Diagonal map from the wrench to [vz_dot, q_dot, p_dot, r_dot] (Ix for roll, (1))."""
+    return np.diag([1.0 / mass_kg, 1.0 / af.iy_kg_m2, 1.0 / af.ix_kg_m2, 1.0 / af.iz_kg_m2])
+
+
+def state_matrix(af: Airframe) -> np.ndarray:
+    """A of (7): kinematic chains and the small-angle coupling x_ddot = g theta, y_ddot = -g phi."""
+    g = af.gravity_m_s2
+    A = np.zeros((N_STATES, N_STATES))
+    for pos, vel in ((IX, IVX), (IY, IVY), (IZ, IVZ), (IPHI, IP), (ITHETA, IQ), (IPSI, IR)):
+        A[pos, vel] = 1.0
+    A[IVX, ITHETA] = g
+    A[IVY, IPHI] = -g
+    return A
+
+
+def input_matrix(af: Airframe, mass_kg: float, eff=1.0, *, scaled: bool = False) -> np.ndarray:
+    """B(delta) L_f of (7) and (13): 12x4, for total mass and per-motor effectiveness."""
+    eff = np.broadcast_to(np.asarray(eff, dtype=float), (N_MOTORS,))
+    B = np.zeros((N_STATES, N_MOTORS))
+    B[list(DYNAMIC_ROWS), :] = wrench_to_accel(af, mass_kg) @ mixer(af) * af.km_n * eff
+    return B * af.pwm_max if scaled else B
+
+
+def gravity_vector() -> np.ndarray:
+    """G of (7): the disturbance g enters as -1 on the vz row."""
+    G = np.zeros((N_STATES, 1))
+    G[IVZ, 0] = -1.0
+    return G
+
+
+def tracking_matrix() -> np.ndarray:
+    """S_r C (4x12): picks x, y, z, psi."""
+    S = np.zeros((N_INTEGRALS, N_STATES))
+    for i, k in enumerate(TRACKED):
+        S[i, k] = 1.0
+    return S
+
+
+def augmented(af: Airframe, mass_kg: float, eff=1.0, *, scaled: bool = True):
+    """(A_a, B_a, G_a) of (11) for x_a = [eps; x] with eps_dot = y_ref - S_r C x.
+
+    G_a maps the exogenous input omega_a = [g; y_ref] (5).
+    """
+    A = state_matrix(af)
+    S = tracking_matrix()
+    Aa = np.zeros((N_AUG, N_AUG))
+    Aa[:N_INTEGRALS, N_INTEGRALS:] = -S
+    Aa[N_INTEGRALS:, N_INTEGRALS:] = A
+    Ba = np.zeros((N_AUG, N_MOTORS))
+    Ba[N_INTEGRALS:, :] = input_matrix(af, mass_kg, eff, scaled=scaled)
+    Ga = np.zeros((N_AUG, 1 + N_INTEGRALS))
+    Ga[:N_INTEGRALS, 1:] = np.eye(N_INTEGRALS)
+    Ga[N_INTEGRALS:, :1] = gravity_vector()
+    return Aa, Ba, Ga
+
+
+def design_derivative(af: Airframe, x: np.ndarray, u_pwm: np.ndarray, mass_kg: float,
+                      eff=1.0) -> np.ndarray:
+    """x_dot of the linear design model (7): A x + B(m) L_f u + G g."""
+    return (state_matrix(af) @ x + input_matrix(af, mass_kg, eff) @ u_pwm
+            + gravity_vector()[:, 0] * af.gravity_m_s2)
+
+
+def hover_wrench(af: Airframe, mass_kg: float) -> np.ndarray:
+    """Wrench that holds `mass_kg` at hover: [m g, 0, 0, 0]."""
+    return np.array([mass_kg * af.gravity_m_s2, 0.0, 0.0, 0.0])
