@@ -222,11 +222,13 @@ class EstimatorTuning:
     gamma: float = spec("1/s", 0.0, 1e6, doc="adaptation gain Gamma (diagonal)")
     omega_f1: float = spec("1", 0.0, 1e3, doc="finite-time (sliding) term weight")
     omega_f2: float = spec("1", 0.0, 1e3, doc="linear term weight")
+    sliding_boundary: float = spec("1", 1e-9, 10.0, doc="boundary layer of the finite-time term")
     observer_weight: float = spec("1", 0.0, 1e3, doc="weight of the Phi^T P e_x term")
     eff_min: float = spec("1", 0.0, 1.0, doc="lower projection bound of estimates")
-    row_noise: tuple[float, ...] = spec("m/s^2, rad/s^2", 1e-6, 1e6, n=4,
-                                        doc="expected noise of the vz, p, q, r rows")
+    row_weight: tuple[float, ...] = spec("1", 0.0, 1e6, n=4,
+                                         doc="relative trust in the vz, q, p, r rows")
     reset_residual: float = spec("1", 0.0, 1e6, doc="normalised residual that resets")
+    mass_k_ff_1_s: float = spec("1/s", 0.01, 100.0, doc="forgetting of the mass estimate")
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,53 @@
+"""`lpvftc` command line: one console script, one subcommand per job.
+
+Subcommands are looked up by module name and imported only when used, so a companion
+board that runs `lpvftc companion` never loads the simulator, the synthesis (cvxpy) or
+the plotting (matplotlib) code. Every subcommand's `main(argv) -> int` returns the exit
+status: 0 success, 1 a check failed, 2 bad input (with a one-line message, no traceback).
+"""
+from __future__ import annotations
+
+import importlib
+import sys
+
+from .config import ConfigError
+
+SUBCOMMANDS = {
+    "synth": ("gains.synth", "synthesise LMI gains for a scheduling polytope"),
+    "verify": ("gains.verify", "re-check gain files with numpy and scipy only"),
+    "scenario": ("sitl.scenario_cmd", "run one of the paper's scenarios"),
+}
+
+USAGE = "usage: lpvftc {" + ",".join(SUBCOMMANDS) + "} [options]\n\n" + "\n".join(
+    f"  {name:10s} {text}" for name, (_, text) in SUBCOMMANDS.items())
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(USAGE)
+        return 0 if argv else 2
+    name, rest = argv[0], argv[1:]
+    if name not in SUBCOMMANDS:
+        print(f"lpvftc: unknown subcommand '{name}'\n{USAGE}", file=sys.stderr)
+        return 2
+    module_name = SUBCOMMANDS[name][0]
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as exc:
+        print(f"lpvftc {name}: needs a package that is not installed ({exc.name}); "
+              f"install the project's extras (pip install 'lpvftc[synth,plots]')",
+              file=sys.stderr)
+        return 2
+    try:
+        return int(module.main(rest))
+    except ConfigError as exc:
+        print(f"lpvftc {name}: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"lpvftc {name}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,367 @@
+"""The control step: one pure function shared by the in-process simulation, the MAVLink
+companion and log replay.
+
+    control_step(state, meas, setpoint, params, dt_s, oracle=None) -> (StepOutput, state)
+
+Inputs
+    meas      Measurement: t_s (s), x (12,) paper frame with NaN where not measured,
+              voltage_v (V, NaN when the sample has none), payload_kg (kg above the
+              airframe's own mass, NaN when no announcement arrived with this sample)
+    setpoint  Setpoint: pos_m (3,) and vel_m_s (3,) paper frame, yaw_rad
+    params    ControllerParams (make_params): controller kind, airframe, tuning, gains
+    dt_s      time since the previous sample (s), derived and clamped by the shell
+    oracle    OracleTruth, read only by the `oracle` controller (the plant's truth)
+Output
+    StepOutput: u_pwm (4,) in [0, pwm_max] and everything worth logging.
+
+Controllers, all through this function:
+- baseline:     fixed healthy gain K_b (the gain at effectiveness 1 and the mass
+                announced at start), fixed trim, no estimation (the paper's comparison);
+- voltage-comp: baseline, with the commands scaled by 1/lift_max from the battery
+                voltage as ArduPilot does (MOT_BAT_VOLT_MAX/MIN, MOT_THST_EXPO);
+- lpv:          the paper's method: voltage-derived effectiveness and mass schedule the
+                gain from the start; the fault estimate joins the schedule once a fault
+                is detected, with smooth switching (50) from the gain in use;
+- lpv-nosm:     lpv with the adaptive law without the sliding-mode term R(t);
+- oracle:       lpv given the true fault, mass and voltage the instant they change.
+
+Control law, per step (PAPER-NOTES section 4 plus the pieces that make it work):
+    x_a = [eps; x_hat - x_ref]                      (eps_dot = y_ref - [x, y, z, psi])
+    G   = Km pwm_max Mix diag(l_delta) K(delta)     wrench gain of the scheduled vertex
+          model; after a switch G = G_sched + (G(t0) - G_sched(t0)) e^{-tau (t - t0)} (50)
+    w   = [m g, 0, 0, 0] + G x_a                    hover trim scheduled on the mass
+    u   = allocate(w, eff)                          effectiveness-aware, OSQP if saturated
+so the trim is m g / (4 Km eff) per motor (u_trim of the issue) and the integrators only
+carry the residual. Whenever G changes, eps is re-initialised so that G x_a, and with it
+the command, stays continuous (bumpless transfer); eps is frozen while the allocation
+saturates (anti-windup).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import allocation, estimator, scheduling, state_estimator, voltage
+from .config import AirframeConfig, ControllerConfig, N_MOTORS, N_STATES
+from .model import IPSI, N_INTEGRALS, TRACKED, input_matrix, mixer, state_matrix
+
+CONTROLLERS = ("baseline", "voltage-comp", "lpv", "lpv-nosm", "oracle")
+_TRACKED = np.array(TRACKED)
+
+
+@dataclass(frozen=True)
+class Measurement:
+    t_s: float
+    x: np.ndarray                 # (12,) paper frame, NaN = not measured
+    voltage_v: float = math.nan   # V
+    payload_kg: float = math.nan  # kg above the airframe mass, NaN = no announcement
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    pos_m: np.ndarray             # (3,) paper frame
+    vel_m_s: np.ndarray           # (3,) paper frame
+    yaw_rad: float = 0.0
+
+
+@dataclass(frozen=True)
+class OracleTruth:
+    fault: np.ndarray             # (4,)
+    mass_kg: float
+    voltage_v: float
+
+
+@dataclass(frozen=True)
+class ControllerParams:
+    kind: str
+    af: AirframeConfig
+    cfg: ControllerConfig
+    gains: object                 # companion.gainfile.GainSet
+    dt_s: float
+    announced_mass_kg: float      # total mass the operator announced at start
+    kf: state_estimator.KFParams
+    est: estimator.EstimatorParams
+    km_mix: np.ndarray            # (4,4) Km Mix (N per PWM)
+    km_mix_v: np.ndarray          # (4,4) Km pwm_max Mix (N per unit scaled command)
+    vertex_eff: np.ndarray        # (nv, 4)
+    K_b: np.ndarray               # (4,16) baseline gain
+    G_b: np.ndarray               # (4,16) baseline wrench gain
+    eff_range: tuple[float, float]
+    mass_range: tuple[float, float]
+    alloc_weight: np.ndarray
+
+
+@dataclass(frozen=True)
+class ControllerState:
+    t_s: float
+    x_hat: np.ndarray
+    x_est: np.ndarray             # (12,) what the fault estimator saw last step
+    P: np.ndarray
+    eps: np.ndarray
+    u_prev: np.ndarray
+    lag: np.ndarray
+    eff_model: np.ndarray         # effectiveness the last command was computed with
+    mass_model: float
+    v_filt: float
+    vc_ratio: float
+    est: estimator.EstimatorState | None
+    mass_announced: float
+    suspect_since: np.ndarray     # (4,) s, NaN while inside the band
+    t_detect: float               # NaN until a fault is detected
+    G_prev: np.ndarray | None
+    D0: np.ndarray | None
+    steps: int
+
+
+@dataclass(frozen=True)
+class StepOutput:
+    u_pwm: np.ndarray             # (4,) PWM in [0, pwm_max]
+    x_hat: np.ndarray             # (12,)
+    voltage_v: float              # filtered, NaN if never received
+    eff_v: float                  # voltage-derived effectiveness (clamped)
+    eff_v_outside: bool           # the map fell outside the scheduling range
+    l_hat: np.ndarray             # (4,) fault estimate (ones when not estimating)
+    eff_used: np.ndarray          # (4,) effectiveness used to schedule and allocate
+    mass_kg: float                # mass used
+    mass_source: str              # announced | estimated | nominal | truth
+    mass_est_kg: float            # online estimate (NaN until available)
+    mu: np.ndarray                # scheduling weights
+    sched_outside: bool
+    K: np.ndarray                 # (4,16) scheduled vertex-interpolated gain, scaled units
+    G: np.ndarray                 # (4,16) wrench gain in use (N, N.m per unit of x_a)
+    switch_factor: float          # e^{-tau (t - t0)} (1 before a switch, 0 long after)
+    detected: bool
+    t_detect: float
+    saturated: bool
+    estimator_reset: str          # reason, '' when none this step
+
+
+def make_params(kind: str, af: AirframeConfig, cfg: ControllerConfig, gains, dt_s: float,
+                announced_mass_kg: float) -> ControllerParams:
+    """Precompute everything the step needs. Raises ValueError for an unknown kind."""
+    if kind not in CONTROLLERS:
+        raise ValueError(f"unknown controller '{kind}' (choose from {', '.join(CONTROLLERS)})")
+    a = af.airframe
+    A = state_matrix(a)
+    Ko_full = np.zeros((N_STATES, N_STATES))
+    P_obs = np.eye(N_STATES)
+    if gains.Ko.shape[0]:
+        Ko_full[:, list(gains.measured_idx)] = gains.Ko[0]
+        P_obs = gains.P_obs[0]
+    vertex_eff = np.array([v.eff for v in gains.vertices])
+    masses = [v.mass_kg for v in gains.vertices]
+    eff_lo = min(float(vertex_eff.min()), cfg.estimator.eff_min)
+    mu_b, _ = _weights(gains, af, np.ones(N_MOTORS), announced_mass_kg)
+    K_b = scheduling.interpolate(mu_b, gains.K)
+    km_mix_v = a.km_n * a.pwm_max * mixer(a)
+    l_b = scheduling.interpolate(mu_b, vertex_eff)
+    return ControllerParams(
+        kind=kind, af=af, cfg=cfg, gains=gains, dt_s=dt_s,
+        announced_mass_kg=announced_mass_kg,
+        kf=state_estimator.make_params(A, a.gravity_m_s2, cfg.state_estimator, dt_s),
+        est=estimator.make_params(a, cfg.estimator, dt_s, announced_mass_kg, A, Ko_full, P_obs),
+        km_mix=a.km_n * mixer(a), km_mix_v=km_mix_v, vertex_eff=vertex_eff,
+        K_b=K_b, G_b=(km_mix_v * l_b[None, :]) @ K_b,
+        eff_range=(eff_lo, 1.0), mass_range=(min(masses + [a.mass_kg]), max(masses) * 1.5),
+        alloc_weight=np.asarray(cfg.allocation.wrench_weight, dtype=float))
+
+
+def _weights(gains, af: AirframeConfig, eff: np.ndarray, mass_kg: float):
+    t, outside = scheduling.coordinates(gains.variables, af.battery, eff, mass_kg)
+    return scheduling.weights_from_coordinates(t), outside
+
+
+def initial_state(p: ControllerParams, meas: Measurement) -> ControllerState:
+    """State before the first step, at rest on the first measurement."""
+    x0 = np.nan_to_num(np.asarray(meas.x, dtype=float))
+    a = p.af.airframe
+    u_trim = np.full(N_MOTORS, a.hover_pwm(p.announced_mass_kg))
+    estimating = p.kind in ("lpv", "lpv-nosm")
+    return ControllerState(
+        t_s=meas.t_s, x_hat=x0, x_est=x0, P=state_estimator.initial_covariance(p.kf),
+        eps=np.zeros(N_INTEGRALS), u_prev=u_trim, lag=u_trim.copy(),
+        eff_model=np.ones(N_MOTORS), mass_model=p.announced_mass_kg,
+        v_filt=math.nan, vc_ratio=math.nan,
+        est=estimator.initial_state(x0) if estimating else None,
+        mass_announced=p.announced_mass_kg, suspect_since=np.full(N_MOTORS, math.nan),
+        t_detect=math.nan, G_prev=None, D0=None, steps=0)
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def control_step(s: ControllerState, meas: Measurement, sp: Setpoint, p: ControllerParams,
+                 dt_s: float, oracle: OracleTruth | None = None
+                 ) -> tuple[StepOutput, ControllerState]:
+    a = p.af.airframe
+    cfg = p.cfg
+    kind = p.kind
+    y = np.asarray(meas.x, dtype=float)
+    first = s.steps == 0
+
+    # 1. Motor-lag model of what the rotors did over the last period (command u_prev).
+    if first:
+        lag_mean, lag = s.lag, s.lag
+    else:
+        e = math.exp(-a.omega_m_rad_s * dt_s)
+        lag = s.u_prev + (s.lag - s.u_prev) * e
+        lag_mean = s.u_prev + (s.lag - s.u_prev) * ((1.0 - e) / (a.omega_m_rad_s * dt_s))
+
+    # 2. State estimate (Kalman filter on the design model with the believed B).
+    if first:
+        x_hat, P = np.where(np.isnan(y), s.x_hat, y), s.P
+    else:
+        B = input_matrix(a, s.mass_model, s.eff_model)
+        x_hat, P = state_estimator.step(p.kf, s.x_hat, s.P, B, lag_mean, y)
+
+    # 3. Voltage: validated, filtered, mapped to effectiveness.
+    v_filt = s.v_filt
+    if voltage.valid(cfg.voltage, meas.voltage_v):
+        v_filt = voltage.lowpass(s.v_filt, meas.voltage_v, cfg.voltage.lpf_tau_s, dt_s)
+    if math.isfinite(v_filt):
+        eff_v, eff_v_out = voltage.effectiveness(p.af.battery, v_filt, *p.eff_range)
+    else:
+        eff_v, eff_v_out = 1.0, False
+
+    # 4. Payload announcements.
+    mass_announced = s.mass_announced
+    if math.isfinite(meas.payload_kg) and 0.0 <= meas.payload_kg < 100.0:
+        mass_announced = a.mass_kg + meas.payload_kg
+
+    # 5. Fault and mass estimation.
+    est = s.est
+    reset = ""
+    use_vertical = math.isfinite(mass_announced)
+    mass_est = math.nan
+    if est is not None:
+        m_reg = mass_announced if use_vertical else s.mass_model
+        # The regression takes the measurement itself where there is one (it is linear
+        # in x, so the noise averages out, and it cannot inherit a bias from the Kalman
+        # filter's model of B), the state estimate elsewhere.
+        x_est = np.where(np.isnan(y), x_hat, y)
+        if not first:
+            est = estimator.update(p.est, est, x_est, y, lag_mean, s.x_est, eff_v, m_reg,
+                                   use_vertical, sliding=(kind != "lpv-nosm"))
+            if est.resets != s.est.resets:
+                reset = est.last_reset
+        mass_est = estimator.mass_estimate(est, *p.mass_range)
+        l_hat = est.l_hat
+    else:
+        l_hat = np.ones(N_MOTORS)
+        x_est = x_hat
+
+    # 6. Fault detection: an estimate outside the band for the dwell time (latched).
+    t = meas.t_s
+    suspect_since = s.suspect_since
+    t_detect = s.t_detect
+    if kind == "oracle":
+        assert oracle is not None, "the oracle controller needs the plant's truth"
+        changed = (np.any(oracle.fault < 1.0) or
+                   abs(oracle.mass_kg - p.announced_mass_kg) > 1e-9)
+        if changed and not math.isfinite(t_detect):
+            t_detect = t
+    elif est is not None and not math.isfinite(t_detect):
+        out = np.abs(l_hat - 1.0) > cfg.detection.band
+        suspect_since = np.where(out, np.where(np.isnan(s.suspect_since), t,
+                                               s.suspect_since), math.nan)
+        if np.any(t - suspect_since[out] >= cfg.detection.dwell_s - 1e-9):
+            t_detect = t
+    detected = math.isfinite(t_detect)
+
+    # 7. Scheduling point: what this controller believes.
+    if kind in ("baseline", "voltage-comp"):
+        eff_used = np.ones(N_MOTORS)
+        mass_used, mass_source = p.announced_mass_kg, "announced"
+    elif kind == "oracle":
+        eff_b, _ = voltage.effectiveness(p.af.battery, oracle.voltage_v, *p.eff_range)
+        eff_used = np.clip(eff_b * oracle.fault, p.eff_range[0], 1.0)
+        mass_used, mass_source = oracle.mass_kg, "truth"
+    else:
+        # The allocation, the trim and the state estimator use the estimate at every
+        # step; the gain schedule takes it once a fault is detected (below).
+        eff_used = eff_v * l_hat
+        eff_sched = eff_v * (l_hat if detected else np.ones(N_MOTORS))
+        if use_vertical:
+            mass_used, mass_source = mass_announced, "announced"
+        elif math.isfinite(mass_est):
+            mass_used, mass_source = mass_est, "estimated"
+        else:
+            mass_used, mass_source = p.gains.nominal_mass_kg, "nominal"
+
+    if kind in ("baseline", "voltage-comp"):
+        mu, outside = np.zeros(len(p.gains.vertices)), False
+        K, G_sched = p.K_b, p.G_b
+    else:
+        mu, outside = _weights(p.gains, p.af, eff_used if kind == "oracle" else eff_sched,
+                               mass_used)
+        K = scheduling.interpolate(mu, p.gains.K)
+        l_delta = scheduling.interpolate(mu, p.vertex_eff)
+        G_sched = (p.km_mix_v * l_delta[None, :]) @ K
+
+    # Smooth switching (50) from the gain in use at the detection instant.
+    D0 = s.D0
+    switch_factor = 1.0
+    if detected and kind not in ("baseline", "voltage-comp"):
+        if D0 is None:
+            D0 = (s.G_prev if s.G_prev is not None else G_sched) - G_sched
+        switch_factor = math.exp(-cfg.switching.tau_1_s * max(0.0, t - t_detect))
+        G = G_sched + D0 * switch_factor
+    else:
+        G = G_sched
+
+    # 8. Control law with bumpless transfer, trim feedforward and allocation.
+    x_ref = np.zeros(N_STATES)
+    x_ref[[0, 2, 4]] = sp.pos_m
+    x_ref[[1, 3, 5]] = sp.vel_m_s
+    x_ref[IPSI] = sp.yaw_rad
+    x_err = x_hat - x_ref
+    x_err[IPSI] = _wrap(x_err[IPSI])
+    eps = s.eps
+    if cfg.switching.bumpless and s.G_prev is not None and not np.array_equal(G, s.G_prev):
+        target = s.G_prev[:, :N_INTEGRALS] @ eps + (s.G_prev[:, N_INTEGRALS:]
+                                                     - G[:, N_INTEGRALS:]) @ x_err
+        eps = np.linalg.lstsq(G[:, :N_INTEGRALS], target, rcond=None)[0]
+    x_a = np.concatenate((eps, x_err))
+    trim_mass = mass_used if cfg.switching.trim_feedforward else p.gains.nominal_mass_kg
+    w = G @ x_a
+    w[0] += trim_mass * a.gravity_m_s2
+    alloc_eff = eff_used if kind not in ("baseline", "voltage-comp") else np.ones(N_MOTORS)
+    al = allocation.allocate(p.km_mix, alloc_eff, w, a.pwm_max, p.alloc_weight)
+    u = al.u_pwm
+    saturated = al.saturated
+    vc_ratio = s.vc_ratio
+    if kind == "voltage-comp" and math.isfinite(v_filt):
+        ratio = voltage.comp_ratio(cfg.voltage_comp, meas.voltage_v
+                                   if voltage.valid(cfg.voltage, meas.voltage_v) else v_filt)
+        vc_ratio = voltage.lowpass(s.vc_ratio, ratio, 1.0 / (2.0 * math.pi * cfg.voltage_comp.lpf_hz),
+                                   dt_s)
+        u_scaled = u / voltage.lift_max(cfg.voltage_comp, vc_ratio)
+        saturated = saturated or bool(np.any(u_scaled > a.pwm_max))
+        u = np.clip(u_scaled, 0.0, a.pwm_max)
+    # The command that leaves is finite and inside [0, pwm_max], whatever came in.
+    if not np.all(np.isfinite(u)):
+        u = np.full(N_MOTORS, a.hover_pwm(trim_mass))
+    u = np.clip(u, 0.0, a.pwm_max)
+
+    # Integral states: eps_dot = y_ref - S_r C x, frozen while saturated (anti-windup).
+    if not (cfg.switching.antiwindup and saturated):
+        e_int = np.array([sp.pos_m[0], sp.pos_m[1], sp.pos_m[2], sp.yaw_rad]) - x_hat[_TRACKED]
+        e_int[3] = _wrap(e_int[3])
+        eps = eps + dt_s * e_int
+
+    out = StepOutput(
+        u_pwm=u, x_hat=x_hat, voltage_v=v_filt, eff_v=eff_v, eff_v_outside=eff_v_out,
+        l_hat=l_hat, eff_used=eff_used, mass_kg=mass_used, mass_source=mass_source,
+        mass_est_kg=mass_est, mu=mu, sched_outside=outside,
+        K=K, G=G,
+        switch_factor=switch_factor, detected=detected, t_detect=t_detect,
+        saturated=saturated, estimator_reset=reset)
+    new = ControllerState(
+        t_s=t, x_hat=x_hat, x_est=x_est, P=P, eps=eps, u_prev=u, lag=lag, eff_model=alloc_eff,
+        mass_model=mass_used, v_filt=v_filt, vc_ratio=vc_ratio, est=est,
+        mass_announced=mass_announced, suspect_since=suspect_since, t_detect=t_detect,
+        G_prev=G, D0=D0, steps=s.steps + 1)
+    return out, new

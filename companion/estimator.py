@@ -1,0 +1,222 @@
+"""Per-motor loss-of-effectiveness estimator: the observer (16)-(17) and the finite-time
+adaptive law (25)-(29), in the corrected form of PAPER-NOTES defects 2 and 3.
+
+Inputs per step (all things a companion knows):
+    x_hat (12,)       state estimate, paper frame (only vz, q, p, r, phi, theta are used
+                      by the regression; the observer uses the measured components)
+    y (12,)           measurement, NaN where not measured (observer only)
+    u_mean_pwm (4,)   modelled rotor command over the last period (motor-lag model of the
+                      commands actually sent), PWM
+    eff_v             voltage-derived effectiveness (applies to all motors)
+    mass_kg           mass used in the vertical row (announced, or estimated)
+    use_vertical      whether the vertical row takes part (False when the mass is unknown:
+                      then l is identified from the rotational rows only, see below)
+Output: l_hat (4,) fault effectiveness in [eff_min, 1] (1 healthy), and the diagnostics.
+
+Regression (defect 3). For the rows that carry the input, in wrench order
+r = [vz, q, p, r] (model.DYNAMIC_ROWS),
+    d/dt x_r = k(x) + Phi(t) l,   Phi = diag(c/m, 1/Iy, 1/Ix, 1/Iz) Mix diag(Km eff_v u)
+with c = cos(theta) cos(phi) on the vertical row and k(x) = [-g - K3 vz/m, -K5 q/Iy,
+-K4 p/Ix, -K6 r/Iz] the known part (gravity and the assumed drag). No derivative is taken:
+with a first-order filter of time constant kappa on x_r, k and Phi,
+    y_k = (x_r,k - x_f,k)/kappa - k_f,k = Phi_f,k l
+holds exactly in discrete time for constant l when the filters are updated with Euler
+steps of alpha = dt/kappa and Phi_{k-1} is the mean over the last period (the order of
+updates in `update` is what makes it exact). Each row is normalised by its value at
+hover (so that the four rows carry comparable information) and weighted by row_weight.
+Then (26), with forgetting factor k_FF, in the normalised units:
+    M <- M + beta (Phi_f^T Phi_f - M),   N <- N + beta (Phi_f^T y - N),  beta = 1 - e^{-k_FF dt}
+so that N = M l for constant l, from measured signals only (never the true fault).
+Adaptive law (28)-(29) with the per-actuator regressor (defect 2), Euler-discretised:
+    l_dot = -Gamma [w_o Phi_x^T P e_x + M Omega_f1 (M l - N)/||M l - N|| + M Omega_f2 (M l - N)]
+e_x = x_obs - y is the error of the scheduled observer (16)-(17),
+    x_obs_dot = A x_obs + B(m) diag(eff_v u) l + G g - Ko (C x_obs - y),
+and l is projected onto [eff_min, 1] after each step. Setting omega_f1 = 0 gives the
+comparison variant without the sliding-mode term R(t).
+
+What is identifiable from what (the rows are orthogonal in the motor space):
+- the roll, pitch and yaw rows (known inertias) identify the differences between motors
+  at every instant, and the common scale only through the rotational dynamics'
+  response to changes in the commands;
+- the vertical row identifies (common effectiveness) / mass: with the mass announced it
+  gives the common effectiveness; with the mass unknown the vertical row is left out of
+  the fault regression (use_vertical=False) and instead gives the mass from the
+  effectiveness found on the rotational rows (`update_mass`). In steady hover, where the
+  commands hardly vary, a common loss of effectiveness and a heavier payload cannot be
+  told apart: both show only as more thrust for the same acceleration.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from .config import Airframe, EstimatorTuning, N_MOTORS
+from .model import DYNAMIC_ROWS, IP, IPHI, IQ, IR, ITHETA, IVZ, mixer
+
+_ROWS = np.array(DYNAMIC_ROWS)
+
+
+@dataclass(frozen=True)
+class EstimatorParams:
+    tuning: EstimatorTuning
+    dt_s: float
+    gravity_m_s2: float
+    km_mix: np.ndarray          # (4,4) Km * Mix
+    inv_inertia: np.ndarray     # (3,) 1/Iy, 1/Ix, 1/Iz for rows q, p, r
+    drag: np.ndarray            # (4,) K3, K5, K4, K6 for rows vz, q, p, r
+    row_norm: np.ndarray        # (4,) 1/(hover scale of the row) * row_weight
+    alpha: float                # dt / kappa
+    beta: float                 # 1 - exp(-k_FF dt)
+    beta_mass: float
+    # Observer (16)-(17), on the 12 states, with the gains of the gain file.
+    A: np.ndarray               # (12,12)
+    Ko: np.ndarray              # (12,12) gain on the full innovation (zero columns unmeasured)
+    P_obs: np.ndarray           # (12,12)
+
+
+def make_params(af: Airframe, tuning: EstimatorTuning, dt_s: float, nominal_mass_kg: float,
+                A: np.ndarray, Ko_full: np.ndarray, P_obs: np.ndarray) -> EstimatorParams:
+    """Precompute the constants. The row normalisation is the regressor's size at hover."""
+    km_mix = af.km_n * mixer(af)
+    inv_inertia = np.array([1.0 / af.iy_kg_m2, 1.0 / af.ix_kg_m2, 1.0 / af.iz_kg_m2])
+    u_hover = np.full(N_MOTORS, af.hover_pwm(nominal_mass_kg))
+    b = np.concatenate(([1.0 / nominal_mass_kg], inv_inertia))
+    phi_hover = b[:, None] * km_mix * u_hover[None, :]
+    scale = np.linalg.norm(phi_hover, axis=1)
+    k1, k2, k3 = af.drag_lin_n_s_m
+    k4, k5, k6 = af.drag_rot_n_m_s_rad
+    return EstimatorParams(
+        tuning=tuning, dt_s=dt_s, gravity_m_s2=af.gravity_m_s2, km_mix=km_mix,
+        inv_inertia=inv_inertia, drag=np.array([k3, k5, k4, k6]),
+        row_norm=np.asarray(tuning.row_weight) / scale,
+        alpha=dt_s / tuning.kappa_s, beta=1.0 - math.exp(-tuning.k_ff_1_s * dt_s),
+        beta_mass=1.0 - math.exp(-tuning.mass_k_ff_1_s * dt_s),
+        A=A, Ko=Ko_full, P_obs=P_obs)
+
+
+@dataclass(frozen=True)
+class EstimatorState:
+    l_hat: np.ndarray       # (4,) estimate, fault effectiveness
+    x_f: np.ndarray         # (4,) filtered x_r
+    k_f: np.ndarray         # (4,) filtered known part
+    phi_f: np.ndarray       # (4,4) filtered regressor (unnormalised)
+    M: np.ndarray           # (4,4)
+    N: np.ndarray           # (4,)
+    x_obs: np.ndarray       # (12,) observer state
+    inv_mass_num: float     # mass estimate: filtered sum y*h and h*h on the vertical row
+    inv_mass_den: float
+    resets: int
+    last_reset: str
+
+
+def initial_state(x0: np.ndarray) -> EstimatorState:
+    """Healthy estimate, filters at rest on the first state estimate."""
+    x0 = np.asarray(x0, dtype=float)
+    return EstimatorState(
+        l_hat=np.ones(N_MOTORS), x_f=x0[_ROWS].copy(), k_f=np.zeros(4),
+        phi_f=np.zeros((4, N_MOTORS)), M=np.zeros((4, 4)), N=np.zeros(4),
+        x_obs=x0.copy(), inv_mass_num=0.0, inv_mass_den=0.0, resets=0, last_reset="")
+
+
+def regressor(p: EstimatorParams, x: np.ndarray, u_pwm: np.ndarray, eff_v: float,
+              mass_kg: float) -> tuple[np.ndarray, np.ndarray]:
+    """(Phi (4,4), k (4,)) of the rows vz, q, p, r at state x and rotor commands u."""
+    c = math.cos(x[ITHETA]) * math.cos(x[IPHI])
+    b = np.array([c / mass_kg, p.inv_inertia[0], p.inv_inertia[1], p.inv_inertia[2]])
+    phi = b[:, None] * p.km_mix * (eff_v * u_pwm)[None, :]
+    known = np.array([-p.gravity_m_s2 - p.drag[0] * x[IVZ] / mass_kg,
+                      -p.drag[1] * x[IQ] * p.inv_inertia[0],
+                      -p.drag[2] * x[IP] * p.inv_inertia[1],
+                      -p.drag[3] * x[IR] * p.inv_inertia[2]])
+    return phi, known
+
+
+def update(p: EstimatorParams, s: EstimatorState, x_hat: np.ndarray, y: np.ndarray,
+           u_mean_pwm: np.ndarray, x_prev: np.ndarray, eff_v: float, mass_kg: float,
+           use_vertical: bool, sliding: bool = True) -> EstimatorState:
+    """One estimator step at the new sample. `x_prev` is the state estimate of the
+    previous sample, with which the last period's regressor Phi_{k-1} is formed."""
+    t = p.tuning
+    # Phi_{k-1}: the regressor over the period that just ended.
+    phi_prev, known_prev = regressor(p, x_prev, u_mean_pwm, eff_v, mass_kg)
+    phi_f = s.phi_f + p.alpha * (phi_prev - s.phi_f)
+    k_f = s.k_f + p.alpha * (known_prev - s.k_f)
+    x_r = x_hat[_ROWS]
+    y_r = (x_r - s.x_f) / t.kappa_s - k_f          # = Phi_f l, from measured signals
+    x_f = s.x_f + p.alpha * (x_r - s.x_f)
+
+    w = p.row_norm if use_vertical else p.row_norm * np.array([0.0, 1.0, 1.0, 1.0])
+    phi_w = w[:, None] * phi_f
+    y_w = w * y_r
+    M = s.M + p.beta * (phi_w.T @ phi_w - s.M)
+    N = s.N + p.beta * (phi_w.T @ y_w - s.N)
+
+    # Observer (16)-(17), Euler step; e_x on the measured components only.
+    B = np.zeros((12, N_MOTORS))
+    B[_ROWS, :] = phi_prev
+    innov = np.where(np.isnan(y), 0.0, s.x_obs - np.nan_to_num(y))
+    x_obs = s.x_obs + p.dt_s * (p.A @ s.x_obs + B @ s.l_hat + known_prev_full(known_prev)
+                                - p.Ko @ innov)
+
+    # Adaptive law (28)-(29), semi-implicit. Both terms of R(t) are M c (M l - N) with
+    # c = Omega_f2 + Omega_f1 / ||M l - N||; c is frozen at the previous residual (with a
+    # boundary layer, so that near zero the finite-time term turns linear instead of
+    # chattering) and the step is backward Euler,
+    #     (I + dt Gamma c M^2) l+ = l + dt Gamma c M N - dt Gamma (observer term),
+    # stable for any size of M (forward Euler oscillates once dt Gamma c lambda_max(M)^2
+    # exceeds 2) and with l = M^-1 N as its fixed point.
+    res = M @ s.l_hat - N
+    nrm = float(np.linalg.norm(res))
+    c = t.omega_f2 + (t.omega_f1 / max(nrm, t.sliding_boundary) if sliding else 0.0)
+    explicit = np.zeros(N_MOTORS)
+    if t.observer_weight > 0.0:
+        bw = np.zeros((12, N_MOTORS))
+        bw[_ROWS, :] = w[:, None] * phi_prev
+        explicit += t.observer_weight * (bw.T @ (p.P_obs @ innov))
+    h = p.dt_s * t.gamma
+    lhs = np.eye(N_MOTORS) + (h * c) * (M @ M)
+    rhs = s.l_hat + (h * c) * (M @ N) - h * explicit
+    l_hat = np.clip(np.linalg.solve(lhs, rhs), t.eff_min, 1.0)
+
+    # Mass: the vertical row y_vz = (1/m) h with h the filtered specific thrust times m.
+    h = phi_f[0] @ l_hat * mass_kg
+    y_vz = y_r[0]
+    num = s.inv_mass_num + p.beta_mass * (h * y_vz - s.inv_mass_num)
+    den = s.inv_mass_den + p.beta_mass * (h * h - s.inv_mass_den)
+
+    new = EstimatorState(l_hat=l_hat, x_f=x_f, k_f=k_f, phi_f=phi_f, M=M, N=N, x_obs=x_obs,
+                         inv_mass_num=num, inv_mass_den=den, resets=s.resets,
+                         last_reset=s.last_reset)
+    reason = divergence(p, new, nrm)
+    if reason:
+        fresh = initial_state(x_hat)
+        return replace(fresh, resets=s.resets + 1, last_reset=reason)
+    return new
+
+
+def known_prev_full(known: np.ndarray) -> np.ndarray:
+    out = np.zeros(12)
+    out[_ROWS] = known
+    return out
+
+
+def divergence(p: EstimatorParams, s: EstimatorState, residual: float) -> str:
+    """Reason to reset the estimator, or '' when it is sound."""
+    if not (np.all(np.isfinite(s.M)) and np.all(np.isfinite(s.N))
+            and np.all(np.isfinite(s.x_obs)) and np.all(np.isfinite(s.phi_f))):
+        return "non-finite estimator state"
+    if residual > p.tuning.reset_residual:
+        return f"residual {residual:.3g} above {p.tuning.reset_residual:g}"
+    if np.max(np.abs(s.x_obs - s.x_obs.mean())) > 1e6:
+        return "observer diverged"
+    return ""
+
+
+def mass_estimate(s: EstimatorState, lo_kg: float, hi_kg: float) -> float:
+    """Online mass estimate from the vertical channel, clamped to [lo_kg, hi_kg];
+    NaN until the vertical row has carried enough thrust information."""
+    if s.inv_mass_den <= 1e-9 or s.inv_mass_num <= 0.0:
+        return float("nan")
+    return float(np.clip(s.inv_mass_den / s.inv_mass_num, lo_kg, hi_kg))

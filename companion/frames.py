@@ -1,0 +1,174 @@
+"""Frame conversions between MAVLink (NED / FRD) and the paper frame (NWU / FLU).
+
+The one place frames are converted (PAPER-NOTES section 7). Pure functions.
+
+MAVLink: position and velocity in NED (x north, y east, z down), in m and m/s;
+attitude as ZYX Euler angles roll, pitch, yaw of the FRD body (forward-right-down)
+relative to NED, in rad; rates in rad/s.
+Paper: earth frame x north, y west, z up; body forward-left-up; ZYX Euler angles
+phi, theta, psi (the rotation in (1) is Rz(psi) Ry(theta) Rx(phi)).
+
+Both frame pairs differ by the same rotation of pi about the x (north / forward) axis,
+D = diag(1, -1, -1). Conjugating the ZYX rotation by D flips the signs of the y and z
+angles, so:
+    x_p = x_N,     y_p = -y_E,        z_p = -z_D         (positions, velocities)
+    phi_p = phi,   theta_p = -theta,  psi_p = -psi        (attitude; yaw wrapped to (-pi, pi])
+    and the same signs for the rates.
+These are exact for positions, velocities and Euler angles. For rates they are exact
+component by component both for Euler-angle rates and for body rates (D maps FRD body
+rates to FLU body rates). The paper's state holds Euler-angle rates, which equal the
+body rates only near hover; `euler_rates_from_body_rates` / `body_rates_from_euler_rates`
+do the exact kinematic conversion when it matters (MAVLink ATTITUDE reports body rates).
+
+Inputs of the vector functions may be (3,) or (..., 3); angles may be floats or arrays.
+NaN passes through unchanged (unmeasured components).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .config import N_STATES
+
+_D = np.array([1.0, -1.0, -1.0])   # diag of the NED <-> NWU (and FRD <-> FLU) rotation
+
+
+def wrap_pi(angle_rad):
+    """Angle wrapped to (-pi, pi]; float in, float out; array in, array out."""
+    a = np.asarray(angle_rad, dtype=float)
+    w = np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+    # np.mod may round up to exactly 2 pi for a tiny negative argument: keep -pi out.
+    w = np.where(w <= -np.pi, w + 2.0 * np.pi, w)
+    return float(w) if w.ndim == 0 else w
+
+
+def _vec3(v, name: str) -> np.ndarray:
+    v = np.asarray(v, dtype=float)
+    if v.shape[-1:] != (3,):
+        raise ValueError(f"{name}: expected shape (..., 3), got {v.shape}")
+    return v
+
+
+def _out(a):
+    a = np.asarray(a, dtype=float)
+    return float(a) if a.ndim == 0 else a
+
+
+def _neg(a):
+    return _out(-np.asarray(a, dtype=float))
+
+
+# --------------------------------------------------------------------------- earth frame
+
+
+def ned_to_paper_pos(pos_ned_m) -> np.ndarray:
+    """[north, east, down] m -> paper [x, y, z] m = [north, -east, -down]."""
+    return _vec3(pos_ned_m, "pos_ned_m") * _D
+
+
+def ned_to_paper_vel(vel_ned_m_s) -> np.ndarray:
+    """[v_N, v_E, v_D] m/s -> paper [vx, vy, vz] m/s = [v_N, -v_E, -v_D]."""
+    return _vec3(vel_ned_m_s, "vel_ned_m_s") * _D
+
+
+def paper_to_ned_pos(pos_paper_m) -> np.ndarray:
+    """Paper [x, y, z] m -> [north, east, down] m (inverse of ned_to_paper_pos)."""
+    return _vec3(pos_paper_m, "pos_paper_m") * _D
+
+
+def paper_to_ned_vel(vel_paper_m_s) -> np.ndarray:
+    """Paper [vx, vy, vz] m/s -> [v_N, v_E, v_D] m/s (inverse of ned_to_paper_vel)."""
+    return _vec3(vel_paper_m_s, "vel_paper_m_s") * _D
+
+
+# --------------------------------------------------------------------------- body frame
+
+
+def frd_to_paper_att(roll_rad, pitch_rad, yaw_rad):
+    """FRD/NED ZYX angles (rad) -> paper (phi, theta, psi) = (roll, -pitch, -yaw), psi
+    wrapped to (-pi, pi]."""
+    return _out(roll_rad), _neg(pitch_rad), wrap_pi(_neg(yaw_rad))
+
+
+def paper_to_frd_att(phi_rad, theta_rad, psi_rad):
+    """Paper (phi, theta, psi) rad -> FRD (roll, pitch, yaw) = (phi, -theta, -psi), yaw
+    wrapped to (-pi, pi]."""
+    return _out(phi_rad), _neg(theta_rad), wrap_pi(_neg(psi_rad))
+
+
+def frd_to_paper_rates(roll_rate_rad_s, pitch_rate_rad_s, yaw_rate_rad_s):
+    """FRD rates (rad/s) -> paper (p, q, r) = (roll rate, -pitch rate, -yaw rate)."""
+    return _out(roll_rate_rad_s), _neg(pitch_rate_rad_s), _neg(yaw_rate_rad_s)
+
+
+def paper_to_frd_rates(p_rad_s, q_rad_s, r_rad_s):
+    """Paper (p, q, r) rad/s -> FRD rates (p, -q, -r) (inverse of frd_to_paper_rates)."""
+    return _out(p_rad_s), _neg(q_rad_s), _neg(r_rad_s)
+
+
+def euler_rates_from_body_rates(att_rad, body_rates_rad_s) -> np.ndarray:
+    """ZYX Euler-angle rates (phi_dot, theta_dot, psi_dot) from body rates (p, q, r).
+
+    Frame-agnostic (FRD angles with FRD rates, or paper angles with FLU rates):
+        phi_dot   = p + (q sin phi + r cos phi) tan theta
+        theta_dot = q cos phi - r sin phi
+        psi_dot   = (q sin phi + r cos phi) / cos theta       (singular at theta = +-pi/2)
+    """
+    att = _vec3(att_rad, "att_rad")
+    w = _vec3(body_rates_rad_s, "body_rates_rad_s")
+    phi, theta = att[..., 0], att[..., 1]
+    p, q, r = w[..., 0], w[..., 1], w[..., 2]
+    sphi, cphi, cth = np.sin(phi), np.cos(phi), np.cos(theta)
+    a = q * sphi + r * cphi
+    return np.stack([p + a * np.sin(theta) / cth, q * cphi - r * sphi, a / cth], axis=-1)
+
+
+def body_rates_from_euler_rates(att_rad, euler_rates_rad_s) -> np.ndarray:
+    """Body rates (p, q, r) from ZYX Euler-angle rates; inverse of the function above:
+        p = phi_dot - psi_dot sin theta
+        q = theta_dot cos phi + psi_dot cos theta sin phi
+        r = -theta_dot sin phi + psi_dot cos theta cos phi
+    """
+    att = _vec3(att_rad, "att_rad")
+    e = _vec3(euler_rates_rad_s, "euler_rates_rad_s")
+    phi, theta = att[..., 0], att[..., 1]
+    dphi, dth, dpsi = e[..., 0], e[..., 1], e[..., 2]
+    sphi, cphi, sth, cth = np.sin(phi), np.cos(phi), np.sin(theta), np.cos(theta)
+    return np.stack([dphi - dpsi * sth,
+                     dth * cphi + dpsi * cth * sphi,
+                     -dth * sphi + dpsi * cth * cphi], axis=-1)
+
+
+# --------------------------------------------------------------------------- whole state
+
+
+def paper_state_from_ned(pos_ned_m, vel_ned_m_s, att_frd_rad, rates_frd_rad_s) -> np.ndarray:
+    """Paper state (12,) in companion.config.STATE_NAMES order from NED/FRD quantities.
+
+    pos_ned_m, vel_ned_m_s: (3,) NED; att_frd_rad: (roll, pitch, yaw); rates_frd_rad_s:
+    (roll, pitch, yaw) rates, mapped with the signs of `frd_to_paper_rates`.
+    """
+    pos = ned_to_paper_pos(pos_ned_m)
+    vel = ned_to_paper_vel(vel_ned_m_s)
+    att = _vec3(att_frd_rad, "att_frd_rad")
+    rates = _vec3(rates_frd_rad_s, "rates_frd_rad_s")
+    if pos.shape != (3,) or vel.shape != (3,) or att.shape != (3,) or rates.shape != (3,):
+        raise ValueError("paper_state_from_ned: every argument must have shape (3,)")
+    phi, theta, psi = frd_to_paper_att(*att)
+    p, q, r = frd_to_paper_rates(*rates)
+    x = np.empty(N_STATES)
+    x[0::2] = [pos[0], pos[1], pos[2], phi, theta, psi]
+    x[1::2] = [vel[0], vel[1], vel[2], p, q, r]
+    return x
+
+
+def ned_from_paper_state(x12):
+    """Inverse of paper_state_from_ned: (pos_ned_m, vel_ned_m_s, att_frd_rad,
+    rates_frd_rad_s), each (3,)."""
+    x = np.asarray(x12, dtype=float)
+    if x.shape != (N_STATES,):
+        raise ValueError(f"ned_from_paper_state: expected shape ({N_STATES},), got {x.shape}")
+    pos = paper_to_ned_pos(x[[0, 2, 4]])
+    vel = paper_to_ned_vel(x[[1, 3, 5]])
+    att = np.array(paper_to_frd_att(x[6], x[8], x[10]))
+    rates = np.array(paper_to_frd_rates(x[7], x[9], x[11]))
+    return pos, vel, att, rates

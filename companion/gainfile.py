@@ -1,0 +1,281 @@
+"""Runtime loader of gain files (format "lpvftc-gains/1"), numpy only.
+
+Input: a JSON gain file written by `gains.synth` (`lpvftc synth`). Output: a frozen
+`GainSet` holding what the companion needs at run time:
+- K     (n_vertices, 4, 16): state-feedback vertex gains of (40), v = K x_a in the scaled
+        input v = u_pwm / input_scale_pwm, x_a = [4 integrals; 12 states] (model.py);
+- Ko    (n_vertices, 12, n_meas): observer vertex gains of (16)-(17), Ko_i = T^-1 F_i;
+- P_obs (n_vertices, 12, 12): observer Lyapunov matrices T, used by the adaptive law (28);
+- the scheduling variables and vertices, in the canonical order of
+  `scheduling.vertex_table` (variable 0 the most significant bit, bit 0 = lo).
+
+The certificate stored beside the gains (X, Y, W, F_obs) is validated for shape and
+finiteness here and re-checked numerically by `gains.verify`.
+
+Every failure (missing file, not JSON, wrong format tag, missing or unknown key, wrong
+shape, non-finite number, vertex count != 2**n, vertices out of order) raises
+`GainFileError` with one line that names the file and the problem.
+"""
+from __future__ import annotations
+
+import itertools
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import scheduling
+from .config import ConfigError, N_MOTORS, N_STATES, STATE_NAMES, SchedVar, load_table
+from .model import N_AUG
+
+FORMAT = "lpvftc-gains/1"
+MODES = ("paper", "common")
+
+TOP_KEYS = ("format", "mode", "config", "variables", "nominal_mass_kg", "input_scale_pwm",
+            "Q", "R", "gamma", "margin", "vertices", "observer", "solver", "check")
+CONFIG_KEYS = ("design_file", "hash", "design_doc", "airframe_doc")
+VARIABLE_KEYS = ("name", "kind", "lo", "hi", "motors")
+VERTEX_KEYS = ("bits", "values", "mass_kg", "eff", "K", "Y", "X", "W", "Ko", "P_obs", "F_obs")
+OBSERVER_KEYS = ("form", "measured", "decay_1_s", "max_eig_1_s")
+SOLVER_KEYS = ("name", "status", "controller_solve_s", "observer_solve_s", "objective",
+               "cvxpy_version")
+CHECK_KEYS = ("grid_points_per_var", "worst_real_part")
+
+
+class GainFileError(ConfigError):
+    """A gain file is missing, unreadable or malformed."""
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _reject_constant(name: str):
+    # json accepts NaN, Infinity and -Infinity by default; a gain file may not hold them.
+    raise ValueError(f"non-finite number {name}")
+
+
+def read_gain_document(path) -> dict:
+    """Read and JSON-parse a gain file and check its format tag (no other validation)."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise GainFileError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise GainFileError(f"{path}: is a directory, expected a gain file") from None
+    except PermissionError:
+        raise GainFileError(f"{path}: permission denied") from None
+    except UnicodeDecodeError:
+        raise GainFileError(f"{path}: not a UTF-8 text file") from None
+    except OSError as exc:
+        raise GainFileError(f"{path}: cannot read ({exc.strerror})") from None
+    try:
+        doc = json.loads(text, parse_constant=_reject_constant)
+    except json.JSONDecodeError as exc:
+        raise GainFileError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno} "
+                            f"column {exc.colno})") from None
+    except ValueError as exc:
+        raise GainFileError(f"{path}: {exc}") from None
+    if not isinstance(doc, dict):
+        raise GainFileError(f"{path}: expected a JSON object at top level, "
+                            f"got {type(doc).__name__}")
+    if "format" not in doc:
+        raise GainFileError(f"{path}: missing key 'format' (expected {FORMAT!r})")
+    if doc["format"] != FORMAT:
+        raise GainFileError(f"{path}: format is {doc['format']!r}, expected {FORMAT!r}")
+    return doc
+
+
+def check_keys(table: Any, keys: tuple[str, ...], path, where: str) -> dict:
+    """`table` must be an object holding exactly `keys`."""
+    if not isinstance(table, dict):
+        raise GainFileError(f"{path}: {where}: expected an object, got {type(table).__name__}")
+    missing = [k for k in keys if k not in table]
+    if missing:
+        raise GainFileError(f"{path}: {where}: missing key '{missing[0]}'")
+    unknown = sorted(set(table) - set(keys))
+    if unknown:
+        raise GainFileError(f"{path}: {where}: unknown key '{unknown[0]}'")
+    return table
+
+
+def as_array(value: Any, shape: tuple[int, ...], path, where: str) -> np.ndarray:
+    """Nested lists of finite numbers of exactly `shape` -> read-only float64 array."""
+    try:
+        arr = np.array(value)
+    except ValueError:
+        raise GainFileError(f"{path}: {where}: ragged array, expected shape {shape}") from None
+    if arr.shape != shape:
+        raise GainFileError(f"{path}: {where}: shape {arr.shape}, expected {shape}")
+    if arr.size and arr.dtype.kind not in "iuf":
+        raise GainFileError(f"{path}: {where}: expected numbers, got {arr.dtype.kind!r} data")
+    arr = arr.astype(float)
+    if not np.all(np.isfinite(arr)):
+        raise GainFileError(f"{path}: {where}: non-finite number")
+    arr.setflags(write=False)
+    return arr
+
+
+def as_number(value: Any, path, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise GainFileError(f"{path}: {where}: expected a number, got {value!r}")
+    if not math.isfinite(value):
+        raise GainFileError(f"{path}: {where}: non-finite number")
+    return float(value)
+
+
+def as_string(value: Any, path, where: str) -> str:
+    if not isinstance(value, str):
+        raise GainFileError(f"{path}: {where}: expected a string, got {value!r}")
+    return value
+
+
+# --------------------------------------------------------------------------- gain set
+
+
+@dataclass(frozen=True, eq=False)
+class GainSet:
+    path: str
+    mode: str                               # "paper" (X_i per vertex) or "common" (one X)
+    variables: tuple[SchedVar, ...]
+    vertices: list                          # list[scheduling.Vertex], canonical order
+    K: np.ndarray                           # (nv, 4, 16), scaled input per x_a
+    Ko: np.ndarray                          # (nv, 12, n_meas)
+    P_obs: np.ndarray                       # (nv, 12, 12)
+    measured: tuple[str, ...]
+    measured_idx: tuple[int, ...]           # indices into config.STATE_NAMES
+    nominal_mass_kg: float
+    input_scale_pwm: float                  # PWM = input_scale_pwm * v
+    config_hash: str
+    worst_real_part: float                  # max Re eig of A_a + B_a K over the design grid
+
+    def gain(self, mu: np.ndarray) -> np.ndarray:
+        """K(delta) = sum_i mu_i K_i (4x16) for the weights mu over the vertices."""
+        mu = np.asarray(mu, dtype=float)
+        if mu.shape != (self.K.shape[0],):
+            raise ValueError(f"expected {self.K.shape[0]} weights, got shape {mu.shape}")
+        return scheduling.interpolate(mu, self.K)
+
+
+def _variables(doc: dict, path) -> tuple[SchedVar, ...]:
+    raw = doc["variables"]
+    if not isinstance(raw, list) or not raw:
+        raise GainFileError(f"{path}: variables: expected a non-empty list")
+    out = []
+    for i, v in enumerate(raw):
+        where = f"variables[{i}]"
+        check_keys(v, VARIABLE_KEYS, path, where)
+        try:
+            out.append(load_table(SchedVar, v, f"{path}: {where}"))
+        except ConfigError as exc:
+            raise GainFileError(str(exc)) from None
+        if not out[-1].lo < out[-1].hi:
+            raise GainFileError(f"{path}: {where}: lo must be below hi")
+    variables = tuple(out)
+    try:
+        scheduling.check_variables(variables)
+    except ValueError as exc:
+        raise GainFileError(f"{path}: variables: {exc}") from None
+    return variables
+
+
+def parse_document(doc: dict, path) -> GainSet:
+    """Validate a parsed gain document and build the GainSet (`path` names it in errors)."""
+    check_keys(doc, TOP_KEYS, path, "top level")
+    if doc["format"] != FORMAT:
+        raise GainFileError(f"{path}: format is {doc['format']!r}, expected {FORMAT!r}")
+    mode = doc["mode"]
+    if mode not in MODES:
+        raise GainFileError(f"{path}: mode is {mode!r}, expected one of {', '.join(MODES)}")
+    cfg = check_keys(doc["config"], CONFIG_KEYS, path, "config")
+    config_hash_ = as_string(cfg["hash"], path, "config.hash")
+    as_string(cfg["design_file"], path, "config.design_file")
+    for key in ("design_doc", "airframe_doc"):
+        if not isinstance(cfg[key], dict):
+            raise GainFileError(f"{path}: config.{key}: expected an object")
+    variables = _variables(doc, path)
+    nominal = as_number(doc["nominal_mass_kg"], path, "nominal_mass_kg")
+    scale = as_number(doc["input_scale_pwm"], path, "input_scale_pwm")
+    if nominal <= 0 or scale <= 0:
+        raise GainFileError(f"{path}: nominal_mass_kg and input_scale_pwm must be positive")
+    as_array(doc["Q"], (N_AUG,), path, "Q")
+    as_array(doc["R"], (N_MOTORS,), path, "R")
+    as_number(doc["gamma"], path, "gamma")
+    as_number(doc["margin"], path, "margin")
+
+    obs = check_keys(doc["observer"], OBSERVER_KEYS, path, "observer")
+    as_string(obs["form"], path, "observer.form")
+    measured = obs["measured"]
+    if (not isinstance(measured, list) or not measured
+            or any(not isinstance(s, str) or s not in STATE_NAMES for s in measured)
+            or len(set(measured)) != len(measured)):
+        raise GainFileError(f"{path}: observer.measured: expected distinct state names "
+                            f"from {', '.join(STATE_NAMES)}")
+    measured = tuple(measured)
+    measured_idx = tuple(STATE_NAMES.index(s) for s in measured)
+    nm = len(measured)
+    as_number(obs["decay_1_s"], path, "observer.decay_1_s")
+    as_number(obs["max_eig_1_s"], path, "observer.max_eig_1_s")
+
+    solver = check_keys(doc["solver"], SOLVER_KEYS, path, "solver")
+    for key in ("name", "status", "cvxpy_version"):
+        as_string(solver[key], path, f"solver.{key}")
+    for key in ("controller_solve_s", "observer_solve_s", "objective"):
+        as_number(solver[key], path, f"solver.{key}")
+    check = check_keys(doc["check"], CHECK_KEYS, path, "check")
+    as_number(check["grid_points_per_var"], path, "check.grid_points_per_var")
+    worst = as_number(check["worst_real_part"], path, "check.worst_real_part")
+
+    raw = doc["vertices"]
+    n = len(variables)
+    if not isinstance(raw, list):
+        raise GainFileError(f"{path}: vertices: expected a list")
+    if len(raw) != 2 ** n:
+        raise GainFileError(f"{path}: vertices: {len(raw)} vertices, expected 2**{n} = {2 ** n}")
+    shapes = {"K": (N_MOTORS, N_AUG), "Y": (N_MOTORS, N_AUG), "X": (N_AUG, N_AUG),
+              "W": (N_AUG, N_AUG), "Ko": (N_STATES, nm), "P_obs": (N_STATES, N_STATES),
+              "F_obs": (N_STATES, nm)}
+    vertices, K, Ko, P = [], [], [], []
+    for i, (v, bits) in enumerate(zip(raw, itertools.product((0, 1), repeat=n))):
+        where = f"vertices[{i}]"
+        check_keys(v, VERTEX_KEYS, path, where)
+        if v["bits"] != list(bits):
+            raise GainFileError(f"{path}: {where}.bits is {v['bits']!r}, expected {list(bits)} "
+                                "(canonical vertex order)")
+        values = as_array(v["values"], (n,), path, f"{where}.values")
+        for j, (b, var) in enumerate(zip(bits, variables)):
+            if values[j] != (var.hi if b else var.lo):
+                raise GainFileError(f"{path}: {where}.values[{j}] = {values[j]!r} is not the "
+                                    f"{'hi' if b else 'lo'} end of variable {var.name!r}")
+        mass = as_number(v["mass_kg"], path, f"{where}.mass_kg")
+        eff = np.array(as_array(v["eff"], (N_MOTORS,), path, f"{where}.eff"))
+        arrays = {k: as_array(v[k], s, path, f"{where}.{k}") for k, s in shapes.items()}
+        vertices.append(scheduling.Vertex(bits=tuple(bits), values=tuple(float(x) for x in values),
+                                          mass_kg=mass, eff=eff))
+        K.append(arrays["K"])
+        Ko.append(arrays["Ko"])
+        P.append(arrays["P_obs"])
+
+    def stack(mats):
+        arr = np.stack(mats)
+        arr.setflags(write=False)
+        return arr
+
+    return GainSet(path=str(path), mode=mode, variables=variables, vertices=vertices,
+                   K=stack(K), Ko=stack(Ko), P_obs=stack(P), measured=measured,
+                   measured_idx=measured_idx, nominal_mass_kg=nominal,
+                   input_scale_pwm=scale, config_hash=config_hash_, worst_real_part=worst)
+
+
+def load_gains(path) -> GainSet:
+    """Load and validate a gain file; raises GainFileError (one line) on any problem."""
+    return parse_document(read_gain_document(path), path)
+
+
+def shipped_gain_files() -> list[Path]:
+    """The *.json gain files in the installed `gains` package folder (without importing it)."""
+    folder = Path(__file__).resolve().parent.parent / "gains"
+    return sorted(folder.glob("*.json"))

@@ -1,0 +1,193 @@
+"""In-process scenario runs: the nonlinear plant and the companion's control step in one
+loop, and the metrics of `metrics.json`.
+
+The loop is the same as over MAVLink, without the wire: each control period the plant
+is measured (noise from a seeded Generator), the measurement and any payload
+announcement go to `companion.control.control_step`, and its command is held over the
+period while the plant integrates at the physics rate. The truth (fault, mass, voltage)
+is read here only to drive the plant, to feed the `oracle` controller and to score.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.config import STATE_NAMES, AirframeConfig, ControllerConfig
+from companion.control import (Measurement, OracleTruth, Setpoint, control_step,
+                               initial_state, make_params)
+from . import plant
+from .scenario_config import Scenario, announcements, reference_at, truth_at
+
+VOLTAGE_NOISE_STD_V = 0.02      # V, noise of the pack voltage reading (ADC and sag)
+CONV_TOL = 0.03                 # an estimate has converged within this of the truth
+FINAL_WINDOW_S = 5.0            # z_final_err_m averages over the last 5 s
+CRASH_ANGLE_RAD = 1.2           # |roll| or |pitch| beyond this is a loss of control
+CRASH_POS_ERR_M = 10.0          # position error beyond this is a fly-away
+
+
+@dataclass(frozen=True)
+class RunLog:
+    """Time series of one run, one row per control period (arrays of shape (n, ...))."""
+    controller: str
+    t_s: np.ndarray
+    x_true: np.ndarray       # (n, 12) plant state, paper frame
+    x_hat: np.ndarray        # (n, 12) controller's state estimate
+    ref_pos: np.ndarray      # (n, 3)
+    ref_yaw: np.ndarray      # (n,)
+    u_pwm: np.ndarray        # (n, 4)
+    fault_true: np.ndarray   # (n, 4)
+    mass_true: np.ndarray    # (n,)
+    voltage_true: np.ndarray # (n,)
+    l_hat: np.ndarray        # (n, 4) NaN where the controller does not estimate
+    eff_used: np.ndarray     # (n, 4)
+    mass_used: np.ndarray    # (n,)
+    eff_v: np.ndarray        # (n,)
+    detected: np.ndarray     # (n,) bool
+    saturated: np.ndarray    # (n,) bool
+    crashed: bool
+    crash_reason: str
+    t_detect_s: float
+
+
+def run(sc: Scenario, controller: str, seed: int, af: AirframeConfig, ctrl: ControllerConfig,
+        gains) -> RunLog:
+    """Fly scenario `sc` with `controller`; the same seed gives the same noise for every
+    controller (the runs are paired)."""
+    rng = np.random.default_rng(seed)
+    a, battery = af.airframe, af.battery
+    dt = 1.0 / sc.control_hz
+    n_sub = max(1, int(round(sc.physics_hz / sc.control_hz)))
+    n = int(round(sc.duration_s * sc.control_hz)) + 1
+    measured_idx = [STATE_NAMES.index(name) for name in sc.noise.measured]
+    noise_std = np.asarray(sc.noise.std, dtype=float)
+
+    truth = truth_at(sc, 0.0)
+    pos0 = np.asarray(sc.initial_pos_m, dtype=float)
+    if sc.start_on_ground:
+        s = np.zeros(plant.N_PLANT)
+        s[0], s[2], s[4] = pos0[0], pos0[1], 0.0
+    else:
+        s = plant.hover_state(a, battery, truth, pos_m=pos0)
+    params = make_params(controller, af, ctrl, gains, dt, sc.announced_mass_kg)
+
+    cols = {k: [] for k in ("t", "x", "xh", "rp", "ry", "u", "f", "m", "v", "l", "e", "mu",
+                            "ev", "det", "sat")}
+    cs = None
+    crashed, reason = False, ""
+    t_detect = math.nan
+    for k in range(n):
+        t = k * dt
+        truth = truth_at(sc, t)
+        y = plant.measure(s, rng, noise_std, measured_idx)
+        v_meas = truth.voltage_v + VOLTAGE_NOISE_STD_V * rng.standard_normal()
+        ann = announcements(sc, t - dt, t) if k > 0 else []
+        payload = ann[-1][1] - a.mass_kg if ann else math.nan
+        meas = Measurement(t_s=t, x=y, voltage_v=v_meas, payload_kg=payload)
+        pos_ref, vel_ref, yaw_ref = reference_at(sc, t)
+        sp = Setpoint(pos_m=np.asarray(pos_ref), vel_m_s=np.asarray(vel_ref), yaw_rad=yaw_ref)
+        oracle = OracleTruth(truth.fault, truth.mass_kg, truth.voltage_v) \
+            if controller == "oracle" else None
+        if cs is None:
+            cs = initial_state(params, meas)
+        out, cs = control_step(cs, meas, sp, params, dt, oracle)
+        t_detect = out.t_detect
+
+        cols["t"].append(t)
+        cols["x"].append(s[:12].copy())
+        cols["xh"].append(out.x_hat)
+        cols["rp"].append(np.asarray(pos_ref, dtype=float))
+        cols["ry"].append(yaw_ref)
+        cols["u"].append(out.u_pwm)
+        cols["f"].append(truth.fault)
+        cols["m"].append((truth.mass_kg, out.mass_kg))
+        cols["v"].append(truth.voltage_v)
+        cols["l"].append(out.l_hat if controller in ("lpv", "lpv-nosm")
+                         else np.full(4, np.nan))
+        cols["e"].append(out.eff_used)
+        cols["ev"].append(out.eff_v)
+        cols["det"].append(out.detected)
+        cols["sat"].append(bool(np.any(out.u_pwm <= 1e-12) or
+                                np.any(out.u_pwm >= a.pwm_max - 1e-12)))
+
+        s_before = s
+        s = plant.advance(s, out.u_pwm, dt, n_sub, a, battery, truth)
+        reason = _crash(s_before, s, pos_ref)
+        if reason:
+            crashed = True
+            break
+
+    m = np.array(cols["m"])
+    return RunLog(
+        controller=controller, t_s=np.array(cols["t"]), x_true=np.array(cols["x"]),
+        x_hat=np.array(cols["xh"]), ref_pos=np.array(cols["rp"]),
+        ref_yaw=np.array(cols["ry"]), u_pwm=np.array(cols["u"]),
+        fault_true=np.array(cols["f"]), mass_true=m[:, 0], voltage_true=np.array(cols["v"]),
+        l_hat=np.array(cols["l"]), eff_used=np.array(cols["e"]), mass_used=m[:, 1],
+        eff_v=np.array(cols["ev"]), detected=np.array(cols["det"]),
+        saturated=np.array(cols["sat"]), crashed=crashed, crash_reason=reason,
+        t_detect_s=t_detect)
+
+
+def _crash(s_before: np.ndarray, s: np.ndarray, pos_ref) -> str:
+    if not np.all(np.isfinite(s)):
+        return "non-finite plant state"
+    if max(abs(s[6]), abs(s[8])) > CRASH_ANGLE_RAD:
+        return "attitude beyond 1.2 rad"
+    if np.linalg.norm(s[[0, 2, 4]] - np.asarray(pos_ref)) > CRASH_POS_ERR_M:
+        return "position error beyond 10 m"
+    if plant.impact(s_before, s):
+        return "hard touchdown"
+    return ""
+
+
+def metrics(sc: Scenario, log: RunLog) -> dict:
+    """The per-controller entry of metrics.json. Fields that do not apply are None."""
+    t = log.t_s
+    pos = log.x_true[:, [0, 2, 4]]
+    err = pos - log.ref_pos
+    after = t >= sc.t_fault_s - 1e-9
+    dt = 1.0 / sc.control_hz
+    start = sc.t_fault_s  # "fault" or, for metrics_from = "takeoff", the take-off time
+    from_start = t >= start - 1e-9
+    out = {
+        "crashed": log.crashed,
+        "crash_reason": log.crash_reason or None,
+        "z_max_dev_after_fault_m": _maybe(np.max(np.abs(err[after, 2])) if after.any() else None),
+        "xy_max_dev_after_fault_m": _maybe(np.max(np.linalg.norm(err[after, :2], axis=1))
+                                           if after.any() else None),
+        "ise_pos_m2s": _maybe(float(np.sum(np.sum(err[from_start] ** 2, axis=1)) * dt)
+                              if from_start.any() else None),
+        "z_final_err_m": None,
+        "pwm_sat_frac": float(np.mean(log.saturated)),
+        "detection_delay_s": None,
+        "fdd": {"true": [float(v) for v in log.fault_true[-1]], "est_final": None,
+                "t_conv_s": None},
+    }
+    final = t >= t[-1] - FINAL_WINDOW_S + 1e-9
+    if not log.crashed and t[-1] >= FINAL_WINDOW_S:
+        out["z_final_err_m"] = float(np.mean(np.abs(err[final, 2])))
+    if math.isfinite(log.t_detect_s) and sc.faults:
+        out["detection_delay_s"] = float(log.t_detect_s - sc.faults[0].t_s)
+    if not np.all(np.isnan(log.l_hat)):
+        out["fdd"]["est_final"] = [float(v) for v in log.l_hat[-1]]
+        out["fdd"]["t_conv_s"] = convergence_time(t, log.l_hat, log.fault_true, sc.t_fault_s)
+    return out
+
+
+def convergence_time(t: np.ndarray, est: np.ndarray, true: np.ndarray,
+                     t_fault_s: float) -> float | None:
+    """Time after the fault from which every estimate stays within CONV_TOL of the
+    truth until the end; None if that never happens."""
+    ok = np.all(np.abs(est - true) <= CONV_TOL, axis=1)
+    after = t >= t_fault_s - 1e-9
+    if not after.any() or not ok[-1]:
+        return None
+    bad = np.nonzero(after & ~ok)[0]
+    first_ok = bad[-1] + 1 if bad.size else np.nonzero(after)[0][0]
+    return float(max(0.0, t[first_ok] - t_fault_s))
+
+
+def _maybe(v):
+    return None if v is None else float(v)

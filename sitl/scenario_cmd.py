@@ -1,0 +1,153 @@
+"""`lpvftc scenario N`: run one of the paper's scenarios with one or more controllers.
+
+Writes into --out: metrics.json, one CSV time series per controller, and PNG figures in
+the manner of the paper's Figs. 4-16 (when matplotlib is installed).
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import multiprocessing
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from companion.config import (ConfigError, DEFAULT_AIRFRAME, DEFAULT_CONTROLLER,
+                              load_airframe, load_controller)
+from companion.control import CONTROLLERS
+from companion.gainfile import load_gains
+from . import runner
+from .scenario_config import load_scenario
+
+ALL = ("baseline", "voltage-comp", "lpv", "oracle")
+GAINS_DIR = Path(__file__).resolve().parent.parent / "gains"
+
+
+def parse_controllers(text: str) -> list[str]:
+    names = list(ALL) if text == "all" else [c.strip() for c in text.split(",") if c.strip()]
+    bad = [c for c in names if c not in CONTROLLERS]
+    if bad or not names:
+        raise ConfigError(f"--controller: unknown controller '{bad[0] if bad else text}' "
+                          f"(choose from {', '.join(CONTROLLERS)} or all)")
+    return list(dict.fromkeys(names))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="lpvftc scenario", description=__doc__)
+    ap.add_argument("number", help="scenario number 1, 2 or 3, or a scenario TOML file")
+    ap.add_argument("--transport", choices=("inproc",), default="inproc",
+                    help="inproc: plant and controller in one process")
+    ap.add_argument("--controller", default="all",
+                    help=f"comma-separated names from {', '.join(CONTROLLERS)}, or all")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--out", type=Path, required=True, help="output folder")
+    ap.add_argument("--gains", type=Path, default=None, help="gain file (default: the scenario's)")
+    ap.add_argument("--airframe", type=Path, default=DEFAULT_AIRFRAME)
+    ap.add_argument("--config", type=Path, default=DEFAULT_CONTROLLER,
+                    help="controller tuning TOML")
+    ap.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    ap.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1),
+                    help="controllers run in parallel processes")
+    return ap
+
+
+def _load(args):
+    sc = load_scenario(int(args.number) if args.number.isdigit() else Path(args.number))
+    af = load_airframe(args.airframe)
+    ctrl = load_controller(args.config)
+    gains_path = args.gains or GAINS_DIR / sc.gains
+    gains = load_gains(gains_path)
+    return sc, af, ctrl, gains, gains_path
+
+
+def _one(job):
+    args, name = job
+    sc, af, ctrl, gains, _ = _load(args)
+    t0 = time.perf_counter()
+    log = runner.run(sc, name, args.seed, af, ctrl, gains)
+    return name, log, time.perf_counter() - t0
+
+
+def main(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    names = parse_controllers(args.controller)
+    sc, af, ctrl, gains, gains_path = _load(args)   # validate before forking
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"--out {args.out}: cannot create ({exc.strerror})") from None
+    t0 = time.perf_counter()
+    jobs = [(args, n) for n in names]
+    print(f"scenario {sc.number}: {sc.title}; controllers {', '.join(names)}; seed {args.seed}",
+          file=sys.stderr)
+    if args.jobs > 1 and len(jobs) > 1:
+        with multiprocessing.get_context("fork").Pool(min(args.jobs, len(jobs))) as pool:
+            results = []
+            for r in pool.imap(_one, jobs):
+                print(f"  {r[0]:13s} done in {r[2]:.1f} s", file=sys.stderr)
+                results.append(r)
+    else:
+        results = []
+        for j in jobs:
+            r = _one(j)
+            print(f"  {r[0]:13s} done in {r[2]:.1f} s", file=sys.stderr)
+            results.append(r)
+    logs = {name: log for name, log, _ in results}
+    doc = {
+        "scenario": sc.number, "title": sc.title, "seed": args.seed, "transport": args.transport,
+        "duration_s": sc.duration_s, "t_fault_s": sc.t_fault_s,
+        "metrics_from": sc.metrics_from, "gains": str(gains_path.name),
+        "gain_mode": gains.mode, "wall_s": round(time.perf_counter() - t0, 2),
+        "runs": {name: runner.metrics(sc, logs[name]) for name in names},
+    }
+    (args.out / "metrics.json").write_text(json.dumps(doc, indent=2) + "\n")
+    for name, log in logs.items():
+        write_csv(args.out / f"timeseries_{name}.csv", log)
+    if not args.no_plots:
+        try:
+            from . import plots
+        except ImportError:
+            print("lpvftc scenario: matplotlib not installed, no figures", file=sys.stderr)
+        else:
+            plots.figures(sc, logs, args.out)
+    print(format_table(doc))
+    return 0
+
+
+def format_table(doc: dict) -> str:
+    cols = ("z_max_dev_after_fault_m", "xy_max_dev_after_fault_m", "ise_pos_m2s",
+            "z_final_err_m", "pwm_sat_frac")
+    head = f"{'controller':13s} {'crash':5s} " + " ".join(f"{c[:18]:>18s}" for c in cols) + \
+        f" {'t_conv_s':>9s} {'detect_s':>9s}"
+    lines = [f"scenario {doc['scenario']} seed {doc['seed']} ({doc['transport']})", head]
+    for name, r in doc["runs"].items():
+        vals = " ".join(f"{_fmt(r[c]):>18s}" for c in cols)
+        lines.append(f"{name:13s} {str(r['crashed'])[:5]:5s} {vals} "
+                     f"{_fmt(r['fdd']['t_conv_s']):>9s} {_fmt(r['detection_delay_s']):>9s}")
+    return "\n".join(lines)
+
+
+def _fmt(v) -> str:
+    return "-" if v is None else f"{v:.4f}"
+
+
+def write_csv(path: Path, log: runner.RunLog) -> None:
+    names = ["t_s"] + [f"true_{n}" for n in ("x", "vx", "y", "vy", "z", "vz", "phi", "p",
+                                              "theta", "q", "psi", "r")]
+    names += ["ref_x", "ref_y", "ref_z", "ref_psi"] + [f"pwm_{i}" for i in range(1, 5)]
+    names += [f"fault_true_{i}" for i in range(1, 5)] + [f"l_hat_{i}" for i in range(1, 5)]
+    names += [f"eff_used_{i}" for i in range(1, 5)]
+    names += ["mass_true_kg", "mass_used_kg", "voltage_true_v", "eff_v", "detected", "saturated"]
+    rows = np.column_stack([
+        log.t_s, log.x_true, log.ref_pos, log.ref_yaw, log.u_pwm, log.fault_true, log.l_hat,
+        log.eff_used, log.mass_true, log.mass_used, log.voltage_true, log.eff_v,
+        log.detected.astype(float), log.saturated.astype(float)])
+    with path.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(names)
+        for r in rows:
+            w.writerow([f"{v:.6g}" for v in r])
