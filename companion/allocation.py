@@ -49,7 +49,7 @@ def box_least_squares(E: np.ndarray, w: np.ndarray, pwm_max: float,
     solver.setup(P=P, q=q, A=sp.identity(N_MOTORS, format="csc"), l=np.zeros(N_MOTORS),
                  u=np.ones(N_MOTORS), verbose=False, eps_abs=1e-9, eps_rel=1e-9,
                  polishing=True, max_iter=4000)
-    res = solver.solve()
+    res = solver.solve(raise_error=False)
     v = res.x
     if v is None or not np.all(np.isfinite(v)):
         # OSQP failed (should not happen for a 4-variable box QP): fall back to clipping.

@@ -1,0 +1,56 @@
+"""Shared fixtures. `lqr_gainset` builds a GainSet whose vertex gains are Riccati LQR
+gains of each vertex model: an independent reference controller, so the tests of the
+control step do not depend on the LMI synthesis or on committed gain files."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+from companion import model, scheduling
+from companion.config import STATE_NAMES, load_airframe, load_controller, load_design
+from companion.gainfile import GainSet
+
+ROOT = Path(__file__).resolve().parent.parent
+SHARED_DATA = ROOT.parent / "shared" / "data"
+
+
+def make_lqr_gainset(design_path: Path) -> GainSet:
+    d = load_design(design_path)
+    af = d.airframe.airframe
+    verts = scheduling.vertex_table(d.variables, d.airframe.battery, d.weights.nominal_mass_kg)
+    Q, R = np.diag(d.weights.q_diag), np.diag(d.weights.r_diag)
+    K = []
+    for v in verts:
+        Aa, Ba, _ = model.augmented(af, v.mass_kg, v.eff)
+        P = scipy.linalg.solve_continuous_are(Aa, Ba, Q, R)
+        K.append(-np.linalg.solve(R, Ba.T @ P))
+    nv = len(verts)
+    return GainSet(path=str(design_path), mode="common", variables=d.variables, vertices=verts,
+                   K=np.array(K), Ko=np.stack([5.0 * np.eye(12)] * nv),
+                   P_obs=np.stack([np.eye(12)] * nv), measured=STATE_NAMES,
+                   measured_idx=tuple(range(12)), nominal_mass_kg=d.weights.nominal_mass_kg,
+                   input_scale_pwm=af.pwm_max, config_hash=d.hash, worst_real_part=-0.5)
+
+
+@pytest.fixture(scope="session")
+def airframe_cfg():
+    return load_airframe()
+
+
+@pytest.fixture(scope="session")
+def controller_cfg():
+    return load_controller()
+
+
+@pytest.fixture(scope="session")
+def lqr_gains():
+    cache = {}
+
+    def get(n: int) -> GainSet:
+        if n not in cache:
+            cache[n] = make_lqr_gainset(ROOT / "gains" / "config" / f"scenario{n}.toml")
+        return cache[n]
+    return get

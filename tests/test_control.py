@@ -1,0 +1,278 @@
+"""The control core: estimator, allocation, voltage map, control step properties."""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import scipy.linalg
+import scipy.optimize
+from hypothesis import given, settings, strategies as st
+
+from companion import allocation, model, voltage
+from companion.control import (CONTROLLERS, Measurement, Setpoint, control_step,
+                               initial_state, make_params)
+from companion.model import mixer
+
+DT = 0.01
+
+
+def linear_plant(af, mass_kg, fault, dt=DT):
+    """Exact ZOH discretisation of the design model plus the first-order motor lag:
+    z = [x (12); rotor command after the lag (4)], the rotor thrust being Km l lag."""
+    n = 16
+    A = np.zeros((n, n))
+    A[:12, :12] = model.state_matrix(af)
+    A[:12, 12:] = model.input_matrix(af, mass_kg, fault)
+    A[12:, 12:] = -af.omega_m_rad_s * np.eye(4)
+    B = np.zeros((n, 4))
+    B[12:, :] = af.omega_m_rad_s * np.eye(4)
+    d = np.zeros(n)
+    d[:12] = model.gravity_vector()[:, 0] * af.gravity_m_s2
+    big = np.zeros((n + 5, n + 5))
+    big[:n, :n] = A
+    big[:n, n:n + 4] = B
+    big[:n, n + 4] = d
+    E = scipy.linalg.expm(big * dt)
+    return E[:n, :n], E[:n, n:n + 4], E[:n, n + 4]
+
+
+def hover_z(af, mass_kg, fault):
+    """Linear-plant state at hover: the lag states at the trim command for the fault."""
+    z = np.zeros(16)
+    z[4] = 1.0
+    z[12:] = af.hover_pwm(mass_kg) / np.asarray(fault)
+    return z
+
+
+def fly_linear(af_cfg, ctrl_cfg, gains, kind, fault_after, t_fault=1.0, t_end=3.0,
+               mass_kg=1.4):
+    """Closed loop on the exact linear model, no noise; returns (t, l_hat) arrays."""
+    af = af_cfg.airframe
+    healthy = np.ones(4)
+    plants = {False: linear_plant(af, mass_kg, healthy), True: linear_plant(af, mass_kg, fault_after)}
+    p = make_params(kind, af_cfg, ctrl_cfg, gains, DT, mass_kg)
+    z = hover_z(af, mass_kg, healthy)
+    sp = Setpoint(np.array([0.0, 0.0, 1.0]), np.zeros(3), 0.0)
+    cs = None
+    ts, ls = [], []
+    for k in range(int(round(t_end / DT)) + 1):
+        t = k * DT
+        meas = Measurement(t, z[:12].copy(), 12.5)
+        cs = cs or initial_state(p, meas)
+        out, cs = control_step(cs, meas, sp, p, DT)
+        F, G, d = plants[t >= t_fault - 1e-9]
+        z = F @ z + G @ out.u_pwm + d
+        ts.append(t)
+        ls.append(out.l_hat)
+    return np.array(ts), np.array(ls)
+
+
+@pytest.mark.parametrize("fault", [(0.7, 0.7, 1.0, 1.0), (0.6, 1.0, 0.8, 1.0), (0.7,) * 4])
+def test_estimator_converges_on_linear_model(airframe_cfg, controller_cfg, lqr_gains, fault):
+    # Given the exact linear model and a step loss of effectiveness at t = 1 s,
+    t, l = fly_linear(airframe_cfg, controller_cfg, lqr_gains(2), "lpv", np.array(fault))
+    # then the estimate is healthy before the fault and within 1 % of it 1 s after.
+    assert np.all(np.abs(l[t < 0.99] - 1.0) < 1e-6)
+    assert np.max(np.abs(l[t >= 2.0] - np.array(fault))) < 0.01
+
+
+def test_estimator_without_sliding_term_converges_too(airframe_cfg, controller_cfg, lqr_gains):
+    fault = np.array([0.7, 0.7, 1.0, 1.0])
+    t, l = fly_linear(airframe_cfg, controller_cfg, lqr_gains(2), "lpv-nosm", fault)
+    assert np.max(np.abs(l[t >= 2.5] - fault)) < 0.01
+
+
+def test_sliding_term_speeds_up_convergence(airframe_cfg, controller_cfg, lqr_gains):
+    # The finite-time term adds drive far from the solution: the estimate gets within
+    # 0.05 of the truth sooner than with the linear term alone (same tuning otherwise).
+    fault = np.array([0.7, 0.7, 0.7, 0.7])
+
+    def reach(kind):
+        t, l = fly_linear(airframe_cfg, controller_cfg, lqr_gains(2), kind, fault)
+        ok = np.all(np.abs(l - fault) < 0.05, axis=1) & (t > 1.0)
+        return t[np.argmax(ok)]
+    assert reach("lpv") < reach("lpv-nosm")
+
+
+def test_estimator_converges_on_nonlinear_plant_without_noise(airframe_cfg, controller_cfg,
+                                                             lqr_gains):
+    from sitl import runner
+    from sitl.scenario_config import load_scenario
+    sc = load_scenario(1)
+    sc = dataclasses.replace(sc, noise=dataclasses.replace(sc.noise, std=(0.0,) * 12),
+                             duration_s=16.0)
+    log = runner.run(sc, "lpv", 1, airframe_cfg, controller_cfg, lqr_gains(1))
+    m = runner.metrics(sc, log)
+    assert not m["crashed"]
+    assert np.max(np.abs(np.array(m["fdd"]["est_final"]) - np.array(m["fdd"]["true"]))) < 0.01
+    assert m["fdd"]["t_conv_s"] is not None and m["fdd"]["t_conv_s"] < 1.0
+
+
+# --------------------------------------------------------------------------- allocation
+
+
+def test_allocation_exact_when_unsaturated(airframe_cfg):
+    af = airframe_cfg.airframe
+    km_mix = af.km_n * mixer(af)
+    eff = np.array([0.7, 0.9, 1.0, 0.5])
+    u = np.array([0.03, 0.02, 0.025, 0.04])
+    w = km_mix @ (eff * u)
+    al = allocation.allocate(km_mix, eff, w, af.pwm_max, np.ones(4))
+    assert not al.saturated
+    np.testing.assert_allclose(al.u_pwm, u, rtol=1e-12)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.floats(-30.0, 60.0), min_size=4, max_size=4),
+       st.lists(st.floats(0.3, 1.0), min_size=4, max_size=4))
+def test_allocation_saturated_matches_bounded_least_squares(airframe_cfg, w, eff):
+    # The OSQP solution equals scipy's bounded least squares, an independent solver.
+    af = airframe_cfg.airframe
+    km_mix = af.km_n * mixer(af)
+    w, eff = np.array(w), np.array(eff)
+    weight = np.array([1.0, 10.0, 10.0, 0.1])
+    al = allocation.allocate(km_mix, eff, w, af.pwm_max, weight)
+    assert np.all(al.u_pwm >= 0.0) and np.all(al.u_pwm <= af.pwm_max)
+    E = np.diag(weight) @ km_mix * eff[None, :]
+    ref = scipy.optimize.lsq_linear(E, weight * w, bounds=(0.0, af.pwm_max), tol=1e-12)
+    cost = lambda u: float(np.sum((E @ u - weight * w) ** 2))  # noqa: E731
+    assert cost(al.u_pwm) <= cost(ref.x) * (1 + 1e-6) + 1e-9
+
+
+# --------------------------------------------------------------------------- voltage
+
+
+def test_voltage_map_two_points_and_clamp(airframe_cfg):
+    b = airframe_cfg.battery
+    assert b.eff(12.5) == pytest.approx(1.0)
+    assert b.eff(11.7) == pytest.approx(0.8)
+    assert voltage.effectiveness(b, 12.1, 0.4, 1.0) == (pytest.approx(0.9), False)
+    assert voltage.effectiveness(b, 13.0, 0.4, 1.0) == (1.0, True)
+    assert voltage.effectiveness(b, 8.4, 0.4, 1.0) == (0.4, True)
+
+
+def test_lift_max_is_arduplilots_formula(controller_cfg):
+    t = controller_cfg.voltage_comp
+    assert voltage.lift_max(t, 1.0) == pytest.approx(1.0)
+    v = voltage.comp_ratio(t, 11.7)
+    assert v == pytest.approx(11.7 / 12.6)
+    assert voltage.lift_max(t, v) == pytest.approx(v * (1 - t.expo) + t.expo * v * v)
+    assert voltage.comp_ratio(t, 5.0) == pytest.approx(t.v_min_v / t.v_max_v)
+
+
+# --------------------------------------------------------------------------- the step
+
+
+def _hover_inputs(af, t=0.0, x=None, volt=12.5, payload=math.nan):
+    x = np.zeros(12) if x is None else x
+    if x is not None and x[4] == 0.0:
+        x = x.copy()
+        x[4] = 1.0
+    return Measurement(t, x, volt, payload), Setpoint(np.array([0, 0, 1.0]), np.zeros(3), 0.0)
+
+
+@pytest.mark.parametrize("kind", [k for k in CONTROLLERS if k != "oracle"])
+def test_step_is_pure(airframe_cfg, controller_cfg, lqr_gains, kind):
+    # The same state and inputs give the same output, and the inputs are not mutated.
+    p = make_params(kind, airframe_cfg, controller_cfg, lqr_gains(2), DT, 1.6)
+    meas, sp = _hover_inputs(airframe_cfg.airframe)
+    s0 = initial_state(p, meas)
+    _, s1 = control_step(s0, meas, sp, p, DT)
+    x = meas.x.copy()
+    x[4] += 0.05
+    m2 = dataclasses.replace(meas, t_s=DT, x=x)
+    snapshot = {f.name: np.copy(getattr(s1, f.name)) if isinstance(getattr(s1, f.name), np.ndarray)
+                else getattr(s1, f.name) for f in dataclasses.fields(s1)}
+    a, sa = control_step(s1, m2, sp, p, DT)
+    b, sb = control_step(s1, m2, sp, p, DT)
+    np.testing.assert_array_equal(a.u_pwm, b.u_pwm)
+    np.testing.assert_array_equal(sa.eps, sb.eps)
+    for name, value in snapshot.items():
+        if isinstance(value, np.ndarray):
+            np.testing.assert_array_equal(getattr(s1, name), value)
+
+
+def test_hover_command_is_the_trim(airframe_cfg, controller_cfg, lqr_gains):
+    # At the reference, at rest, healthy: every controller commands m g / (4 Km).
+    af = airframe_cfg.airframe
+    for kind in ("baseline", "voltage-comp", "lpv"):
+        p = make_params(kind, airframe_cfg, controller_cfg, lqr_gains(2), DT, 1.6)
+        meas, sp = _hover_inputs(af, volt=12.6)
+        out, _ = control_step(initial_state(p, meas), meas, sp, p, DT)
+        expect = af.hover_pwm(1.6)
+        if kind == "voltage-comp":
+            expect /= voltage.lift_max(controller_cfg.voltage_comp, 1.0)
+        np.testing.assert_allclose(out.u_pwm, expect, rtol=1e-9)
+
+
+def test_lpv_trim_compensates_the_battery(airframe_cfg, controller_cfg, lqr_gains):
+    # At 11.7 V the map says effectiveness 0.8: the lpv trim is m g / (4 Km 0.8).
+    af = airframe_cfg.airframe
+    p = make_params("lpv", airframe_cfg, controller_cfg, lqr_gains(3), DT, 1.6)
+    meas, sp = _hover_inputs(af, volt=11.7)
+    out, _ = control_step(initial_state(p, meas), meas, sp, p, DT)
+    np.testing.assert_allclose(out.u_pwm, af.hover_pwm(1.6) / 0.8, rtol=1e-9)
+    assert out.eff_v == pytest.approx(0.8)
+
+
+def test_bumpless_transfer_keeps_feedback_continuous(airframe_cfg, controller_cfg, lqr_gains):
+    # Given an lpv controller away from its reference (so the state feedback matters),
+    # when a payload announcement changes the scheduled gain, the command changes by
+    # the trim step only; without bumpless transfer it also jumps by (K_new - K_old) x.
+    af = airframe_cfg.airframe
+    km_mix = af.km_n * mixer(af)
+    trim_step = np.linalg.solve(km_mix, np.array([0.2 * af.gravity_m_s2, 0, 0, 0]))
+
+    def jump(bumpless: bool) -> float:
+        cfg = dataclasses.replace(controller_cfg, switching=dataclasses.replace(
+            controller_cfg.switching, bumpless=bumpless))
+        p = make_params("lpv", airframe_cfg, cfg, lqr_gains(2), DT, 1.6)
+        x = np.zeros(12)
+        x[[0, 2, 4, 5, 6]] = [0.05, -0.03, 1.03, 0.05, 0.005]
+        meas, sp = _hover_inputs(af, x=x)
+        s = initial_state(p, meas)
+        _, s = control_step(s, meas, sp, p, DT)
+        before, s = control_step(s, dataclasses.replace(meas, t_s=DT), sp, p, DT)
+        after, _ = control_step(s, dataclasses.replace(meas, t_s=2 * DT, payload_kg=0.4),
+                                sp, p, DT)
+        assert not np.allclose(after.G, before.G)                 # the gain did change
+        drift = np.max(np.abs(before.u_pwm - control_step(
+            s, dataclasses.replace(meas, t_s=2 * DT), sp, p, DT)[0].u_pwm))
+        return float(np.max(np.abs(after.u_pwm - before.u_pwm - trim_step))), float(drift)
+
+    with_bumpless, drift = jump(True)
+    without, _ = jump(False)
+    # With bumpless transfer the jump beyond the trim is no larger than one step's
+    # ordinary change of the command; without it, it is more than twice that.
+    assert with_bumpless <= drift * 1.05 + 1e-9
+    assert without > 2 * drift
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.one_of(st.floats(allow_nan=True, allow_infinity=True),
+                          st.floats(-1e6, 1e6)), min_size=12, max_size=12),
+       st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.just(0.0), st.just(60.0)),
+       st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.just(-5.0)),
+       st.sampled_from([k for k in CONTROLLERS if k != "oracle"]))
+def test_command_always_finite_and_in_range(airframe_cfg, controller_cfg, lqr_gains,
+                                            xs, volt, payload, kind):
+    # Whatever arrives, what leaves is finite and inside [0, pwm_max].
+    af = airframe_cfg.airframe
+    p = make_params(kind, airframe_cfg, controller_cfg, lqr_gains(2), DT, 1.6)
+    meas, sp = _hover_inputs(af)
+    s = initial_state(p, meas)
+    _, s = control_step(s, meas, sp, p, DT)
+    bad = Measurement(DT, np.array(xs, dtype=float), volt, payload)
+    for k in range(3):
+        out, s = control_step(s, dataclasses.replace(bad, t_s=(k + 2) * DT), sp, p, DT)
+        assert np.all(np.isfinite(out.u_pwm))
+        assert np.all(out.u_pwm >= 0.0) and np.all(out.u_pwm <= af.pwm_max)
+        assert np.all(out.l_hat >= controller_cfg.estimator.eff_min - 1e-12)
+        assert np.all(out.l_hat <= 1.0 + 1e-12)
+
+
+def test_unknown_controller_is_refused(airframe_cfg, controller_cfg, lqr_gains):
+    with pytest.raises(ValueError, match="unknown controller"):
+        make_params("pid", airframe_cfg, controller_cfg, lqr_gains(2), DT, 1.6)
