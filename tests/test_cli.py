@@ -1,0 +1,71 @@
+"""Bad input: one line on stderr, exit status 2, no traceback."""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+
+def lpvftc(*args, timeout=120):
+    return subprocess.run([sys.executable, "-m", "companion.cli", *args], capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def one_line_error(res):
+    assert res.returncode == 2, (res.returncode, res.stderr)
+    assert "Traceback" not in res.stderr
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, res.stderr
+    return lines[0]
+
+
+def test_unknown_subcommand():
+    res = lpvftc("fly")
+    assert res.returncode == 2 and "unknown subcommand" in res.stderr
+
+
+@pytest.mark.parametrize("content, needle", [
+    ("[airframe]\nmass_kg = 1.4\n", "missing"),
+    ("not toml at all [", "not valid TOML"),
+])
+def test_bad_airframe_file(tmp_path, content, needle):
+    f = tmp_path / "airframe.toml"
+    f.write_text(content)
+    line = one_line_error(lpvftc("scenario", "1", "--airframe", str(f), "--out",
+                                 str(tmp_path / "o")))
+    assert needle in line and str(f) in line
+
+
+def test_out_of_range_key_names_key_unit_and_range(tmp_path):
+    from conftest import ROOT
+    text = (ROOT / "companion" / "config" / "airframe.toml").read_text()
+    f = tmp_path / "airframe.toml"
+    f.write_text(text.replace("km_n = 120.0", "km_n = -3.0"))
+    line = one_line_error(lpvftc("scenario", "1", "--airframe", str(f), "--out",
+                                 str(tmp_path / "o")))
+    assert "km_n" in line and "[N]" in line and "out of range" in line
+
+
+def test_unknown_key_is_refused(tmp_path):
+    from conftest import ROOT
+    text = (ROOT / "companion" / "config" / "controller.toml").read_text()
+    f = tmp_path / "controller.toml"
+    f.write_text(text.replace("[detection]\n", "[detection]\nbandd = 0.1\n"))
+    line = one_line_error(lpvftc("scenario", "1", "--config", str(f), "--out",
+                                 str(tmp_path / "o")))
+    assert "unknown key 'bandd'" in line
+
+
+def test_unknown_controller(tmp_path):
+    line = one_line_error(lpvftc("scenario", "1", "--controller", "pid", "--out",
+                                 str(tmp_path / "o")))
+    assert "pid" in line
+
+
+def test_corrupt_gain_file(tmp_path):
+    f = tmp_path / "g.json"
+    f.write_text('{"format": "lpvftc-gains/1", "mode": ')
+    line = one_line_error(lpvftc("scenario", "1", "--gains", str(f), "--out",
+                                 str(tmp_path / "o")))
+    assert str(f) in line
