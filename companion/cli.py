@@ -16,6 +16,8 @@ SUBCOMMANDS = {
     "synth": ("gains.synth", "synthesise LMI gains for a scheduling polytope"),
     "verify": ("gains.verify", "re-check gain files with numpy and scipy only"),
     "scenario": ("sitl.scenario_cmd", "run one of the paper's scenarios"),
+    "sitl": ("sitl.vehicle", "run the simulated quadrotor as a MAVLink vehicle over UDP"),
+    "companion": ("companion.app", "fly a vehicle over MAVLink (SITL or a real autopilot)"),
 }
 
 USAGE = "usage: lpvftc {" + ",".join(SUBCOMMANDS) + "} [options]\n\n" + "\n".join(

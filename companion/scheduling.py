@@ -94,11 +94,13 @@ def coordinates(variables: tuple[SchedVar, ...], battery: BatteryMap, eff: np.nd
 
 def weights_from_coordinates(t: np.ndarray) -> np.ndarray:
     """Multilinear bounding-box weights (2**n,) for coordinates t in [0, 1]^n."""
-    mu = np.ones(1)
+    mu = [1.0]
     for tj in t:
-        # Most significant variable first: kron([1 - t, t], ...) keeps vertex_table order.
-        mu = np.kron(mu, np.array([1.0 - tj, tj]))
-    return mu
+        # Most significant variable first: each weight splits into (1 - t, t), which
+        # keeps the order of vertex_table.
+        tj = float(tj)
+        mu = [w * f for w in mu for f in (1.0 - tj, tj)]
+    return np.array(mu)
 
 
 def interpolate(mu: np.ndarray, stack: np.ndarray) -> np.ndarray:

@@ -131,14 +131,19 @@ def run(sc: Scenario, controller: str, seed: int, af: AirframeConfig, ctrl: Cont
 
 
 def _crash(s_before: np.ndarray, s: np.ndarray, pos_ref) -> str:
-    if not np.all(np.isfinite(s)):
-        return "non-finite plant state"
-    if max(abs(s[6]), abs(s[8])) > CRASH_ANGLE_RAD:
-        return "attitude beyond 1.2 rad"
-    if np.linalg.norm(s[[0, 2, 4]] - np.asarray(pos_ref)) > CRASH_POS_ERR_M:
-        return "position error beyond 10 m"
     if plant.impact(s_before, s):
         return "hard touchdown"
+    return crash_reason(s[:12], np.asarray(pos_ref, dtype=float))
+
+
+def crash_reason(x: np.ndarray, ref_pos: np.ndarray) -> str:
+    """Why the 12-state x (paper frame) counts as a loss of control, or ''."""
+    if not np.all(np.isfinite(x)):
+        return "non-finite plant state"
+    if max(abs(x[6]), abs(x[8])) > CRASH_ANGLE_RAD:
+        return "attitude beyond 1.2 rad"
+    if np.linalg.norm(x[[0, 2, 4]] - ref_pos) > CRASH_POS_ERR_M:
+        return "position error beyond 10 m"
     return ""
 
 

@@ -39,8 +39,9 @@ def parse_controllers(text: str) -> list[str]:
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="lpvftc scenario", description=__doc__)
     ap.add_argument("number", help="scenario number 1, 2 or 3, or a scenario TOML file")
-    ap.add_argument("--transport", choices=("inproc",), default="inproc",
-                    help="inproc: plant and controller in one process")
+    ap.add_argument("--transport", choices=("inproc", "udp"), default="inproc",
+                    help="inproc: plant and controller in one process; udp: lpvftc sitl and "
+                         "lpvftc companion as two processes on loopback, lockstep")
     ap.add_argument("--controller", default="all",
                     help=f"comma-separated names from {', '.join(CONTROLLERS)}, or all")
     ap.add_argument("--seed", type=int, default=1)
@@ -66,20 +67,32 @@ def _load(args):
 
 def _one(job):
     args, name = job
-    sc, af, ctrl, gains, _ = _load(args)
+    sc, af, ctrl, gains, gains_path = _load(args)
     t0 = time.perf_counter()
-    log = runner.run(sc, name, args.seed, af, ctrl, gains)
+    if args.transport == "udp":
+        from .udp_run import run_udp
+        log, _ = run_udp(sc, args.number, name, args.seed, args.out, gains_path,
+                         args.airframe, args.config)
+    else:
+        log = runner.run(sc, name, args.seed, af, ctrl, gains)
     return name, log, time.perf_counter() - t0
 
 
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     names = parse_controllers(args.controller)
+    if args.transport == "udp":
+        if args.controller == "all":
+            names = [n for n in names if n != "oracle"]
+        if "oracle" in names:
+            raise ConfigError("--controller oracle needs the plant's truth: use --transport "
+                              "inproc")
     sc, af, ctrl, gains, gains_path = _load(args)   # validate before forking
     try:
         args.out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise ConfigError(f"--out {args.out}: cannot create ({exc.strerror})") from None
+    args.out = args.out.resolve()
     t0 = time.perf_counter()
     jobs = [(args, n) for n in names]
     print(f"scenario {sc.number}: {sc.title}; controllers {', '.join(names)}; seed {args.seed}",
@@ -103,6 +116,7 @@ def main(argv: list[str]) -> int:
         "metrics_from": sc.metrics_from, "gains": str(gains_path.name),
         "gain_mode": gains.mode, "wall_s": round(time.perf_counter() - t0, 2),
         "runs": {name: runner.metrics(sc, logs[name]) for name in names},
+        "run_wall_s": {name: round(w, 2) for name, _, w in results},
     }
     (args.out / "metrics.json").write_text(json.dumps(doc, indent=2) + "\n")
     for name, log in logs.items():

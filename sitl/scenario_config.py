@@ -25,13 +25,14 @@ Schedule functions (all pure): `truth_at(sc, t)` -> sitl.plant.Truth, `voltage_a
 """
 from __future__ import annotations
 
-import bisect
 import math
 from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
 
+from companion import mission
+from companion.mission import Waypoint
 from companion.config import (STATE_NAMES, ConfigError, config_hash, load_table, read_toml,
                               spec)
 
@@ -99,14 +100,6 @@ class PayloadEvent:
     t_s: float = spec("s", 0.0, MAX_DURATION_S)
     mass_kg: float = spec("kg", 0.01, 50.0)
     announced: bool = spec("-", doc="a payload_kg announcement reaches the companion")
-
-
-@dataclass(frozen=True)
-class Waypoint:
-    """One [[waypoint]] table (paper frame)."""
-    t_s: float = spec("s", 0.0, MAX_DURATION_S)
-    pos_m: tuple[float, ...] = spec("m", -1000.0, 1000.0, n=3)
-    yaw_rad: float = spec("rad", -2.0 * math.pi, 2.0 * math.pi)
 
 
 @dataclass(frozen=True)
@@ -247,26 +240,9 @@ def truth_at(sc: Scenario, t: float) -> Truth:
 
 
 def reference_at(sc: Scenario, t: float):
-    """Reference at time t (s): (pos_m (3,), vel_m_s (3,), yaw_rad), paper frame.
-
-    Piecewise-linear through the waypoints; vel is the slope of the segment containing
-    t (the segment starting at t when t is a waypoint time), zero before the first and
-    from the last waypoint on.
-    """
-    wps = sc.waypoints
-    times = [w.t_s for w in wps]
-    k = bisect.bisect_right(times, t) - 1      # wps[k].t_s <= t < wps[k+1].t_s
-    if k < 0:
-        w = wps[0]
-        return np.array(w.pos_m), np.zeros(3), w.yaw_rad
-    if k >= len(wps) - 1:
-        w = wps[-1]
-        return np.array(w.pos_m), np.zeros(3), w.yaw_rad
-    a, b = wps[k], wps[k + 1]
-    span = b.t_s - a.t_s
-    frac = (t - a.t_s) / span
-    pa, pb = np.array(a.pos_m), np.array(b.pos_m)
-    return pa + frac * (pb - pa), (pb - pa) / span, a.yaw_rad + frac * (b.yaw_rad - a.yaw_rad)
+    """Reference at time t (s): (pos_m (3,), vel_m_s (3,), yaw_rad), paper frame; the
+    companion's own `companion.mission.reference_at` over the scenario's waypoints."""
+    return mission.reference_at(sc.waypoints, t)
 
 
 def announcements(sc: Scenario, t0: float, t1: float) -> list[tuple[float, float]]:

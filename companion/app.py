@@ -1,0 +1,213 @@
+"""`lpvftc companion`: the companion process that flies the vehicle over MAVLink.
+
+Shell around `control.control_step`: it owns the link, the clock, the log and the
+signals. Identity: system 1, component 191 (MAV_COMP_ID_ONBOARD_COMPUTER), HEARTBEAT at
+1 Hz as MAV_TYPE_ONBOARD_CONTROLLER / MAV_AUTOPILOT_INVALID. It waits for the vehicle's
+heartbeat, then runs one control step per ATTITUDE sample (see `link`), and sends
+SET_ACTUATOR_CONTROL_TARGET to the vehicle. With no new telemetry for
+--stale-timeout seconds it stops commanding and says so (the vehicle's own offboard-loss
+failsafe takes over), and resumes with a fresh controller state when telemetry returns.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .config import (ConfigError, DEFAULT_AIRFRAME, DEFAULT_CONTROLLER, load_airframe,
+                     load_controller)
+from .control import CONTROLLERS, Setpoint, control_step, initial_state, make_params
+from .gainfile import load_gains
+from .link import TelemetryAssembler, command_controls
+from .mcaplog import McapLog
+from .mission import load_mission, reference_at
+
+COMPONENT_ID = 191          # MAV_COMP_ID_ONBOARD_COMPUTER
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="lpvftc companion", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--connect", default="udpout:127.0.0.1:14540",
+                    help="pymavlink connection string (udpout:, udpin:, tcp:, "
+                         "serial device:baud such as /dev/ttyAMA0:921600)")
+    ap.add_argument("--controller", default="lpv",
+                    help=f"one of {', '.join(c for c in CONTROLLERS if c != 'oracle')}")
+    ap.add_argument("--gains", type=Path, required=True, help="gain file (JSON)")
+    ap.add_argument("--mission", type=Path, required=True,
+                    help="TOML with [[waypoint]] tables (a scenario file works)")
+    ap.add_argument("--payload-kg", type=float, default=0.0,
+                    help="payload mounted at take-off, kg above the airframe mass")
+    ap.add_argument("--airframe", type=Path, default=DEFAULT_AIRFRAME)
+    ap.add_argument("--config", type=Path, default=DEFAULT_CONTROLLER)
+    ap.add_argument("--control-hz", type=float, default=100.0,
+                    help="nominal control rate (dt is taken from the telemetry timestamps)")
+    ap.add_argument("--vehicle-system", type=int, default=1)
+    ap.add_argument("--vehicle-component", type=int, default=1)
+    ap.add_argument("--system", type=int, default=1, help="own MAVLink system id")
+    ap.add_argument("--wait", type=float, default=30.0,
+                    help="seconds to wait for the vehicle's heartbeat")
+    ap.add_argument("--stale-timeout", type=float, default=0.3,
+                    help="seconds without new telemetry before commanding stops")
+    ap.add_argument("--log", type=Path, default=None, help="MCAP log file")
+    ap.add_argument("--exit-on-complete", action="store_true",
+                    help="exit when the vehicle says 'scenario complete' (SITL runs)")
+    ap.add_argument("--max-runtime", type=float, default=0.0,
+                    help="exit after this many wall seconds (0: run until stopped)")
+    return ap
+
+
+def _estimate_record(out, t: float) -> dict:
+    return {"t_s": t, "x_hat": out.x_hat, "voltage_v": out.voltage_v, "eff_v": out.eff_v,
+            "eff_v_outside": out.eff_v_outside, "l_hat": out.l_hat, "eff_used": out.eff_used,
+            "mass_kg": out.mass_kg, "mass_source": out.mass_source,
+            "mass_est_kg": out.mass_est_kg, "mu": out.mu, "sched_outside": out.sched_outside,
+            "K": out.K.ravel(), "switch_factor": out.switch_factor, "detected": out.detected,
+            "t_detect_s": out.t_detect, "saturated": out.saturated,
+            "estimator_reset": out.estimator_reset}
+
+
+def _msg_record(msg) -> dict:
+    d = msg.to_dict()
+    d.pop("mavpackettype", None)
+    return {k: (v.decode(errors="replace") if isinstance(v, bytes) else v) for k, v in d.items()}
+
+
+def main(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    if args.controller == "oracle":
+        raise ConfigError("--controller oracle needs the plant's truth: it runs in process "
+                          "only (lpvftc scenario --transport inproc)")
+    if args.controller not in CONTROLLERS:
+        raise ConfigError(f"--controller: unknown controller '{args.controller}'")
+    if not (0.0 <= args.payload_kg < 100.0):
+        raise ConfigError(f"--payload-kg {args.payload_kg} is out of range [0, 100) kg")
+    af = load_airframe(args.airframe)
+    ctrl = load_controller(args.config)
+    gains = load_gains(args.gains)
+    mission = load_mission(args.mission)
+    dt_nom = 1.0 / args.control_hz
+    params = make_params(args.controller, af, ctrl, gains, dt_nom,
+                         af.airframe.mass_kg + args.payload_kg)
+
+    os.environ.setdefault("MAVLINK20", "1")
+    from pymavlink import mavutil
+    try:
+        conn = mavutil.mavlink_connection(args.connect, source_system=args.system,
+                                          source_component=COMPONENT_ID, dialect="common",
+                                          autoreconnect=True)
+    except Exception as exc:  # pymavlink raises plain OSError/serial errors
+        print(f"lpvftc companion: cannot open {args.connect}: {exc}", file=sys.stderr)
+        return 2
+    mav = conn.mav
+    log = McapLog(args.log) if args.log else None
+
+    stop = {"now": False}
+
+    def _stop(signum, frame):
+        stop["now"] = True
+    signal.signal(signal.SIGINT, _stop)
+    signal.signal(signal.SIGTERM, _stop)
+
+    def say(text: str, t: float) -> None:
+        print(f"lpvftc companion: {text}", file=sys.stderr)
+        if log:
+            log.log("/events", t, {"t_s": t, "kind": "status", "text": text})
+
+    vehicle = (args.vehicle_system, args.vehicle_component)
+    wall0 = time.monotonic()
+    last_hb = -math.inf
+    healthy = True
+    state = None
+    asm = TelemetryAssembler()
+    last_t = math.nan
+    last_rx_wall = time.monotonic()
+    stale = False
+    t_log = 0.0
+    steps = 0
+    other_sources = 0
+    seen_vehicle = False
+    exit_code = 0
+    try:
+        while not stop["now"]:
+            now = time.monotonic()
+            if args.max_runtime and now - wall0 > args.max_runtime:
+                break
+            if now - last_hb >= 1.0:
+                mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+                                   mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                                   mavutil.mavlink.MAV_STATE_ACTIVE if healthy
+                                   else mavutil.mavlink.MAV_STATE_CRITICAL)
+                last_hb = now
+            if not seen_vehicle and now - wall0 > args.wait:
+                say(f"no heartbeat from vehicle {vehicle[0]}/{vehicle[1]} within {args.wait:g} s",
+                    t_log)
+                exit_code = 1
+                break
+            msg = conn.recv_match(blocking=True, timeout=0.02)
+            if msg is None:
+                if seen_vehicle and not stale and time.monotonic() - last_rx_wall > args.stale_timeout:
+                    stale, healthy = True, False
+                    say(f"telemetry stale (none for {args.stale_timeout:g} s): not commanding",
+                        t_log)
+                continue
+            mtype = msg.get_type()
+            if mtype == "BAD_DATA":
+                asm.rejected["bad data"] = asm.rejected.get("bad data", 0) + 1
+                continue
+            if (msg.get_srcSystem(), msg.get_srcComponent()) != vehicle:
+                other_sources += 1
+                continue
+            if not seen_vehicle and mtype == "HEARTBEAT":
+                seen_vehicle = True
+                say(f"vehicle {vehicle[0]}/{vehicle[1]} found", t_log)
+            if log:
+                log.log(f"/mavlink/{mtype}", t_log, _msg_record(msg))
+            if mtype == "STATUSTEXT":
+                text = msg.text.decode(errors="replace") if isinstance(msg.text, bytes) else msg.text
+                if args.exit_on_complete and "scenario complete" in text:
+                    break
+                continue
+            meas = asm.on_message(mtype, msg)
+            if meas is None:
+                continue
+            last_rx_wall = time.monotonic()
+            t = meas.t_s
+            t_log = t
+            if stale:
+                stale, healthy = False, True
+                state = None
+                say("telemetry resumed: controller state re-initialised", t)
+            if state is None:
+                state = initial_state(params, meas)
+                last_t = t - dt_nom
+            dt = min(max(t - last_t, 0.2 * dt_nom), 5.0 * dt_nom)
+            last_t = t
+            pos, vel, yaw = reference_at(mission, t)
+            out, state = control_step(state, meas, Setpoint(pos, vel, yaw), params, dt)
+            controls = command_controls(out.u_pwm, af.airframe.pwm_max)
+            time_usec = int(round(t * 1000.0)) * 1000
+            mav.set_actuator_control_target_send(time_usec, 0, vehicle[0], vehicle[1], controls)
+            steps += 1
+            if log:
+                log.log("/estimate", t, _estimate_record(out, t))
+                log.log("/command", t, {"t_s": t, "time_usec": time_usec, "u_pwm": out.u_pwm,
+                                        "controls": controls[:4], "ref_pos_m": pos,
+                                        "ref_yaw_rad": yaw})
+                if out.estimator_reset:
+                    log.log("/events", t, {"t_s": t, "kind": "estimator_reset",
+                                           "text": out.estimator_reset})
+    finally:
+        if log:
+            log.log("/stats", t_log, {"steps": steps, "received": asm.counts,
+                                       "rejected": asm.rejected, "other_sources": other_sources})
+            log.close()
+        conn.close()
+    print(f"lpvftc companion: {steps} steps, rejected {sum(asm.rejected.values())}, "
+          f"other sources {other_sources}", file=sys.stderr)
+    return exit_code

@@ -1,0 +1,117 @@
+"""A scenario over the MAVLink chain: `lpvftc sitl` and `lpvftc companion` as two OS
+processes on loopback UDP (lockstep), then the same metrics as in process, computed
+from the two MCAP logs (the vehicle's ground truth and the companion's estimates)."""
+from __future__ import annotations
+
+import math
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from companion.config import load_airframe
+from companion.mcaplog import read_messages
+from . import runner
+
+RUN_TIMEOUT_S = 900.0
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def run_udp(sc, scenario_arg: str, controller: str, seed: int, out: Path, gains_path: Path,
+            airframe: Path, config: Path) -> tuple[runner.RunLog, dict]:
+    """Fly one controller over UDP; returns (RunLog, info with paths and wall time)."""
+    port = free_udp_port()
+    sitl_log = out / f"sitl_{controller}.mcap"
+    comp_log = out / f"companion_{controller}.mcap"
+    py = sys.executable
+    sitl_cmd = [py, "-m", "companion.cli", "sitl", "--scenario", scenario_arg, "--seed",
+                str(seed), "--listen", f"udpin:127.0.0.1:{port}", "--gcs", "none",
+                "--lockstep", "--log", str(sitl_log), "--airframe", str(airframe)]
+    comp_cmd = [py, "-m", "companion.cli", "companion", "--connect",
+                f"udpout:127.0.0.1:{port}", "--controller", controller, "--gains",
+                str(gains_path), "--mission", str(sc.source), "--payload-kg",
+                repr(sc.announced_mass_kg - load_airframe(airframe).airframe.mass_kg),
+                "--airframe",
+                str(airframe), "--config", str(config), "--control-hz", str(sc.control_hz),
+                "--log", str(comp_log), "--exit-on-complete"]
+    t0 = time.perf_counter()
+    with open(out / f"sitl_{controller}.stderr", "w") as e1, \
+            open(out / f"companion_{controller}.stderr", "w") as e2:
+        sitl = subprocess.Popen(sitl_cmd, stdout=subprocess.DEVNULL, stderr=e1)
+        comp = subprocess.Popen(comp_cmd, stdout=subprocess.DEVNULL, stderr=e2)
+        try:
+            rc_sitl = sitl.wait(timeout=RUN_TIMEOUT_S)
+            rc_comp = comp.wait(timeout=30.0)
+        finally:
+            for p in (sitl, comp):
+                if p.poll() is None:
+                    p.terminate()
+                    try:
+                        p.wait(timeout=5)
+                    except subprocess.TimeoutExpired:
+                        p.kill()
+    wall = time.perf_counter() - t0
+    if rc_sitl != 0 or rc_comp not in (0, None):
+        err = (out / f"sitl_{controller}.stderr").read_text()[-500:] + \
+              (out / f"companion_{controller}.stderr").read_text()[-500:]
+        raise RuntimeError(f"udp run of {controller} failed (sitl {rc_sitl}, companion "
+                           f"{rc_comp}): {err.strip()}")
+    log = log_from_mcap(sc, controller, sitl_log, comp_log,
+                        load_airframe(airframe).airframe.pwm_max)
+    return log, {"wall_s": wall, "sim_s": float(log.t_s[-1]) if log.t_s.size else 0.0,
+                 "sitl_log": sitl_log.name, "companion_log": comp_log.name}
+
+
+def log_from_mcap(sc, controller: str, sitl_log: Path, comp_log: Path,
+                  pwm_max: float) -> runner.RunLog:
+    """Rebuild the in-process RunLog from the vehicle's truth and the companion's log."""
+    truth = [m for topic, _, m in read_messages(sitl_log) if topic == "/truth"]
+    est = {round(m["t_s"], 6): m for topic, _, m in read_messages(comp_log)
+           if topic == "/estimate"}
+    n = len(truth)
+    t = np.array([m["t_s"] for m in truth])
+
+    def col(key, width=None):
+        return np.array([[np.nan if v is None else v for v in m[key]] if width else
+                         (np.nan if m[key] is None else m[key]) for m in truth], dtype=float)
+
+    def ecol(key, width, default=np.nan):
+        rows = []
+        for ti in t:
+            e = est.get(round(float(ti), 6))
+            v = None if e is None else e.get(key)
+            if v is None:
+                rows.append(np.full(width, default) if width else default)
+            else:
+                rows.append(np.array([np.nan if x is None else x for x in v], dtype=float)
+                            if width else (np.nan if v is None else v))
+        return np.array(rows, dtype=float)
+
+    x_true = col("x_paper", 12)
+    ref = col("ref_pos_m", 3)
+    crashed, reason = False, ""
+    for k in range(n):
+        reason = runner.crash_reason(x_true[k], ref[k])
+        if reason:
+            crashed = True
+            break
+    l_hat = ecol("l_hat", 4) if controller in ("lpv", "lpv-nosm") else np.full((n, 4), np.nan)
+    detected = ecol("detected", None, 0.0)
+    t_detect = next((float(ti) for ti, d in zip(t, detected) if d > 0.5), math.nan)
+    pwm = col("pwm", 4)
+    return runner.RunLog(
+        controller=controller, t_s=t, x_true=x_true, x_hat=ecol("x_hat", 12), ref_pos=ref,
+        ref_yaw=col("ref_yaw_rad"), u_pwm=pwm, fault_true=col("fault", 4),
+        mass_true=col("mass_kg"), voltage_true=col("voltage_v"), l_hat=l_hat,
+        eff_used=ecol("eff_used", 4), mass_used=ecol("mass_kg", None),
+        eff_v=ecol("eff_v", None), detected=detected > 0.5,
+        saturated=np.any((pwm <= 1e-12) | (pwm >= pwm_max - 1e-12), axis=1),
+        crashed=crashed, crash_reason=reason, t_detect_s=t_detect)
