@@ -49,6 +49,9 @@ from .model import IPSI, N_INTEGRALS, TRACKED, input_matrix, mixer, state_matrix
 
 CONTROLLERS = ("baseline", "voltage-comp", "lpv", "lpv-nosm", "oracle")
 _TRACKED = np.array(TRACKED)
+# Plausibility bounds of a measurement, per state (m, m/s, rad, rad/s): a value beyond
+# them, or not finite, is treated as not measured in this sample.
+MEAS_LIMIT = np.array([1e4, 100.0, 1e4, 100.0, 1e4, 100.0, 4.0, 50.0, 4.0, 50.0, 4.0, 50.0])
 
 
 @dataclass(frozen=True)
@@ -136,6 +139,7 @@ class StepOutput:
     t_detect: float
     saturated: bool
     estimator_reset: str          # reason, '' when none this step
+    rejected_fields: int          # measurement fields refused as implausible this step
 
 
 def make_params(kind: str, af: AirframeConfig, cfg: ControllerConfig, gains, dt_s: float,
@@ -175,7 +179,8 @@ def _weights(gains, af: AirframeConfig, eff: np.ndarray, mass_kg: float):
 
 def initial_state(p: ControllerParams, meas: Measurement) -> ControllerState:
     """State before the first step, at rest on the first measurement."""
-    x0 = np.nan_to_num(np.asarray(meas.x, dtype=float))
+    x = np.asarray(meas.x, dtype=float)
+    x0 = np.where(np.abs(x) <= MEAS_LIMIT, x, 0.0)
     a = p.af.airframe
     u_trim = np.full(N_MOTORS, a.hover_pwm(p.announced_mass_kg))
     estimating = p.kind in ("lpv", "lpv-nosm")
@@ -200,6 +205,9 @@ def control_step(s: ControllerState, meas: Measurement, sp: Setpoint, p: Control
     cfg = p.cfg
     kind = p.kind
     y = np.asarray(meas.x, dtype=float)
+    rejected = int(np.count_nonzero(~np.isnan(y) & ~(np.abs(y) <= MEAS_LIMIT)))
+    if rejected:
+        y = np.where(np.abs(y) <= MEAS_LIMIT, y, np.nan)
     first = s.steps == 0
 
     # 1. Motor-lag model of what the rotors did over the last period (command u_prev).
@@ -358,7 +366,7 @@ def control_step(s: ControllerState, meas: Measurement, sp: Setpoint, p: Control
         mass_est_kg=mass_est, mu=mu, sched_outside=outside,
         K=K, G=G,
         switch_factor=switch_factor, detected=detected, t_detect=t_detect,
-        saturated=saturated, estimator_reset=reset)
+        saturated=saturated, estimator_reset=reset, rejected_fields=rejected)
     new = ControllerState(
         t_s=t, x_hat=x_hat, x_est=x_est, P=P, eps=eps, u_prev=u, lag=lag, eff_model=alloc_eff,
         mass_model=mass_used, v_filt=v_filt, vc_ratio=vc_ratio, est=est,
