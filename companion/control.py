@@ -32,8 +32,9 @@ Control law, per step (PAPER-NOTES section 4 plus the pieces that make it work):
     w   = [m g, 0, 0, 0] + G x_a                    hover trim scheduled on the mass
     u   = allocate(w, eff)                          effectiveness-aware, OSQP if saturated
 so the trim is m g / (4 Km eff) per motor (u_trim of the issue) and the integrators only
-carry the residual. Whenever G changes, eps is re-initialised so that G x_a, and with it
-the command, stays continuous (bumpless transfer); eps is frozen while the allocation
+carry the residual. When G jumps (payload announcement, detection), eps is re-initialised
+so that G x_a, and with it the command, stays continuous (bumpless transfer); eps is
+frozen while the allocation
 saturates (anti-windup).
 """
 from __future__ import annotations
@@ -328,7 +329,15 @@ def control_step(s: ControllerState, meas: Measurement, sp: Setpoint, p: Control
     x_err = x_hat - x_ref
     x_err[IPSI] = _wrap(x_err[IPSI])
     eps = s.eps
-    if cfg.switching.bumpless and s.G_prev is not None and not np.array_equal(G, s.G_prev):
+    # Bumpless transfer at the discrete changes of the schedule: a payload announcement,
+    # the detection instant (the start of the switch (50)), a change of the oracle's
+    # truth. The gain's continuous drift with the estimate is left alone: re-solving the
+    # integrators every step would feed the estimate's noise into them and leave a
+    # steady offset.
+    jump = (mass_announced != s.mass_announced or (detected and s.D0 is None)
+            or (kind == "oracle" and not np.array_equal(eff_used, s.eff_model)))
+    if (cfg.switching.bumpless and jump and s.G_prev is not None
+            and not np.array_equal(G, s.G_prev)):
         target = s.G_prev[:, :N_INTEGRALS] @ eps + (s.G_prev[:, N_INTEGRALS:]
                                                      - G[:, N_INTEGRALS:]) @ x_err
         eps = np.linalg.lstsq(G[:, :N_INTEGRALS], target, rcond=None)[0]

@@ -1,0 +1,466 @@
+"""Vertex gains of the LPV controller (43)-(44) and of the FDD observer (23), by LMIs.
+
+Input: a design config (`gains/config/*.toml`, `companion.config.load_design`): the
+scheduling polytope, the guaranteed-cost weights Q (16, for x_a = [4 integrals; 12
+states]), R (4, scaled input v = u_pwm / pwm_max in [0, 1]), the fixed gamma, the
+strictness margin, and the observer's decay rate alpha [1/s], disk radius r [1/s] and
+measured states. Output: a gain-file document (format "lpvftc-gains/1", read at run time
+by `companion.gainfile`) holding per vertex the controller gain K_i (4x16, v = K x_a),
+its certificate (X_i, Y_i, W_i), the observer gain Ko_i (12 x n_meas) and its Lyapunov
+matrix T (P_obs) with F_obs, plus what produced them (config hash and documents, solver,
+status, times) and the worst closed-loop real part over a dense grid.
+
+Controller, LMIs (43)-(44) as printed (PAPER-NOTES defect 9), for plant vertex j and
+gain vertex i:
+    Xi_ij = [[A_j X_i + B_j Y_i + (.)',  G_j,      Y_i' R^1/2,  X_i Q^1/2],
+             [ *,                       -gamma I,  0,           0        ],
+             [ *,                        *,       -I,           0        ],
+             [ *,                        *,        *,          -I        ]]
+    Xi_ii <= -margin I,  Xi_ij + Xi_ji <= -margin I (i < j),  X_i >= margin I,
+    K_i = Y_i X_i^-1.
+By Schur complements Xi_ii < 0 is A X + B Y + (.)' + G G'/gamma + Y' R Y + X Q X < 0, a
+guaranteed-cost bound, not the bounded real lemma. Minimising gamma would drive the gains
+to huge values, so gamma is fixed by the config and the objective bounds the cost:
+    minimise sum_i trace(W_i)  with  [[W_i, I], [I, X_i]] >= 0   (W_i >= X_i^-1).
+For one vertex, with P = X^-1, this is min trace(P) subject to the Riccati inequality
+P A + A'P - P (B R^-1 B' - G G'/gamma) P + Q < 0, whose infimum is the stabilising
+solution of that Riccati equation, so K tends to -R^-1 B' P_are (tests/test_synth.py).
+
+Before solving, that Riccati equation is solved at every vertex (scipy): if it has no
+stabilising solution for the configured gamma, Xi_ii < 0 is infeasible there and the
+synthesis stops with the smallest gamma that vertex would need. The solutions also set
+a diagonal state scaling that conditions the SDP (see solve_controller).
+
+Modes: "paper" keeps one X_i per vertex, as published; "common" uses one X for every
+vertex (quadratic stability, PAPER-NOTES defect 8), so that sum mu_i Y_i X^-1 =
+sum mu_i K_i holds exactly and the guarantee holds for any variation of delta in the box.
+In mode "common" the objective depends on X only, so the Y_i of vertices whose LMIs are
+not active at the optimum are not unique: the solver returns one feasible choice (the
+gains differ by a few per cent between runs with different solver tolerances).
+
+Observer, the continuous-time LMI (23), not the discrete Stein form (19) (defect 1):
+    A'T + TA - C'F' - FC + 2 alpha T <= -margin I,   T >= I,
+    [[-r T, (TA - FC)'], [TA - FC, -r T]] <= 0       (poles of A - Ko C in |s| <= r),
+    minimise ||F||_2 (the LMIs are homogeneous in (T, F); T >= I fixes the scale),
+Ko = T^-1 F. The disk bounds the observer poles for its 0.01 s Euler step. The disk
+|s| <= r alone does not make I + dt (A - Ko C) Schur (a pole at -alpha + j r would not
+be), so that property is checked after the solve (gains.verify, tests).
+A = model.state_matrix(af) (12x12) does not depend on mass or effectiveness, so the
+observer LMI is the same at every vertex; it is solved once per distinct A.
+
+Solver: cvxpy with CLARABEL. This module is never imported by `companion`.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import cvxpy as cp
+import numpy as np
+import scipy.linalg
+
+from companion import model, scheduling
+from companion.config import ConfigError, DesignConfig, STATE_NAMES, load_design, read_toml
+from companion.gainfile import FORMAT, MODES, GainFileError, parse_document
+from gains import verify
+
+SOLVER = "CLARABEL"
+OBSERVER_FORM = "continuous (23)"
+ACCEPTED_STATUS = (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
+# CLARABEL stops at a relative duality gap of 1e-6 (default 1e-8, which it stalls just
+# short of on these LMIs, reporting "inaccurate"); feasibility stays at its 1e-8 default.
+# The result is re-checked with numpy (gains.verify) before it is accepted.
+SOLVER_SETTINGS = {"tol_gap_rel": 1e-6}
+
+
+class SynthesisError(RuntimeError):
+    """An LMI is infeasible, the solver failed, or the result does not verify."""
+
+
+@dataclass(frozen=True)
+class ControllerSolution:
+    X: list          # per vertex, 16x16 (all the same object's value in mode "common")
+    Y: list          # per vertex, 4x16
+    W: list          # per vertex, 16x16, W_i >= X_i^-1
+    K: list          # per vertex, 4x16, K_i = Y_i X_i^-1
+    status: str
+    objective: float
+    solve_s: float
+
+
+@dataclass(frozen=True)
+class ObserverSolution:
+    T: np.ndarray    # 12x12 Lyapunov matrix (P_obs), T >= I
+    F: np.ndarray    # 12 x n_meas
+    Ko: np.ndarray   # 12 x n_meas, Ko = T^-1 F
+    status: str
+    solve_s: float
+
+
+def _sym(M):
+    """Explicit symmetric part: cvxpy only accepts << on expressions it sees as symmetric."""
+    return (M + M.T) / 2
+
+
+def _xi(A, B, G, X, Y, Qh, Rh, gamma):
+    """Xi_ij of (43) as a cvxpy expression (A, B, G of plant vertex j; X, Y of gain vertex i)."""
+    n, m, w = A.shape[0], B.shape[1], G.shape[1]
+    AXBY = A @ X + B @ Y
+    Z = np.zeros
+    return cp.bmat([[AXBY + AXBY.T, G, Y.T @ Rh, X @ Qh],
+                    [G.T, -gamma * np.eye(w), Z((w, m)), Z((w, n))],
+                    [Rh @ Y, Z((m, w)), -np.eye(m), Z((m, n))],
+                    [Qh @ X, Z((n, w)), Z((n, m)), -np.eye(n)]])
+
+
+def game_riccati(A, B, G, q_diag, r_diag, gamma: float):
+    """Stabilising solution P > 0 of P A + A'P - P (B R^-1 B' - G G'/gamma) P + Q = 0, or None.
+
+    A strictly feasible Xi_ii < 0 exists iff this solution exists (P = X^-1 at the
+    optimum), so it serves as a feasibility pre-check and as the scaling of the states.
+    """
+    w = G.shape[1]
+    try:
+        P = scipy.linalg.solve_continuous_are(
+            A, np.hstack([B, G]), np.diag(q_diag),
+            scipy.linalg.block_diag(np.diag(r_diag), -gamma * np.eye(w)))
+    except (np.linalg.LinAlgError, ValueError):
+        return None
+    P = (P + P.T) / 2
+    if not np.all(np.isfinite(P)) or np.linalg.eigvalsh(P)[0] <= 0:
+        return None
+    return P
+
+
+def min_gamma(A, B, G, q_diag, r_diag) -> float:
+    """Smallest gamma (to 1 %) for which game_riccati has a solution at this vertex."""
+    lo, hi = 1e-6, 1e12
+    if game_riccati(A, B, G, q_diag, r_diag, hi) is None:
+        return math.inf
+    while hi / lo > 1.01:
+        mid = math.sqrt(lo * hi)
+        if game_riccati(A, B, G, q_diag, r_diag, mid) is None:
+            lo = mid
+        else:
+            hi = mid
+    return hi
+
+
+def solve_controller(plants, q_diag, r_diag, gamma: float, margin: float, mode: str,
+                     progress: Callable[[str], None] | None = None) -> ControllerSolution:
+    """Solve (43)-(44) over the plant vertices [(A_a, B_a, G_a), ...] in `mode`.
+
+    Numerics: the LMIs are solved in diagonally scaled states x~ = S^-1 x, with
+    S = diag(s), s_k = 1 / sqrt(mean over vertices of P_kk) from the vertex Riccati
+    solutions, so that X~ has a unit-order diagonal. With A~ = S^-1 A S, B~ = S^-1 B,
+    G~ = S^-1 G, Q~^1/2 = S Q^1/2, X = S X~ S, Y = Y~ S, the printed Xi is the
+    congruence diag(S, I, I, I) Xi~ diag(S, I, I, I): the same LMIs, better conditioned.
+    The margins are mapped so that the unscaled LMIs keep -margin I, and the objective
+    is trace(W) = trace(S^-1 W~ S^-1) of the unscaled problem.
+    """
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+    nv = len(plants)
+    n, m = plants[0][1].shape
+    q = np.asarray(q_diag, dtype=float)
+    r = np.asarray(r_diag, dtype=float)
+    riccati = [game_riccati(A, B, G, q, r, gamma) for A, B, G in plants]
+    bad = [i for i, P in enumerate(riccati) if P is None]
+    if bad:
+        A, B, G = plants[bad[0]]
+        raise SynthesisError(
+            f"controller LMIs (43)-(44) are infeasible: at vertex {bad[0]} the Riccati "
+            f"inequality has no solution for gamma = {gamma:g} (needs gamma > "
+            f"{min_gamma(A, B, G, q, r):.4g} at that vertex; raise gamma or lower Q)")
+    s = 1.0 / np.sqrt(np.mean([np.diag(P) for P in riccati], axis=0))
+    si = 1.0 / s
+    scaled = [(si[:, None] * A * s[None, :], si[:, None] * B, si[:, None] * G)
+              for A, B, G in plants]
+    Qh = np.diag(np.sqrt(q) * s)
+    Rh = np.diag(np.sqrt(r))
+    # Xi = L Xi~ L' with L = diag(S, I, I, I) >= min(1, min s) I, so Xi~ <= -margin~ I
+    # implies Xi <= -margin I; X = S X~ S >= margin I iff X~ >= margin S^-2.
+    margin_s = margin / min(1.0, float(s.min())) ** 2
+
+    nx = 1 if mode == "common" else nv
+    Xs = [cp.Variable((n, n), symmetric=True, name=f"X{k}") for k in range(nx)]
+    Ws = [cp.Variable((n, n), symmetric=True, name=f"W{k}") for k in range(nx)]
+    Y = [cp.Variable((m, n), name=f"Y{i}") for i in range(nv)]
+
+    def X(i):
+        return Xs[0 if mode == "common" else i]
+
+    size = n + plants[0][2].shape[1] + m + n
+    cons = []
+    for k in range(nx):
+        cons.append(_sym(Xs[k]) >> np.diag(margin * si ** 2))
+        # [[W, I], [I, X]] >= 0 holds in either coordinates (congruence by diag(S, S^-1)).
+        cons.append(_sym(cp.bmat([[Ws[k], np.eye(n)], [np.eye(n), Xs[k]]])) >> 0)
+    for i in range(nv):
+        for j in range(i, nv):
+            M = _xi(*scaled[j], X(i), Y[i], Qh, Rh, gamma)
+            if j != i:
+                M = M + _xi(*scaled[i], X(j), Y[j], Qh, Rh, gamma)
+            cons.append(_sym(M) << -margin_s * np.eye(size))
+    # trace(W) with W = S^-1 W~ S^-1.
+    objective = sum(cp.sum(cp.multiply(cp.diag(Wk), si ** 2)) for Wk in Ws)
+    prob = cp.Problem(cp.Minimize(objective), cons)
+    if progress is not None:
+        progress(f"solving controller LMIs (43)-(44) with {SOLVER}: {len(cons) - 2 * nx} "
+                 f"LMIs of size {size}, {nx} X, {nv} Y ...")
+    t0 = time.perf_counter()
+    try:
+        with warnings.catch_warnings():  # the status is reported, not warned about
+            warnings.simplefilter("ignore", UserWarning)
+            prob.solve(solver=SOLVER, **SOLVER_SETTINGS)
+    except cp.error.SolverError as exc:
+        raise SynthesisError(f"controller LMIs: solver failed ({exc})") from None
+    solve_s = time.perf_counter() - t0
+    if prob.status not in ACCEPTED_STATUS:
+        raise SynthesisError(f"controller LMIs (43)-(44) are {prob.status} for these Q, R, "
+                             f"gamma = {gamma:g}, margin = {margin:g}")
+    S, Si = np.diag(s), np.diag(si)
+    Xv = [S @ ((Xk.value + Xk.value.T) / 2) @ S for Xk in Xs]
+    Wv = [Si @ ((Wk.value + Wk.value.T) / 2) @ Si for Wk in Ws]
+    # W enters no other constraint: where the solver's tolerance leaves W - X^-1 slightly
+    # indefinite, raise W by that amount times I (a valid, negligibly looser cost bound).
+    for k in range(nx):
+        gap = float(np.linalg.eigvalsh(Wv[k] - np.linalg.inv(Xv[k]))[0])
+        if gap < 0:
+            Wv[k] = Wv[k] + (-gap * (1 + 1e-6) + 1e-12 * np.abs(Wv[k]).max()) * np.eye(n)
+    Xl = [Xv[0 if mode == "common" else i] for i in range(nv)]
+    Wl = [Wv[0 if mode == "common" else i] for i in range(nv)]
+    Yl = [np.array(Yi.value) @ S for Yi in Y]
+    # K_i = Y_i X_i^-1 (49); X symmetric, so K' = X^-1 Y'.
+    Kl = [np.linalg.solve(Xi, Yi.T).T for Xi, Yi in zip(Xl, Yl)]
+    return ControllerSolution(X=Xl, Y=Yl, W=Wl, K=Kl, status=prob.status,
+                              objective=float(prob.value), solve_s=solve_s)
+
+
+def solve_observer(A: np.ndarray, C: np.ndarray, decay_1_s: float, max_eig_1_s: float,
+                   margin: float) -> ObserverSolution:
+    """LMI (23) with decay rate alpha and the disk of radius r; Ko = T^-1 F."""
+    n, nm = A.shape[0], C.shape[0]
+    T = cp.Variable((n, n), symmetric=True, name="T")
+    F = cp.Variable((n, nm), name="F")
+    s = cp.Variable(name="s")
+    D = T @ A - F @ C
+    cons = [
+        _sym(D + D.T + 2.0 * decay_1_s * T) << -margin * np.eye(n),
+        _sym(cp.bmat([[-max_eig_1_s * T, D.T], [D, -max_eig_1_s * T]])) << 0,
+        T >> np.eye(n),
+        # ||F||_2 <= s
+        _sym(cp.bmat([[s * np.eye(nm), F.T], [F, s * np.eye(n)]])) >> 0,
+    ]
+    prob = cp.Problem(cp.Minimize(s), cons)
+    t0 = time.perf_counter()
+    try:
+        with warnings.catch_warnings():  # the status is reported, not warned about
+            warnings.simplefilter("ignore", UserWarning)
+            prob.solve(solver=SOLVER, **SOLVER_SETTINGS)
+    except cp.error.SolverError as exc:
+        raise SynthesisError(f"observer LMI (23): solver failed ({exc})") from None
+    solve_s = time.perf_counter() - t0
+    if prob.status not in ACCEPTED_STATUS:
+        raise SynthesisError(f"observer LMI (23) is {prob.status} for decay "
+                             f"{decay_1_s:g} 1/s and disk radius {max_eig_1_s:g} 1/s")
+    Tv = (T.value + T.value.T) / 2
+    Fv = np.array(F.value)
+    return ObserverSolution(T=Tv, F=Fv, Ko=np.linalg.solve(Tv, Fv), status=prob.status,
+                            solve_s=solve_s)
+
+
+# --------------------------------------------------------------------------- document
+
+
+def _variable_doc(v) -> dict:
+    return {"name": v.name, "kind": v.kind, "lo": v.lo, "hi": v.hi, "motors": list(v.motors)}
+
+
+def synthesize(design: DesignConfig, mode: str,
+               progress: Callable[[str], None] | None = None) -> dict:
+    """Solve the controller and observer LMIs for `design` and return the gain document.
+
+    `progress`, if given, is called with one line per step (with elapsed seconds).
+    Raises SynthesisError when an LMI is infeasible, the solver fails, or the result
+    does not pass the numpy checks of gains.verify (stability and certificates).
+    """
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+    t0 = time.perf_counter()
+
+    def say(msg: str) -> None:
+        if progress is not None:
+            progress(f"[{time.perf_counter() - t0:6.1f} s] {msg}")
+
+    af = design.airframe.airframe
+    bat = design.airframe.battery
+    w = design.weights
+    vertices = scheduling.vertex_table(design.variables, bat, w.nominal_mass_kg)
+    plants = [model.augmented(af, v.mass_kg, v.eff, scaled=True) for v in vertices]
+    nv = len(vertices)
+    say(f"building controller LMIs: {nv} vertices, mode {mode}, gamma = {w.gamma:g} "
+        "(Riccati pre-check and state scaling first)")
+    ctrl = solve_controller(plants, w.q_diag, w.r_diag, w.gamma, w.margin, mode, say)
+    say(f"controller LMIs {ctrl.status} in {ctrl.solve_s:.2f} s, "
+        f"objective sum trace(W) = {ctrl.objective:.6g}")
+
+    measured_idx = [STATE_NAMES.index(s) for s in design.observer.measured]
+    C = verify.measurement_matrix(measured_idx)
+    say(f"solving observer LMIs ({OBSERVER_FORM}), {len(measured_idx)} measured states ...")
+    observers, cache, obs_s = [], {}, 0.0
+    for v in vertices:
+        A = model.state_matrix(af)
+        key = A.tobytes()
+        if key not in cache:
+            cache[key] = solve_observer(A, C, design.observer.decay_1_s,
+                                        design.observer.max_eig_1_s, w.margin)
+            obs_s += cache[key].solve_s
+        observers.append(cache[key])
+    say(f"observer LMIs {observers[0].status} in {obs_s:.2f} s "
+        f"({len(cache)} distinct problem(s) for {nv} vertices)")
+
+    say(f"grid check: {verify.GRID_POINTS} points per variable ...")
+    K = np.stack(ctrl.K)
+    points = verify.grid_points(design.variables, bat, w.nominal_mass_kg)
+    worst = verify.closed_loop_worst(af, design.variables, bat, K, points)
+    say(f"grid check done: {len(points)} points, worst real part {worst:.4g}")
+
+    doc = {
+        "format": FORMAT,
+        "mode": mode,
+        "config": {"design_file": design.source, "hash": design.hash,
+                   "design_doc": read_toml(Path(design.source)),
+                   "airframe_doc": design.airframe.doc},
+        "variables": [_variable_doc(v) for v in design.variables],
+        "nominal_mass_kg": w.nominal_mass_kg,
+        "input_scale_pwm": af.pwm_max,
+        "Q": list(w.q_diag), "R": list(w.r_diag), "gamma": w.gamma, "margin": w.margin,
+        "vertices": [{
+            "bits": list(v.bits), "values": list(v.values), "mass_kg": v.mass_kg,
+            "eff": v.eff.tolist(),
+            "K": ctrl.K[i].tolist(), "Y": ctrl.Y[i].tolist(), "X": ctrl.X[i].tolist(),
+            "W": ctrl.W[i].tolist(),
+            "Ko": observers[i].Ko.tolist(), "P_obs": observers[i].T.tolist(),
+            "F_obs": observers[i].F.tolist(),
+        } for i, v in enumerate(vertices)],
+        "observer": {"form": OBSERVER_FORM, "measured": list(design.observer.measured),
+                     "decay_1_s": design.observer.decay_1_s,
+                     "max_eig_1_s": design.observer.max_eig_1_s},
+        "solver": {"name": SOLVER, "status": ctrl.status,
+                   "controller_solve_s": ctrl.solve_s, "observer_solve_s": obs_s,
+                   "objective": ctrl.objective, "cvxpy_version": cp.__version__},
+        "check": {"grid_points_per_var": verify.GRID_POINTS, "worst_real_part": worst},
+    }
+    # The same numpy checks `lpvftc verify` runs: a document this returns verifies.
+    try:
+        gs = parse_document(doc, design.source)
+        rows = verify.check_document(doc, gs, design.source)
+    except GainFileError as exc:  # pragma: no cover - a bug in the document above
+        raise SynthesisError(f"generated document is malformed: {exc}") from None
+    failed = [r for r in rows if not r.ok]
+    if failed:
+        raise SynthesisError("result fails its own check: " +
+                             "; ".join(f"{r.check} ({r.worst})" for r in failed))
+    say("certificate re-checked with numpy: all checks pass")
+    return doc
+
+
+# --------------------------------------------------------------------------- writing
+
+
+def _is_number(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _encode(obj, indent: int) -> str:
+    """JSON with one matrix row per line (numbers as repr, so they round-trip exactly)."""
+    pad, inner = " " * indent, " " * (indent + 2)
+    if isinstance(obj, dict):
+        if not obj:
+            return "{}"
+        items = [f"{inner}{json.dumps(str(k))}: {_encode(v, indent + 2)}" for k, v in obj.items()]
+        return "{\n" + ",\n".join(items) + "\n" + pad + "}"
+    if isinstance(obj, (list, tuple)):
+        if all(_is_number(x) or isinstance(x, str) or x is None or isinstance(x, bool)
+               for x in obj):
+            return "[" + ", ".join(_encode(x, 0) for x in obj) + "]"
+        return "[\n" + ",\n".join(inner + _encode(x, indent + 2) for x in obj) + "\n" + pad + "]"
+    if isinstance(obj, float) and not math.isfinite(obj):
+        raise ValueError(f"non-finite number {obj!r} in gain document")
+    if isinstance(obj, (np.floating, np.integer)):
+        return _encode(obj.item(), indent)
+    return json.dumps(obj, ensure_ascii=False)
+
+
+def write_gain_file(path, doc: dict) -> None:
+    """Write `doc` as UTF-8 JSON. config.design_file is stored relative to the gain file's
+    folder when the design file lies inside it, else as given."""
+    path = Path(path)
+    doc = dict(doc)
+    cfg = dict(doc["config"])
+    design = Path(cfg["design_file"])
+    try:
+        cfg["design_file"] = design.resolve().relative_to(path.parent.resolve()).as_posix()
+    except ValueError:
+        pass
+    doc["config"] = cfg
+    text = _encode(doc, 0) + "\n"
+    path.write_text(text, encoding="utf-8")
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="lpvftc synth",
+        description="Synthesise the LPV vertex gains (LMIs (43)-(44)) and observer gains "
+                    "(LMI (23)) for a design config and write a gain file.")
+    parser.add_argument("--config", required=True, metavar="FILE", help="design TOML")
+    parser.add_argument("--out", required=True, metavar="FILE", help="gain file to write")
+    parser.add_argument("--mode", required=True, choices=MODES,
+                        help="paper: one X per vertex (as published); common: one X for "
+                             "all vertices (quadratic stability)")
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:
+        return int(exc.code or 0)
+
+    def progress(msg: str) -> None:
+        print(f"lpvftc synth: {msg}", file=sys.stderr, flush=True)
+
+    t0 = time.perf_counter()
+    try:
+        design = load_design(Path(args.config))
+    except ConfigError as exc:
+        print(f"lpvftc synth: {str(exc).splitlines()[0]}", file=sys.stderr)
+        return 2
+    try:
+        doc = synthesize(design, args.mode, progress)
+    except SynthesisError as exc:
+        print(f"lpvftc synth: {str(exc).splitlines()[0]}", file=sys.stderr)
+        return 1
+    try:
+        write_gain_file(args.out, doc)
+    except OSError as exc:
+        print(f"lpvftc synth: cannot write {args.out}: {exc.strerror}", file=sys.stderr)
+        return 1
+    kmax = max(float(np.abs(np.array(v["K"])).max()) for v in doc["vertices"])
+    print(f"lpvftc synth: wrote {args.out} (mode {args.mode}, {len(doc['vertices'])} vertices, "
+          f"status {doc['solver']['status']}, solve {doc['solver']['controller_solve_s']:.2f} s "
+          f"+ observer {doc['solver']['observer_solve_s']:.2f} s, total "
+          f"{time.perf_counter() - t0:.1f} s, worst grid real part "
+          f"{doc['check']['worst_real_part']:.4g}, max |K| {kmax:.4g})")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
