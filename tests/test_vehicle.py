@@ -1,0 +1,630 @@
+"""`lpvftc sitl` (sitl.vehicle): the pure pieces against independent references, and the
+vehicle process over real UDP sockets on 127.0.0.1 with pymavlink on both ends.
+
+Every socket test starts `python -m sitl.vehicle` with a short --duration, talks to it as
+a companion would (system 1, component 191, HEARTBEAT first) and bounds every loop by a
+wall-clock deadline.
+"""
+from __future__ import annotations
+
+import math
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from sitl import vehicle  # sets MAVLINK20 before pymavlink.mavutil is imported
+from pymavlink import mavutil  # noqa: E402
+
+from companion.config import load_airframe
+from companion.frames import paper_state_from_ned
+from companion.mcaplog import read_messages
+from conftest import ROOT
+from sitl import plant
+from sitl.scenario_config import load_scenario, truth_at
+
+AF = load_airframe()
+PWM_MAX = AF.airframe.pwm_max
+SC2 = load_scenario(2)
+HOVER_16 = AF.airframe.hover_pwm(1.6) / PWM_MAX      # normalized hover command, 1.6 kg
+COMPANION_COMP = 191
+WALL_LIMIT_S = 20.0                                  # no socket test waits longer
+
+
+# --------------------------------------------------------------------------- pure core
+
+
+def _cmd(controls, ts=1, tc=1, group=0, time_usec=0):
+    return {"time_usec": time_usec, "group_mlx": group, "target_system": ts,
+            "target_component": tc, "controls": list(controls) + [0.0] * (8 - len(controls))}
+
+
+def test_parse_command_accepts_unit_range_and_scales_to_pwm():
+    pwm, reason = vehicle.parse_command(_cmd([0.0, 0.25, 0.5, 1.0]), PWM_MAX)
+    assert reason == "ok"
+    np.testing.assert_allclose(pwm, [0.0, 0.25 * PWM_MAX, 0.5 * PWM_MAX, PWM_MAX])
+    # Within the tolerance: accepted and clipped to [0, pwm_max].
+    pwm, reason = vehicle.parse_command(_cmd([-5e-7, 0.5, 0.5, 1.0 + 5e-7]), PWM_MAX)
+    assert reason == "ok" and pwm[0] == 0.0 and pwm[3] == PWM_MAX
+
+
+@pytest.mark.parametrize("fields, reason", [
+    (_cmd([0.5, math.nan, 0.5, 0.5]), "non_finite"),
+    (_cmd([0.5, 0.5, math.inf, 0.5]), "non_finite"),
+    (_cmd([0.5, 1.5, 0.5, 0.5]), "out_of_range"),
+    (_cmd([0.5, 0.5, 0.5, -2e-6]), "out_of_range"),
+    (_cmd([0.5] * 4, ts=2), "wrong_target"),
+    (_cmd([0.5] * 4, tc=191), "wrong_target"),
+    (_cmd([0.5] * 4, group=1), "wrong_group"),
+    ({"target_system": 1}, "malformed"),
+])
+def test_parse_command_rejects(fields, reason):
+    assert vehicle.parse_command(fields, PWM_MAX) == (None, reason)
+
+
+def test_battery_fields_in_millivolts_with_overflow_into_second_cell():
+    assert vehicle.battery_mv(12.5) == (12500, (12500,) + (65535,) * 9)
+    v, cells = vehicle.battery_mv(70.0)           # 70000 mV > 65534
+    assert v == 65534 and cells[:2] == (65534, 70000 - 65534) and cells[2:] == (65535,) * 8
+
+
+def test_rates_of_the_slow_streams():
+    hz = 100
+    ks = range(0, 301)
+    assert [k for k in ks if vehicle.due(k, hz, 1)] == [0, 100, 200, 300]
+    assert [k for k in ks if vehicle.due(k, hz, 10)] == list(range(0, 301, 10))
+    assert all(vehicle.due(k, 5, 10) for k in range(20))    # faster than control: every step
+
+
+def test_telemetry_converts_frames_and_round_trips():
+    y = np.array([1.0, 0.1, 2.0, 0.2, 3.0, 0.3, 0.05, 0.5, 0.04, 0.4, 0.3, 0.03])
+    y[9] = np.nan                                 # an unmeasured state goes out as NaN
+    tel = vehicle.telemetry(y, 12.4, 250, SC2, AF.airframe.mass_kg)
+    assert tel.time_boot_ms == 2500
+    # PAPER-NOTES section 7, independently: north = x, east = -y, down = -z,
+    # roll = phi, pitch = -theta, yaw = -psi (and the rates alike).
+    np.testing.assert_allclose(tel.pos_ned_m, [1.0, -2.0, -3.0])
+    np.testing.assert_allclose(tel.vel_ned_m_s, [0.1, -0.2, -0.3])
+    np.testing.assert_allclose(tel.att_frd_rad, [0.05, -0.04, -0.3])
+    assert tel.rates_frd_rad_s[0] == 0.5 and math.isnan(tel.rates_frd_rad_s[1])
+    assert tel.rates_frd_rad_s[2] == -0.03
+    back = paper_state_from_ned(tel.pos_ned_m, tel.vel_ned_m_s, tel.att_frd_rad,
+                                tel.rates_frd_rad_s)
+    np.testing.assert_array_equal(np.isnan(back), np.isnan(y))
+    np.testing.assert_allclose(back[~np.isnan(y)], y[~np.isnan(y)])
+    assert tel.voltage_mv == 12400 and tel.battery_due and not tel.slow_due
+
+
+def test_payload_announcement_window():
+    # Scenario 2: announced drop to 1.4 kg at 12 s: steps 1200..1204 carry it.
+    hz = SC2.control_hz
+    carrying = [k for k in range(1190, 1215)
+                if vehicle.payload_announcements(SC2, k, AF.airframe.mass_kg)]
+    assert carrying == [1200, 1201, 1202, 1203, 1204]
+    (ms, kg), = vehicle.payload_announcements(SC2, 1203, AF.airframe.mass_kg)
+    assert ms == 12000 and kg == pytest.approx(1.4 - 1.4)
+    assert vehicle.payload_announcements(SC2, 0, AF.airframe.mass_kg) == ()
+    assert hz == 100
+
+
+def test_voltage_noise_matches_the_in_process_runner():
+    from sitl import runner
+    assert vehicle.VOLTAGE_NOISE_STD_V == runner.VOLTAGE_NOISE_STD_V
+
+
+def test_fallback_at_its_target_and_level_commands_equal_motors_below_hover():
+    s = plant.hover_state(AF.airframe, AF.battery, truth_at(SC2, 0.0))
+    hold = HOVER_16 * PWM_MAX
+    pwm = vehicle.fallback_pwm(s, hold, s[4], AF.airframe)
+    # At the altitude target and at rest only the descent-speed term acts:
+    # u_z = T_hold (1 - kd_z v_d / g), shared equally by the four motors.
+    fb, g = vehicle.FALLBACK, AF.airframe.gravity_m_s2
+    np.testing.assert_allclose(pwm, hold * (1.0 - fb.z_kd_1_s * fb.descent_m_s / g) * np.ones(4),
+                               rtol=1e-12)
+
+
+def test_fallback_levels_descends_and_lands_softly():
+    """Closed loop with the nonlinear plant: from a 0.3 rad roll and -0.2 rad pitch, rolling
+    and yawing, it levels within 2 s, descends near 0.3 m/s and touches down below the
+    impact speed."""
+    a, bat = AF.airframe, AF.battery
+    truth = truth_at(SC2, 0.0)
+    s = plant.hover_state(a, bat, truth, pos_m=(0.0, 0.0, 2.0))
+    s[6], s[7], s[8], s[11] = 0.3, 1.0, -0.2, 1.0
+    collective = float(np.mean(plant.hover_pwm(a, bat, truth)))
+    dt, z0 = 0.01, s[4]
+    vz_seen, touchdown = [], None
+    for k in range(1500):
+        t = k * dt
+        if plant.on_ground(s):
+            touchdown = t
+            break
+        z_target = z0 - vehicle.FALLBACK.descent_m_s * t
+        before = s
+        s = plant.advance(s, vehicle.fallback_pwm(s, collective, z_target, a), dt, 10, a, bat,
+                          truth)
+        assert not plant.impact(before, s)
+        if t >= 2.0:
+            assert abs(s[6]) < 0.02 and abs(s[8]) < 0.02
+            vz_seen.append(s[5])
+    assert touchdown is not None and touchdown < 12.0
+    assert np.median(vz_seen) == pytest.approx(-0.3, abs=0.05)
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+def test_bad_arguments_one_line_exit_2(capsys, tmp_path):
+    cases = [(["--scenario", "7"], "out of range"),
+             (["--speed", "-1"], "--speed"),
+             (["--listen", "tcp:1.2.3.4"], "--listen"),
+             (["--lockstep", "--speed", "2"], "not allowed"),
+             (["--airframe", str(tmp_path / "missing.toml")], "no such file")]
+    for argv, needle in cases:
+        assert vehicle.main(argv) == 2
+        err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+        assert len(err) == 1 and err[0].startswith("lpvftc sitl: ") and needle in err[0], err
+
+
+def test_listen_port_in_use_is_refused(capsys):
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as busy:
+        busy.bind(("127.0.0.1", 0))
+        port = busy.getsockname()[1]
+        assert vehicle.main(["--listen", f"udpin:127.0.0.1:{port}", "--gcs", "none"]) == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(err) == 1 and err[0].startswith("lpvftc sitl: cannot open a link"), err
+
+
+# --------------------------------------------------------------------------- processes
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Sitl:
+    """The vehicle subprocess on fresh loopback ports."""
+
+    def __init__(self, tmp_path, *args, gcs=True):
+        self.port = free_port()
+        self.gcs_port = free_port()
+        self.log = tmp_path / f"sitl_{self.port}.mcap"
+        self.out = (tmp_path / f"sitl_{self.port}.out").open("w")
+        cmd = [sys.executable, "-m", "sitl.vehicle", "--listen",
+               f"udpin:127.0.0.1:{self.port}",
+               "--gcs", f"udpout:127.0.0.1:{self.gcs_port}" if gcs else "none",
+               "--log", str(self.log), *args]
+        self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=self.out, stderr=subprocess.STDOUT)
+
+    def wait(self, timeout=10.0) -> int:
+        try:
+            return self.proc.wait(timeout=timeout)
+        finally:
+            self.out.close()
+
+    def kill(self):
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(timeout=5)
+
+    def records(self, topic):
+        return [m for tp, _, m in read_messages(self.log) if tp == topic]
+
+
+@pytest.fixture
+def sitl(tmp_path):
+    started = []
+
+    def start(*args, gcs=True):
+        v = Sitl(tmp_path, *args, gcs=gcs)
+        started.append(v)
+        return v
+    yield start
+    for v in started:
+        v.kill()
+
+
+class Peer:
+    """A pymavlink endpoint in the test: the companion (udpout) or a GCS (udpin)."""
+
+    def __init__(self, device):
+        mavutil.set_dialect("common")
+        self.conn = mavutil.mavlink_connection(device, source_system=1,
+                                               source_component=COMPANION_COMP)
+        self.next_hb = 0.0
+
+    def heartbeat(self, every_s=0.2):
+        if time.monotonic() >= self.next_hb:
+            m = mavutil.mavlink
+            self.conn.mav.heartbeat_send(m.MAV_TYPE_ONBOARD_CONTROLLER, m.MAV_AUTOPILOT_INVALID,
+                                         0, 0, m.MAV_STATE_ACTIVE)
+            self.next_hb = time.monotonic() + every_s
+
+    def recv(self, timeout=0.05):
+        m = self.conn.recv_match(blocking=True, timeout=timeout)
+        return None if m is None or m.get_type() == "BAD_DATA" else m
+
+    def command(self, time_boot_ms, controls, ts=1, tc=1):
+        c = list(controls) + [0.0] * (8 - len(controls))
+        self.conn.mav.set_actuator_control_target_send(int(time_boot_ms) * 1000, 0, ts, tc, c)
+
+    def close(self):
+        self.conn.close()
+
+
+def fly(peer, respond, until=None, wall_s=WALL_LIMIT_S, hb_every_s=0.2):
+    """Companion loop: answer each ATTITUDE with respond(k, msg) -> list of command kwargs
+    (or None). Stops at 'scenario complete', when until(msgs) is true, or after wall_s.
+    Returns every message received, in order."""
+    msgs = []
+    end = time.monotonic() + wall_s
+    while time.monotonic() < end:
+        peer.heartbeat(hb_every_s)
+        m = peer.recv()
+        if m is None:
+            continue
+        msgs.append(m)
+        if m.get_type() == "ATTITUDE":
+            for kw in respond(int(round(m.time_boot_ms / 10)), m) or []:
+                peer.command(m.time_boot_ms, **kw)
+        if m.get_type() == "STATUSTEXT" and m.text == vehicle.STATUS_COMPLETE:
+            # Collect what follows (the repeats) for a moment; bounded.
+            tail_end = time.monotonic() + 0.2
+            while time.monotonic() < tail_end:
+                if (m := peer.recv(0.02)) is not None:
+                    msgs.append(m)
+            break
+        if until is not None and until(msgs):
+            break
+    return msgs
+
+
+def hover(k, m):
+    return [{"controls": [HOVER_16] * 4}]
+
+
+def of(msgs, kind):
+    return [m for m in msgs if m.get_type() == kind]
+
+
+def test_realtime_telemetry_heartbeat_battery_timesync_and_gcs(sitl):
+    v = sitl("--speed", "2", "--duration", "1.5")
+    peer = Peer(f"udpout:127.0.0.1:{v.port}")
+    gcs = Peer(f"udpin:127.0.0.1:{v.gcs_port}")
+    try:
+        sent_ts = 123456789
+        msgs, gcs_msgs, ts_sent = [], [], False
+        end = time.monotonic() + WALL_LIMIT_S
+        while time.monotonic() < end:
+            peer.heartbeat()
+            m = peer.recv(0.02)
+            if m is not None:
+                msgs.append(m)
+                if m.get_type() == "ATTITUDE" and not ts_sent:
+                    peer.conn.mav.timesync_send(0, sent_ts)
+                    ts_sent = True
+                if m.get_type() == "STATUSTEXT" and m.text == vehicle.STATUS_COMPLETE:
+                    break
+            g = gcs.recv(0.0)
+            if g is not None:
+                gcs_msgs.append(g)
+                if len(gcs_msgs) == 1:          # a GCS may time-sync too
+                    gcs.conn.mav.timesync_send(0, sent_ts + 1)
+        while (g := gcs.recv(0.05)) is not None and len(gcs_msgs) < 10000:
+            gcs_msgs.append(g)
+        assert v.wait() == 0
+    finally:
+        peer.close()
+        gcs.close()
+
+    m = mavutil.mavlink
+    hbs = of(msgs, "HEARTBEAT")
+    assert hbs, "no HEARTBEAT"
+    for hb in hbs:
+        assert (hb.get_srcSystem(), hb.get_srcComponent()) == (1, 1)
+        assert hb.type == m.MAV_TYPE_QUADROTOR and hb.autopilot == m.MAV_AUTOPILOT_GENERIC
+        assert hb.base_mode & m.MAV_MODE_FLAG_SAFETY_ARMED
+        assert hb.system_status == m.MAV_STATE_ACTIVE
+    assert all(msg.get_msgbuf()[0] == 0xFD for msg in msgs)        # MAVLink 2 frames
+    att, lpos = of(msgs, "ATTITUDE"), of(msgs, "LOCAL_POSITION_NED")
+    assert len(att) > 50 and len(lpos) >= len(att)
+    # Hovering at 1 m on the initial trim (no command yet: no failsafe): NED down = -1 m.
+    assert np.median([p.z for p in lpos]) == pytest.approx(-1.0, abs=0.02)
+    # ATTITUDE closes each step: the LOCAL_POSITION_NED of a step comes before it.
+    seen_pos = set()
+    for msg in msgs:
+        if msg.get_type() == "LOCAL_POSITION_NED":
+            seen_pos.add(msg.time_boot_ms)
+        elif msg.get_type() == "ATTITUDE":
+            assert msg.time_boot_ms in seen_pos
+    bats, syss = of(msgs, "BATTERY_STATUS"), of(msgs, "SYS_STATUS")
+    assert bats and syss
+    for b in bats:     # 12.5 V, voltage noise 0.02 V: within 5 sigma = 100 mV
+        assert abs(b.voltages[0] - 12500) <= 100 and list(b.voltages[1:]) == [65535] * 9
+        assert b.current_battery == -1 and b.battery_remaining == -1
+        assert b.temperature == 32767
+    assert all(abs(s.voltage_battery - 12500) <= 100 for s in syss)
+    assert np.std([b.voltages[0] for b in bats]) > 0          # noisy, not a constant
+    replies = of(msgs, "TIMESYNC")
+    assert len(replies) == 1 and replies[0].ts1 == sent_ts and replies[0].tc1 > 0
+    assert of(msgs, "SYSTEM_TIME")
+    # The ground station sees the same vehicle.
+    gtypes = {g.get_type() for g in gcs_msgs}
+    assert {"HEARTBEAT", "ATTITUDE"} <= gtypes
+    g_hb = of(gcs_msgs, "HEARTBEAT")[0]
+    assert g_hb.type == m.MAV_TYPE_QUADROTOR and g_hb.get_srcSystem() == 1
+    assert [r.ts1 for r in of(gcs_msgs, "TIMESYNC")] == [sent_ts + 1]
+    stats = v.records("/stats")[0]
+    assert stats["completed"] and stats["timesync_answered"] == 2
+    assert stats["failsafe_entries"] == 0
+
+
+def test_lockstep_holds_without_commands_then_runs_fast(sitl):
+    timeout_s = 0.25
+    v = sitl("--lockstep", "--lockstep-timeout", str(timeout_s), "--duration", "2",
+             "--seed", "3")
+    peer = Peer(f"udpout:127.0.0.1:{v.port}")
+    try:
+        silent_s = 1.2
+        silent = fly(peer, lambda k, m: None, wall_s=silent_s)
+        n_silent = len(of(silent, "ATTITUDE"))
+        # One step per timeout at most (plus the first and one in flight).
+        assert 2 <= n_silent <= silent_s / timeout_s + 2
+        t0 = time.monotonic()
+        rest = fly(peer, hover)
+        wall = time.monotonic() - t0
+        assert v.wait() == 0
+    finally:
+        peer.close()
+    ms = [a.time_boot_ms for a in of(silent + rest, "ATTITUDE")]
+    assert ms == list(range(0, 2001, 10))
+    assert wall < 2.0 * 0.9                    # faster than real time once answered
+    stats = v.records("/stats")[0]
+    assert n_silent - 1 <= stats["lockstep_timeouts"] <= n_silent + 1
+    assert stats["steps"] == 201 and stats["commands_accepted"] >= 201 - stats["lockstep_timeouts"]
+
+
+def _pattern(k, m):
+    """Deterministic, slightly varying commands near hover."""
+    d = 0.01 * math.sin(0.1 * k)
+    return [{"controls": [HOVER_16 + d, HOVER_16 - d, HOVER_16 + 0.5 * d, HOVER_16 - 0.5 * d]}]
+
+
+def _attitudes(msgs):
+    return [tuple(getattr(a, f) for f in ("time_boot_ms", "roll", "pitch", "yaw",
+                                          "rollspeed", "pitchspeed", "yawspeed"))
+            for a in of(msgs, "ATTITUDE")]
+
+
+def test_lockstep_same_seed_same_commands_same_stream(sitl):
+    streams, truths = [], []
+    for seed in (5, 5, 6):
+        v = sitl("--lockstep", "--lockstep-timeout", "3", "--duration", "0.8",
+                 "--seed", str(seed), gcs=False)
+        peer = Peer(f"udpout:127.0.0.1:{v.port}")
+        try:
+            msgs = fly(peer, _pattern)
+            assert v.wait() == 0
+        finally:
+            peer.close()
+        streams.append(_attitudes(msgs))
+        truths.append([r["x_paper"] for r in v.records("/truth")])
+        assert v.records("/stats")[0]["lockstep_timeouts"] == 0
+    assert len(streams[0]) == 81
+    assert streams[0] == streams[1] and truths[0] == truths[1]
+    assert streams[0] != streams[2]              # another seed, other noise
+    assert truths[0] == truths[2]                # but the same truth: noise is not fed back
+
+
+@pytest.mark.parametrize("axis", ["pitch", "roll"])
+def test_motor_signs_across_the_wire(sitl, axis):
+    """Paper (2): u_theta = L (u1 - u2), u_phi = L (u3 - u4). More on motor 2 (front) than
+    motor 1: theta_p < 0, so FRD pitch = -theta_p > 0 (nose up), and the vehicle
+    accelerates backwards (south, v_N < 0). More on motor 3 (left) than motor 4:
+    phi_p > 0 = FRD roll (right side down), accelerating east (v_E > 0)."""
+    d = 0.02
+    c = [HOVER_16] * 4
+    if axis == "pitch":
+        c[1], c[0] = HOVER_16 + d, HOVER_16 - d
+    else:
+        c[2], c[3] = HOVER_16 + d, HOVER_16 - d
+    v = sitl("--lockstep", "--lockstep-timeout", "3", "--duration", "0.5", gcs=False)
+    peer = Peer(f"udpout:127.0.0.1:{v.port}")
+    try:
+        msgs = fly(peer, lambda k, m: [{"controls": c}])
+        assert v.wait() == 0
+    finally:
+        peer.close()
+    att = of(msgs, "ATTITUDE")[-10:]
+    lpos = of(msgs, "LOCAL_POSITION_NED")[-10:]
+    roll, pitch = np.mean([a.roll for a in att]), np.mean([a.pitch for a in att])
+    v_n, v_e = np.mean([p.vx for p in lpos]), np.mean([p.vy for p in lpos])
+    if axis == "pitch":
+        assert pitch > 0.05 and abs(roll) < 0.02 and v_n < -0.03 and abs(v_e) < 0.02
+    else:
+        assert roll > 0.05 and abs(pitch) < 0.02 and v_e > 0.03 and abs(v_n) < 0.02
+
+
+PAYLOAD_SCENARIO = """
+[scenario]
+number = 2
+title = "short payload test"
+duration_s = 0.5
+t_fault_s = 0.2
+metrics_from = "fault"
+gains = "scenario2.json"
+physics_hz = 1000
+control_hz = 100
+start_on_ground = false
+initial_pos_m = [0.0, 0.0, 1.0]
+initial_mass_kg = 1.6
+announced_mass_kg = 1.6
+
+[noise]
+std = [0.01, 0.01, 0.01, 0.01, 0.01, 0.01, 0.01, 0.01, 0.01, 0.01, 0.01, 0.01]
+measured = ["x", "vx", "y", "vy", "z", "vz", "phi", "p", "theta", "q", "psi", "r"]
+
+[battery]
+v_start_v = 12.5
+v_end_v = 12.5
+drain_start_s = 0.0
+drain_end_s = 0.0
+
+[[payload]]
+t_s = 0.2
+mass_kg = 1.5
+announced = true
+
+[[waypoint]]
+t_s = 0.0
+pos_m = [0.0, 0.0, 1.0]
+yaw_rad = 0.0
+"""
+
+
+def test_payload_announcement_on_the_wire(sitl, tmp_path):
+    f = tmp_path / "payload.toml"
+    f.write_text(PAYLOAD_SCENARIO)
+    v = sitl("--lockstep", "--lockstep-timeout", "3", "--scenario", str(f), gcs=False)
+    peer = Peer(f"udpout:127.0.0.1:{v.port}")
+    try:
+        msgs = fly(peer, hover)
+        assert v.wait() == 0
+    finally:
+        peer.close()
+    step_of, step = [], None
+    for m in msgs:
+        if m.get_type() == "LOCAL_POSITION_NED":
+            step = m.time_boot_ms
+        if m.get_type() == "NAMED_VALUE_FLOAT":
+            step_of.append(step)
+            assert m.name == "payload_kg" and m.value == pytest.approx(1.5 - 1.4, abs=1e-6)
+            assert m.time_boot_ms == 200 and (m.get_srcSystem(), m.get_srcComponent()) == (1, 1)
+    assert step_of == [200, 210, 220, 230, 240]      # the event step and the next 4
+    truth = v.records("/truth")
+    assert [r["mass_kg"] for r in truth if r["t_s"] in (0.19, 0.2)] == [1.6, 1.5]
+    assert any(e["kind"] == "payload" and e["t_s"] == 0.2 for e in v.records("/events"))
+
+
+def test_invalid_commands_are_rejected_and_the_last_valid_one_held(sitl):
+    bad = {10: {"controls": [HOVER_16, math.nan, HOVER_16, HOVER_16]},
+           11: {"controls": [HOVER_16, 1.5, HOVER_16, HOVER_16]},
+           12: {"controls": [HOVER_16] * 4, "tc": COMPANION_COMP},
+           13: {"controls": [HOVER_16] * 4, "ts": 2}}
+    last_valid = [HOVER_16 * 0.99] * 4
+
+    v = sitl("--lockstep", "--lockstep-timeout", "0.1", "--duration", "0.4", gcs=False)
+    peer = Peer(f"udpout:127.0.0.1:{v.port}")
+
+    def respond(k, m):
+        if k == 5:
+            peer.conn.mav.param_request_list_send(1, 1)    # an unrelated message type
+        return [bad[k]] if k in bad else [{"controls": last_valid}]
+    try:
+        msgs = fly(peer, respond)
+        assert v.wait() == 0
+    finally:
+        peer.close()
+    stats = v.records("/stats")[0]
+    assert stats["commands_rejected"] == {"malformed": 0, "wrong_target": 2, "wrong_group": 0,
+                                          "non_finite": 1, "out_of_range": 1}
+    assert stats["lockstep_timeouts"] == 4 and stats["commands_accepted"] == 41 - 4
+    assert stats["failsafe_entries"] == 0 and stats["ignored"] == {"PARAM_REQUEST_LIST": 1}
+    truth = v.records("/truth")
+    for r in truth[10:14]:                     # the last valid command was held
+        np.testing.assert_allclose(r["pwm"], np.array(last_valid) * PWM_MAX, rtol=1e-6)
+    assert not any(r["failsafe"] for r in truth)
+    assert max(abs(r["x_paper"][6]) + abs(r["x_paper"][8]) for r in truth) < 1e-6
+    summary = [e for e in v.records("/events") if e["kind"] == "commands"]
+    assert summary and "rejected 4 commands" in summary[0]["text"]
+    assert len(of(msgs, "ATTITUDE")) == 41
+
+
+def test_failsafe_on_loss_and_regain_in_lockstep(sitl):
+    """Answer until t = 0.29 s, stay silent (heartbeats only) for 31 steps, then answer
+    again: the failsafe fires after 0.2 s of sim time without a command and ends at the
+    first valid command."""
+    def respond(k, m):
+        return None if 30 <= k < 61 else [{"controls": [HOVER_16] * 4}]
+    v = sitl("--lockstep", "--lockstep-timeout", "0.03", "--offboard-timeout", "0.2",
+             "--duration", "0.8", gcs=False)
+    peer = Peer(f"udpout:127.0.0.1:{v.port}")
+    try:
+        msgs = fly(peer, respond)
+        assert v.wait() == 0
+    finally:
+        peer.close()
+    texts = [(m.severity, m.text) for m in of(msgs, "STATUSTEXT")]
+    assert (mavutil.mavlink.MAV_SEVERITY_WARNING, vehicle.STATUS_LOST) in texts
+    assert vehicle.STATUS_REGAINED in [t for _, t in texts]
+    assert texts.index((mavutil.mavlink.MAV_SEVERITY_WARNING, vehicle.STATUS_LOST)) < \
+        [t for _, t in texts].index(vehicle.STATUS_REGAINED)
+    assert [t for _, t in texts].count(vehicle.STATUS_COMPLETE) == 3
+    truth = v.records("/truth")
+    on = [round(r["t_s"] * 100) for r in truth if r["failsafe"]]
+    assert on == list(range(49, 61))           # 0.29 s + 0.2 s -> step 49 .. until step 61
+    for r in truth[49:61]:                     # level, descending on the fallback
+        assert abs(r["x_paper"][6]) < 0.01 and abs(r["x_paper"][8]) < 0.01
+    assert truth[60]["x_paper"][5] < -0.02
+    ev = [e["text"] for e in v.records("/events") if e["kind"] == "failsafe"]
+    assert ev == [vehicle.STATUS_LOST, vehicle.STATUS_REGAINED]
+    stats = v.records("/stats")[0]
+    assert stats["failsafe_entries"] == 1 and stats["lockstep_timeouts"] == 31
+
+
+def test_failsafe_lands_and_disarms_in_real_time(sitl):
+    """--speed 5: hover commands for the first 0.5 s of sim time the test sees, then
+    heartbeats only: the vehicle announces the failsafe, descends about 1 m at 0.3 m/s
+    and disarms on the ground."""
+    v = sitl("--speed", "5", "--offboard-timeout", "0.3", "--duration", "8")
+    peer = Peer(f"udpout:127.0.0.1:{v.port}")
+    first = []
+
+    def respond(k, m):
+        first.append(k)
+        return hover(k, m) if k < first[0] + 50 else None
+    try:
+        msgs = fly(peer, respond)
+        assert v.wait() == 0
+    finally:
+        peer.close()
+    texts = [m.text for m in of(msgs, "STATUSTEXT")]
+    assert texts[:2] == [vehicle.STATUS_LOST, vehicle.STATUS_DISARMED]
+    hbs = of(msgs, "HEARTBEAT")
+    armed = mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+    assert hbs[0].base_mode & armed and not hbs[-1].base_mode & armed
+    assert hbs[-1].system_status == mavutil.mavlink.MAV_STATE_STANDBY
+    truth = v.records("/truth")
+    assert truth[-1]["x_paper"][4] == 0.0 and truth[-1]["pwm"] == [0.0] * 4
+    assert not truth[-1]["armed"]
+    stats = v.records("/stats")[0]
+    assert stats["failsafe_entries"] == 1 and stats["impacts"] == 0
+    assert stats["completed"]
+
+
+def test_sigterm_stops_cleanly_and_closes_the_log(sitl):
+    v = sitl("--speed", "1", "--duration", "60", gcs=False)
+    peer = Peer(f"udpout:127.0.0.1:{v.port}")
+    try:
+        got = fly(peer, hover, until=lambda ms: len(of(ms, "ATTITUDE")) >= 20)
+        assert len(of(got, "ATTITUDE")) >= 20
+        v.proc.send_signal(signal.SIGTERM)
+        assert v.wait(timeout=5) == 0
+    finally:
+        peer.close()
+    stats = v.records("/stats")
+    assert len(stats) == 1 and not stats[0]["completed"] and stats[0]["steps"] >= 20
+
+
+def test_lockstep_without_companion_exits_2(sitl):
+    v = sitl("--lockstep", "--wait-companion", "0.3", gcs=False)
+    assert v.wait() == 2
+    text = (v.log.parent / f"sitl_{v.port}.out").read_text()
+    lines = [ln for ln in text.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("lpvftc sitl: no HEARTBEAT")
