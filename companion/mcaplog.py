@@ -65,7 +65,7 @@ class McapLog:
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._fh = self.path.open("wb")
-            self._w = Writer(self._fh, compression=CompressionType.NONE)
+            self._w = Writer(self._fh, compression=CompressionType.LZ4)
             self._w.start(profile=profile, library="lpvftc")
         except OSError as exc:
             self._fail(exc)

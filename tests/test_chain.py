@@ -1,0 +1,230 @@
+"""The MAVLink chain: the companion process against the SITL vehicle or a scripted
+vehicle, over real loopback UDP with real pymavlink on both ends."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
+from companion import frames  # noqa: E402
+from companion.link import TelemetryAssembler, command_controls  # noqa: E402
+from companion.mcaplog import read_messages  # noqa: E402
+from conftest import ROOT  # noqa: E402
+from sitl.udp_run import free_udp_port  # noqa: E402
+
+PY = sys.executable
+GAINS2 = ROOT / "gains" / "scenario2.json"
+SCEN2 = ROOT / "sitl" / "scenarios" / "scenario2.toml"
+
+
+# --------------------------------------------------------------------------- pure parts
+
+
+def _att(t_ms, roll=0.0, pitch=0.0, yaw=0.0, rates=(0.0, 0.0, 0.0)):
+    return SimpleNamespace(time_boot_ms=t_ms, roll=roll, pitch=pitch, yaw=yaw,
+                           rollspeed=rates[0], pitchspeed=rates[1], yawspeed=rates[2])
+
+
+def _pos(t_ms, xyz=(0.0, 0.0, -1.0), v=(0.0, 0.0, 0.0)):
+    return SimpleNamespace(time_boot_ms=t_ms, x=xyz[0], y=xyz[1], z=xyz[2],
+                           vx=v[0], vy=v[1], vz=v[2])
+
+
+def test_assembler_converts_frames_and_units():
+    a = TelemetryAssembler()
+    a.on_message("LOCAL_POSITION_NED", _pos(1000, (1.0, 2.0, -3.0), (0.1, 0.2, -0.3)))
+    a.on_message("SYS_STATUS", SimpleNamespace(voltage_battery=12000))
+    m = a.on_message("ATTITUDE", _att(1000, 0.1, 0.2, 0.3, (0.01, 0.02, 0.03)))
+    expect = frames.paper_state_from_ned(np.array([1.0, 2.0, -3.0]), np.array([0.1, 0.2, -0.3]),
+                                         np.array([0.1, 0.2, 0.3]), np.array([0.01, 0.02, 0.03]))
+    np.testing.assert_allclose(m.x, expect)
+    assert m.x[4] == pytest.approx(3.0) and m.x[2] == pytest.approx(-2.0)   # z up, y west
+    assert m.voltage_v == pytest.approx(12.0) and m.t_s == pytest.approx(1.0)
+
+
+def test_battery_status_wins_over_sys_status_and_extends_above_65_V():
+    a = TelemetryAssembler()
+    a.on_message("BATTERY_STATUS", SimpleNamespace(voltages=[11700] + [65535] * 9))
+    a.on_message("SYS_STATUS", SimpleNamespace(voltage_battery=9000))
+    a.on_message("LOCAL_POSITION_NED", _pos(10))
+    assert a.on_message("ATTITUDE", _att(10)).voltage_v == pytest.approx(11.7)
+    a.on_message("BATTERY_STATUS", SimpleNamespace(voltages=[65534, 1000] + [65535] * 8))
+    assert a.on_message("ATTITUDE", _att(20)).voltage_v == pytest.approx(66.534)
+    # No fresh voltage since the last sample: NaN, not a repeat.
+    assert np.isnan(a.on_message("ATTITUDE", _att(30)).voltage_v)
+
+
+def test_stale_position_is_not_used_and_time_must_increase():
+    a = TelemetryAssembler()
+    a.on_message("LOCAL_POSITION_NED", _pos(0))
+    m = a.on_message("ATTITUDE", _att(500))
+    assert np.all(np.isnan(m.x[[0, 1, 2, 3, 4, 5]])) and np.all(np.isfinite(m.x[6:]))
+    assert a.on_message("ATTITUDE", _att(400)) is None
+    assert a.rejected["attitude timestamp not increasing"] == 1
+
+
+def test_payload_announcement_reaches_one_sample():
+    a = TelemetryAssembler()
+    a.on_message("NAMED_VALUE_FLOAT", SimpleNamespace(name="payload_kg", value=0.2))
+    assert a.on_message("ATTITUDE", _att(10)).payload_kg == pytest.approx(0.2)
+    assert np.isnan(a.on_message("ATTITUDE", _att(20)).payload_kg)
+
+
+def test_command_controls_are_normalised_and_bounded():
+    c = command_controls(np.array([0.025, 0.05, 0.0, 0.07]), 0.05)
+    assert c[:4] == [0.5, 1.0, 0.0, 1.0] and c[4:] == [0.0] * 4
+
+
+# --------------------------------------------------------------------------- end to end
+
+
+def _metrics(out):
+    return json.loads((out / "metrics.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def udp_and_inproc(tmp_path_factory):
+    out = {}
+    for transport in ("udp", "inproc"):
+        d = tmp_path_factory.mktemp(transport)
+        res = subprocess.run([PY, "-m", "companion.cli", "scenario", "1", "--transport", transport,
+                              "--controller", "baseline,lpv", "--seed", "1", "--out", str(d),
+                              "--no-plots"], capture_output=True, text=True, timeout=600)
+        assert res.returncode == 0, res.stderr[-2000:]
+        out[transport] = (d, _metrics(d))
+    return out
+
+
+def test_udp_run_agrees_with_inproc_within_10_percent(udp_and_inproc):
+    udp, inproc = udp_and_inproc["udp"][1], udp_and_inproc["inproc"][1]
+    for name in ("baseline", "lpv"):
+        for key in ("z_max_dev_after_fault_m", "ise_pos_m2s"):
+            a, b = udp["runs"][name][key], inproc["runs"][name][key]
+            assert abs(a - b) <= 0.1 * abs(b), (name, key, a, b)
+    assert udp["runs"]["lpv"]["z_max_dev_after_fault_m"] < \
+        udp["runs"]["baseline"]["z_max_dev_after_fault_m"]
+
+
+def test_udp_run_logs_hold_the_channels(udp_and_inproc):
+    d = udp_and_inproc["udp"][0]
+    comp = {t for t, _, _ in read_messages(d / "companion_lpv.mcap")}
+    assert {"/estimate", "/command", "/mavlink/ATTITUDE", "/mavlink/LOCAL_POSITION_NED",
+            "/mavlink/BATTERY_STATUS", "/mavlink/HEARTBEAT", "/stats"} <= comp
+    sitl = {t for t, _, _ in read_messages(d / "sitl_lpv.mcap")}
+    assert {"/truth", "/events", "/stats"} <= sitl
+    est = [m for t, _, m in read_messages(d / "companion_lpv.mcap") if t == "/estimate"]
+    assert {"x_hat", "l_hat", "eff_v", "mu", "K", "mass_kg"} <= set(est[0])
+
+
+def test_lockstep_is_deterministic(tmp_path):
+    runs = []
+    for i in range(2):
+        d = tmp_path / f"r{i}"
+        res = subprocess.run([PY, "-m", "companion.cli", "scenario", "2", "--transport", "udp",
+                              "--controller", "lpv", "--seed", "5", "--out", str(d),
+                              "--no-plots"], capture_output=True, text=True, timeout=600)
+        assert res.returncode == 0, res.stderr[-2000:]
+        runs.append(_metrics(d)["runs"]["lpv"])
+    assert runs[0] == runs[1]
+
+
+def _companion(port, log, *extra):
+    return subprocess.Popen([PY, "-m", "companion.cli", "companion", "--connect",
+                             f"udpout:127.0.0.1:{port}", "--controller", "lpv", "--gains",
+                             str(GAINS2), "--mission", str(SCEN2), "--payload-kg", "0.2",
+                             "--log", str(log), *extra],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def test_kill_companion_triggers_failsafe_and_leaves_a_readable_log(tmp_path):
+    port = free_udp_port()
+    sitl_log, comp_log = tmp_path / "sitl.mcap", tmp_path / "comp.mcap"
+    sitl = subprocess.Popen([PY, "-m", "companion.cli", "sitl", "--scenario", "2", "--listen",
+                             f"udpin:127.0.0.1:{port}", "--gcs", "none", "--speed", "1.0",
+                             "--duration", "6", "--log", str(sitl_log)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    comp = _companion(port, comp_log)
+    try:
+        # Wait until the companion has flown for a while, then kill it hard.
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and (not comp_log.exists()
+                                               or comp_log.stat().st_size < 200_000):
+            time.sleep(0.1)
+        time.sleep(1.5)
+        comp.send_signal(signal.SIGKILL)
+        killed_at = time.monotonic()
+        comp.wait(timeout=10)
+        sitl.wait(timeout=60)
+    finally:
+        for p in (sitl, comp):
+            if p.poll() is None:
+                p.kill()
+    events = [m for t, _, m in read_messages(sitl_log) if t == "/events"]
+    fs = [e for e in events if "failsafe" in e["text"].lower() or e["kind"] == "failsafe"]
+    assert fs, events
+    cmds = [m["t_s"] for t, _, m in read_messages(comp_log) if t == "/command"]
+    assert len(cmds) > 50
+    # In real time the vehicle's sim clock stands for the wall clock: the failsafe fires
+    # 0.5 s (its --offboard-timeout) after the last command arrived, i.e. at the kill
+    # plus 0.5 s; the companion's log must reach to within about 1 s of the kill.
+    t_fs = min(e["t_s"] for e in fs)
+    t_kill = t_fs - 0.5
+    assert cmds[-1] < t_fs
+    assert t_kill - cmds[-1] <= 1.0 + 0.1
+    truth = [m["t_s"] for t, _, m in read_messages(sitl_log) if t == "/truth"]
+    assert truth[-1] >= cmds[-1]
+    assert killed_at > 0
+
+
+def test_companion_notices_stale_telemetry_and_recovers(tmp_path):
+    # A scripted vehicle: heartbeat and telemetry, a 0.8 s silence, telemetry again.
+    port = free_udp_port()
+    veh = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=1,
+                                     source_component=1, dialect="common")
+    comp = _companion(port, tmp_path / "c.mcap", "--stale-timeout", "0.3")
+    got = {"before": 0, "during": 0, "after": 0}
+    phase = "before"
+    t_ms = 0
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and veh.recv_match(type="HEARTBEAT", blocking=True,
+                                                              timeout=0.5) is None:
+            pass
+        veh.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_QUADROTOR,
+                               mavutil.mavlink.MAV_AUTOPILOT_GENERIC, 0, 0, 4)
+        start = time.monotonic()
+        while time.monotonic() - start < 3.0:
+            el = time.monotonic() - start
+            phase = "before" if el < 1.0 else ("during" if el < 1.8 else "after")
+            if phase != "during":
+                t_ms += 10
+                veh.mav.local_position_ned_send(t_ms, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0)
+                veh.mav.attitude_send(t_ms, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+                if t_ms % 1000 == 0:
+                    veh.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_QUADROTOR,
+                                           mavutil.mavlink.MAV_AUTOPILOT_GENERIC, 0, 0, 4)
+            end = time.monotonic() + 0.01
+            while time.monotonic() < end:
+                m = veh.recv_match(type="SET_ACTUATOR_CONTROL_TARGET", blocking=True,
+                                   timeout=max(0.0, end - time.monotonic()))
+                if m is not None:
+                    got[phase] += 1
+                    assert all(0.0 <= c <= 1.0 for c in m.controls)
+    finally:
+        comp.send_signal(signal.SIGTERM)
+        _, err = comp.communicate(timeout=20)
+        veh.close()
+    assert comp.returncode == 0
+    assert "telemetry stale" in err and "telemetry resumed" in err
+    assert got["before"] > 20 and got["after"] > 20
+    assert got["during"] <= 2            # at most what was in flight when it stopped
