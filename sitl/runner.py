@@ -191,7 +191,7 @@ def convergence_time(t: np.ndarray, est: np.ndarray, true: np.ndarray,
         return None
     bad = np.nonzero(after & ~ok)[0]
     first_ok = bad[-1] + 1 if bad.size else np.nonzero(after)[0][0]
-    return float(max(0.0, t[first_ok] - t_fault_s))
+    return round(float(max(0.0, t[first_ok] - t_fault_s)), 6)
 
 
 def _maybe(v):
