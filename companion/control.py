@@ -200,8 +200,13 @@ def _wrap(a: float) -> float:
 
 
 def control_step(s: ControllerState, meas: Measurement, sp: Setpoint, p: ControllerParams,
-                 dt_s: float, oracle: OracleTruth | None = None
+                 dt_s: float, oracle: OracleTruth | None = None,
+                 u_applied: np.ndarray | None = None
                  ) -> tuple[StepOutput, ControllerState]:
+    """One step. `u_applied` (PWM, 4) is the command that actually drove the motors over
+    the last period when it is known from elsewhere (log replay: the logged command or
+    the autopilot's motor outputs); None means the one this controller sent; NaN values
+    mean unknown, and then the estimator, which needs the input, is not updated."""
     a = p.af.airframe
     cfg = p.cfg
     kind = p.kind
@@ -212,19 +217,24 @@ def control_step(s: ControllerState, meas: Measurement, sp: Setpoint, p: Control
     first = s.steps == 0
 
     # 1. Motor-lag model of what the rotors did over the last period (command u_prev).
+    u_last = s.u_prev if u_applied is None else np.asarray(u_applied, dtype=float)
+    inputs_known = bool(np.all(np.isfinite(u_last)))
+    if not inputs_known:
+        u_last = s.u_prev
+    dt_model = None if abs(dt_s - p.dt_s) < 1e-12 else dt_s
     if first:
         lag_mean, lag = s.lag, s.lag
     else:
         e = math.exp(-a.omega_m_rad_s * dt_s)
-        lag = s.u_prev + (s.lag - s.u_prev) * e
-        lag_mean = s.u_prev + (s.lag - s.u_prev) * ((1.0 - e) / (a.omega_m_rad_s * dt_s))
+        lag = u_last + (s.lag - u_last) * e
+        lag_mean = u_last + (s.lag - u_last) * ((1.0 - e) / (a.omega_m_rad_s * dt_s))
 
     # 2. State estimate (Kalman filter on the design model with the believed B).
     if first:
         x_hat, P = np.where(np.isnan(y), s.x_hat, y), s.P
     else:
         B = input_matrix(a, s.mass_model, s.eff_model)
-        x_hat, P = state_estimator.step(p.kf, s.x_hat, s.P, B, lag_mean, y)
+        x_hat, P = state_estimator.step(p.kf, s.x_hat, s.P, B, lag_mean, y, dt_model)
 
     # 3. Voltage: validated, filtered, mapped to effectiveness.
     v_filt = s.v_filt
@@ -251,9 +261,10 @@ def control_step(s: ControllerState, meas: Measurement, sp: Setpoint, p: Control
         # in x, so the noise averages out, and it cannot inherit a bias from the Kalman
         # filter's model of B), the state estimate elsewhere.
         x_est = np.where(np.isnan(y), x_hat, y)
-        if not first:
+        if not first and inputs_known:
             est = estimator.update(p.est, est, x_est, y, lag_mean, s.x_est, eff_v, m_reg,
-                                   use_vertical, sliding=(kind != "lpv-nosm"))
+                                   use_vertical, sliding=(kind != "lpv-nosm"),
+                                   dt_s=dt_model)
             if est.resets != s.est.resets:
                 reset = est.last_reset
         mass_est = estimator.mass_estimate(est, *p.mass_range)

@@ -20,9 +20,10 @@ with c = cos(theta) cos(phi) on the vertical row and k(x) = [-g - K3 vz/m, -K5 q
 -K4 p/Ix, -K6 r/Iz] the known part (gravity and the assumed drag). No derivative is taken:
 with a first-order filter of time constant kappa on x_r, k and Phi,
     y_k = (x_r,k - x_f,k)/kappa - k_f,k = Phi_f,k l
-holds exactly in discrete time for constant l when the filters are updated with Euler
-steps of alpha = dt/kappa and Phi_{k-1} is the mean over the last period (the order of
-updates in `update` is what makes it exact). Each row is normalised by its value at
+holds exactly in discrete time for constant l when the filters are updated with
+alpha = 1 - exp(-dt/kappa) (the derivative term then reads alpha (x_r - x_f)/dt) and
+Phi_{k-1} is the mean over the last period (the order of updates in `update` is what
+makes it exact, at any sample interval). Each row is normalised by its value at
 hover (so that the four rows carry comparable information) and weighted by row_weight.
 Then (26), with forgetting factor k_FF, in the normalised units:
     M <- M + beta (Phi_f^T Phi_f - M),   N <- N + beta (Phi_f^T y - N),  beta = 1 - e^{-k_FF dt}
@@ -67,7 +68,7 @@ class EstimatorParams:
     inv_inertia: np.ndarray     # (3,) 1/Iy, 1/Ix, 1/Iz for rows q, p, r
     drag: np.ndarray            # (4,) K3, K5, K4, K6 for rows vz, q, p, r
     row_norm: np.ndarray        # (4,) 1/(hover scale of the row) * row_weight
-    alpha: float                # dt / kappa
+    alpha: float                # 1 - exp(-dt / kappa), at the nominal period
     beta: float                 # 1 - exp(-k_FF dt)
     beta_mass: float
     # Observer (16)-(17), on the 12 states, with the gains of the gain file.
@@ -91,7 +92,8 @@ def make_params(af: Airframe, tuning: EstimatorTuning, dt_s: float, nominal_mass
         tuning=tuning, dt_s=dt_s, gravity_m_s2=af.gravity_m_s2, km_mix=km_mix,
         inv_inertia=inv_inertia, drag=np.array([k3, k5, k4, k6]),
         row_norm=np.asarray(tuning.row_weight) / scale,
-        alpha=dt_s / tuning.kappa_s, beta=1.0 - math.exp(-tuning.k_ff_1_s * dt_s),
+        alpha=1.0 - math.exp(-dt_s / tuning.kappa_s),
+        beta=1.0 - math.exp(-tuning.k_ff_1_s * dt_s),
         beta_mass=1.0 - math.exp(-tuning.mass_k_ff_1_s * dt_s),
         A=A, Ko=Ko_full, P_obs=P_obs)
 
@@ -135,30 +137,46 @@ def regressor(p: EstimatorParams, x: np.ndarray, u_pwm: np.ndarray, eff_v: float
 
 def update(p: EstimatorParams, s: EstimatorState, x_hat: np.ndarray, y: np.ndarray,
            u_mean_pwm: np.ndarray, x_prev: np.ndarray, eff_v: float, mass_kg: float,
-           use_vertical: bool, sliding: bool = True) -> EstimatorState:
-    """One estimator step at the new sample. `x_prev` is the state estimate of the
-    previous sample, with which the last period's regressor Phi_{k-1} is formed."""
+           use_vertical: bool, sliding: bool = True, dt_s: float | None = None
+           ) -> EstimatorState:
+    """One estimator step at the new sample, dt_s after the previous one (default: the
+    nominal period). `x_prev` is the state of the previous sample, with which the last
+    period's regressor Phi_{k-1} is formed.
+
+    The filters use alpha = 1 - exp(-dt/kappa); with D = alpha (x_k - x_f,k) the
+    recursions of D/dt and of the filtered k + Phi l are the same for any alpha, so
+    y = alpha (x_k - x_f,k)/dt - k_f = Phi_f l holds exactly at any sample interval
+    (log replay has irregular ones)."""
     t = p.tuning
+    dt = p.dt_s if dt_s is None else dt_s
+    alpha = p.alpha if dt_s is None else 1.0 - math.exp(-dt / t.kappa_s)
+    beta = p.beta if dt_s is None else 1.0 - math.exp(-t.k_ff_1_s * dt)
+    beta_mass = p.beta_mass if dt_s is None else 1.0 - math.exp(-t.mass_k_ff_1_s * dt)
     # Phi_{k-1}: the regressor over the period that just ended.
     phi_prev, known_prev = regressor(p, x_prev, u_mean_pwm, eff_v, mass_kg)
-    phi_f = s.phi_f + p.alpha * (phi_prev - s.phi_f)
-    k_f = s.k_f + p.alpha * (known_prev - s.k_f)
+    phi_f = s.phi_f + alpha * (phi_prev - s.phi_f)
+    k_f = s.k_f + alpha * (known_prev - s.k_f)
     x_r = x_hat[_ROWS]
-    y_r = (x_r - s.x_f) / t.kappa_s - k_f          # = Phi_f l, from measured signals
-    x_f = s.x_f + p.alpha * (x_r - s.x_f)
+    y_r = alpha * (x_r - s.x_f) / dt - k_f         # = Phi_f l, from measured signals
+    x_f = s.x_f + alpha * (x_r - s.x_f)
 
     w = p.row_norm if use_vertical else p.row_norm * np.array([0.0, 1.0, 1.0, 1.0])
     phi_w = w[:, None] * phi_f
     y_w = w * y_r
-    M = s.M + p.beta * (phi_w.T @ phi_w - s.M)
-    N = s.N + p.beta * (phi_w.T @ y_w - s.N)
+    M = s.M + beta * (phi_w.T @ phi_w - s.M)
+    N = s.N + beta * (phi_w.T @ y_w - s.N)
 
     # Observer (16)-(17), Euler step; e_x on the measured components only.
     B = np.zeros((12, N_MOTORS))
     B[_ROWS, :] = phi_prev
     innov = np.where(np.isnan(y), 0.0, s.x_obs - np.nan_to_num(y))
-    x_obs = s.x_obs + p.dt_s * (p.A @ s.x_obs + B @ s.l_hat + known_prev_full(known_prev)
+    if dt <= 1.5 * p.dt_s:
+        x_obs = s.x_obs + dt * (p.A @ s.x_obs + B @ s.l_hat + known_prev_full(known_prev)
                                 - p.Ko @ innov)
+    else:
+        # A sample gap longer than the Euler step the observer gains were checked for:
+        # restart the observer on the measurement rather than integrate unstably.
+        x_obs = np.where(np.isnan(y), s.x_obs, y)
 
     # Adaptive law (28)-(29), semi-implicit. Both terms of R(t) are M c (M l - N) with
     # c = Omega_f2 + Omega_f1 / ||M l - N||; c is frozen at the previous residual (with a
@@ -175,7 +193,7 @@ def update(p: EstimatorParams, s: EstimatorState, x_hat: np.ndarray, y: np.ndarr
         bw = np.zeros((12, N_MOTORS))
         bw[_ROWS, :] = w[:, None] * phi_prev
         explicit += t.observer_weight * (bw.T @ (p.P_obs @ innov))
-    h = p.dt_s * t.gamma
+    h = dt * t.gamma
     lhs = np.eye(N_MOTORS) + (h * c) * (M @ M)
     rhs = s.l_hat + (h * c) * (M @ N) - h * explicit
     l_hat = np.clip(np.linalg.solve(lhs, rhs), t.eff_min, 1.0)
@@ -183,8 +201,8 @@ def update(p: EstimatorParams, s: EstimatorState, x_hat: np.ndarray, y: np.ndarr
     # Mass: the vertical row y_vz = (1/m) h with h the filtered specific thrust times m.
     h = phi_f[0] @ l_hat * mass_kg
     y_vz = y_r[0]
-    num = s.inv_mass_num + p.beta_mass * (h * y_vz - s.inv_mass_num)
-    den = s.inv_mass_den + p.beta_mass * (h * h - s.inv_mass_den)
+    num = s.inv_mass_num + beta_mass * (h * y_vz - s.inv_mass_num)
+    den = s.inv_mass_den + beta_mass * (h * h - s.inv_mass_den)
 
     new = EstimatorState(l_hat=l_hat, x_f=x_f, k_f=k_f, phi_f=phi_f, M=M, N=N, x_obs=x_obs,
                          inv_mass_num=num, inv_mass_den=den, resets=s.resets,

@@ -23,11 +23,31 @@ from .model import IP, IQ, IR, IVX, IVY, IVZ, gravity_vector
 
 @dataclass(frozen=True)
 class KFParams:
-    F: np.ndarray      # (12,12)
+    F: np.ndarray      # (12,12) at the nominal period
     Gd: np.ndarray     # (12,12)
     Q: np.ndarray      # (12,12)
     R_diag: np.ndarray # (12,)
     g_d: np.ndarray    # (12,) Gd G g
+    A: np.ndarray      # (12,12) design model
+    q_cont: np.ndarray # (12,) continuous white-acceleration intensities
+    G_g: np.ndarray    # (12,) G g
+    dt_s: float        # nominal period
+
+
+def matrices(p: KFParams, dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(F, Gd, Q, g_d) for a sample interval dt_s. The design model's A is nilpotent
+    (A^4 = 0: the longest chain is x <- vx <- theta <- q), so the series are exact:
+    F = I + A dt + A^2 dt^2/2 + A^3 dt^3/6, Gd = I dt + A dt^2/2 + A^2 dt^3/6 + A^3 dt^4/24."""
+    if abs(dt_s - p.dt_s) < 1e-12:
+        return p.F, p.Gd, p.Q, p.g_d
+    A = p.A
+    A2 = A @ A
+    A3 = A2 @ A
+    eye = np.eye(N_STATES)
+    F = eye + A * dt_s + A2 * dt_s ** 2 / 2 + A3 * dt_s ** 3 / 6
+    Gd = eye * dt_s + A * dt_s ** 2 / 2 + A2 * dt_s ** 3 / 6 + A3 * dt_s ** 4 / 24
+    Q = Gd @ np.diag(p.q_cont / dt_s) @ Gd.T
+    return F, Gd, Q, Gd @ p.G_g
 
 
 def make_params(A: np.ndarray, gravity_m_s2: float, tuning: StateEstimatorTuning,
@@ -40,12 +60,13 @@ def make_params(A: np.ndarray, gravity_m_s2: float, tuning: StateEstimatorTuning
     E = scipy.linalg.expm(big * dt_s)
     F, Gd = E[:n, :n], E[:n, n:]
     q = np.zeros(n)
-    q[[IVX, IVY, IVZ]] = tuning.accel_noise_m_s2 ** 2 / dt_s
-    q[[IP, IQ, IR]] = tuning.ang_accel_noise_rad_s2 ** 2 / dt_s
-    Q = Gd @ np.diag(q) @ Gd.T
+    q[[IVX, IVY, IVZ]] = tuning.accel_noise_m_s2 ** 2
+    q[[IP, IQ, IR]] = tuning.ang_accel_noise_rad_s2 ** 2
+    Q = Gd @ np.diag(q / dt_s) @ Gd.T
     R_diag = np.asarray(tuning.meas_noise_std, dtype=float) ** 2
-    return KFParams(F=F, Gd=Gd, Q=Q, R_diag=R_diag,
-                    g_d=Gd @ gravity_vector()[:, 0] * gravity_m_s2)
+    G_g = gravity_vector()[:, 0] * gravity_m_s2
+    return KFParams(F=F, Gd=Gd, Q=Q, R_diag=R_diag, g_d=Gd @ G_g, A=A, q_cont=q, G_g=G_g,
+                    dt_s=dt_s)
 
 
 def initial_covariance(p: KFParams) -> np.ndarray:
@@ -53,10 +74,12 @@ def initial_covariance(p: KFParams) -> np.ndarray:
 
 
 def step(p: KFParams, x: np.ndarray, P: np.ndarray, B: np.ndarray, u_pwm: np.ndarray,
-         y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Predict over the last period with input u_pwm, then update with y."""
-    x, P = kf_predict(x, P, F=p.F, Q=p.Q, u=u_pwm, B=p.Gd @ B)
-    x = x + p.g_d
+         y: np.ndarray, dt_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Predict over the last period (dt_s, default nominal) with input u_pwm, then
+    update with y."""
+    F, Gd, Q, g_d = matrices(p, p.dt_s if dt_s is None else dt_s)
+    x, P = kf_predict(x, P, F=F, Q=Q, u=u_pwm, B=Gd @ B)
+    x = x + g_d
     ok = ~np.isnan(y)
     if not ok.any():
         return x, P
