@@ -24,7 +24,7 @@ from .config import (ConfigError, DEFAULT_AIRFRAME, DEFAULT_CONTROLLER, load_air
                      load_controller)
 from .control import CONTROLLERS, Setpoint, control_step, initial_state, make_params
 from .gainfile import load_gains
-from .link import TelemetryAssembler, command_controls
+from .link import TelemetryAssembler, command_controls, sample_interval
 from .mcaplog import McapLog
 from .mission import load_mission, reference_at
 
@@ -120,6 +120,13 @@ def main(argv: list[str]) -> int:
             log.log("/events", t, {"t_s": t, "kind": "status", "text": text})
 
     vehicle = (args.vehicle_system, args.vehicle_component)
+    if log:
+        # What replay needs to rebuild the same controller (lpvftc replay on this log).
+        log.log("/config", 0.0, {"controller": args.controller, "gains": str(args.gains),
+                                 "gains_hash": gains.config_hash, "payload_kg": args.payload_kg,
+                                 "airframe": str(args.airframe), "config": str(args.config),
+                                 "control_hz": args.control_hz,
+                                 "vehicle": list(vehicle)})
     wall0 = time.monotonic()
     last_hb = -math.inf
     healthy = True
@@ -183,10 +190,10 @@ def main(argv: list[str]) -> int:
                 stale, healthy = False, True
                 state = None
                 say("telemetry resumed: controller state re-initialised", t)
-            if state is None:
+            dt = sample_interval(t, last_t)
+            if state is None or dt is None:
                 state = initial_state(params, meas)
-                last_t = t - dt_nom
-            dt = min(max(t - last_t, 0.2 * dt_nom), 5.0 * dt_nom)
+                dt = dt_nom
             last_t = t
             pos, vel, yaw = reference_at(mission, t)
             out, state = control_step(state, meas, Setpoint(pos, vel, yaw), params, dt)

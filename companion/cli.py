@@ -18,6 +18,7 @@ SUBCOMMANDS = {
     "scenario": ("sitl.scenario_cmd", "run one of the paper's scenarios"),
     "sitl": ("sitl.vehicle", "run the simulated quadrotor as a MAVLink vehicle over UDP"),
     "companion": ("companion.app", "fly a vehicle over MAVLink (SITL or a real autopilot)"),
+    "replay": ("companion.replay", "run the estimator over a logged flight (MCAP, tlog, ULog)"),
 }
 
 USAGE = "usage: lpvftc {" + ",".join(SUBCOMMANDS) + "} [options]\n\n" + "\n".join(

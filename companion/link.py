@@ -25,6 +25,17 @@ from .control import Measurement
 
 UINT16_MAX = 65535
 POSITION_MAX_AGE_S = 0.1    # a LOCAL_POSITION_NED older than this is not used
+MAX_SAMPLE_GAP_S = 1.0      # a longer gap between samples restarts the controller state
+
+
+def sample_interval(t_s: float, last_t_s: float) -> float | None:
+    """Seconds since the previous sample, or None when the controller state must be
+    re-initialised (first sample, time going back, or a gap over MAX_SAMPLE_GAP_S).
+    The live companion and log replay use this same rule."""
+    dt = t_s - last_t_s
+    if not (0.0 < dt <= MAX_SAMPLE_GAP_S):
+        return None
+    return dt
 
 
 @dataclass
