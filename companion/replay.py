@@ -216,7 +216,11 @@ def replay(log_path: Path, args) -> tuple[dict, list[dict]]:
         "rejected": dict(asm.rejected),
         "controller": controller, "gains": str(gains_path), "payload_kg": payload,
         "pwm_range_us": list(args.pwm_range_us), "motor_map": list(args.motor_map),
-        "notes": list(stats.notes),
+        "notes": list(stats.notes) + [
+            f"estimates use the airframe {args.airframe} (Km, mass, inertias, arm): on a "
+            "vehicle of another airframe the per-motor estimates are indicative only, and "
+            "the motor map must match its geometry"],
+        "airframe": str(args.airframe),
     }
     if hasattr(stats, "voltage_out_of_range"):
         summary["voltage_readings_out_of_range"] = stats.voltage_out_of_range
