@@ -105,4 +105,4 @@ def weights_from_coordinates(t: np.ndarray) -> np.ndarray:
 
 def interpolate(mu: np.ndarray, stack: np.ndarray) -> np.ndarray:
     """sum_i mu_i M_i for a stack of vertex matrices (n_vertices, ...)."""
-    return np.tensordot(mu, stack, axes=1)
+    return (mu @ stack.reshape(stack.shape[0], -1)).reshape(stack.shape[1:])

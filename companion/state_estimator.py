@@ -16,6 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 from filterpy.kalman import predict as kf_predict, update as kf_update
+from filterpy.kalman import predict_steadystate as kf_predict_ss
+from filterpy.kalman import update_steadystate as kf_update_ss
 
 from .config import StateEstimatorTuning, N_STATES
 from .model import IP, IQ, IR, IVX, IVY, IVZ, gravity_vector
@@ -32,6 +34,8 @@ class KFParams:
     q_cont: np.ndarray # (12,) continuous white-acceleration intensities
     G_g: np.ndarray    # (12,) G g
     dt_s: float        # nominal period
+    K_ss: np.ndarray   # (12,12) steady-state gain, every state measured, nominal period
+    P_ss: np.ndarray   # (12,12) steady-state posterior covariance
 
 
 def matrices(p: KFParams, dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -65,8 +69,14 @@ def make_params(A: np.ndarray, gravity_m_s2: float, tuning: StateEstimatorTuning
     Q = Gd @ np.diag(q / dt_s) @ Gd.T
     R_diag = np.asarray(tuning.meas_noise_std, dtype=float) ** 2
     G_g = gravity_vector()[:, 0] * gravity_m_s2
+    # Steady state of the filter when every state is measured at the nominal period:
+    # the discrete Riccati equation gives the prior covariance, K = P (P + R)^-1.
+    R = np.diag(R_diag)
+    P_prior = scipy.linalg.solve_discrete_are(F.T, np.eye(n), Q, R)
+    K_ss = P_prior @ np.linalg.inv(P_prior + R)
+    P_ss = (np.eye(n) - K_ss) @ P_prior
     return KFParams(F=F, Gd=Gd, Q=Q, R_diag=R_diag, g_d=Gd @ G_g, A=A, q_cont=q, G_g=G_g,
-                    dt_s=dt_s)
+                    dt_s=dt_s, K_ss=K_ss, P_ss=P_ss)
 
 
 def initial_covariance(p: KFParams) -> np.ndarray:
@@ -76,7 +86,12 @@ def initial_covariance(p: KFParams) -> np.ndarray:
 def step(p: KFParams, x: np.ndarray, P: np.ndarray, B: np.ndarray, u_pwm: np.ndarray,
          y: np.ndarray, dt_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Predict over the last period (dt_s, default nominal) with input u_pwm, then
-    update with y."""
+    update with y. With every state measured at the nominal period the filter runs on
+    its steady-state gain (the covariance has converged there; filterpy's steady-state
+    form), otherwise on the full covariance recursion."""
+    if dt_s is None and not np.isnan(y).any():
+        x = kf_predict_ss(x, F=p.F, u=u_pwm, B=p.Gd @ B) + p.g_d
+        return kf_update_ss(x, y, p.K_ss, np.eye(N_STATES)), p.P_ss
     F, Gd, Q, g_d = matrices(p, p.dt_s if dt_s is None else dt_s)
     x, P = kf_predict(x, P, F=F, Q=Q, u=u_pwm, B=Gd @ B)
     x = x + g_d

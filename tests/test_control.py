@@ -234,20 +234,22 @@ def test_bumpless_transfer_keeps_feedback_continuous(airframe_cfg, controller_cf
         meas, sp = _hover_inputs(af, x=x)
         s = initial_state(p, meas)
         _, s = control_step(s, meas, sp, p, DT)
-        before, s = control_step(s, dataclasses.replace(meas, t_s=DT), sp, p, DT)
+        _, s = control_step(s, dataclasses.replace(meas, t_s=DT), sp, p, DT)
+        # The same step with and without the announcement: the difference is what the
+        # announcement did to the command.
+        plain, _ = control_step(s, dataclasses.replace(meas, t_s=2 * DT), sp, p, DT)
         after, _ = control_step(s, dataclasses.replace(meas, t_s=2 * DT, payload_kg=0.4),
                                 sp, p, DT)
-        assert not np.allclose(after.G, before.G)                 # the gain did change
-        drift = np.max(np.abs(before.u_pwm - control_step(
-            s, dataclasses.replace(meas, t_s=2 * DT), sp, p, DT)[0].u_pwm))
-        return float(np.max(np.abs(after.u_pwm - before.u_pwm - trim_step))), float(drift)
+        assert not np.allclose(after.G, plain.G)                  # the gain did change
+        return float(np.max(np.abs(after.u_pwm - plain.u_pwm - trim_step)))
 
-    with_bumpless, drift = jump(True)
-    without, _ = jump(False)
-    # With bumpless transfer the jump beyond the trim is no larger than one step's
-    # ordinary change of the command; without it, it is more than twice that.
-    assert with_bumpless <= drift * 1.05 + 1e-9
-    assert without > 2 * drift
+    with_bumpless = jump(True)
+    without = jump(False)
+    # With bumpless transfer the announcement moves the command by the trim step only
+    # (up to its effect on the estimator's vertical row); without it, the feedback part
+    # jumps too, by an amount an order of magnitude larger.
+    assert with_bumpless < 2e-5
+    assert without > 10 * with_bumpless
 
 
 @settings(max_examples=60, deadline=None)
@@ -276,3 +278,27 @@ def test_command_always_finite_and_in_range(airframe_cfg, controller_cfg, lqr_ga
 def test_unknown_controller_is_refused(airframe_cfg, controller_cfg, lqr_gains):
     with pytest.raises(ValueError, match="unknown controller"):
         make_params("pid", airframe_cfg, controller_cfg, lqr_gains(2), DT, 1.6)
+
+
+def test_kalman_steady_state_is_the_converged_full_filter(airframe_cfg, controller_cfg):
+    # The full covariance recursion (filterpy predict/update) converges to the stored
+    # steady state, and from there both forms give the same estimates.
+    from filterpy.kalman import predict, update
+    from companion import state_estimator as se
+    af = airframe_cfg.airframe
+    p = se.make_params(model.state_matrix(af), af.gravity_m_s2,
+                       controller_cfg.state_estimator, DT)
+    P = se.initial_covariance(p)
+    x = np.zeros(12)
+    for _ in range(2000):
+        x, P = predict(x, P, F=p.F, Q=p.Q)
+        x, P = update(x, P, np.zeros(12), np.diag(p.R_diag), np.eye(12))
+    np.testing.assert_allclose(P, p.P_ss, atol=1e-12 * np.abs(p.P_ss).max() + 1e-18)
+    rng = np.random.default_rng(4)
+    B = model.input_matrix(af, 1.4)
+    xs, xf, Pf = np.zeros(12), np.zeros(12), P
+    for _ in range(50):
+        u, y = rng.uniform(0, 0.05, 4), rng.normal(0, 0.01, 12)
+        xs, _ = se.step(p, xs, p.P_ss, B, u, y)
+        xf, Pf = se.step(p, xf, Pf, B, u, np.where(np.arange(12) == 0, y, y), dt_s=DT + 1e-13)
+    np.testing.assert_allclose(xs, xf, atol=1e-9)

@@ -1,0 +1,1003 @@
+"""Log sources for replay: one uniform, time-ordered stream of `Record`s from a log file.
+
+Shell code (owns files, knows wire formats and units). Three formats, told apart by
+their content, not by the file name:
+
+- MCAP (magic ``\\x89MCAP0\\r\\n``): this project's companion log. Topics
+  ``/mavlink/<TYPE>`` hold the vehicle's MAVLink messages as JSON dicts (null = NaN),
+  ``/command`` holds ``u_pwm`` (4 motor PWM values in [0, 0.05]) and ``time_usec``; the
+  other topics (``/estimate``, ``/events``, ``/stats``) are counted as ignored.
+  t_s = the MCAP log_time (s), as written (not made relative).
+- tlog (a sequence of [8-byte big-endian timestamp, us][MAVLink 1 or 2 frame]), read with
+  pymavlink. t_s = tlog timestamp (s) relative to the first valid message.
+- ULog (magic ``ULog\\x01\\x12\\x35``), read with pyulog (imported only for a ULog).
+  t_s = ULog timestamp (us) relative to the header's start timestamp, in s.
+
+Output: `open_log(path)` returns ``(records, stats)``; ``records`` is a lazy iterator of
+`Record(t_s, src, kind, data)`, t_s non-decreasing (a step back of the log clock is
+clamped and counted in the notes). ``data`` is a SimpleNamespace holding exactly the
+fields listed in `KIND_FIELDS`, named and scaled as the MAVLink fields that
+`link.TelemetryAssembler` reads (rad, rad/s, m, m/s, mV, FRD body, NED earth).
+
+Kinds and where they come from:
+
+=================== ======================================= ==========================
+kind                tlog / own MCAP (/mavlink/<TYPE>)        ULog
+=================== ======================================= ==========================
+ATTITUDE            ATTITUDE                                 vehicle_attitude q + rates
+LOCAL_POSITION_NED  LOCAL_POSITION_NED; GLOBAL_POSITION_INT  vehicle_local_position
+                    while no real one for 1 s (see below)    (xy_valid and z_valid)
+BATTERY_STATUS      BATTERY_STATUS                           battery_status voltage_v
+SYS_STATUS          SYS_STATUS                               --
+NAMED_VALUE_FLOAT   NAMED_VALUE_FLOAT                        --
+HEARTBEAT           HEARTBEAT                                --
+MOTORS              SERVO_OUTPUT_RAW (port 0)                actuator_outputs
+COMMAND             /command (MCAP only)                     --
+RESTART             time_boot_ms went back (autopilot restarted)
+STATUSTEXT          STATUSTEXT                               logged messages
+=================== ======================================= ==========================
+
+MOTORS: ``raw`` = the 4 output values driving paper motors 1..4 (``motor_map[i]`` is the
+1-based output channel of paper motor i+1), ``norm`` = raw PWM (us) mapped from
+``pwm_range_us`` to [0, 1] and clipped (NaN passes through). ULog actuator_outputs are
+taken as us when any finite value of the mapped channels exceeds 2 (PX4 writes us, 900
+when disarmed, in SITL and on PWM outputs); otherwise as normalised values, [0, 1] as
+they are, or [-1, 1] (old PX4 mixers) mapped to [0, 1] when any value is negative.
+
+Vehicle: MAVLink logs may hold several systems. ``vehicle=None`` selects the
+(system, component) with the most HEARTBEATs of a type other than GCS (6) and onboard
+controller (18), found by a fast scan of the raw bytes for CRC-valid HEARTBEAT frames
+before the stream starts (fallback: the source of the most ATTITUDE frames). Messages of
+every other source are not passed on; they are counted in ``stats.other_sources``
+("sys/comp" -> count) and in ``stats.ignored`` under their type. ULog and MCAP records
+carry ``src = vehicle`` ((1, 1) unless given).
+
+Restarts: each vehicle message type that has a time_boot_ms is followed; when one goes
+back by more than RESTART_MIN_JUMP_MS, a RESTART record is emitted before that message
+(once per restart: the other types that go back afterwards belong to the same restart).
+time_boot_ms is passed on as in the file: replay clocks run on t_s.
+
+Position from GLOBAL_POSITION_INT (tlog / MCAP): while no real LOCAL_POSITION_NED has
+been seen for LPN_FRESH_S of log time, a LOCAL_POSITION_NED is synthesised from each
+GLOBAL_POSITION_INT with a fix: flat earth about the first fix (north = dlat R,
+east = dlon R cos(lat0), R = 6378137 m), z = -relative_alt, velocities cm/s -> m/s.
+Departure from a plain first-fix origin: once a real LOCAL_POSITION_NED has arrived,
+later synthesised samples are shifted by the offset between it and the GPS position
+propagated to its time_boot_ms, so a gap in the real position does not make the
+position jump by the distance between the two origins (metres in the dronekit log).
+
+Values are passed on as they are (NaN, inf, 0 V): the core rejects them. Pack voltages
+outside [VOLTAGE_MIN_V, VOLTAGE_MAX_V] (NaN included; 65535 = "not sent" excluded) are
+counted in ``stats.voltage_out_of_range``.
+
+Statistics: `SourceStats` is filled while the stream is consumed; ``vehicle`` and
+``format`` are known at once, every count is complete when the iterator is exhausted.
+``messages_used`` / ``ignored`` are keyed by the type name in the file: MAVLink type
+(also for MCAP ``/mavlink/<TYPE>``), MCAP topic otherwise, ULog topic (``name[i]`` for
+instance i > 0). A cut last record and (tlog) each block of bytes pymavlink skipped
+while re-synchronising count as one message, bad. ULog vehicle_angular_velocity
+samples used for an ATTITUDE are "used", the others "ignored".
+Errors: a missing, unreadable or unrecognised file raises `LogError` (a ConfigError)
+with one line naming the file, from `open_log` itself (the format is checked there and
+the first valid message is read before it returns); a read error later in the file
+raises LogError from the iterator. Corrupt frames inside a file are counted
+(``messages_bad``) and skipped, never raised.
+"""
+from __future__ import annotations
+
+import json
+import math
+import mmap
+from collections import Counter
+from dataclasses import dataclass, field
+from itertools import chain
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any, Iterator
+
+import numpy as np
+
+from .config import ConfigError
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+ULOG_MAGIC = b"ULog\x01\x12\x35"
+MAVLINK1_STX, MAVLINK2_STX = 0xFE, 0xFD
+UINT16_MAX = 65535
+MAV_TYPE_GCS = 6
+MAV_TYPE_ONBOARD_CONTROLLER = 18
+
+HEAD_BYTES = 65536              # bytes read for format detection
+TLOG_SYNC_SCAN_BYTES = 4096     # offsets tried to find two consecutive tlog records
+TLOG_SYNC_MAX_DT_US = 86_400_000_000   # consecutive tlog timestamps closer than 1 day
+RESTART_MIN_JUMP_MS = 1000      # time_boot_ms going back by more than this = restart
+LPN_FRESH_S = 1.0               # a real LOCAL_POSITION_NED suppresses synthesis this long
+ANCHOR_MAX_DT_S = 1.0           # GPS sample at most this far from the LPN used to anchor
+EARTH_RADIUS_M = 6378137.0      # WGS-84 equatorial radius (flat-earth scaling)
+VOLTAGE_MIN_V, VOLTAGE_MAX_V = 3.0, 60.0
+ULOG_RATE_MAX_AGE_S = 0.1       # vehicle_angular_velocity older than this -> NaN rates
+ULOG_EPOCH_US = 10**15          # ULog timestamps above this (31 years) are Unix time
+
+KINDS = ("ATTITUDE", "LOCAL_POSITION_NED", "BATTERY_STATUS", "SYS_STATUS",
+         "NAMED_VALUE_FLOAT", "HEARTBEAT", "MOTORS", "COMMAND", "RESTART", "STATUSTEXT")
+# The fields of Record.data, per kind (MAVLink names and units).
+KIND_FIELDS = {
+    "ATTITUDE": ("time_boot_ms", "roll", "pitch", "yaw", "rollspeed", "pitchspeed",
+                 "yawspeed"),
+    "LOCAL_POSITION_NED": ("time_boot_ms", "x", "y", "z", "vx", "vy", "vz"),
+    "BATTERY_STATUS": ("voltages",),
+    "SYS_STATUS": ("voltage_battery",),
+    "NAMED_VALUE_FLOAT": ("name", "value"),
+    "HEARTBEAT": ("type", "autopilot"),
+    "MOTORS": ("norm", "raw"),
+    "COMMAND": ("u_pwm", "time_usec"),
+    "RESTART": ("reason",),
+    "STATUSTEXT": ("text",),
+}
+# MAVLink messages passed on unchanged (the fields of KIND_FIELDS copied).
+_PASS_THROUGH = ("ATTITUDE", "LOCAL_POSITION_NED", "BATTERY_STATUS", "SYS_STATUS",
+                 "NAMED_VALUE_FLOAT", "HEARTBEAT", "STATUSTEXT")
+
+
+class LogError(ConfigError):
+    """A log file is missing, unreadable or not a MCAP, tlog or ULog file (one line)."""
+
+
+@dataclass(frozen=True)
+class Record:
+    t_s: float                  # log time, s, non-decreasing over the stream
+    src: tuple[int, int]        # (system, component) of the sender
+    kind: str                   # one of KINDS
+    data: SimpleNamespace       # the fields of KIND_FIELDS[kind]
+
+
+@dataclass
+class SourceStats:
+    """What was read. Complete once the record iterator is exhausted."""
+    format: str                                 # "mcap" | "tlog" | "ulog"
+    vehicle: tuple[int, int]                    # the vehicle selected
+    messages_total: int = 0                     # every message / sample read
+    messages_bad: int = 0                       # corrupt frames: counted, skipped
+    messages_used: dict[str, int] = field(default_factory=dict)   # type -> count
+    ignored: dict[str, int] = field(default_factory=dict)         # type -> count
+    restarts: int = 0
+    other_sources: dict[str, int] = field(default_factory=dict)   # "sys/comp" -> count
+    duration_s: float = 0.0                     # last t_s - first t_s
+    has_motor_outputs: bool = False             # at least one MOTORS record
+    voltage_out_of_range: int = 0               # pack voltages outside [3, 60] V or NaN
+    notes: list[str] = field(default_factory=list)
+
+    def summary(self) -> str:
+        """Several lines for a human."""
+        def fmt(d: dict[str, int]) -> str:
+            return ", ".join(f"{k} {v}" for k, v in sorted(d.items(), key=lambda kv: -kv[1]))
+        lines = [f"format {self.format}, vehicle {self.vehicle[0]}/{self.vehicle[1]}, "
+                 f"{self.duration_s:.1f} s",
+                 f"messages: {self.messages_total} read, {self.messages_bad} bad, "
+                 f"restarts {self.restarts}, motor outputs {self.has_motor_outputs}, "
+                 f"voltages out of range {self.voltage_out_of_range}",
+                 f"used: {fmt(self.messages_used)}",
+                 f"ignored: {fmt(self.ignored)}",
+                 f"other sources: {fmt(self.other_sources) or 'none'}"]
+        lines += [f"note: {n}" for n in self.notes]
+        return "\n".join(lines)
+
+
+def _bump(d: dict[str, int], key: str, n: int = 1) -> None:
+    d[key] = d.get(key, 0) + n
+
+
+# --------------------------------------------------------------------------- pure helpers
+
+
+def euler_zyx_from_quat(q_wxyz) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(roll, pitch, yaw) rad, ZYX, of the rotation q = (w, x, y, z) (Hamilton, body to
+    earth: PX4's FRD-to-NED attitude). q: (4,) or (N, 4); normalised first.
+        roll  = atan2(2 (w x + y z), 1 - 2 (x^2 + y^2))
+        pitch = asin(2 (w y - z x))           (argument clipped to [-1, 1])
+        yaw   = atan2(2 (w z + x y), 1 - 2 (y^2 + z^2))
+    NaN passes through."""
+    q = np.asarray(q_wxyz, dtype=float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+        w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+        roll = np.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+        pitch = np.arcsin(np.clip(2.0 * (w * y - z * x), -1.0, 1.0))
+        yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return roll, pitch, yaw
+
+
+def normalise_pwm(raw_us, pwm_range_us: tuple[float, float]) -> np.ndarray:
+    """PWM (us) -> [0, 1]: (raw - lo) / (hi - lo), clipped; NaN passes through."""
+    lo, hi = pwm_range_us
+    return np.clip((np.asarray(raw_us, dtype=float) - lo) / (hi - lo), 0.0, 1.0)
+
+
+def battery_voltages_mv(voltage_v: float) -> list:
+    """BATTERY_STATUS.voltages for a pack voltage: [mV, 65535 x 9]; above 65534 mV,
+    voltages[0] = 65534 and the excess goes into voltages[1] (MAVLink rule). A NaN or
+    infinite voltage is passed on as it is (a float in voltages[0])."""
+    cells: list = [UINT16_MAX] * 10
+    if not math.isfinite(voltage_v):
+        cells[0] = float(voltage_v)
+        return cells
+    mv = int(round(voltage_v * 1000.0))
+    if mv > UINT16_MAX - 1:
+        cells[0], cells[1] = UINT16_MAX - 1, mv - (UINT16_MAX - 1)
+    else:
+        cells[0] = mv
+    return cells
+
+
+def _voltage_out_of_range(v: float) -> bool:
+    return not (VOLTAGE_MIN_V <= v <= VOLTAGE_MAX_V)       # NaN counts as out of range
+
+
+def _text(v: Any) -> str:
+    if isinstance(v, (bytes, bytearray)):
+        v = bytes(v).decode(errors="replace")
+    return str(v).rstrip("\x00")
+
+
+def _none_to_nan(v: Any) -> Any:
+    """JSON null (the MCAP writer's NaN) back to NaN, also inside lists."""
+    if v is None:
+        return math.nan
+    if isinstance(v, list):
+        return [_none_to_nan(x) for x in v]
+    return v
+
+
+class _Clock:
+    """Log time relative to the first value, kept non-decreasing (steps back clamped)."""
+
+    def __init__(self, relative: bool):
+        self.relative = relative
+        self.t0: float | None = None
+        self.first: float | None = None
+        self.last = -math.inf
+        self.steps_back = 0
+        self.largest_step_back_s = 0.0
+
+    def __call__(self, t_raw: float) -> float:
+        if self.t0 is None:
+            self.t0 = t_raw if self.relative else 0.0
+        t = t_raw - self.t0
+        if t < self.last:
+            self.steps_back += 1
+            self.largest_step_back_s = max(self.largest_step_back_s, self.last - t)
+            t = self.last
+        if self.first is None:
+            self.first = t
+        self.last = t
+        return t
+
+    @property
+    def duration_s(self) -> float:
+        return 0.0 if self.first is None else self.last - self.first
+
+    def note(self) -> str | None:
+        if not self.steps_back:
+            return None
+        return (f"log clock went back {self.steps_back} times (largest "
+                f"{self.largest_step_back_s:.3f} s): t_s held (clamped) to stay monotonic")
+
+
+# --------------------------------------------------------------------------- MAVLink
+
+
+class _MavlinkHandler:
+    """Turns the vehicle's MAVLink messages (pymavlink messages or namespaces from the
+    MCAP dicts) into Records; shared by the tlog and the MCAP readers."""
+
+    def __init__(self, stats: SourceStats, motor_map: tuple[int, ...],
+                 pwm_range_us: tuple[float, float]):
+        self.stats = stats
+        self.vehicle = stats.vehicle
+        self.motor_map = motor_map
+        self.pwm_range_us = pwm_range_us
+        self._boot: dict[str, tuple[float, int]] = {}   # type -> (time_boot_ms, epoch)
+        self._epoch = 0
+        self._restart_times: list[float] = []
+        self._last_real_lpn_t = -math.inf
+        self._first_real_lpn_t: float | None = None
+        self._gps_origin: tuple[float, float] | None = None   # lat, lon (deg)
+        self._gps_origin_t: float | None = None
+        self._gps_last: tuple | None = None    # (time_boot_ms, epoch, pos (3,), vel (3,))
+        self._gps_offset = np.zeros(3)
+        self._gps_anchored = False
+        self._gps_synth = 0
+        self._gps_synth_first_t: float | None = None
+        self._bad_fields = 0
+
+    # one message -> 0..2 records
+    def handle(self, t_s: float, src: tuple[int, int], mtype: str, msg: Any) -> list[Record]:
+        st = self.stats
+        if src != self.vehicle:
+            _bump(st.other_sources, f"{src[0]}/{src[1]}")
+            _bump(st.ignored, mtype)
+            return []
+        try:
+            out: list[Record] = []
+            tb = getattr(msg, "time_boot_ms", None)
+            if isinstance(tb, (int, float)) and math.isfinite(tb):
+                r = self._restart(t_s, mtype, tb)
+                if r is not None:
+                    out.append(r)
+            rec = self._convert(t_s, mtype, msg)
+        except (AttributeError, TypeError, ValueError, IndexError):
+            # a message that lacks a field or holds the wrong type (an MCAP dict written
+            # by something else): counted as bad, skipped
+            st.messages_bad += 1
+            self._bad_fields += 1
+            return []
+        if rec is None:
+            _bump(st.ignored, mtype)
+        else:
+            _bump(st.messages_used, mtype)
+            out.append(rec)
+        return out
+
+    def _restart(self, t_s: float, mtype: str, tb: float) -> Record | None:
+        prev = self._boot.get(mtype)
+        self._boot[mtype] = (tb, self._epoch)
+        if prev is None or tb >= prev[0] - RESTART_MIN_JUMP_MS or prev[1] < self._epoch:
+            return None          # no jump back, or one already announced for this restart
+        self._epoch += 1
+        self._boot[mtype] = (tb, self._epoch)
+        self.stats.restarts += 1
+        self._restart_times.append(t_s)
+        reason = (f"autopilot restarted: {mtype}.time_boot_ms went back from "
+                  f"{int(prev[0])} to {int(tb)} ms")
+        return Record(t_s, self.vehicle, "RESTART", SimpleNamespace(reason=reason))
+
+    def _convert(self, t_s: float, mtype: str, m: Any) -> Record | None:
+        if mtype in _PASS_THROUGH:
+            d = {f: getattr(m, f) for f in KIND_FIELDS[mtype]}
+            if mtype == "BATTERY_STATUS":
+                d["voltages"] = list(d["voltages"])
+                v = d["voltages"]
+                if v[0] != UINT16_MAX:
+                    extra = v[1] if v[0] >= UINT16_MAX - 1 and v[1] != UINT16_MAX else 0
+                    if _voltage_out_of_range((v[0] + extra) / 1000.0):
+                        self.stats.voltage_out_of_range += 1
+            elif mtype == "SYS_STATUS":
+                if d["voltage_battery"] != UINT16_MAX and \
+                        _voltage_out_of_range(d["voltage_battery"] / 1000.0):
+                    self.stats.voltage_out_of_range += 1
+            elif mtype in ("NAMED_VALUE_FLOAT", "STATUSTEXT"):
+                key = "name" if mtype == "NAMED_VALUE_FLOAT" else "text"
+                d[key] = _text(d[key])
+            elif mtype == "LOCAL_POSITION_NED":
+                self._on_real_lpn(t_s, d)
+            return Record(t_s, self.vehicle, mtype, SimpleNamespace(**d))
+        if mtype == "GLOBAL_POSITION_INT":
+            return self._from_gps(t_s, m)
+        if mtype == "SERVO_OUTPUT_RAW":
+            if getattr(m, "port", 0) != 0:
+                return None               # servos 9..16 of a second port: not motors
+            raw = tuple(getattr(m, f"servo{ch}_raw") for ch in self.motor_map)
+            norm = tuple(float(x) for x in normalise_pwm(raw, self.pwm_range_us))
+            self.stats.has_motor_outputs = True
+            return Record(t_s, self.vehicle, "MOTORS", SimpleNamespace(norm=norm, raw=raw))
+        return None
+
+    def _on_real_lpn(self, t_s: float, d: dict) -> None:
+        self._last_real_lpn_t = t_s
+        if self._first_real_lpn_t is None:
+            self._first_real_lpn_t = t_s
+        g = self._gps_last
+        if g is None or g[1] != self._epoch:
+            return
+        dt = (d["time_boot_ms"] - g[0]) / 1000.0
+        real = np.array([d["x"], d["y"], d["z"]], dtype=float)
+        if abs(dt) <= ANCHOR_MAX_DT_S and np.all(np.isfinite(real)):
+            # offset between the real position and the GPS one propagated to its time
+            off = real - (g[2] + g[3] * dt)
+            if np.all(np.isfinite(off)):
+                self._gps_offset = off
+                self._gps_anchored = True
+
+    def _from_gps(self, t_s: float, m: Any) -> Record | None:
+        lat, lon = m.lat, m.lon
+        if lat == 0 and lon == 0:
+            return None                   # no fix
+        lat_deg, lon_deg = lat * 1e-7, lon * 1e-7
+        if self._gps_origin is None:
+            self._gps_origin, self._gps_origin_t = (lat_deg, lon_deg), t_s
+        lat0, lon0 = self._gps_origin
+        pos = np.array([math.radians(lat_deg - lat0) * EARTH_RADIUS_M,
+                        math.radians(lon_deg - lon0) * EARTH_RADIUS_M
+                        * math.cos(math.radians(lat0)),
+                        -m.relative_alt / 1000.0])
+        vel = np.array([m.vx, m.vy, m.vz], dtype=float) / 100.0
+        self._gps_last = (m.time_boot_ms, self._epoch, pos, vel)
+        if t_s - self._last_real_lpn_t <= LPN_FRESH_S:
+            return None                   # a real LOCAL_POSITION_NED is recent
+        p = pos + self._gps_offset
+        self._gps_synth += 1
+        if self._gps_synth_first_t is None:
+            self._gps_synth_first_t = t_s
+        return Record(t_s, self.vehicle, "LOCAL_POSITION_NED", SimpleNamespace(
+            time_boot_ms=m.time_boot_ms, x=float(p[0]), y=float(p[1]), z=float(p[2]),
+            vx=float(vel[0]), vy=float(vel[1]), vz=float(vel[2])))
+
+    def finish(self) -> None:
+        st = self.stats
+        if self._gps_synth:
+            first = ("none in the log" if self._first_real_lpn_t is None
+                     else f"the first at t={self._first_real_lpn_t:.1f} s")
+            st.notes.append(
+                f"{self._gps_synth} LOCAL_POSITION_NED synthesised from GLOBAL_POSITION_INT "
+                f"from t={self._gps_synth_first_t:.1f} s, while no real one for "
+                f"{LPN_FRESH_S:g} s (real LOCAL_POSITION_NED: {first}); flat earth about "
+                f"the first fix at t={self._gps_origin_t:.1f} s"
+                + ("; after a real one, shifted onto its origin" if self._gps_anchored
+                   else ""))
+        if self._restart_times:
+            st.notes.append("autopilot restarts (time_boot_ms went back) at t="
+                            + ", ".join(f"{t:.1f}" for t in self._restart_times) + " s")
+        if self._bad_fields:
+            st.notes.append(f"{self._bad_fields} messages with missing or malformed fields "
+                            "counted as bad")
+        if not st.messages_used:
+            st.notes.append(f"nothing used from vehicle {self.vehicle[0]}/{self.vehicle[1]}")
+
+
+# --------------------------------------------------------------------------- tlog
+
+
+def _mavlink2_module():
+    # The MAVLink 2 parser reads MAVLink 1 frames too; using it directly leaves
+    # pymavlink's global dialect (mavutil.mavlink, MAVLINK20) untouched.
+    from pymavlink.dialects.v20 import ardupilotmega
+    return ardupilotmega
+
+
+def _mav_frame_len(buf, i: int) -> int | None:
+    """Length of the MAVLink frame starting at buf[i] (STX), or None if not a STX."""
+    stx = buf[i]
+    if stx == MAVLINK1_STX:
+        return 8 + buf[i + 1]
+    if stx == MAVLINK2_STX:
+        return 12 + buf[i + 1] + (13 if buf[i + 2] & 0x01 else 0)
+    return None
+
+
+def _looks_like_tlog(head: bytes, file_size: int) -> bool:
+    """Two consecutive [8-byte timestamp][frame] records with timestamps within a day
+    (or a single record filling the file), at one of the first offsets."""
+    n = len(head)
+    for off in range(0, min(n, TLOG_SYNC_SCAN_BYTES)):
+        if off + 11 > n:
+            break
+        flen = _mav_frame_len(head, off + 8)
+        if flen is None:
+            continue
+        nxt = off + 8 + flen
+        if nxt == file_size:
+            return True
+        if nxt + 11 <= n and _mav_frame_len(head, nxt + 8) is not None:
+            t1 = int.from_bytes(head[off:off + 8], "big")
+            t2 = int.from_bytes(head[nxt:nxt + 8], "big")
+            if abs(t2 - t1) < TLOG_SYNC_MAX_DT_US:
+                return True
+    return False
+
+
+def _scan_frames(buf, msgid: int, payload_len: int, crc_extra: int) -> Iterator[tuple]:
+    """(sys, comp, payload padded to payload_len) of every CRC-valid frame of one
+    message id found anywhere in buf (MAVLink 1 and 2; unsynchronised, so a damaged log
+    is scanned as well as a clean one)."""
+    from pymavlink.generator.mavcrc import x25crc
+
+    def crc_ok(start: int, end: int) -> bool:
+        c = x25crc(bytes(buf[start:end]))
+        c.accumulate(bytes([crc_extra]))
+        return end + 2 <= len(buf) and c.crc == buf[end] | (buf[end + 1] << 8)
+
+    pat = bytes([MAVLINK1_STX, payload_len])
+    i = buf.find(pat)
+    while i >= 0:
+        if i + 8 + payload_len <= len(buf) and buf[i + 5] == msgid \
+                and crc_ok(i + 1, i + 6 + payload_len):
+            yield buf[i + 3], buf[i + 4], bytes(buf[i + 6:i + 6 + payload_len])
+        i = buf.find(pat, i + 1)
+    for n in range(1, payload_len + 1):    # MAVLink 2 trims trailing zero bytes
+        pat = bytes([MAVLINK2_STX, n])
+        i = buf.find(pat)
+        while i >= 0:
+            if i + 12 + n <= len(buf) and buf[i + 2] & 0xFE == 0 \
+                    and buf[i + 7] | (buf[i + 8] << 8) | (buf[i + 9] << 16) == msgid \
+                    and crc_ok(i + 1, i + 10 + n):
+                payload = bytes(buf[i + 10:i + 10 + n]).ljust(payload_len, b"\x00")
+                yield buf[i + 5], buf[i + 6], payload
+            i = buf.find(pat, i + 1)
+
+
+def _select_vehicle(path: Path, notes: list[str]) -> tuple[int, int]:
+    mod = _mavlink2_module()
+    with path.open("rb") as fh, mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as buf:
+        hb_cls = mod.MAVLink_heartbeat_message
+        hbs: Counter = Counter()
+        others: Counter = Counter()
+        for sysid, comp, payload in _scan_frames(buf, hb_cls.id, 9, hb_cls.crc_extra):
+            mav_type = payload[4]
+            if mav_type in (MAV_TYPE_GCS, MAV_TYPE_ONBOARD_CONTROLLER):
+                others[(sysid, comp, mav_type)] += 1
+            else:
+                hbs[(sysid, comp)] += 1
+        if hbs:
+            best = min(hbs, key=lambda k: (-hbs[k], k))
+            also = [f"{s}/{c} ({n})" for (s, c), n in hbs.most_common() if (s, c) != best]
+            also += [f"{s}/{c} type {t} ({n})" for (s, c, t), n in others.most_common()]
+            notes.append(f"vehicle {best[0]}/{best[1]} selected: {hbs[best]} heartbeats"
+                         + (f"; other heartbeats: {', '.join(also)}" if also else ""))
+            return best
+        att_cls = mod.MAVLink_attitude_message
+        atts = Counter((s, c) for s, c, _ in
+                       _scan_frames(buf, att_cls.id, 28, att_cls.crc_extra))
+    if atts:
+        best = min(atts, key=lambda k: (-atts[k], k))
+        notes.append(f"no vehicle HEARTBEAT: vehicle {best[0]}/{best[1]} selected by its "
+                     f"{atts[best]} ATTITUDE messages")
+        return best
+    notes.append("no vehicle HEARTBEAT nor ATTITUDE found: vehicle 1/1 assumed")
+    return (1, 1)
+
+
+def _tlog_connection(path: Path):
+    from pymavlink import mavutil
+    # mavlogfile is what mavutil.mavlink_connection returns for a tlog; created directly
+    # it does not route by file name (".bin" would go to the DataFlash reader).
+    conn = mavutil.mavlogfile(str(path), robust_parsing=True)
+    mod = _mavlink2_module()
+    conn.mav = mod.MAVLink(conn, srcSystem=conn.source_system,
+                           srcComponent=conn.source_component)
+    conn.mav.robust_parsing = True
+    conn.WIRE_PROTOCOL_VERSION = "2.0"
+    conn.first_byte = False             # no auto switch (it would set MAVLINK20 globally)
+    return conn
+
+
+def _tlog_messages(conn, path: Path, tail: dict[str, int]) -> Iterator[tuple[Any, int]]:
+    """(message, bytes skipped before it). pymavlink re-synchronises after damage by
+    scanning for a plausible timestamp, dropping the bytes in between without a
+    BAD_DATA: those are found as file bytes not accounted for by 8 timestamp bytes plus
+    the frame (or bad data) of each message. At the end, tail["bytes"] = the bytes after
+    the last message (a cut record)."""
+    pos, buffered = 0, 0
+    try:
+        while True:
+            msg = conn.recv_msg()
+            if msg is None:
+                tail["bytes"] = conn.filesize - pos
+                return
+            now, now_buffered = conn.f.tell(), conn.mav.buf_len()
+            skipped = (now - pos) - (now_buffered - buffered) - 8 - len(msg.get_msgbuf())
+            pos, buffered = now, now_buffered
+            yield msg, max(skipped, 0)
+    except OSError as exc:
+        raise LogError(f"{path}: read error: {exc.strerror or exc}") from None
+
+
+def _open_tlog(path: Path, vehicle, pwm_range_us, motor_map):
+    notes: list[str] = []
+    if vehicle is None:
+        vehicle = _select_vehicle(path, notes)
+    stats = SourceStats(format="tlog", vehicle=vehicle, notes=notes)
+    conn = _tlog_connection(path)
+    tail: dict[str, int] = {"bytes": 0}
+    msgs = _tlog_messages(conn, path, tail)
+    head = []
+    for item in msgs:                   # read up to the first valid message now
+        head.append(item)
+        if item[0].get_type() != "BAD_DATA":
+            break
+    else:
+        conn.close()
+        raise LogError(f"{path}: no valid MAVLink message: not a MCAP, tlog or ULog file")
+    handler = _MavlinkHandler(stats, motor_map, pwm_range_us)
+
+    def records() -> Iterator[Record]:
+        clock = _Clock(relative=True)
+        bad_frames = bad_bytes = skips = skipped_bytes = 0
+        try:
+            for msg, skipped in chain(head, msgs):
+                if skipped:             # an unparseable block: one bad "message"
+                    stats.messages_total += 1
+                    stats.messages_bad += 1
+                    skips += 1
+                    skipped_bytes += skipped
+                stats.messages_total += 1
+                mtype = msg.get_type()
+                if mtype == "BAD_DATA":
+                    stats.messages_bad += 1
+                    bad_frames += 1
+                    bad_bytes += len(msg.get_msgbuf())
+                    continue
+                t = clock(msg._timestamp)
+                src = (msg.get_srcSystem(), msg.get_srcComponent())
+                yield from handler.handle(t, src, mtype, msg)
+            if tail["bytes"]:
+                stats.messages_total += 1
+                stats.messages_bad += 1
+                notes.append(f"file ends inside a record ({tail['bytes']} bytes left): "
+                             "truncated, counted as one bad message")
+        finally:
+            conn.close()
+        stats.duration_s = clock.duration_s
+        if bad_frames:
+            notes.append(f"{bad_frames} corrupt frames (BAD_DATA) skipped, {bad_bytes} bytes")
+        if skips:
+            notes.append(f"{skips} unparseable blocks skipped while re-synchronising on the "
+                         f"tlog timestamps, {skipped_bytes} bytes (each counted as one bad "
+                         "message)")
+        if stats.other_sources:
+            notes.append("messages of other sources ignored: " + ", ".join(
+                f"{k} ({v})" for k, v in sorted(stats.other_sources.items())))
+        if clock.note():
+            notes.append(clock.note())
+        handler.finish()
+
+    return records(), stats
+
+
+# --------------------------------------------------------------------------- MCAP
+
+
+def _open_mcap(path: Path, vehicle, pwm_range_us, motor_map):
+    from mcap.records import Channel, Message
+    from mcap.stream_reader import StreamReader
+    vehicle = (1, 1) if vehicle is None else vehicle
+    stats = SourceStats(format="mcap", vehicle=vehicle)
+    handler = _MavlinkHandler(stats, motor_map, pwm_range_us)
+    try:
+        fh = path.open("rb")
+    except OSError as exc:
+        raise LogError(f"{path}: {exc.strerror or exc}") from None
+
+    def records() -> Iterator[Record]:
+        clock = _Clock(relative=False)
+        channels: dict[int, tuple[str, str]] = {}
+        try:
+            try:
+                for rec in StreamReader(fh, skip_magic=False).records:
+                    if isinstance(rec, Channel):
+                        channels[rec.id] = (rec.topic, rec.message_encoding)
+                        continue
+                    if not isinstance(rec, Message):
+                        continue
+                    stats.messages_total += 1
+                    topic, enc = channels.get(rec.channel_id, ("?", "?"))
+                    t = clock(rec.log_time / 1e9)
+                    is_mav = topic.startswith("/mavlink/")
+                    if enc != "json" or not (is_mav or topic == "/command"):
+                        _bump(stats.ignored, topic)
+                        continue
+                    try:
+                        d = json.loads(rec.data)
+                        if not isinstance(d, dict):
+                            raise ValueError("not a JSON object")
+                    except (ValueError, UnicodeDecodeError):
+                        stats.messages_bad += 1
+                        continue
+                    ns = SimpleNamespace(**{k: _none_to_nan(v) for k, v in d.items()})
+                    if is_mav:
+                        yield from handler.handle(t, vehicle, topic[len("/mavlink/"):], ns)
+                        continue
+                    try:
+                        u = tuple(float(x) for x in ns.u_pwm)
+                        if len(u) != 4:
+                            raise ValueError("u_pwm: expected 4 values")
+                        cmd = SimpleNamespace(u_pwm=u, time_usec=ns.time_usec)
+                    except (AttributeError, TypeError, ValueError):
+                        stats.messages_bad += 1
+                        continue
+                    _bump(stats.messages_used, topic)
+                    yield Record(t, vehicle, "COMMAND", cmd)
+            except OSError as exc:
+                raise LogError(f"{path}: read error: {exc.strerror or exc}") from None
+            except Exception as exc:    # noqa: BLE001
+                # The mcap reader and its decompressors raise many types on a damaged
+                # or cut file (McapError, EOFError, struct.error, lz4 RuntimeError...):
+                # the stream ends there, as for a log cut short by a kill.
+                stats.messages_bad += 1
+                stats.notes.append(f"file damaged or truncated after {stats.messages_total} "
+                                   f"messages ({type(exc).__name__}): rest skipped")
+        finally:
+            fh.close()
+        stats.duration_s = clock.duration_s
+        if clock.note():
+            stats.notes.append(clock.note())
+        handler.finish()
+
+    return records(), stats
+
+
+# --------------------------------------------------------------------------- ULog
+
+
+def _ulog_cut_bytes(path: Path) -> int:
+    """Bytes of an incomplete last message of a ULog (0 if it ends on a message
+    boundary): walks the [uint16 size][uint8 type][payload] messages after the 16-byte
+    header (pyulog stops silently at a cut message)."""
+    with path.open("rb") as fh:
+        data = fh.read()
+    pos, n = 16, len(data)
+    while pos + 3 <= n:
+        end = pos + 3 + int.from_bytes(data[pos:pos + 2], "little")
+        if end > n:
+            break
+        pos = end
+    return n - pos
+
+
+def _ulog_topic(ulog, name: str):
+    return next((d for d in ulog.data_list if d.name == name and d.multi_id == 0), None)
+
+
+def _open_ulog(path: Path, vehicle, pwm_range_us, motor_map):
+    try:
+        from pyulog import ULog
+    except ImportError:
+        raise LogError(f"{path}: reading a ULog needs the pyulog package "
+                       "(pip install pyulog)") from None
+    try:
+        ulog = ULog(str(path))
+    except OSError as exc:
+        raise LogError(f"{path}: {exc.strerror or exc}") from None
+    except Exception as exc:            # noqa: BLE001
+        # pyulog raises whatever its parser hits on a damaged header (struct.error,
+        # IndexError, ValueError, UnicodeDecodeError...)
+        raise LogError(f"{path}: cannot parse ULog ({type(exc).__name__}: "
+                       f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
+    vehicle = (1, 1) if vehicle is None else vehicle
+    stats = SourceStats(format="ulog", vehicle=vehicle)
+    notes = stats.notes
+    t0_us = int(ulog.start_timestamp)
+    # (timestamp_us, topic order, sample index, Record)
+    items: list[tuple[int, int, int, Record]] = []
+
+    def t_of(ts_us: int) -> float:
+        return (int(ts_us) - t0_us) / 1e6
+
+    used_names = set()
+
+    # -- vehicle_attitude -> ATTITUDE
+    att = _ulog_topic(ulog, "vehicle_attitude")
+    if att is not None:
+        used_names.add(att.name)
+        d = att.data
+        ts = d["timestamp"].astype(np.int64)
+        q = np.stack([d[f"q[{i}]"] for i in range(4)], axis=-1).astype(float)
+        roll, pitch, yaw = euler_zyx_from_quat(q)
+        if "rollspeed" in d:            # PX4 before v1.9 logged the rates here
+            rates = np.stack([d["rollspeed"], d["pitchspeed"], d["yawspeed"]],
+                             axis=-1).astype(float)
+        else:
+            rates = np.full((len(ts), 3), np.nan)
+            av = _ulog_topic(ulog, "vehicle_angular_velocity")
+            if av is None:
+                notes.append("no vehicle_angular_velocity: ATTITUDE rates are NaN")
+            else:
+                used_names.add(av.name)
+                av_ts = av.data["timestamp"].astype(np.int64)
+                av_xyz = np.stack([av.data[f"xyz[{i}]"] for i in range(3)],
+                                  axis=-1).astype(float)
+                # latest rate sample at or before each attitude sample (causal, as live)
+                j = np.searchsorted(av_ts, ts, side="right") - 1
+                ok = (j >= 0)
+                ok[ok] &= (ts[ok] - av_ts[j[ok]]) <= ULOG_RATE_MAX_AGE_S * 1e6
+                rates[ok] = av_xyz[j[ok]]
+                stats.messages_used[av.name] = int(np.unique(j[ok]).size)
+                _bump(stats.ignored, av.name, len(av_ts) - stats.messages_used[av.name])
+                if (~ok).any():
+                    notes.append(f"{int((~ok).sum())} ATTITUDE samples without a "
+                                 f"vehicle_angular_velocity sample in the "
+                                 f"{ULOG_RATE_MAX_AGE_S:g} s before: rates NaN")
+        for k in range(len(ts)):
+            items.append((int(ts[k]), 0, k, Record(t_of(ts[k]), vehicle, "ATTITUDE",
+                          SimpleNamespace(time_boot_ms=int(ts[k]) // 1000,
+                                          roll=float(roll[k]), pitch=float(pitch[k]),
+                                          yaw=float(yaw[k]), rollspeed=float(rates[k, 0]),
+                                          pitchspeed=float(rates[k, 1]),
+                                          yawspeed=float(rates[k, 2])))))
+        stats.messages_used[att.name] = len(ts)
+    else:
+        notes.append("no vehicle_attitude topic: no ATTITUDE")
+
+    # -- vehicle_local_position -> LOCAL_POSITION_NED (position valid only)
+    lp = _ulog_topic(ulog, "vehicle_local_position")
+    if lp is not None:
+        used_names.add(lp.name)
+        d = lp.data
+        ts = d["timestamp"].astype(np.int64)
+        n = len(ts)
+        pos = np.stack([d["x"], d["y"], d["z"]], axis=-1).astype(float)
+        vel = np.stack([d["vx"], d["vy"], d["vz"]], axis=-1).astype(float)
+        valid = np.ones(n, bool)
+        for f in ("xy_valid", "z_valid"):
+            if f in d:
+                valid &= d[f].astype(bool)
+        if "v_xy_valid" in d:
+            vel[~d["v_xy_valid"].astype(bool), 0:2] = np.nan
+        if "v_z_valid" in d:
+            vel[~d["v_z_valid"].astype(bool), 2] = np.nan
+        for k in np.flatnonzero(valid):
+            items.append((int(ts[k]), 1, int(k), Record(
+                t_of(ts[k]), vehicle, "LOCAL_POSITION_NED",
+                SimpleNamespace(time_boot_ms=int(ts[k]) // 1000, x=float(pos[k, 0]),
+                                y=float(pos[k, 1]), z=float(pos[k, 2]), vx=float(vel[k, 0]),
+                                vy=float(vel[k, 1]), vz=float(vel[k, 2])))))
+        stats.messages_used[lp.name] = int(valid.sum())
+        if (~valid).any():
+            stats.ignored[f"{lp.name} (xy or z not valid)"] = int((~valid).sum())
+            notes.append(f"{int((~valid).sum())} vehicle_local_position samples skipped: "
+                         "xy_valid or z_valid false")
+
+    # -- battery_status -> BATTERY_STATUS
+    bat = _ulog_topic(ulog, "battery_status")
+    if bat is not None:
+        used_names.add(bat.name)
+        d = bat.data
+        key = "voltage_v" if "voltage_v" in d else "voltage_filtered_v"
+        ts = d["timestamp"].astype(np.int64)
+        for k in range(len(ts)):
+            v = float(d[key][k])
+            if _voltage_out_of_range(v):
+                stats.voltage_out_of_range += 1
+            items.append((int(ts[k]), 2, k, Record(t_of(ts[k]), vehicle, "BATTERY_STATUS",
+                          SimpleNamespace(voltages=battery_voltages_mv(v)))))
+        stats.messages_used[bat.name] = len(ts)
+        if key != "voltage_v":
+            notes.append("battery_status has no voltage_v: voltage_filtered_v used")
+
+    # -- actuator_outputs -> MOTORS
+    ao = _ulog_topic(ulog, "actuator_outputs")
+    if ao is not None:
+        used_names.add(ao.name)
+        d = ao.data
+        ts = d["timestamp"].astype(np.int64)
+        raw = np.stack([d[f"output[{ch - 1}]"] for ch in motor_map], axis=-1).astype(float)
+        finite = raw[np.isfinite(raw)]
+        if finite.size and np.max(np.abs(finite)) > 2.0:
+            norm = normalise_pwm(raw, pwm_range_us)
+            notes.append(f"actuator_outputs taken as PWM us, mapped from "
+                         f"{pwm_range_us[0]:g}-{pwm_range_us[1]:g} us to [0, 1] (range in "
+                         f"the log {finite.min():g}-{finite.max():g})")
+        elif finite.size and finite.min() < 0.0:
+            norm = np.clip((raw + 1.0) / 2.0, 0.0, 1.0)
+            notes.append("actuator_outputs taken as normalised [-1, 1], mapped to [0, 1]")
+        else:
+            norm = np.clip(raw, 0.0, 1.0)
+            notes.append("actuator_outputs taken as normalised [0, 1]")
+        for k in range(len(ts)):
+            items.append((int(ts[k]), 3, k, Record(t_of(ts[k]), vehicle, "MOTORS",
+                          SimpleNamespace(norm=tuple(float(x) for x in norm[k]),
+                                          raw=tuple(float(x) for x in raw[k])))))
+        stats.messages_used[ao.name] = len(ts)
+        stats.has_motor_outputs = len(ts) > 0
+
+    # -- logged messages -> STATUSTEXT
+    logged = list(ulog.logged_messages)
+    for k, m in enumerate(logged):
+        items.append((int(m.timestamp), 4, k, Record(t_of(m.timestamp), vehicle, "STATUSTEXT",
+                      SimpleNamespace(text=_text(m.message)))))
+    if logged:
+        stats.messages_used["logged_messages"] = len(logged)
+    tagged = sum(len(v) for v in getattr(ulog, "logged_messages_tagged", {}).values())
+    if tagged:
+        stats.ignored["logged_messages_tagged"] = tagged
+
+    for dset in ulog.data_list:
+        n = len(dset.data["timestamp"])
+        stats.messages_total += n
+        if dset.name in used_names and dset.multi_id == 0:
+            continue
+        _bump(stats.ignored, dset.name if dset.multi_id == 0
+              else f"{dset.name}[{dset.multi_id}]", n)
+    stats.messages_total += len(logged) + tagged
+
+    items.sort(key=lambda it: it[:3])
+    if items and items[0][0] < t0_us:
+        notes.append(f"{sum(1 for it in items if it[0] < t0_us)} samples stamped before the "
+                     "log start: t_s clamped to 0")
+    if items and t0_us > ULOG_EPOCH_US:
+        notes.append("ULog clock is Unix time (SITL): time_boot_ms = timestamp // 1000 is "
+                     f"{t0_us // 1000} ms at the start, beyond MAVLink's uint32")
+    cut = _ulog_cut_bytes(path)
+    if cut:
+        stats.messages_total += 1
+        stats.messages_bad += 1
+        notes.append(f"file ends inside a message ({cut} bytes left): truncated, counted as "
+                     "one bad message")
+    if ulog.file_corruption:
+        stats.messages_bad += 1
+        notes.append("pyulog found corrupt data (skipped; counted once: pyulog gives no count)")
+    if ulog.dropouts:
+        notes.append(f"{len(ulog.dropouts)} logging dropouts, "
+                     f"{sum(x.duration for x in ulog.dropouts)} ms in all")
+
+    def records() -> Iterator[Record]:
+        clock = _Clock(relative=False)
+        for _, _, _, rec in items:
+            t = clock(max(rec.t_s, 0.0))
+            yield rec if t == rec.t_s else Record(t, rec.src, rec.kind, rec.data)
+        stats.duration_s = clock.duration_s
+
+    return records(), stats
+
+
+# --------------------------------------------------------------------------- entry point
+
+
+def _check_args(vehicle, pwm_range_us, motor_map) -> None:
+    if vehicle is not None and (len(vehicle) != 2 or not all(
+            isinstance(v, (int, np.integer)) and 0 <= v <= 255 for v in vehicle)):
+        raise ConfigError(f"vehicle {vehicle!r}: expected (system, component), ints 0..255")
+    lo, hi = (float(x) for x in pwm_range_us)
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+        raise ConfigError(f"pwm_range_us {pwm_range_us!r}: expected (min, max) us, min < max")
+    if len(motor_map) != 4 or len(set(motor_map)) != 4 or not all(
+            isinstance(c, (int, np.integer)) and 1 <= c <= 16 for c in motor_map):
+        raise ConfigError(f"motor_map {motor_map!r}: expected 4 distinct output channels "
+                          "1..16")
+
+
+def detect_format(path: Path) -> str:
+    """The format of a log file from its content: "mcap", "ulog" or "tlog"; LogError
+    if it is none of them (or missing, a directory, unreadable, empty)."""
+    path = Path(path)
+    if not path.exists():
+        raise LogError(f"{path}: no such file")
+    if path.is_dir():
+        raise LogError(f"{path}: is a directory, not a log file")
+    try:
+        size = path.stat().st_size
+        with path.open("rb") as fh:
+            head = fh.read(HEAD_BYTES)
+    except OSError as exc:
+        raise LogError(f"{path}: {exc.strerror or exc}") from None
+    if size == 0:
+        raise LogError(f"{path}: empty file")
+    if head.startswith(MCAP_MAGIC):
+        return "mcap"
+    if head.startswith(ULOG_MAGIC):
+        return "ulog"
+    if _looks_like_tlog(head, size):
+        return "tlog"
+    raise LogError(f"{path}: not a MCAP, tlog or ULog file")
+
+
+def open_log(path, *, vehicle: tuple[int, int] | None = None,
+             pwm_range_us: tuple[float, float] = (1000.0, 2000.0),
+             motor_map: tuple[int, int, int, int] = (1, 2, 3, 4),
+             ) -> tuple[Iterator[Record], SourceStats]:
+    """Open a MCAP, tlog or ULog file: (lazy record iterator, stats filled as it runs).
+
+    vehicle: (system, component) to take telemetry from; None = the one with the most
+    non-GCS heartbeats (MAVLink logs). pwm_range_us: (min, max) PWM of the motor outputs,
+    us. motor_map[i]: 1-based output channel that drives paper motor i+1.
+    Raises LogError (missing, unreadable or unrecognised file), ConfigError (bad
+    arguments)."""
+    _check_args(vehicle, pwm_range_us, motor_map)
+    path = Path(path)
+    fmt = detect_format(path)
+    vehicle = None if vehicle is None else (int(vehicle[0]), int(vehicle[1]))
+    pwm = (float(pwm_range_us[0]), float(pwm_range_us[1]))
+    mm = tuple(int(c) for c in motor_map)
+    opener = {"mcap": _open_mcap, "tlog": _open_tlog, "ulog": _open_ulog}[fmt]
+    try:
+        return opener(path, vehicle, pwm, mm)
+    except OSError as exc:
+        raise LogError(f"{path}: {exc.strerror or exc}") from None
+
+
+def read_all(path, **kwargs) -> tuple[list[Record], SourceStats]:
+    """All records in a list, and the complete stats."""
+    it, stats = open_log(path, **kwargs)
+    return list(it), stats
+
+
+__all__ = ["KINDS", "KIND_FIELDS", "LogError", "Record", "SourceStats", "battery_voltages_mv",
+           "detect_format", "euler_zyx_from_quat", "normalise_pwm", "open_log", "read_all"]

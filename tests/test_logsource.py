@@ -1,0 +1,621 @@
+"""Log sources (companion.logsource): the two real fixtures against independent passes
+(plain pymavlink, pyulog, scipy), the project's own MCAP written here, and messy inputs
+made in tmp_path (damage, truncation, non-logs, several vehicles, clock steps)."""
+from __future__ import annotations
+
+import math
+import os
+import struct
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion import logsource
+from companion.config import ConfigError
+from companion.logsource import LogError, open_log, read_all
+from companion.mcaplog import McapLog
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+TLOG = DATA / "dronekit-flight.tlog"
+ULG = DATA / "px4-sitl-takeoff.ulg"
+PWM_RANGE_US = (1000.0, 2000.0)
+T0_US = 1_700_000_000_000_000          # a tlog timestamp (Unix us) for made-up logs
+
+needs_tlog = pytest.mark.skipif(not TLOG.exists(), reason="shared fixture missing")
+needs_ulog = pytest.mark.skipif(not ULG.exists(), reason="shared fixture missing")
+
+
+def monotonic(records) -> bool:
+    t = [r.t_s for r in records]
+    return all(b >= a for a, b in zip(t, t[1:]))
+
+
+# --------------------------------------------------------------------------- dronekit
+
+
+def independent_tlog_pass(path: Path) -> dict:
+    """Plain pymavlink, as its docs show it; the global dialect is restored after."""
+    from pymavlink import mavutil
+    saved = mavutil.current_dialect
+    try:
+        conn = mavutil.mavlink_connection(str(path), robust_parsing=True,
+                                          dialect="ardupilotmega")
+        msgs = []
+        while True:
+            m = conn.recv_msg()
+            if m is None:
+                break
+            msgs.append(m)
+        leftover = conn.mav.buf_len()
+        conn.close()
+    finally:
+        mavutil.set_dialect(saved)
+    good = [m for m in msgs if m.get_type() != "BAD_DATA"]
+    return {"msgs": msgs, "good": good, "leftover": leftover,
+            "n_bad": sum(1 for m in msgs if m.get_type() == "BAD_DATA")}
+
+
+@pytest.fixture(scope="module")
+def dronekit():
+    if not TLOG.exists():
+        pytest.skip("shared fixture missing")
+    t0 = time.perf_counter()
+    records, stats = read_all(TLOG)
+    read_s = time.perf_counter() - t0
+    print(f"\ndronekit tlog ({TLOG.stat().st_size / 1e6:.1f} MB) read in {read_s:.2f} s, "
+          f"{len(records)} records\n{stats.summary()}")
+    return records, stats, independent_tlog_pass(TLOG)
+
+
+@needs_tlog
+def test_dronekit_vehicle_is_the_non_gcs_source_with_most_heartbeats(dronekit):
+    records, stats, ind = dronekit
+    hb = Counter((m.get_srcSystem(), m.get_srcComponent()) for m in ind["good"]
+                 if m.get_type() == "HEARTBEAT" and m.type not in (6, 18))
+    assert stats.vehicle == hb.most_common(1)[0][0]
+    assert {r.src for r in records} == {stats.vehicle}
+    assert stats.messages_used["HEARTBEAT"] == hb[stats.vehicle]
+
+
+@needs_tlog
+def test_dronekit_counts_match_an_independent_pass(dronekit):
+    records, stats, ind = dronekit
+    veh = stats.vehicle
+    by_type = Counter(m.get_type() for m in ind["good"]
+                      if (m.get_srcSystem(), m.get_srcComponent()) == veh)
+    for mtype in ("ATTITUDE", "SYS_STATUS", "LOCAL_POSITION_NED", "STATUSTEXT"):
+        assert stats.messages_used[mtype] == by_type[mtype], mtype
+        assert sum(r.kind == mtype and mtype != "LOCAL_POSITION_NED" for r in records) in (
+            0, by_type[mtype])
+    att = [m.time_boot_ms for m in ind["good"] if m.get_type() == "ATTITUDE"
+           and (m.get_srcSystem(), m.get_srcComponent()) == veh]
+    assert [r.data.time_boot_ms for r in records if r.kind == "ATTITUDE"] == att
+    # the fixture ends inside a frame: pymavlink leaves those bytes in its buffer, and
+    # the reader counts that cut record as one more bad message
+    cut = 1 if ind["leftover"] else 0
+    assert stats.messages_bad == ind["n_bad"] + cut
+    assert stats.messages_bad > 1000
+    assert stats.messages_total == len(ind["msgs"]) + cut
+    t = [m._timestamp for m in ind["good"]]
+    assert stats.duration_s == pytest.approx(t[-1] - t[0], abs=1e-6)
+
+
+@needs_tlog
+def test_dronekit_other_sources_are_excluded_and_counted(dronekit):
+    records, stats, ind = dronekit
+    per_src = Counter(f"{m.get_srcSystem()}/{m.get_srcComponent()}" for m in ind["good"])
+    veh = f"{stats.vehicle[0]}/{stats.vehicle[1]}"
+    assert stats.other_sources == {k: v for k, v in per_src.items() if k != veh}
+    assert stats.other_sources["255/0"] > 0           # the GCS
+    assert not any(r.src[0] == 255 for r in records)
+    gcs_hb = sum(1 for m in ind["good"] if m.get_type() == "HEARTBEAT"
+                 and m.get_srcSystem() == 255)
+    assert stats.ignored["HEARTBEAT"] == gcs_hb
+
+
+@needs_tlog
+def test_dronekit_restarts_are_the_time_boot_ms_jumps_back(dronekit):
+    records, stats, ind = dronekit
+    att = [m.time_boot_ms for m in ind["good"] if m.get_type() == "ATTITUDE"
+           and (m.get_srcSystem(), m.get_srcComponent()) == stats.vehicle]
+    jumps = sum(1 for a, b in zip(att, att[1:]) if b < a)
+    restarts = [r for r in records if r.kind == "RESTART"]
+    assert stats.restarts >= 1
+    assert stats.restarts == jumps == len(restarts)
+    # the RESTART record comes right before the first ATTITUDE of the new boot
+    kinds_times = [(r.kind, r.data.time_boot_ms if r.kind == "ATTITUDE" else None)
+                   for r in records if r.kind in ("ATTITUDE", "RESTART")]
+    i = kinds_times.index(("RESTART", None))
+    assert kinds_times[i + 1][1] < kinds_times[i - 1][1]
+
+
+@needs_tlog
+def test_dronekit_time_and_motor_outputs(dronekit):
+    records, stats, ind = dronekit
+    # t = 0 at the first valid message of the file (here a GCS heartbeat)
+    t0 = ind["good"][0]._timestamp
+    t_att = [m._timestamp - t0 for m in ind["good"] if m.get_type() == "ATTITUDE"
+             and (m.get_srcSystem(), m.get_srcComponent()) == stats.vehicle]
+    np.testing.assert_allclose([r.t_s for r in records if r.kind == "ATTITUDE"], t_att,
+                               atol=1e-9)
+    assert monotonic(records)
+    assert stats.has_motor_outputs
+    servo = np.array([[m.servo1_raw, m.servo2_raw, m.servo3_raw, m.servo4_raw]
+                      for m in ind["good"] if m.get_type() == "SERVO_OUTPUT_RAW"
+                      and m.port == 0 and m.get_srcSystem() == stats.vehicle[0]], float)
+    norm = np.array([r.data.norm for r in records if r.kind == "MOTORS"])
+    assert norm.shape == servo.shape
+    assert np.all((norm >= 0.0) & (norm <= 1.0))
+    lo, hi = PWM_RANGE_US
+    np.testing.assert_allclose(norm, np.clip((servo - lo) / (hi - lo), 0, 1), atol=1e-12)
+    assert norm.max() > 0.4            # it flew
+
+
+@needs_tlog
+def test_dronekit_position_synthesised_only_without_a_recent_real_one(dronekit):
+    records, stats, ind = dronekit
+    real = {(m.time_boot_ms, m.x) for m in ind["good"] if m.get_type() == "LOCAL_POSITION_NED"}
+    last_real, synth = -math.inf, 0
+    for r in records:
+        if r.kind != "LOCAL_POSITION_NED":
+            continue
+        if (r.data.time_boot_ms, r.data.x) in real:
+            last_real = r.t_s
+        else:
+            synth += 1
+            assert r.t_s - last_real > logsource.LPN_FRESH_S
+    assert synth == stats.messages_used["GLOBAL_POSITION_INT"] > 0
+    assert any("GLOBAL_POSITION_INT" in n for n in stats.notes)
+
+
+# --------------------------------------------------------------------------- PX4 ULog
+
+
+@pytest.fixture(scope="module")
+def px4():
+    if not ULG.exists():
+        pytest.skip("shared fixture missing")
+    from pyulog import ULog
+    t0 = time.perf_counter()
+    records, stats = read_all(ULG)
+    read_s = time.perf_counter() - t0
+    print(f"\npx4 ulog read in {read_s:.2f} s, {len(records)} records\n{stats.summary()}")
+    return records, stats, ULog(str(ULG))
+
+
+def topic(ulog, name):
+    return next(d for d in ulog.data_list if d.name == name and d.multi_id == 0)
+
+
+@needs_ulog
+def test_px4_attitude_matches_pyulog_and_scipy(px4):
+    from scipy.spatial.transform import Rotation
+    records, stats, ulog = px4
+    att = topic(ulog, "vehicle_attitude").data
+    recs = [r for r in records if r.kind == "ATTITUDE"]
+    assert len(recs) == len(att["timestamp"]) == stats.messages_used["vehicle_attitude"]
+    q_wxyz = np.stack([att[f"q[{i}]"] for i in range(4)], axis=-1).astype(float)
+    # scipy takes (x, y, z, w); intrinsic 'ZYX' gives (yaw, pitch, roll) of Rz Ry Rx
+    ypr = Rotation.from_quat(q_wxyz[:, [1, 2, 3, 0]]).as_euler("ZYX")
+    got = np.array([[r.data.yaw, r.data.pitch, r.data.roll] for r in recs])
+    err = np.abs(np.angle(np.exp(1j * (got - ypr))))
+    assert err.max() < 1e-6
+    t = (att["timestamp"].astype(np.int64) - ulog.start_timestamp) / 1e6
+    np.testing.assert_allclose([r.t_s for r in recs], t, atol=1e-9)
+    assert [r.data.time_boot_ms for r in recs] == [int(x) // 1000 for x in att["timestamp"]]
+
+
+@needs_ulog
+def test_px4_rates_are_the_latest_angular_velocity_sample(px4):
+    records, stats, ulog = px4
+    av = topic(ulog, "vehicle_angular_velocity").data
+    ts = av["timestamp"].astype(np.int64)
+    for r in [r for r in records if r.kind == "ATTITUDE"][::37]:
+        t_us = ulog.start_timestamp + round(r.t_s * 1e6)
+        j = np.flatnonzero(ts <= t_us)[-1]
+        assert (r.data.rollspeed, r.data.pitchspeed, r.data.yawspeed) == pytest.approx(
+            (av["xyz[0]"][j], av["xyz[1]"][j], av["xyz[2]"][j]), abs=1e-7), r.t_s
+
+
+@needs_ulog
+def test_px4_battery_position_motors_and_text(px4):
+    records, stats, ulog = px4
+    bat = topic(ulog, "battery_status").data
+    mv = [r.data.voltages[0] for r in records if r.kind == "BATTERY_STATUS"]
+    assert len(mv) == len(bat["timestamp"])
+    np.testing.assert_allclose(mv, bat["voltage_v"].astype(float) * 1000.0, atol=1.0)
+    assert all(r.data.voltages[1:] == [65535] * 9 for r in records if r.kind == "BATTERY_STATUS")
+    assert stats.voltage_out_of_range == int(np.sum((bat["voltage_v"] < 3)
+                                                    | (bat["voltage_v"] > 60)))
+    lp = topic(ulog, "vehicle_local_position").data
+    valid = lp["xy_valid"].astype(bool) & lp["z_valid"].astype(bool)
+    pos = [(r.data.x, r.data.y, r.data.z) for r in records if r.kind == "LOCAL_POSITION_NED"]
+    np.testing.assert_allclose(pos, np.stack([lp["x"], lp["y"], lp["z"]], -1)[valid],
+                               atol=1e-6)
+    assert stats.ignored["vehicle_local_position (xy or z not valid)"] == int((~valid).sum())
+    ao = topic(ulog, "actuator_outputs").data
+    out = np.stack([ao[f"output[{i}]"] for i in range(4)], -1).astype(float)
+    norm = np.array([r.data.norm for r in records if r.kind == "MOTORS"])
+    lo, hi = PWM_RANGE_US
+    np.testing.assert_allclose(norm, np.clip((out - lo) / (hi - lo), 0, 1), atol=1e-12)
+    assert stats.has_motor_outputs and norm.max() > 0.3
+    texts = [r.data.text for r in records if r.kind == "STATUSTEXT"]
+    assert texts == [m.message for m in ulog.logged_messages]
+    assert monotonic(records) and records[0].t_s >= 0.0
+    assert stats.messages_total == sum(len(d.data["timestamp"]) for d in ulog.data_list) \
+        + len(ulog.logged_messages)
+    assert stats.messages_bad == 0 and stats.restarts == 0 and {r.src for r in records} == {(1, 1)}
+
+
+def test_quaternion_conversion_against_rotation_matrices():
+    """Given random unit quaternions, when converted, then Rz(yaw) Ry(pitch) Rx(roll)
+    equals the quaternion's rotation matrix."""
+    from scipy.spatial.transform import Rotation
+    rng = np.random.default_rng(7)
+    q = rng.normal(size=(200, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    roll, pitch, yaw = logsource.euler_zyx_from_quat(q)
+    R_ref = Rotation.from_quat(q[:, [1, 2, 3, 0]]).as_matrix()
+    R = Rotation.from_euler("ZYX", np.stack([yaw, pitch, roll], -1)).as_matrix()
+    np.testing.assert_allclose(R, R_ref, atol=1e-9)
+    assert np.all(np.isnan(logsource.euler_zyx_from_quat([np.nan, 0, 0, 0])))
+
+
+def test_battery_voltage_above_uint16_goes_into_the_second_cell():
+    assert logsource.battery_voltages_mv(16.2004)[:2] == [16200, 65535]
+    v = logsource.battery_voltages_mv(70.0)
+    assert v[0] == 65534 and v[0] + v[1] == 70000 and v[2:] == [65535] * 8
+    assert math.isnan(logsource.battery_voltages_mv(math.nan)[0])
+
+
+# --------------------------------------------------------------------------- own MCAP
+
+
+def test_own_mcap_is_reproduced_in_order(tmp_path):
+    path = tmp_path / "companion.mcap"
+    log = McapLog(path)
+    written = []            # (t_s, kind, fields)
+    log.log("/mavlink/HEARTBEAT", 0.0, {"type": 2, "autopilot": 12, "base_mode": 81})
+    written.append((0.0, "HEARTBEAT", {"type": 2, "autopilot": 12}))
+    for k in range(3):
+        t = 1.0 + 0.01 * k
+        att = {"time_boot_ms": 1000 + 10 * k, "roll": 0.01 * k, "pitch": -0.02,
+               "yaw": 1.5, "rollspeed": 0.1, "pitchspeed": math.nan if k == 1 else 0.2,
+               "yawspeed": -0.3}
+        lpn = {"time_boot_ms": 1000 + 10 * k, "x": 1.0 + k, "y": -2.0, "z": -3.0,
+               "vx": 0.5, "vy": 0.0, "vz": -0.1}
+        cmd = {"t_s": t, "time_usec": (1000 + 10 * k) * 1000,
+               "u_pwm": np.array([0.02, 0.021, 0.022, 0.023 + k * 1e-3]),
+               "controls": [0.4] * 4}
+        log.log("/mavlink/LOCAL_POSITION_NED", t, lpn)
+        log.log("/mavlink/ATTITUDE", t, att)
+        log.log("/estimate", t, {"t_s": t, "x_hat": [0.0] * 12})
+        log.log("/command", t, cmd)
+        written += [(t, "LOCAL_POSITION_NED", lpn), (t, "ATTITUDE", att),
+                    (t, "COMMAND", {"u_pwm": tuple(cmd["u_pwm"].tolist()),
+                                    "time_usec": cmd["time_usec"]})]
+    log.log("/mavlink/SYS_STATUS", 1.05, {"voltage_battery": 0, "current_battery": -1})
+    written.append((1.05, "SYS_STATUS", {"voltage_battery": 0}))
+    log.log("/stats", 1.05, {"steps": 3})
+    n_written = log.messages
+    log.close()
+
+    records, stats = read_all(path)
+    assert stats.format == "mcap" and stats.vehicle == (1, 1)
+    assert [(r.t_s, r.kind) for r in records] == [(t, k) for t, k, _ in written]
+    for r, (_, kind, fields) in zip(records, written):
+        assert set(vars(r.data)) == set(logsource.KIND_FIELDS[kind])
+        for f, v in fields.items():
+            got = getattr(r.data, f)
+            if isinstance(v, float) and math.isnan(v):
+                assert math.isnan(got)        # JSON null back to NaN
+            else:
+                assert got == pytest.approx(v), (kind, f)
+    assert stats.messages_used == {"HEARTBEAT": 1, "LOCAL_POSITION_NED": 3, "ATTITUDE": 3,
+                                   "/command": 3, "SYS_STATUS": 1}
+    assert stats.ignored == {"/estimate": 3, "/stats": 1}
+    assert stats.messages_total == n_written and stats.messages_bad == 0
+    assert stats.voltage_out_of_range == 1    # the 0 V reading, passed on as it is
+    assert stats.duration_s == pytest.approx(1.05)
+
+
+def test_mcap_restart_and_truncation(tmp_path):
+    path = tmp_path / "restart.mcap"
+    log = McapLog(path, flush_s=0.0)          # a chunk per message
+    for k, tb in enumerate([5000, 5010, 5020, 40, 50]):
+        log.log("/mavlink/ATTITUDE", 0.01 * k, {"time_boot_ms": tb, "roll": 0.0, "pitch": 0.0,
+                                                "yaw": 0.0, "rollspeed": 0.0,
+                                                "pitchspeed": 0.0, "yawspeed": 0.0})
+        log.log("/mavlink/SYSTEM_TIME", 0.01 * k, {"time_unix_usec": 0, "time_boot_ms": tb})
+    log.close()
+    records, stats = read_all(path)
+    kinds = [r.kind for r in records]
+    assert stats.restarts == 1 and kinds.count("RESTART") == 1
+    assert kinds.index("RESTART") == 3 and kinds.count("ATTITUDE") == 5
+    assert stats.ignored == {"SYSTEM_TIME": 5}
+
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    full = [(r.kind, r.t_s) for r in records]
+    records, stats = read_all(cut)           # the chunks before the cut are read
+    got = [(r.kind, r.t_s) for r in records]
+    assert 0 < len(got) < len(full) and got == full[:len(got)]
+    assert stats.messages_bad == 1 and any("truncated" in n for n in stats.notes)
+
+
+# --------------------------------------------------------------------------- made-up tlogs
+
+
+def mav2():
+    from pymavlink.dialects.v20 import ardupilotmega
+    return ardupilotmega
+
+
+def frame(sysid: int, comp: int, build, *, v1: bool = False) -> bytes:
+    """One packed frame: build(mav) returns a message."""
+    m = mav2().MAVLink(None, srcSystem=sysid, srcComponent=comp)
+    return build(m).pack(m, force_mavlink1=v1)
+
+
+def tlog(entries) -> bytes:
+    """entries: (t_us, frame bytes) -> tlog bytes."""
+    return b"".join(struct.pack(">Q", t) + f for t, f in entries)
+
+
+def heartbeat(mav_type=2, autopilot=3):
+    return lambda m: m.heartbeat_encode(mav_type, autopilot, 0, 0, 4, 3)
+
+
+def attitude(tb_ms, roll=0.0):
+    return lambda m: m.attitude_encode(tb_ms, roll, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+def test_two_vehicles_the_one_with_more_heartbeats_is_selected(tmp_path):
+    entries, t = [], T0_US
+    for k in range(10):
+        t += 100_000
+        entries.append((t, frame(255, 190, heartbeat(6, 8), v1=True)))    # a GCS, v1
+        entries.append((t, frame(2, 1, attitude(1000 + 100 * k, roll=0.2))))
+        entries.append((t, frame(1, 1, attitude(1000 + 100 * k, roll=0.1), v1=True)))
+        if k < 3:
+            entries.append((t, frame(1, 1, heartbeat(), v1=True)))
+        if k < 6:
+            entries.append((t, frame(2, 1, heartbeat())))                 # MAVLink 2
+        entries.append((t, frame(1, 191, heartbeat(18, 8))))              # a companion
+    path = tmp_path / "two.tlog"
+    path.write_bytes(tlog(entries))
+    from pymavlink import mavutil
+    dialect, env = mavutil.current_dialect, os.environ.get("MAVLINK20")
+
+    records, stats = read_all(path)
+    # reading leaves pymavlink's global dialect alone (a live link may be using it)
+    assert (mavutil.current_dialect, os.environ.get("MAVLINK20")) == (dialect, env)
+    assert stats.vehicle == (2, 1)
+    assert {r.src for r in records} == {(2, 1)}
+    assert [r.data.roll for r in records if r.kind == "ATTITUDE"] == pytest.approx([0.2] * 10)
+    assert stats.messages_used == {"ATTITUDE": 10, "HEARTBEAT": 6}
+    assert stats.other_sources == {"255/190": 10, "1/1": 13, "1/191": 10}
+
+    records, stats = read_all(path, vehicle=(1, 1))
+    assert stats.vehicle == (1, 1) and {r.src for r in records} == {(1, 1)}
+    assert [r.data.roll for r in records if r.kind == "ATTITUDE"] == pytest.approx([0.1] * 10)
+    assert stats.other_sources == {"255/190": 10, "2/1": 16, "1/191": 10}
+    assert stats.messages_bad == 0 and stats.messages_total == len(entries)
+
+
+def test_tlog_clock_step_back_is_clamped_and_noted(tmp_path):
+    times = [T0_US, T0_US + 100_000, T0_US + 200_000, T0_US + 50_000, T0_US + 300_000]
+    entries = [(t, frame(1, 1, attitude(1000 + 100 * k))) for k, t in enumerate(times)]
+    entries.insert(0, (T0_US, frame(1, 1, heartbeat())))
+    path = tmp_path / "step.tlog"
+    path.write_bytes(tlog(entries))
+    records, stats = read_all(path)
+    assert [r.t_s for r in records if r.kind == "ATTITUDE"] == pytest.approx(
+        [0.0, 0.1, 0.2, 0.2, 0.3])
+    assert any("clamped" in n for n in stats.notes)
+    assert stats.restarts == 0
+
+
+def test_tlog_values_voltages_and_motor_map(tmp_path):
+    def sys_status(mv):
+        return lambda m: m.sys_status_encode(0, 0, 0, 500, mv, -1, -1, 0, 0, 0, 0, 0, 0)
+
+    def servo(m):
+        return m.servo_output_raw_encode(123, 0, 1100, 1200, 1300, 1400, 1500, 0, 0, 2500)
+
+    entries = [(T0_US, frame(1, 1, heartbeat())),
+               (T0_US + 1, frame(1, 1, sys_status(11_800))),
+               (T0_US + 2, frame(1, 1, sys_status(0))),          # absurd: passed, counted
+               (T0_US + 3, frame(1, 1, sys_status(65535))),      # "not sent": not counted
+               (T0_US + 4, frame(1, 1, servo)),
+               (T0_US + 5, frame(1, 1, lambda m: m.named_value_float_encode(
+                   10, b"payload_kg", 0.25))),
+               (T0_US + 6, frame(1, 1, lambda m: m.statustext_encode(4, b"Low Battery!")))]
+    path = tmp_path / "values.bin"          # the name does not decide the format
+    path.write_bytes(tlog(entries))
+    records, stats = read_all(path, motor_map=(3, 1, 4, 2), pwm_range_us=(1100.0, 1900.0))
+    assert [r.data.voltage_battery for r in records if r.kind == "SYS_STATUS"] == \
+        [11_800, 0, 65535]
+    assert stats.voltage_out_of_range == 1
+    (mot,) = [r for r in records if r.kind == "MOTORS"]
+    assert mot.data.raw == (1300, 1100, 1400, 1200)
+    assert mot.data.norm == pytest.approx((0.25, 0.0, 0.375, 0.125))
+    (nvf,) = [r for r in records if r.kind == "NAMED_VALUE_FLOAT"]
+    assert nvf.data.name == "payload_kg" and nvf.data.value == pytest.approx(0.25)
+    assert [r.data.text for r in records if r.kind == "STATUSTEXT"] == ["Low Battery!"]
+
+
+def test_tlog_restart_is_announced_once_across_message_types(tmp_path):
+    entries, t = [(T0_US, frame(1, 1, heartbeat()))], T0_US
+    for tb in [8000, 8100, 8200, 300, 400]:
+        t += 100_000
+        entries.append((t, frame(1, 1, lambda m, tb=tb: m.system_time_encode(0, tb))))
+        entries.append((t, frame(1, 1, attitude(tb))))
+    path = tmp_path / "restart.tlog"
+    path.write_bytes(tlog(entries))
+    records, stats = read_all(path)
+    kinds = [r.kind for r in records]
+    assert stats.restarts == 1 and kinds.count("RESTART") == 1
+    # found on SYSTEM_TIME, before the ATTITUDE of the new boot; data kept as in the file
+    assert kinds[kinds.index("RESTART") + 1] == "ATTITUDE"
+    assert [r.data.time_boot_ms for r in records if r.kind == "ATTITUDE"] == \
+        [8000, 8100, 8200, 300, 400]
+
+
+def test_position_from_gps_then_anchored_to_the_real_one(tmp_path):
+    """Given GPS fixes moving north 1 m per sample, a real LOCAL_POSITION_NED with another
+    origin, then a gap in it: synthesised positions follow the GPS about the first fix,
+    stop while the real one is fresh, and continue on the real one's origin."""
+    lat0_e7, lon0_e7 = 473_977_000, 85_455_000
+    m_per_e7 = math.radians(1e-7) * logsource.EARTH_RADIUS_M
+
+    def gpi(tb, north_m):
+        lat = lat0_e7 + round(north_m / m_per_e7)
+        return lambda m: m.global_position_int_encode(tb, lat, lon0_e7, 500_000, 2500,
+                                                      0, 0, 0, 0)
+
+    def lpn(tb, x):
+        return lambda m: m.local_position_ned_encode(tb, x, 0.0, -2.5, 0.0, 0.0, 0.0)
+
+    entries = [(T0_US, frame(1, 1, heartbeat()))]
+    offset_m = 10.0                            # the real origin is 10 m south of the fix
+    for k in range(12):
+        t_us, tb = T0_US + k * 500_000, 1000 + k * 500
+        entries.append((t_us, frame(1, 1, gpi(tb, float(k)))))
+        if 3 <= k <= 5:                        # real position only for samples 3..5
+            entries.append((t_us + 1000, frame(1, 1, lpn(tb, k + offset_m))))
+    path = tmp_path / "gps.tlog"
+    path.write_bytes(tlog(entries))
+    records, stats = read_all(path)
+    pos = [(round(r.t_s, 3), r.data.x, r.data.z) for r in records
+           if r.kind == "LOCAL_POSITION_NED"]
+    xs = {t: x for t, x, _ in pos}
+    for k in (0, 1, 2, 3):                     # about the first fix (k = 3: before the
+        assert xs[k * 0.5] == pytest.approx(k, abs=0.02)       # first real one, 1 ms later)
+    for k in (3, 4, 5):                        # the real ones
+        assert xs[round(k * 0.5 + 0.001, 3)] == pytest.approx(k + offset_m, abs=1e-5)
+    # GPS suppressed while a real one is at most LPN_FRESH_S old (the last at 2.501 s)
+    assert not any(t in xs for t in (2.0, 2.5, 3.0, 3.5))
+    for k in range(8, 12):                     # the gap: on the real origin
+        assert xs[k * 0.5] == pytest.approx(k + offset_m, abs=0.02)
+    assert all(z == pytest.approx(-2.5) for _, _, z in pos)
+    assert stats.messages_used["GLOBAL_POSITION_INT"] == 4 + 4
+
+
+# --------------------------------------------------------------------------- messy inputs
+
+
+@needs_tlog
+def test_garbage_in_the_middle_is_skipped_and_counted(tmp_path):
+    clean = TLOG.read_bytes()[:300_000]
+    garbage = np.random.default_rng(3).integers(0, 256, 5000, dtype=np.uint8).tobytes()
+    (tmp_path / "clean.tlog").write_bytes(clean)
+    (tmp_path / "damaged.tlog").write_bytes(clean[:150_000] + garbage + clean[150_000:])
+    rc, sc = read_all(tmp_path / "clean.tlog")
+    rd, sd = read_all(tmp_path / "damaged.tlog")
+    att_c = [r.data.time_boot_ms for r in rc if r.kind == "ATTITUDE"]
+    att_d = [r.data.time_boot_ms for r in rd if r.kind == "ATTITUDE"]
+    assert len(set(att_c) - set(att_d)) <= 2   # the frame hit by the garbage, at most
+    assert att_d[-1] == att_c[-1]              # the rest after the damage is read
+    assert sd.messages_bad > sc.messages_bad
+    assert monotonic(rd) and rd[-1].t_s == pytest.approx(rc[-1].t_s)
+    assert any("truncated" in n for n in sc.notes)   # cut at an arbitrary byte
+
+
+@needs_tlog
+def test_truncated_tlog_and_ulog(tmp_path):
+    cut = tmp_path / "cut.tlog"
+    cut.write_bytes(TLOG.read_bytes()[:123_457])
+    records, stats = read_all(cut)
+    assert records and monotonic(records)
+    assert any("truncated" in n for n in stats.notes)
+    if ULG.exists():
+        cut = tmp_path / "cut.ulg"
+        cut.write_bytes(ULG.read_bytes()[: ULG.stat().st_size // 2])
+        records, stats = read_all(cut)
+        assert stats.format == "ulog" and stats.messages_bad == 1
+        assert 0 < sum(r.kind == "ATTITUDE" for r in records) < 622
+        assert any("truncated" in n for n in stats.notes)
+
+
+@pytest.mark.parametrize("name, content", [
+    ("random.tlog", np.random.default_rng(5).integers(0, 256, 20_000,
+                                                      dtype=np.uint8).tobytes()),
+    ("empty.tlog", b""),
+    ("notes.ulg", "flight notes\nline two\n".encode() * 50),
+    ("zeros.mcap", bytes(4096)),
+])
+def test_not_a_log_raises_one_line_naming_the_file(tmp_path, name, content):
+    path = tmp_path / name
+    path.write_bytes(content)
+    with pytest.raises(LogError) as err:
+        open_log(path)
+    msg = str(err.value)
+    assert "\n" not in msg and name in msg
+    assert isinstance(err.value, ConfigError)
+
+
+def test_tlog_framing_without_any_valid_message_raises(tmp_path):
+    junk = bytearray(frame(1, 1, heartbeat(), v1=True))
+    junk[-1] ^= 0xFF                           # bad CRC
+    path = tmp_path / "badcrc.tlog"
+    path.write_bytes(tlog([(T0_US, bytes(junk)), (T0_US + 1, bytes(junk))]))
+    with pytest.raises(LogError, match="badcrc.tlog.*no valid MAVLink"):
+        open_log(path)
+
+
+def test_missing_file_and_directory_raise(tmp_path):
+    with pytest.raises(LogError, match="nothere.tlog: no such file"):
+        open_log(tmp_path / "nothere.tlog")
+    (tmp_path / "dir.tlog").mkdir()
+    with pytest.raises(LogError, match="dir.tlog: is a directory"):
+        open_log(tmp_path / "dir.tlog")
+    with pytest.raises(ConfigError, match="motor_map"):
+        open_log(tmp_path / "nothere.tlog", motor_map=(1, 1, 2, 3))
+
+
+@pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() == 0,
+                    reason="root reads any file")
+def test_unreadable_file_raises(tmp_path):
+    path = tmp_path / "secret.tlog"
+    path.write_bytes(b"x" * 100)
+    path.chmod(0)
+    with pytest.raises(LogError, match="secret.tlog: Permission denied"):
+        open_log(path)
+
+
+@needs_ulog
+def test_format_is_detected_by_content(tmp_path):
+    renamed = tmp_path / "flight.tlog"
+    renamed.write_bytes(ULG.read_bytes())
+    assert logsource.detect_format(renamed) == "ulog"
+
+
+@pytest.mark.parametrize("which", ["tlog", "ulog"])
+def test_records_feed_the_telemetry_assembler(which, dronekit, px4):
+    """The data fields are the ones link.TelemetryAssembler reads: every ATTITUDE gives a
+    Measurement, given a fresh assembler at each RESTART (its time_boot_ms check would
+    otherwise reject the whole new boot until it passes the old one)."""
+    from companion.link import TelemetryAssembler
+    records = (dronekit if which == "tlog" else px4)[0]
+    asm, meas, rejected = TelemetryAssembler(), [], 0
+    for r in records:
+        if r.kind == "RESTART":
+            rejected += sum(asm.rejected.values())
+            asm = TelemetryAssembler()
+        elif r.kind in ("ATTITUDE", "LOCAL_POSITION_NED", "BATTERY_STATUS", "SYS_STATUS",
+                        "NAMED_VALUE_FLOAT"):
+            m = asm.on_message(r.kind, r.data)
+            if m is not None:
+                meas.append(m)
+    rejected += sum(asm.rejected.values())
+    n_att = sum(r.kind == "ATTITUDE" for r in records)
+    assert len(meas) == n_att - rejected and rejected <= 2
+    volts = np.array([m.voltage_v for m in meas])
+    assert np.nanmin(volts) > 3.0 and np.nanmax(volts) < 60.0
+    with_pos = sum(np.isfinite(m.x[0]) for m in meas)
+    assert with_pos > 0
