@@ -51,6 +51,17 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--config", type=Path, default=DEFAULT_CONTROLLER,
                     help="controller tuning TOML")
     ap.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    link = ap.add_argument_group("udp link impairments (a loopback proxy between the processes)")
+    link.add_argument("--loss", type=float, default=0.0, help="packet loss probability")
+    link.add_argument("--delay-ms", type=float, default=0.0)
+    link.add_argument("--jitter-ms", type=float, default=0.0)
+    link.add_argument("--blackout", action="append", default=[], metavar="T0:DURATION",
+                      help="drop everything from T0 s (wall, after start) for DURATION s")
+    link.add_argument("--speed", type=float, default=None,
+                      help="udp: run in real time at this factor instead of lockstep")
+    link.add_argument("--lockstep-timeout", type=float, default=None,
+                      help="udp lockstep: wall seconds the vehicle waits for a command "
+                           "(default 0.5, 0.05 with impairments)")
     ap.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1),
                     help="controllers run in parallel processes")
     return ap
@@ -71,8 +82,19 @@ def _one(job):
     t0 = time.perf_counter()
     if args.transport == "udp":
         from .udp_run import run_udp
+        link = []
+        if args.loss:
+            link += ["--loss", repr(args.loss)]
+        if args.delay_ms:
+            link += ["--delay-ms", repr(args.delay_ms)]
+        if args.jitter_ms:
+            link += ["--jitter-ms", repr(args.jitter_ms)]
+        for b in args.blackout:
+            link += ["--blackout", b]
+        timeout = args.lockstep_timeout or (0.05 if link else 0.5)
         log, _ = run_udp(sc, args.number, name, args.seed, args.out, gains_path,
-                         args.airframe, args.config)
+                         args.airframe, args.config, link=link or None, speed=args.speed,
+                         lockstep_timeout_s=timeout)
     else:
         log = runner.run(sc, name, args.seed, af, ctrl, gains)
     return name, log, time.perf_counter() - t0
@@ -81,6 +103,11 @@ def _one(job):
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     names = parse_controllers(args.controller)
+    if not 0.0 <= args.loss < 1.0:
+        raise ConfigError(f"--loss {args.loss} is out of range [0, 1)")
+    if args.transport == "inproc" and (args.loss or args.jitter_ms or args.delay_ms
+                                       or args.blackout or args.speed):
+        raise ConfigError("link impairments and --speed need --transport udp")
     if args.transport == "udp":
         if args.controller == "all":
             names = [n for n in names if n != "oracle"]

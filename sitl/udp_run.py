@@ -26,17 +26,33 @@ def free_udp_port() -> int:
 
 
 def run_udp(sc, scenario_arg: str, controller: str, seed: int, out: Path, gains_path: Path,
-            airframe: Path, config: Path) -> tuple[runner.RunLog, dict]:
-    """Fly one controller over UDP; returns (RunLog, info with paths and wall time)."""
+            airframe: Path, config: Path, link: list[str] | None = None,
+            speed: float | None = None, lockstep_timeout_s: float = 0.5
+            ) -> tuple[runner.RunLog, dict]:
+    """Fly one controller over UDP; returns (RunLog, info with paths and wall time).
+
+    link: arguments for `sitl.netem` (loss, jitter, blackouts) to put a lossy proxy
+    between the two processes; speed: real time at that factor instead of lockstep."""
     port = free_udp_port()
+    comp_port = port
+    proxy = None
+    if link:
+        comp_port = free_udp_port()
+        proxy = subprocess.Popen([sys.executable, "-m", "sitl.netem", "--listen",
+                                  f"127.0.0.1:{comp_port}", "--to", f"127.0.0.1:{port}",
+                                  "--seed", str(seed), *link],
+                                 stdout=open(out / f"netem_{controller}.json", "w"),
+                                 stderr=subprocess.DEVNULL)
     sitl_log = out / f"sitl_{controller}.mcap"
     comp_log = out / f"companion_{controller}.mcap"
     py = sys.executable
     sitl_cmd = [py, "-m", "companion.cli", "sitl", "--scenario", scenario_arg, "--seed",
                 str(seed), "--listen", f"udpin:127.0.0.1:{port}", "--gcs", "none",
-                "--lockstep", "--log", str(sitl_log), "--airframe", str(airframe)]
+                "--log", str(sitl_log), "--airframe", str(airframe)]
+    sitl_cmd += (["--speed", repr(speed)] if speed else
+                 ["--lockstep", "--lockstep-timeout", repr(lockstep_timeout_s)])
     comp_cmd = [py, "-m", "companion.cli", "companion", "--connect",
-                f"udpout:127.0.0.1:{port}", "--controller", controller, "--gains",
+                f"udpout:127.0.0.1:{comp_port}", "--controller", controller, "--gains",
                 str(gains_path), "--mission", str(sc.source), "--payload-kg",
                 repr(sc.announced_mass_kg - load_airframe(airframe).airframe.mass_kg),
                 "--airframe",
@@ -51,7 +67,7 @@ def run_udp(sc, scenario_arg: str, controller: str, seed: int, out: Path, gains_
             rc_sitl = sitl.wait(timeout=RUN_TIMEOUT_S)
             rc_comp = comp.wait(timeout=30.0)
         finally:
-            for p in (sitl, comp):
+            for p in (sitl, comp) + ((proxy,) if proxy else ()):
                 if p.poll() is None:
                     p.terminate()
                     try:
