@@ -7,6 +7,12 @@ heartbeat, then runs one control step per ATTITUDE sample (see `link`), and send
 SET_ACTUATOR_CONTROL_TARGET to the vehicle. With no new telemetry for
 --stale-timeout seconds it stops commanding and says so (the vehicle's own offboard-loss
 failsafe takes over), and resumes with a fresh controller state when telemetry returns.
+
+With --signing-key FILE (see `signing`) it signs everything it sends (a random link id
+per process, timestamps from the wall clock) and drops every message from the link that
+is unsigned, wrongly signed, replayed or too far in the future, counting them by kind
+(/stats "signing_rejected", and a stderr status line at most every 10 s while there are
+new rejections). SETUP_SIGNING is never acted on nor logged (it carries a key).
 """
 from __future__ import annotations
 
@@ -27,6 +33,8 @@ from .gainfile import load_gains
 from .link import TelemetryAssembler, command_controls, sample_interval
 from .mcaplog import McapLog
 from .mission import load_mission, reference_at
+from .signing import (SETUP_SIGNING_ID, RejectionReporter, guard_connection, load_key,
+                      new_link_id, summary)
 
 COMPONENT_ID = 191          # MAV_COMP_ID_ONBOARD_COMPUTER
 
@@ -59,6 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="exit when the vehicle says 'scenario complete' (SITL runs)")
     ap.add_argument("--max-runtime", type=float, default=0.0,
                     help="exit after this many wall seconds (0: run until stopped)")
+    ap.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
+                    help="MAVLink 2 signing: 32 raw bytes or 64 hex characters, mode 600; "
+                         "sign everything sent, drop unsigned or badly signed input")
     return ap
 
 
@@ -87,6 +98,7 @@ def main(argv: list[str]) -> int:
         raise ConfigError(f"--controller: unknown controller '{args.controller}'")
     if not (0.0 <= args.payload_kg < 100.0):
         raise ConfigError(f"--payload-kg {args.payload_kg} is out of range [0, 100) kg")
+    key = load_key(args.signing_key) if args.signing_key is not None else None
     af = load_airframe(args.airframe)
     ctrl = load_controller(args.config)
     gains = load_gains(args.gains)
@@ -104,6 +116,13 @@ def main(argv: list[str]) -> int:
     except Exception as exc:  # pymavlink raises plain OSError/serial errors
         print(f"lpvftc companion: cannot open {args.connect}: {exc}", file=sys.stderr)
         return 2
+    guard = None
+    if key is not None:
+        try:
+            guard = guard_connection(conn, key, new_link_id())
+        except ConfigError:
+            conn.close()
+            raise
     mav = conn.mav
     log = McapLog(args.log) if args.log else None
 
@@ -140,6 +159,10 @@ def main(argv: list[str]) -> int:
     other_sources = 0
     seen_vehicle = False
     exit_code = 0
+    setup_signing_refused = 0
+    reporter = RejectionReporter(wall0)
+    if guard is not None:
+        say(f"signing on: link id {guard.link_id}", t_log)
     try:
         while not stop["now"]:
             now = time.monotonic()
@@ -156,7 +179,13 @@ def main(argv: list[str]) -> int:
                     t_log)
                 exit_code = 1
                 break
+            if guard is not None:
+                line = reporter.poll(guard.counts, now)
+                if line:
+                    say(line, t_log)
             msg = conn.recv_match(blocking=True, timeout=0.02)
+            if msg is not None and guard is not None and guard.screen(msg):
+                msg = None     # counted in guard.counts; as good as nothing received
             if msg is None:
                 if seen_vehicle and not stale and time.monotonic() - last_rx_wall > args.stale_timeout:
                     stale, healthy = True, False
@@ -164,6 +193,9 @@ def main(argv: list[str]) -> int:
                         t_log)
                 continue
             mtype = msg.get_type()
+            if msg.get_msgId() == SETUP_SIGNING_ID:
+                setup_signing_refused += 1     # never acted on, never logged (a key)
+                continue
             if mtype == "BAD_DATA":
                 asm.rejected["bad data"] = asm.rejected.get("bad data", 0) + 1
                 continue
@@ -210,11 +242,23 @@ def main(argv: list[str]) -> int:
                     log.log("/events", t, {"t_s": t, "kind": "estimator_reset",
                                            "text": out.estimator_reset})
     finally:
+        if guard is not None:
+            line = reporter.flush(guard.counts, time.monotonic())
+            if line:
+                say(line, t_log)
         if log:
-            log.log("/stats", t_log, {"steps": steps, "received": asm.counts,
-                                       "rejected": asm.rejected, "other_sources": other_sources})
+            stats = {"steps": steps, "received": asm.counts, "rejected": asm.rejected,
+                     "other_sources": other_sources}
+            if setup_signing_refused:
+                stats["setup_signing_refused"] = setup_signing_refused
+            if guard is not None:
+                stats.update(signing_link_id=guard.link_id,
+                             signing_rejected=dict(guard.counts))
+            log.log("/stats", t_log, stats)
             log.close()
         conn.close()
+    signed = (f", signing rejected {guard.total()} ({summary(guard.counts)})"
+              if guard is not None else "")
     print(f"lpvftc companion: {steps} steps, rejected {sum(asm.rejected.values())}, "
-          f"other sources {other_sources}", file=sys.stderr)
+          f"other sources {other_sources}{signed}", file=sys.stderr)
     return exit_code

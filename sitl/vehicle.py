@@ -34,6 +34,14 @@ check only once offboard has been engaged): with no valid command for
 holds the collective of the last valid command and descends at 0.3 m/s, then disarms
 on the ground. A valid command while still armed leaves the failsafe.
 
+Signing (--signing-key FILE, see companion.signing): every packet sent on both links is
+signed (one random link id per process, timestamps from the wall clock); every message
+received on either link that is unsigned, wrongly signed, replayed or too far in the
+future is dropped before it is looked at (it does not count as a sign of life either),
+and counted by kind and link (/stats "signing_rejected", "gcs_signing_rejected"; a
+stderr status line at most every 10 s while there are new rejections). SETUP_SIGNING is
+never acted on nor forwarded, signed or not ("setup_signing_refused").
+
 Pure core: `telemetry` (wire values of one step), `parse_command` (command
 validation), `fallback_pwm` (the autopilot's fallback controller). The rest is the shell:
 sockets, clocks, signals and the MCAP log (topics /truth, /measurement, /events, /stats,
@@ -67,6 +75,8 @@ from companion.config import (DEFAULT_AIRFRAME, N_MOTORS, N_STATES, Airframe,  #
 from companion.frames import ned_from_paper_state  # noqa: E402
 from companion.mcaplog import McapLog  # noqa: E402
 from companion.model import mixer  # noqa: E402
+from companion.signing import (SETUP_SIGNING_ID, RejectionReporter,  # noqa: E402
+                               guard_connection, load_key, new_link_id)
 
 from . import plant  # noqa: E402
 from .scenario_config import (Scenario, announcements, events, load_scenario,  # noqa: E402
@@ -291,6 +301,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="sim seconds (default: the scenario's)")
     ap.add_argument("--wait-companion", type=float, default=30.0,
                     help="lockstep: wall seconds to wait for the companion's HEARTBEAT")
+    ap.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
+                    help="MAVLink 2 signing: 32 raw bytes or 64 hex characters, mode 600; "
+                         "sign everything sent, drop unsigned or badly signed input")
     return ap
 
 
@@ -325,11 +338,13 @@ class Options:
     log: Path | None
     duration_s: float
     wait_companion_s: float
+    signing_key: bytes | None = None       # 32 bytes: sign and verify on both links
 
 
 def parse_options(argv) -> Options:
     """Parse and validate the command line; raises ConfigError with a one-line message."""
     a = build_parser().parse_args(argv)
+    key = load_key(a.signing_key) if a.signing_key is not None else None
     sc = load_scenario(int(a.scenario) if a.scenario.isdigit() else Path(a.scenario))
     af = load_airframe(a.airframe)
     if a.seed < 0:
@@ -344,7 +359,7 @@ def parse_options(argv) -> Options:
         speed=_positive("--speed", a.speed, 1000.0),
         offboard_timeout_s=_positive("--offboard-timeout", a.offboard_timeout, 3600.0),
         lockstep_timeout_s=_positive("--lockstep-timeout", a.lockstep_timeout, 3600.0),
-        log=a.log, duration_s=duration, wait_companion_s=a.wait_companion)
+        log=a.log, duration_s=duration, wait_companion_s=a.wait_companion, signing_key=key)
 
 
 def open_link(device: str):
@@ -440,7 +455,15 @@ class Vehicle:
         self.count = Counter({k: 0 for k in (
             "steps", "commands_accepted", "commands_stale", "commands_future",
             "commands_while_disarmed", "lockstep_timeouts", "timesync_answered",
-            "heartbeats_received", "failsafe_entries", "overruns", "impacts")})
+            "heartbeats_received", "failsafe_entries", "overruns", "impacts",
+            "setup_signing_refused")})
+        # Signing: one guard per link, one link id for the process.
+        self.guards: dict = {}
+        if opt.signing_key is not None:
+            link_id = new_link_id()
+            self.guards = {name: guard_connection(link, opt.signing_key, link_id)
+                           for name, link in self.links}
+        self.reporter = RejectionReporter(time.monotonic())
 
     # ------------------------------------------------------------------ receiving
 
@@ -461,6 +484,8 @@ class Vehicle:
         for fd in ready:
             name, link = fds[fd]
             self._drain(name, link)
+        if self.guards:
+            self._report_signing(final=False)
 
     def _drain(self, name: str, link) -> None:
         for _ in range(10000):         # bounded: at most this many messages per call
@@ -474,7 +499,13 @@ class Vehicle:
             self._handle(name, link, msg)
 
     def _handle(self, name: str, link, msg) -> None:
+        guard = self.guards.get(name)
+        if guard is not None and guard.screen(msg):
+            return                             # counted by the guard; not a sign of life
         kind = msg.get_type()
+        if msg.get_msgId() == SETUP_SIGNING_ID:
+            self.count["setup_signing_refused"] += 1   # never acted on nor forwarded
+            return
         if kind == "TIMESYNC":
             if msg.tc1 == 0:
                 link.mav.timesync_send(self.vehicle_time_ns(), msg.ts1)
@@ -555,6 +586,22 @@ class Vehicle:
             self._each(lambda mav: mav.named_value_float_send(ev_ms, PAYLOAD_NAME, value))
         att, rates = tel.att_frd_rad, tel.rates_frd_rad_s
         self._each(lambda mav: mav.attitude_send(ms, *att, *rates))   # last: end of step
+
+    def signing_rejected(self) -> dict:
+        """Rejections by kind: the companion link's as they are, the GCS link's as
+        'gcs <kind>'."""
+        out: Counter = Counter()
+        for name, guard in self.guards.items():
+            for kind, n in guard.counts.items():
+                out[kind if name == "companion" else f"{name} {kind}"] += n
+        return out
+
+    def _report_signing(self, final: bool) -> None:
+        counts, now = self.signing_rejected(), time.monotonic()
+        line = self.reporter.flush(counts, now) if final else self.reporter.poll(counts, now)
+        if line:
+            print(f"{PROG}: {line}", file=sys.stderr, flush=True)
+            self._event(self.t, "signing", line)
 
     # ------------------------------------------------------------------ logging
 
@@ -743,6 +790,12 @@ class Vehicle:
                  "ignored": dict(self.ignored), "gcs_ignored": dict(self.gcs_ignored),
                  "wall_s": wall_s,
                  "steps_per_wall_s": self.count["steps"] / wall_s if wall_s > 0 else 0.0}
+        if self.guards:
+            self._report_signing(final=True)
+            stats["signing_link_id"] = self.guards["companion"].link_id
+            stats["signing_rejected"] = dict(self.guards["companion"].counts)
+            if "gcs" in self.guards:
+                stats["gcs_signing_rejected"] = dict(self.guards["gcs"].counts)
         self._log("/stats", self.t, stats)
         return stats
 
@@ -778,6 +831,9 @@ def main(argv=None) -> int:
         except ConfigError as exc:
             print(f"{PROG}: {exc}", file=sys.stderr)
             return 2
+        if vehicle.guards:
+            print(f"{PROG}: signing on: link id {vehicle.guards['companion'].link_id}",
+                  file=sys.stderr)
         if opt.lockstep and not vehicle.wait_companion():
             if stop.flag:
                 return 0
