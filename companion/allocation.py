@@ -17,6 +17,22 @@ import osqp
 import scipy.sparse as sp
 
 from .config import N_MOTORS
+from .model import solve_list
+
+# The box 0 <= v <= 1 of `box_least_squares`, the same for every call (OSQP copies what
+# it is given, so these are never modified).
+_BOX_A = sp.identity(N_MOTORS, format="csc")
+_BOX_L = np.zeros(N_MOTORS)
+_BOX_U = np.ones(N_MOTORS)
+for _a in (_BOX_L, _BOX_U):
+    _a.flags.writeable = False
+try:
+    # osqp >= 1 looks for its linear-algebra backends (importing each) on every
+    # OSQP(); the default one, named once, is the one it would find.
+    from osqp.interface import default_algebra as _default_algebra
+    _OSQP_OPTIONS = {"algebra": _default_algebra()}
+except (ImportError, AttributeError):        # pragma: no cover - osqp 0.6
+    _OSQP_OPTIONS = {}
 
 
 @dataclass(frozen=True)
@@ -29,12 +45,23 @@ class Allocation:
 def allocate(km_mix: np.ndarray, eff: np.ndarray, w: np.ndarray, pwm_max: float,
              weight: np.ndarray) -> Allocation:
     """Allocate wrench `w` with effectiveness `eff`; km_mix = Km * Mix (4x4)."""
-    E = km_mix * eff[None, :]
-    u = np.linalg.solve(E, w)
-    if np.all(u >= 0.0) and np.all(u <= pwm_max) and np.all(np.isfinite(u)):
-        return Allocation(u_pwm=u, saturated=False, wrench=E @ u)
-    u = box_least_squares(E, w, pwm_max, weight)
-    return Allocation(u_pwm=u, saturated=True, wrench=E @ u)
+    eff = np.asarray(eff, dtype=float)
+    u, saturated = allocate_pwm(km_mix, eff, np.asarray(w, dtype=float), pwm_max, weight)
+    u = np.array(u)
+    return Allocation(u_pwm=u, saturated=saturated, wrench=(km_mix * eff[None, :]) @ u)
+
+
+def allocate_pwm(km_mix: np.ndarray, eff: np.ndarray, w: np.ndarray, pwm_max: float,
+                 weight: np.ndarray) -> tuple[list[float], bool]:
+    """(u_pwm as 4 floats, saturated) of `allocate`, without the produced wrench; eff and
+    w float64 arrays (4,)."""
+    E = km_mix * eff
+    u = solve_list(E, w)
+    u1, u2, u3, u4 = u
+    if (0.0 <= u1 <= pwm_max and 0.0 <= u2 <= pwm_max and 0.0 <= u3 <= pwm_max
+            and 0.0 <= u4 <= pwm_max):           # also false for NaN
+        return u, False
+    return box_least_squares(E, w, pwm_max, weight).tolist(), True
 
 
 def box_least_squares(E: np.ndarray, w: np.ndarray, pwm_max: float,
@@ -43,15 +70,32 @@ def box_least_squares(E: np.ndarray, w: np.ndarray, pwm_max: float,
     Solved in the scaled variable v = u / pwm_max for conditioning."""
     Es = np.diag(weight) @ E * pwm_max
     ws = weight * w
-    P = sp.csc_matrix(Es.T @ Es)
+    P = _upper_csc(Es.T @ Es)
     q = -Es.T @ ws
-    solver = osqp.OSQP()
-    solver.setup(P=P, q=q, A=sp.identity(N_MOTORS, format="csc"), l=np.zeros(N_MOTORS),
-                 u=np.ones(N_MOTORS), verbose=False, eps_abs=1e-9, eps_rel=1e-9,
-                 polishing=True, max_iter=4000)
+    solver = osqp.OSQP(**_OSQP_OPTIONS)
+    solver.setup(P=P, q=q, A=_BOX_A, l=_BOX_L, u=_BOX_U, verbose=False, eps_abs=1e-9,
+                 eps_rel=1e-9, polishing=True, max_iter=4000)
     res = solver.solve(raise_error=False)
     v = res.x
     if v is None or not np.all(np.isfinite(v)):
         # OSQP failed (should not happen for a 4-variable box QP): fall back to clipping.
         v = np.clip(np.linalg.lstsq(Es, ws, rcond=None)[0], 0.0, 1.0)
     return np.clip(v, 0.0, 1.0) * pwm_max
+
+
+def _upper_csc(H: np.ndarray) -> sp.csc_matrix:
+    """The upper triangle of the symmetric H as the CSC matrix OSQP works on: the same
+    non-zeros, in the same order, as OSQP's own sp.triu(sp.csc_matrix(H)), formed
+    directly (the conversions cost more than the solve)."""
+    n = H.shape[0]
+    rows = H.T.tolist()                     # column j of H is row j of H.T
+    data, indices, indptr = [], [], [0]
+    for j in range(n):
+        col = rows[j]
+        for i in range(j + 1):
+            if col[i] != 0.0:
+                data.append(col[i])
+                indices.append(i)
+        indptr.append(len(data))
+    return sp.csc_matrix((np.array(data, dtype=float), np.array(indices, dtype=np.int32),
+                          np.array(indptr, dtype=np.int32)), shape=(n, n))

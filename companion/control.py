@@ -46,10 +46,10 @@ import numpy as np
 
 from . import allocation, estimator, scheduling, state_estimator, voltage
 from .config import AirframeConfig, ControllerConfig, N_MOTORS, N_STATES
-from .model import IPSI, N_INTEGRALS, TRACKED, input_matrix, mixer, state_matrix
+from .model import IPSI, N_INTEGRALS, frozen_new, input_matrix, mixer, state_matrix
+from .scheduling import var_eff_range
 
 CONTROLLERS = ("baseline", "voltage-comp", "lpv", "lpv-nosm", "oracle")
-_TRACKED = np.array(TRACKED)
 # Plausibility bounds of a measurement, per state (m, m/s, rad, rad/s): a value beyond
 # them, or not finite, is treated as not measured in this sample.
 MEAS_LIMIT = np.array([1e4, 100.0, 1e4, 100.0, 1e4, 100.0, 4.0, 50.0, 4.0, 50.0, 4.0, 50.0])
@@ -95,6 +95,23 @@ class ControllerParams:
     eff_range: tuple[float, float]
     mass_range: tuple[float, float]
     alloc_weight: np.ndarray
+    derived: "Derived"            # the same constants in the forms the step uses
+
+
+@dataclass(frozen=True)
+class Derived:
+    """Constants of the step derived once by `make_params` from the fields of
+    ControllerParams (nothing new: each is what the step would otherwise recompute)."""
+    sched: tuple                  # per scheduling variable, `scheduling.coordinates` parts:
+                                  # (True, 1/lo, 1/lo - 1/hi, ()) for mass, (False, lo,
+                                  # hi - lo, motor indices) for effectiveness (eff, voltage)
+    K_rows: np.ndarray            # (nv, 64) the vertex gains gains.K, one row per vertex
+    K_shape: tuple                # (4, 16), the shape of one vertex gain
+    mix: np.ndarray               # (4,4) Mix
+    inv_inertia: tuple            # (1/Iy, 1/Ix, 1/Iz), kg^-1 m^-2
+    GdB_healthy: np.ndarray       # (12,4) Gd B at the announced mass and effectiveness 1
+    gd_rows: dict                 # memo mass_kg -> (12,4) rows p.kf.gd_src of
+                                  # input_rows(mass, 1) (see _gd_input); pure memoisation
 
 
 @dataclass(frozen=True)
@@ -162,20 +179,53 @@ def make_params(kind: str, af: AirframeConfig, cfg: ControllerConfig, gains, dt_
     K_b = scheduling.interpolate(mu_b, gains.K)
     km_mix_v = a.km_n * a.pwm_max * mixer(a)
     l_b = scheduling.interpolate(mu_b, vertex_eff)
+    kf = state_estimator.make_params(A, a.gravity_m_s2, cfg.state_estimator, dt_s)
+    sched = []
+    for v in gains.variables:
+        if v.kind == "mass":
+            sched.append((True, 1.0 / v.lo, 1.0 / v.lo - 1.0 / v.hi, ()))
+        else:
+            lo, hi = var_eff_range(v, af.battery)
+            sched.append((False, lo, hi - lo, tuple(m - 1 for m in v.motors)))
+    derived = Derived(
+        sched=tuple(sched), K_rows=np.ascontiguousarray(gains.K.reshape(gains.K.shape[0], -1)),
+        K_shape=tuple(gains.K.shape[1:]),
+        mix=mixer(a), inv_inertia=(1.0 / a.iy_kg_m2, 1.0 / a.ix_kg_m2, 1.0 / a.iz_kg_m2),
+        GdB_healthy=kf.Gd @ input_matrix(a, announced_mass_kg, np.ones(N_MOTORS)),
+        gd_rows={})
     return ControllerParams(
         kind=kind, af=af, cfg=cfg, gains=gains, dt_s=dt_s,
         announced_mass_kg=announced_mass_kg,
-        kf=state_estimator.make_params(A, a.gravity_m_s2, cfg.state_estimator, dt_s),
+        kf=kf,
         est=estimator.make_params(a, cfg.estimator, dt_s, announced_mass_kg, A, Ko_full, P_obs),
         km_mix=a.km_n * mixer(a), km_mix_v=km_mix_v, vertex_eff=vertex_eff,
         K_b=K_b, G_b=(km_mix_v * l_b[None, :]) @ K_b,
         eff_range=(eff_lo, 1.0), mass_range=(min(masses + [a.mass_kg]), max(masses) * 1.5),
-        alloc_weight=np.asarray(cfg.allocation.wrench_weight, dtype=float))
+        alloc_weight=np.asarray(cfg.allocation.wrench_weight, dtype=float), derived=derived)
 
 
 def _weights(gains, af: AirframeConfig, eff: np.ndarray, mass_kg: float):
     t, outside = scheduling.coordinates(gains.variables, af.battery, eff, mass_kg)
     return scheduling.weights_from_coordinates(t), outside
+
+
+def _weights_fast(d: Derived, eff: list[float], mass_kg: float) -> tuple[list[float], bool]:
+    """`_weights` from the precomputed variables: the same operations, on Python floats
+    (the mean of the motors' effectiveness summed in order, as numpy sums so few)."""
+    mu = [1.0]
+    outside = False
+    for is_mass, lo, span, motors in d.sched:
+        if is_mass:
+            tj = (lo - 1.0 / mass_kg) / span
+        else:
+            e = eff[motors[0]]
+            for m in motors[1:]:
+                e += eff[m]
+            tj = (e / len(motors) - lo) / span
+        outside = outside or tj < -1e-12 or tj > 1.0 + 1e-12
+        tj = 1.0 if tj > 1.0 else (0.0 if 0.0 > tj else tj)      # np.clip(t, 0, 1)
+        mu = [w * f for w in mu for f in (1.0 - tj, tj)]
+    return mu, outside
 
 
 def initial_state(p: ControllerParams, meas: Measurement) -> ControllerState:
@@ -199,6 +249,33 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
+_HEALTHY = [1.0] * N_MOTORS
+_GD_ROWS_MAX = 16           # masses kept in Derived.gd_rows (an estimated mass varies)
+
+
+def _gd_input(p: ControllerParams, mass_kg: float, eff: np.ndarray) -> np.ndarray:
+    """p.kf.Gd @ input_matrix(airframe, mass_kg, eff), bit for bit: with Gd structured
+    (state_estimator.input_gain) it is sel_i B_dyn[src_i, j], and the rows B_dyn[src_i]
+    = input_rows(mass) [src_i] * eff are kept per mass."""
+    kf = p.kf
+    d = p.derived
+    if mass_kg == p.announced_mass_kg and eff.tolist() == _HEALTHY:
+        return d.GdB_healthy                     # the first steps, and the fixed-gain kinds
+    i_y, i_x, i_z = d.inv_inertia
+    if not kf.gd_structured:
+        return state_estimator.input_gain(kf, np.array([[1.0 / mass_kg], [i_y], [i_x], [i_z]])
+                                          * d.mix * p.af.airframe.km_n * eff)
+    rows = d.gd_rows.get(mass_kg)
+    if rows is None:
+        # model.input_rows at effectiveness 1, gathered: diag(1/m, 1/I) Mix Km
+        rows = (np.array([[1.0 / mass_kg], [i_y], [i_x], [i_z]]) * d.mix
+                * p.af.airframe.km_n)[kf.gd_src]
+        rows.flags.writeable = False
+        if len(d.gd_rows) < _GD_ROWS_MAX:
+            d.gd_rows[mass_kg] = rows
+    return kf.gd_sel * (rows * eff)
+
+
 def control_step(s: ControllerState, meas: Measurement, sp: Setpoint, p: ControllerParams,
                  dt_s: float, oracle: OracleTruth | None = None,
                  u_applied: np.ndarray | None = None
@@ -206,39 +283,56 @@ def control_step(s: ControllerState, meas: Measurement, sp: Setpoint, p: Control
     """One step. `u_applied` (PWM, 4) is the command that actually drove the motors over
     the last period when it is known from elsewhere (log replay: the logged command or
     the autopilot's motor outputs); None means the one this controller sent; NaN values
-    mean unknown, and then the estimator, which needs the input, is not updated."""
+    mean unknown, and then the estimator, which needs the input, is not updated.
+
+    The arithmetic on 4-vectors runs on Python floats and the products of matrices on
+    numpy, in the order of the equations, so the results are those of the plain numpy
+    form bit for bit (tests/test_speed_equivalence.py)."""
     a = p.af.airframe
     cfg = p.cfg
     kind = p.kind
+    d = p.derived
+    pwm_max = a.pwm_max
     y = np.asarray(meas.x, dtype=float)
-    rejected = int(np.count_nonzero(~np.isnan(y) & ~(np.abs(y) <= MEAS_LIMIT)))
-    if rejected:
-        y = np.where(np.abs(y) <= MEAS_LIMIT, y, np.nan)
+    plausible = np.abs(y) <= MEAS_LIMIT
+    complete = np.count_nonzero(plausible) == y.size     # every state measured, plausible
+    rejected = 0
+    if not complete:
+        rejected = int(np.count_nonzero(~np.isnan(y) & ~plausible))
+        if rejected:
+            y = np.where(plausible, y, np.nan)
     first = s.steps == 0
 
     # 1. Motor-lag model of what the rotors did over the last period (command u_prev).
-    u_last = s.u_prev if u_applied is None else np.asarray(u_applied, dtype=float)
-    inputs_known = bool(np.all(np.isfinite(u_last)))
+    u_last = s.u_prev.tolist() if u_applied is None else \
+        np.asarray(u_applied, dtype=float).tolist()
+    inputs_known = all(map(math.isfinite, u_last))
     if not inputs_known:
-        u_last = s.u_prev
+        u_last = s.u_prev.tolist()
     dt_model = None if abs(dt_s - p.dt_s) < 1e-12 else dt_s
     if first:
         lag_mean, lag = s.lag, s.lag
     else:
         e = math.exp(-a.omega_m_rad_s * dt_s)
-        lag = u_last + (s.lag - u_last) * e
-        lag_mean = u_last + (s.lag - u_last) * ((1.0 - e) / (a.omega_m_rad_s * dt_s))
+        f = (1.0 - e) / (a.omega_m_rad_s * dt_s)
+        lag0 = s.lag.tolist()
+        lag = np.array([u + (lg - u) * e for u, lg in zip(u_last, lag0)])
+        lag_mean = np.array([u + (lg - u) * f for u, lg in zip(u_last, lag0)])
 
     # 2. State estimate (Kalman filter on the design model with the believed B).
     if first:
-        x_hat, P = np.where(np.isnan(y), s.x_hat, y), s.P
+        x_hat, P = (y.copy() if complete else np.where(np.isnan(y), s.x_hat, y)), s.P
+    elif dt_model is None and complete:
+        GdB = _gd_input(p, s.mass_model, s.eff_model)
+        x_hat, P = state_estimator.step_steady(p.kf, s.x_hat, GdB, lag_mean, y), p.kf.P_ss
     else:
         B = input_matrix(a, s.mass_model, s.eff_model)
         x_hat, P = state_estimator.step(p.kf, s.x_hat, s.P, B, lag_mean, y, dt_model)
 
     # 3. Voltage: validated, filtered, mapped to effectiveness.
     v_filt = s.v_filt
-    if voltage.valid(cfg.voltage, meas.voltage_v):
+    v_valid = voltage.valid(cfg.voltage, meas.voltage_v)
+    if v_valid:
         v_filt = voltage.lowpass(s.v_filt, meas.voltage_v, cfg.voltage.lpf_tau_s, dt_s)
     if math.isfinite(v_filt):
         eff_v, eff_v_out = voltage.effectiveness(p.af.battery, v_filt, *p.eff_range)
@@ -260,11 +354,10 @@ def control_step(s: ControllerState, meas: Measurement, sp: Setpoint, p: Control
         # The regression takes the measurement itself where there is one (it is linear
         # in x, so the noise averages out, and it cannot inherit a bias from the Kalman
         # filter's model of B), the state estimate elsewhere.
-        x_est = np.where(np.isnan(y), x_hat, y)
+        x_est = y.copy() if complete else np.where(np.isnan(y), x_hat, y)
         if not first and inputs_known:
-            est = estimator.update(p.est, est, x_est, y, lag_mean, s.x_est, eff_v, m_reg,
-                                   use_vertical, sliding=(kind != "lpv-nosm"),
-                                   dt_s=dt_model)
+            est = estimator.update_fast(p.est, est, x_est, y, lag_mean, s.x_est, eff_v, m_reg,
+                                        use_vertical, kind != "lpv-nosm", dt_model, complete)
             if est.resets != s.est.resets:
                 reset = est.last_reset
         mass_est = estimator.mass_estimate(est, *p.mass_range)
@@ -284,11 +377,17 @@ def control_step(s: ControllerState, meas: Measurement, sp: Setpoint, p: Control
         if changed and not math.isfinite(t_detect):
             t_detect = t
     elif est is not None and not math.isfinite(t_detect):
-        out = np.abs(l_hat - 1.0) > cfg.detection.band
-        suspect_since = np.where(out, np.where(np.isnan(s.suspect_since), t,
-                                               s.suspect_since), math.nan)
-        if np.any(t - suspect_since[out] >= cfg.detection.dwell_s - 1e-9):
-            t_detect = t
+        band = cfg.detection.band
+        dwell = cfg.detection.dwell_s - 1e-9
+        since = []
+        for li, si in zip(l_hat.tolist(), s.suspect_since.tolist()):
+            if abs(li - 1.0) > band:
+                since.append(t if si != si else si)          # NaN: suspect from now
+                if t - since[-1] >= dwell:
+                    t_detect = t
+            else:
+                since.append(math.nan)
+        suspect_since = np.array(since, dtype=float)
     detected = math.isfinite(t_detect)
 
     # 7. Scheduling point: what this controller believes.
@@ -298,12 +397,14 @@ def control_step(s: ControllerState, meas: Measurement, sp: Setpoint, p: Control
     elif kind == "oracle":
         eff_b, _ = voltage.effectiveness(p.af.battery, oracle.voltage_v, *p.eff_range)
         eff_used = np.clip(eff_b * oracle.fault, p.eff_range[0], 1.0)
+        eff_sched = eff_used.tolist()
         mass_used, mass_source = oracle.mass_kg, "truth"
     else:
         # The allocation, the trim and the state estimator use the estimate at every
         # step; the gain schedule takes it once a fault is detected (below).
-        eff_used = eff_v * l_hat
-        eff_sched = eff_v * (l_hat if detected else np.ones(N_MOTORS))
+        eff_list = [eff_v * v for v in l_hat.tolist()]
+        eff_used = np.array(eff_list)
+        eff_sched = eff_list if detected else [eff_v] * N_MOTORS     # eff_v * 1
         if use_vertical:
             mass_used, mass_source = mass_announced, "announced"
         elif math.isfinite(mass_est):
@@ -315,11 +416,10 @@ def control_step(s: ControllerState, meas: Measurement, sp: Setpoint, p: Control
         mu, outside = np.zeros(len(p.gains.vertices)), False
         K, G_sched = p.K_b, p.G_b
     else:
-        mu, outside = _weights(p.gains, p.af, eff_used if kind == "oracle" else eff_sched,
-                               mass_used)
-        K = scheduling.interpolate(mu, p.gains.K)
-        l_delta = scheduling.interpolate(mu, p.vertex_eff)
-        G_sched = (p.km_mix_v * l_delta[None, :]) @ K
+        mu_list, outside = _weights_fast(d, eff_sched, mass_used)
+        mu = np.array(mu_list)
+        K = (mu @ d.K_rows).reshape(d.K_shape)                # scheduling.interpolate
+        G_sched = (p.km_mix_v * (mu @ p.vertex_eff)) @ K      # Km pwm_max Mix diag(l) K
 
     # Smooth switching (50) from the gain in use at the detection instant.
     D0 = s.D0
@@ -333,12 +433,14 @@ def control_step(s: ControllerState, meas: Measurement, sp: Setpoint, p: Control
         G = G_sched
 
     # 8. Control law with bumpless transfer, trim feedforward and allocation.
-    x_ref = np.zeros(N_STATES)
-    x_ref[[0, 2, 4]] = sp.pos_m
-    x_ref[[1, 3, 5]] = sp.vel_m_s
-    x_ref[IPSI] = sp.yaw_rad
-    x_err = x_hat - x_ref
-    x_err[IPSI] = _wrap(x_err[IPSI])
+    #    x_err = x_hat - x_ref, x_ref = [x, vx, y, vy, z, vz] of the setpoint and its yaw
+    #    (x - 0 is x: the other states are copied).
+    xh = x_hat.tolist()
+    p0, p1, p2 = np.asarray(sp.pos_m, dtype=float).tolist()
+    v0, v1, v2 = np.asarray(sp.vel_m_s, dtype=float).tolist()
+    yaw = float(sp.yaw_rad)
+    x_err = [xh[0] - p0, xh[1] - v0, xh[2] - p1, xh[3] - v1, xh[4] - p2, xh[5] - v2,
+             xh[6], xh[7], xh[8], xh[9], _wrap(xh[IPSI] - yaw), xh[11]]
     eps = s.eps
     # Bumpless transfer at the discrete changes of the schedule: a payload announcement,
     # the detection instant (the start of the switch (50)), a change of the oracle's
@@ -350,46 +452,46 @@ def control_step(s: ControllerState, meas: Measurement, sp: Setpoint, p: Control
     if (cfg.switching.bumpless and jump and s.G_prev is not None
             and not np.array_equal(G, s.G_prev)):
         target = s.G_prev[:, :N_INTEGRALS] @ eps + (s.G_prev[:, N_INTEGRALS:]
-                                                     - G[:, N_INTEGRALS:]) @ x_err
+                                                     - G[:, N_INTEGRALS:]) @ np.array(x_err)
         eps = np.linalg.lstsq(G[:, :N_INTEGRALS], target, rcond=None)[0]
-    x_a = np.concatenate((eps, x_err))
+    eps_list = eps.tolist()
+    x_a = np.array(eps_list + x_err)
     trim_mass = mass_used if cfg.switching.trim_feedforward else p.gains.nominal_mass_kg
     w = G @ x_a
     w[0] += trim_mass * a.gravity_m_s2
     alloc_eff = eff_used if kind not in ("baseline", "voltage-comp") else np.ones(N_MOTORS)
-    al = allocation.allocate(p.km_mix, alloc_eff, w, a.pwm_max, p.alloc_weight)
-    u = al.u_pwm
-    saturated = al.saturated
+    u, saturated = allocation.allocate_pwm(p.km_mix, alloc_eff, w, pwm_max, p.alloc_weight)
     vc_ratio = s.vc_ratio
     if kind == "voltage-comp" and math.isfinite(v_filt):
-        ratio = voltage.comp_ratio(cfg.voltage_comp, meas.voltage_v
-                                   if voltage.valid(cfg.voltage, meas.voltage_v) else v_filt)
+        ratio = voltage.comp_ratio(cfg.voltage_comp, meas.voltage_v if v_valid else v_filt)
         vc_ratio = voltage.lowpass(s.vc_ratio, ratio, 1.0 / (2.0 * math.pi * cfg.voltage_comp.lpf_hz),
                                    dt_s)
-        u_scaled = u / voltage.lift_max(cfg.voltage_comp, vc_ratio)
-        saturated = saturated or bool(np.any(u_scaled > a.pwm_max))
-        u = np.clip(u_scaled, 0.0, a.pwm_max)
+        lift = voltage.lift_max(cfg.voltage_comp, vc_ratio)
+        u = [v / lift for v in u]
+        saturated = saturated or any(v > pwm_max for v in u)
+        u = [pwm_max if v > pwm_max else (0.0 if 0.0 > v else v) for v in u]   # np.clip
     # The command that leaves is finite and inside [0, pwm_max], whatever came in.
-    if not np.all(np.isfinite(u)):
-        u = np.full(N_MOTORS, a.hover_pwm(trim_mass))
-    u = np.clip(u, 0.0, a.pwm_max)
+    if not all(map(math.isfinite, u)):
+        u = [a.hover_pwm(trim_mass)] * N_MOTORS
+    # np.clip(u, 0, pwm_max), that is min(max(u, 0), pwm_max) (u is finite here)
+    u = np.array([pwm_max if v > pwm_max else (0.0 if 0.0 > v else v) for v in u])
 
     # Integral states: eps_dot = y_ref - S_r C x, frozen while saturated (anti-windup).
     if not (cfg.switching.antiwindup and saturated):
-        e_int = np.array([sp.pos_m[0], sp.pos_m[1], sp.pos_m[2], sp.yaw_rad]) - x_hat[_TRACKED]
-        e_int[3] = _wrap(e_int[3])
-        eps = eps + dt_s * e_int
+        e_int = (p0 - xh[0], p1 - xh[2], p2 - xh[4], _wrap(yaw - xh[IPSI]))  # model.TRACKED
+        eps = np.array([ei + dt_s * de for ei, de in zip(eps_list, e_int)])
 
-    out = StepOutput(
-        u_pwm=u, x_hat=x_hat, voltage_v=v_filt, eff_v=eff_v, eff_v_outside=eff_v_out,
-        l_hat=l_hat, eff_used=eff_used, mass_kg=mass_used, mass_source=mass_source,
-        mass_est_kg=mass_est, mu=mu, sched_outside=outside,
-        K=K, G=G,
-        switch_factor=switch_factor, detected=detected, t_detect=t_detect,
-        saturated=saturated, estimator_reset=reset, rejected_fields=rejected)
-    new = ControllerState(
-        t_s=t, x_hat=x_hat, x_est=x_est, P=P, eps=eps, u_prev=u, lag=lag, eff_model=alloc_eff,
-        mass_model=mass_used, v_filt=v_filt, vc_ratio=vc_ratio, est=est,
-        mass_announced=mass_announced, suspect_since=suspect_since, t_detect=t_detect,
-        G_prev=G, D0=D0, steps=s.steps + 1)
+    out = frozen_new(StepOutput, {
+        "u_pwm": u, "x_hat": x_hat, "voltage_v": v_filt, "eff_v": eff_v,
+        "eff_v_outside": eff_v_out, "l_hat": l_hat, "eff_used": eff_used,
+        "mass_kg": mass_used, "mass_source": mass_source, "mass_est_kg": mass_est,
+        "mu": mu, "sched_outside": outside, "K": K, "G": G, "switch_factor": switch_factor,
+        "detected": detected, "t_detect": t_detect, "saturated": saturated,
+        "estimator_reset": reset, "rejected_fields": rejected})
+    new = frozen_new(ControllerState, {
+        "t_s": t, "x_hat": x_hat, "x_est": x_est, "P": P, "eps": eps, "u_prev": u,
+        "lag": lag, "eff_model": alloc_eff, "mass_model": mass_used, "v_filt": v_filt,
+        "vc_ratio": vc_ratio, "est": est, "mass_announced": mass_announced,
+        "suspect_since": suspect_since, "t_detect": t_detect, "G_prev": G, "D0": D0,
+        "steps": s.steps + 1})
     return out, new

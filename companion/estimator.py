@@ -54,9 +54,15 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .config import Airframe, EstimatorTuning, N_MOTORS
-from .model import DYNAMIC_ROWS, IP, IPHI, IQ, IR, ITHETA, IVZ, mixer
+from .model import DYNAMIC_ROWS, IP, IPHI, IQ, IR, ITHETA, IVZ, frozen_new, mixer, solve_list
 
 _ROWS = np.array(DYNAMIC_ROWS)
+_EYE4 = np.eye(N_MOTORS)
+_EYE4.flags.writeable = False
+# ||x_obs||^2 below this keeps every |x_obs| under 2.5e5, so max |x_obs - mean(x_obs)|
+# (at most twice that) under the divergence threshold of 1e6: the exact test is skipped.
+_OBS_SAFE_SQ = 2.5e5 ** 2
+_add_reduce = np.add.reduce
 
 
 @dataclass(frozen=True)
@@ -75,6 +81,12 @@ class EstimatorParams:
     A: np.ndarray               # (12,12)
     Ko: np.ndarray              # (12,12) gain on the full innovation (zero columns unmeasured)
     P_obs: np.ndarray           # (12,12)
+    # Derived once for the step (the same numbers as above, in the forms it uses):
+    row_norm_rot: np.ndarray    # (4,) row_norm * [0, 1, 1, 1] (vertical row left out)
+    row_w: tuple                # (row_norm_rot, row_norm) as (4,1) columns: row_w[use_vertical]
+    row_w_list: tuple           # the same as lists of floats
+    consts: tuple               # (g, K3, K5, K4, K6, 1/Iy, 1/Ix, 1/Iz) as Python floats
+    b_col: np.ndarray           # (4,1) [0 (c/m goes here), 1/Iy, 1/Ix, 1/Iz], read only
 
 
 def make_params(af: Airframe, tuning: EstimatorTuning, dt_s: float, nominal_mass_kg: float,
@@ -88,14 +100,27 @@ def make_params(af: Airframe, tuning: EstimatorTuning, dt_s: float, nominal_mass
     scale = np.linalg.norm(phi_hover, axis=1)
     k1, k2, k3 = af.drag_lin_n_s_m
     k4, k5, k6 = af.drag_rot_n_m_s_rad
+    drag = np.array([k3, k5, k4, k6])
+    row_norm = np.asarray(tuning.row_weight) / scale
+    row_norm_rot = row_norm * np.array([0.0, 1.0, 1.0, 1.0])
     return EstimatorParams(
         tuning=tuning, dt_s=dt_s, gravity_m_s2=af.gravity_m_s2, km_mix=km_mix,
-        inv_inertia=inv_inertia, drag=np.array([k3, k5, k4, k6]),
-        row_norm=np.asarray(tuning.row_weight) / scale,
+        inv_inertia=inv_inertia, drag=drag,
+        row_norm=row_norm,
         alpha=1.0 - math.exp(-dt_s / tuning.kappa_s),
         beta=1.0 - math.exp(-tuning.k_ff_1_s * dt_s),
         beta_mass=1.0 - math.exp(-tuning.mass_k_ff_1_s * dt_s),
-        A=A, Ko=Ko_full, P_obs=P_obs)
+        A=A, Ko=Ko_full, P_obs=P_obs,
+        row_norm_rot=row_norm_rot,
+        row_w=(row_norm_rot[:, None].copy(), row_norm[:, None].copy()),
+        row_w_list=(row_norm_rot.tolist(), row_norm.tolist()),
+        consts=(float(af.gravity_m_s2), *drag.tolist(), *inv_inertia.tolist()),
+        b_col=_read_only(np.concatenate(([0.0], inv_inertia))[:, None]))
+
+
+def _read_only(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a
 
 
 @dataclass(frozen=True)
@@ -147,32 +172,71 @@ def update(p: EstimatorParams, s: EstimatorState, x_hat: np.ndarray, y: np.ndarr
     recursions of D/dt and of the filtered k + Phi l are the same for any alpha, so
     y = alpha (x_k - x_f,k)/dt - k_f = Phi_f l holds exactly at any sample interval
     (log replay has irregular ones)."""
-    t = p.tuning
-    dt = p.dt_s if dt_s is None else dt_s
-    alpha = p.alpha if dt_s is None else 1.0 - math.exp(-dt / t.kappa_s)
-    beta = p.beta if dt_s is None else 1.0 - math.exp(-t.k_ff_1_s * dt)
-    beta_mass = p.beta_mass if dt_s is None else 1.0 - math.exp(-t.mass_k_ff_1_s * dt)
-    # Phi_{k-1}: the regressor over the period that just ended.
-    phi_prev, known_prev = regressor(p, x_prev, u_mean_pwm, eff_v, mass_kg)
-    phi_f = s.phi_f + alpha * (phi_prev - s.phi_f)
-    k_f = s.k_f + alpha * (known_prev - s.k_f)
-    x_r = x_hat[_ROWS]
-    y_r = alpha * (x_r - s.x_f) / dt - k_f         # = Phi_f l, from measured signals
-    x_f = s.x_f + alpha * (x_r - s.x_f)
+    y = np.asarray(y, dtype=float)
+    return update_fast(p, s, np.asarray(x_hat, dtype=float), y,
+                       np.asarray(u_mean_pwm, dtype=float), np.asarray(x_prev, dtype=float),
+                       eff_v, mass_kg, use_vertical, sliding, dt_s,
+                       bool(np.isfinite(y).all()))
 
-    w = p.row_norm if use_vertical else p.row_norm * np.array([0.0, 1.0, 1.0, 1.0])
-    phi_w = w[:, None] * phi_f
-    y_w = w * y_r
+
+def update_fast(p: EstimatorParams, s: EstimatorState, x_hat: np.ndarray, y: np.ndarray,
+                u_mean_pwm: np.ndarray, x_prev: np.ndarray, eff_v: float, mass_kg: float,
+                use_vertical: bool, sliding: bool, dt_s: float | None,
+                y_complete: bool) -> EstimatorState:
+    """`update` for float64 arrays, told whether y is finite everywhere (`y_complete`).
+
+    The same operations in the same order as the equations above, so the same numbers
+    bit for bit: the products of matrices (where the rounding depends on the BLAS) are
+    the same numpy products; the 4-vector recursions, which round element by element,
+    run on Python floats; the observer's B l, zero outside the rows vz, q, p, r, is
+    formed on those four rows only."""
+    t = p.tuning
+    if dt_s is None:
+        dt, alpha, beta, beta_mass = p.dt_s, p.alpha, p.beta, p.beta_mass
+    else:
+        dt = dt_s
+        alpha = 1.0 - math.exp(-dt / t.kappa_s)
+        beta = 1.0 - math.exp(-t.k_ff_1_s * dt)
+        beta_mass = 1.0 - math.exp(-t.mass_k_ff_1_s * dt)
+    g, d_vz, d_q, d_p, d_r, i_y, i_x, i_z = p.consts
+    xp = x_prev.tolist()
+    # Phi_{k-1} and k_{k-1} (`regressor`): the regressor over the period that just ended.
+    c = math.cos(xp[ITHETA]) * math.cos(xp[IPHI])
+    b = p.b_col.copy()                            # [c/m, 1/Iy, 1/Ix, 1/Iz] as a column
+    b[0, 0] = c / mass_kg
+    phi_prev = b * p.km_mix * (eff_v * u_mean_pwm)
+    known = (-g - d_vz * xp[IVZ] / mass_kg, -d_q * xp[IQ] * i_y, -d_p * xp[IP] * i_x,
+             -d_r * xp[IR] * i_z)
+    phi_f = s.phi_f + alpha * (phi_prev - s.phi_f)
+    xh = x_hat.tolist()
+    x_r = (xh[IVZ], xh[IQ], xh[IP], xh[IR])
+    k_f = [kf + alpha * (kn - kf) for kf, kn in zip(s.k_f.tolist(), known)]
+    x_f0 = s.x_f.tolist()
+    y_r = [alpha * (xr - xf) / dt - kf for xr, xf, kf in zip(x_r, x_f0, k_f)]
+    x_f = [xf + alpha * (xr - xf) for xr, xf in zip(x_r, x_f0)]
+
+    vertical = bool(use_vertical)
+    w = p.row_norm if vertical else p.row_norm_rot
+    phi_w = p.row_w[vertical] * phi_f
+    y_w = np.array([wi * yi for wi, yi in zip(p.row_w_list[vertical], y_r)])
     M = s.M + beta * (phi_w.T @ phi_w - s.M)
-    N = s.N + beta * (phi_w.T @ y_w - s.N)
+    N_list = [n + beta * (v - n) for n, v in zip(s.N.tolist(), (phi_w.T @ y_w).tolist())]
+    N = np.array(N_list)
 
     # Observer (16)-(17), Euler step; e_x on the measured components only.
-    B = np.zeros((12, N_MOTORS))
-    B[_ROWS, :] = phi_prev
-    innov = np.where(np.isnan(y), 0.0, s.x_obs - np.nan_to_num(y))
+    if y_complete:
+        innov = s.x_obs - y
+    else:
+        innov = np.where(np.isnan(y), 0.0, s.x_obs - np.nan_to_num(y))
     if dt <= 1.5 * p.dt_s:
-        x_obs = s.x_obs + dt * (p.A @ s.x_obs + B @ s.l_hat + known_prev_full(known_prev)
-                                - p.Ko @ innov)
+        # (A x_obs + B l) + [k on the rows vz, q, p, r]: B l and k are +0 elsewhere.
+        ax = (p.A @ s.x_obs).tolist()
+        drift = [v + 0.0 for v in ax]
+        bl = (phi_prev @ s.l_hat).tolist()
+        for r, i in enumerate(DYNAMIC_ROWS):
+            drift[i] = (ax[i] + bl[r]) + known[r]
+        x_obs = np.array([x + dt * (dr - k) for x, dr, k in
+                          zip(s.x_obs.tolist(), drift, (p.Ko @ innov).tolist())])
     else:
         # A sample gap longer than the Euler step the observer gains were checked for:
         # restart the observer on the measurement rather than integrate unstably.
@@ -186,27 +250,38 @@ def update(p: EstimatorParams, s: EstimatorState, x_hat: np.ndarray, y: np.ndarr
     # stable for any size of M (forward Euler oscillates once dt Gamma c lambda_max(M)^2
     # exceeds 2) and with l = M^-1 N as its fixed point.
     res = M @ s.l_hat - N
-    nrm = float(np.linalg.norm(res))
+    nrm = math.sqrt(res.dot(res))                 # np.linalg.norm(res)
     c = t.omega_f2 + (t.omega_f1 / max(nrm, t.sliding_boundary) if sliding else 0.0)
-    explicit = np.zeros(N_MOTORS)
-    if t.observer_weight > 0.0:
-        bw = np.zeros((12, N_MOTORS))
-        bw[_ROWS, :] = w[:, None] * phi_prev
-        explicit += t.observer_weight * (bw.T @ (p.P_obs @ innov))
     h = dt * t.gamma
-    lhs = np.eye(N_MOTORS) + (h * c) * (M @ M)
-    rhs = s.l_hat + (h * c) * (M @ N) - h * explicit
-    l_hat = np.clip(np.linalg.solve(lhs, rhs), t.eff_min, 1.0)
+    lhs = _EYE4 + (h * c) * (M @ M)
+    if t.observer_weight > 0.0:
+        B = np.zeros((12, N_MOTORS))
+        B[_ROWS, :] = w[:, None] * phi_prev
+        explicit = t.observer_weight * (B.T @ (p.P_obs @ innov))
+        rhs = s.l_hat + (h * c) * (M @ N) - h * explicit
+    else:
+        # the observer term is zero: subtracting h * 0 changes no bit
+        hc = h * c
+        rhs = np.array([li + hc * v for li, v in zip(s.l_hat.tolist(), (M @ N).tolist())])
+    lo = t.eff_min           # np.clip(l, lo, 1) is min(max(l, lo), 1), NaN kept; lo <= 1
+    l_hat = np.array([1.0 if v > 1.0 else (lo if lo > v else v) for v in solve_list(lhs, rhs)])
 
     # Mass: the vertical row y_vz = (1/m) h with h the filtered specific thrust times m.
-    h = phi_f[0] @ l_hat * mass_kg
+    h = float(phi_f[0] @ l_hat) * mass_kg
     y_vz = y_r[0]
     num = s.inv_mass_num + beta_mass * (h * y_vz - s.inv_mass_num)
     den = s.inv_mass_den + beta_mass * (h * h - s.inv_mass_den)
 
-    new = EstimatorState(l_hat=l_hat, x_f=x_f, k_f=k_f, phi_f=phi_f, M=M, N=N, x_obs=x_obs,
-                         inv_mass_num=num, inv_mass_den=den, resets=s.resets,
-                         last_reset=s.last_reset)
+    new = frozen_new(EstimatorState, {
+        "l_hat": l_hat, "x_f": np.array(x_f), "k_f": np.array(k_f), "phi_f": phi_f, "M": M,
+        "N": N, "x_obs": x_obs, "inv_mass_num": num, "inv_mass_den": den,
+        "resets": s.resets, "last_reset": s.last_reset})
+    # What `divergence` finds, without its tests when they cannot fire: a sum that is
+    # finite has finite terms (a false alarm, an overflow, only costs the exact test), and
+    # a finite M has a finite phi_f (each non-finite phi_f[i, j] reaches M[j, j]).
+    if (nrm <= t.reset_residual and x_obs.dot(x_obs) < _OBS_SAFE_SQ
+            and math.isfinite(_add_reduce(M, None) + sum(N_list))):
+        return new
     reason = divergence(p, new, nrm)
     if reason:
         fresh = initial_state(x_hat)
@@ -237,4 +312,4 @@ def mass_estimate(s: EstimatorState, lo_kg: float, hi_kg: float) -> float:
     NaN until the vertical row has carried enough thrust information."""
     if s.inv_mass_den <= 1e-9 or s.inv_mass_num <= 0.0:
         return float("nan")
-    return float(np.clip(s.inv_mass_den / s.inv_mass_num, lo_kg, hi_kg))
+    return float(min(max(s.inv_mass_den / s.inv_mass_num, lo_kg), hi_kg))     # np.clip

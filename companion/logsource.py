@@ -85,7 +85,6 @@ raises LogError from the iterator. Corrupt frames inside a file are counted
 """
 from __future__ import annotations
 
-import json
 import math
 import mmap
 from collections import Counter
@@ -645,9 +644,13 @@ def _open_tlog(path: Path, vehicle, pwm_range_us, motor_map):
 # --------------------------------------------------------------------------- MCAP
 
 
+def _mcap_used(topic: str, encoding: str) -> bool:
+    """The MCAP channels whose messages are decoded: JSON MAVLink and /command."""
+    return encoding == "json" and (topic.startswith("/mavlink/") or topic == "/command")
+
+
 def _open_mcap(path: Path, vehicle, pwm_range_us, motor_map):
-    from mcap.records import Channel, Message
-    from mcap.stream_reader import StreamReader
+    from .mcaplog import CHANNEL, json_loads, scan
     vehicle = (1, 1) if vehicle is None else vehicle
     stats = SourceStats(format="mcap", vehicle=vehicle)
     handler = _MavlinkHandler(stats, motor_map, pwm_range_us)
@@ -659,31 +662,35 @@ def _open_mcap(path: Path, vehicle, pwm_range_us, motor_map):
     def records() -> Iterator[Record]:
         clock = _Clock(relative=False)
         channels: dict[int, tuple[str, str]] = {}
+        ignored = stats.ignored
+        nan = math.nan
         try:
             try:
-                for rec in StreamReader(fh, skip_magic=False).records:
-                    if isinstance(rec, Channel):
-                        channels[rec.id] = (rec.topic, rec.message_encoding)
-                        continue
-                    if not isinstance(rec, Message):
+                # mcaplog.scan reads the file as mcap's StreamReader does, without
+                # copying the payload of the messages of other topics (counted only)
+                for ev in scan(fh, _mcap_used):
+                    if ev[0] == CHANNEL:
+                        channels[ev[1]] = (ev[2], ev[3])
                         continue
                     stats.messages_total += 1
-                    topic, enc = channels.get(rec.channel_id, ("?", "?"))
-                    t = clock(rec.log_time / 1e9)
-                    is_mav = topic.startswith("/mavlink/")
-                    if enc != "json" or not (is_mav or topic == "/command"):
-                        _bump(stats.ignored, topic)
+                    topic, enc = channels.get(ev[1], ("?", "?"))
+                    t = clock(ev[2] / 1e9)
+                    if not _mcap_used(topic, enc):
+                        ignored[topic] = ignored.get(topic, 0) + 1
                         continue
                     try:
-                        d = json.loads(rec.data)
+                        d = json_loads(ev[3])
                         if not isinstance(d, dict):
                             raise ValueError("not a JSON object")
                     except (ValueError, UnicodeDecodeError):
                         stats.messages_bad += 1
                         continue
-                    ns = SimpleNamespace(**{k: _none_to_nan(v) for k, v in d.items()})
-                    if is_mav:
-                        yield from handler.handle(t, vehicle, topic[len("/mavlink/"):], ns)
+                    # JSON null back to NaN (_none_to_nan), the common values directly
+                    ns = SimpleNamespace(**{k: nan if v is None else
+                                            (_none_to_nan(v) if type(v) is list else v)
+                                            for k, v in d.items()})
+                    if topic[0:9] == "/mavlink/":
+                        yield from handler.handle(t, vehicle, topic[9:], ns)
                         continue
                     try:
                         u = tuple(float(x) for x in ns.u_pwm)

@@ -9,8 +9,10 @@ the control loop.
 """
 from __future__ import annotations
 
+import io
 import json
 import math
+import struct
 import sys
 import time
 from pathlib import Path
@@ -123,16 +125,253 @@ def read_messages(path: Path):
     """Yield (topic, log_time_s, dict) from an MCAP file, also from one that was cut
     short by a kill (the stream reader stops at the last complete record)."""
     from mcap.exceptions import McapError
-    from mcap.stream_reader import StreamReader
-    from mcap.records import Channel, Message
     channels: dict[int, str] = {}
     with Path(path).open("rb") as fh:
         try:
-            for rec in StreamReader(fh, skip_magic=False).records:
-                if isinstance(rec, Channel):
-                    channels[rec.id] = rec.topic
-                elif isinstance(rec, Message):
-                    yield channels.get(rec.channel_id, "?"), rec.log_time / 1e9, \
-                        json.loads(rec.data)
+            for ev in scan(fh, _everything):
+                if ev[0] == CHANNEL:
+                    channels[ev[1]] = ev[2]
+                else:
+                    yield channels.get(ev[1], "?"), ev[2] / 1e9, json_loads(ev[3])
         except (McapError, EOFError, ValueError, json.JSONDecodeError):
             return
+
+
+def _everything(topic: str, encoding: str) -> bool:
+    return True
+
+
+_JSON_DECODER = json.JSONDecoder()          # json.loads' own decoder (no hooks)
+
+
+def json_loads(data: bytes):
+    """json.loads(data) for a payload (bytes): one that opens like a JSON object, "{"
+    and a non-zero byte (for which json.detect_encoding answers UTF-8), is decoded
+    without that sniffing; anything else goes to json.loads itself."""
+    if data[:1] == b"{" and len(data) > 1 and data[1]:
+        return _JSON_DECODER.decode(data.decode("utf-8", "surrogatepass"))
+    return json.loads(data)
+
+
+# --------------------------------------------------------------------------- reading
+#
+# `scan` yields what mcap's StreamReader(fh, skip_magic=False).records yields, reduced to
+# the two record types a reader of these logs needs, and raises what it raises, but about
+# ten times faster on a log of this project: the records are cut out of each chunk with
+# struct, and the payload of a message is not copied unless its channel is wanted. Each
+# chunk (and each record outside chunks) is checked completely before any of its
+# records is passed on; anything the fast path does not vouch for (a cut, a damaged
+# chunk, a length that does not add up, an unusual compression) hands the file to
+# mcap's own reader, which starts again from the beginning and skips the records
+# already passed on, so that a damaged file ends exactly where and how it did.
+
+CHANNEL, MESSAGE = "channel", "message"
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+_OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_MESSAGE_INDEX = 2, 3, 4, 5, 6, 7
+_RECORD_SIZE_LIMIT = 4 * 2**30        # StreamReader's default record_size_limit
+_HEAD = struct.Struct("<BQ")          # opcode, record length
+_MSG = struct.Struct("<HIQ")          # channel id, sequence, log time (publish time follows)
+_CHUNK = struct.Struct("<QQQII")      # start, end, uncompressed size, crc, compression length
+_U16_U16_U32 = struct.Struct("<HHI")
+_U16_U32 = struct.Struct("<HI")
+_U32 = struct.Struct("<I")
+_U64 = struct.Struct("<Q")
+
+
+class _Unsure(Exception):
+    """The fast path does not vouch for this part of the file."""
+
+
+class _Exact(io.BytesIO):
+    """One record's bytes for mcap's record parsers: a read that would go past its end
+    (where StreamReader would read on into the next record) is not vouched for."""
+
+    def read(self, n=-1):
+        data = super().read(n)
+        if n is None or n < 0 or len(data) != n:
+            raise _Unsure("read past the record")
+        return data
+
+
+def scan(fh, want):
+    """Yield, in file order, (CHANNEL, id, topic, message_encoding) for each Channel
+    record and (MESSAGE, channel_id, log_time_ns, data) for each Message record of the
+    MCAP file open in `fh` (binary, at its start), exactly as mcap's
+    StreamReader(fh, skip_magic=False).records reads them, and raising what it raises.
+    `data` is the payload (bytes) when want(topic, message_encoding) of the message's
+    channel (as registered before the message) is true, else None."""
+    emitted = 0
+    blocks = _fast_blocks(fh, want)
+    try:
+        while True:
+            try:
+                block = next(blocks)
+            except StopIteration:
+                return
+            except Exception:      # noqa: BLE001 - _Unsure, a read error, a damaged chunk
+                break
+            for ev in block:
+                emitted += 1
+                yield ev
+    finally:
+        blocks.close()
+    yield from _reader_records(fh, want, emitted)
+
+
+def _reader_records(fh, want, skip: int):
+    """`scan` by mcap's StreamReader, from the start, leaving out the first `skip`
+    events (those the fast path passed on)."""
+    from mcap.records import Channel, Message
+    from mcap.stream_reader import StreamReader
+    fh.seek(0)
+    wanted: dict[int, bool] = {}
+    for rec in StreamReader(fh, skip_magic=False).records:
+        if isinstance(rec, Channel):
+            wanted[rec.id] = want(rec.topic, rec.message_encoding)
+            ev = CHANNEL, rec.id, rec.topic, rec.message_encoding
+        elif isinstance(rec, Message):
+            ev = (MESSAGE, rec.channel_id, rec.log_time,
+                  rec.data if wanted.get(rec.channel_id) else None)
+        else:
+            continue
+        if skip:
+            skip -= 1
+        else:
+            yield ev
+
+
+def _fast_blocks(fh, want):
+    """Lists of `scan` events, one per top-level record; raises _Unsure (or whatever a
+    damaged input raises) where StreamReader might read anything else."""
+    from mcap.data_stream import ReadDataStream
+    from mcap.opcode import Opcode
+    from mcap import records as R
+    parsers = {Opcode.ATTACHMENT: R.Attachment, Opcode.ATTACHMENT_INDEX: R.AttachmentIndex,
+               Opcode.CHANNEL: R.Channel, Opcode.CHUNK_INDEX: R.ChunkIndex,
+               Opcode.DATA_END: R.DataEnd, Opcode.FOOTER: R.Footer, Opcode.HEADER: R.Header,
+               Opcode.METADATA: R.Metadata, Opcode.METADATA_INDEX: R.MetadataIndex,
+               Opcode.SCHEMA: R.Schema, Opcode.STATISTICS: R.Statistics,
+               Opcode.SUMMARY_OFFSET: R.SummaryOffset}
+    wanted: dict[int, bool] = {}
+    read = fh.read
+    if read(8) != MCAP_MAGIC:
+        raise _Unsure("magic")
+    while True:
+        head = read(9)
+        if len(head) != 9:
+            raise _Unsure("cut before a record")
+        op, length = _HEAD.unpack(head)
+        if length > _RECORD_SIZE_LIMIT:
+            raise _Unsure("record length")
+        body = read(length)
+        if len(body) != length:
+            raise _Unsure("cut record")
+        if op == _OP_CHUNK:
+            yield _chunk_events(body, want, wanted)
+        elif op == _OP_MESSAGE:
+            yield _records_events(_HEAD.pack(op, length) + body, want, wanted)
+        elif op == _OP_MESSAGE_INDEX:
+            # MessageIndex.read: channel id, byte length, then (time, offset) pairs
+            # while inside that length; it must end inside the record.
+            if length < 6:
+                raise _Unsure("message index")
+            (n,) = _U32.unpack_from(body, 2)
+            if 6 + -(-n // 16) * 16 > length:
+                raise _Unsure("message index")
+        elif op in parsers:
+            stream = ReadDataStream(_Exact(body))
+            rec = parsers[op].read(stream)       # raises where it would read past the end
+            if op == _OP_CHANNEL:
+                wanted[rec.id] = want(rec.topic, rec.message_encoding)
+                yield [(CHANNEL, rec.id, rec.topic, rec.message_encoding)]
+            elif op == _OP_FOOTER:
+                if read(8) != MCAP_MAGIC:
+                    raise _Unsure("end magic")
+                return
+        # unknown opcodes are skipped, as StreamReader does
+
+
+def _chunk_events(body: bytes, want, wanted: dict) -> list:
+    """Chunk.read and breakup_chunk of one chunk record."""
+    if len(body) < 32:
+        raise _Unsure("chunk header")
+    _, _, size, _, n_comp = _CHUNK.unpack_from(body, 0)
+    p = 32 + n_comp
+    if p + 8 > len(body):
+        raise _Unsure("chunk header")
+    compression = str(body[32:p], "utf-8")
+    (n_data,) = _U64.unpack_from(body, p)
+    p += 8
+    if p + n_data > len(body):
+        raise _Unsure("chunk data")
+    data = body[p:p + n_data]
+    if compression == "lz4":
+        import lz4.frame
+        data = lz4.frame.decompress(data)
+    elif compression == "zstd":
+        import zstandard
+        data = zstandard.decompress(data, size)
+    return _records_events(data, want, wanted)
+
+
+def _records_events(buf: bytes, want, wanted: dict) -> list:
+    """breakup_chunk's loop over the records of `buf`: Channel and Schema records are
+    parsed field by field (the next record starts where they end), a Message takes its
+    length, other records are skipped by their length."""
+    out = []
+    n = len(buf)
+    p = 0
+    unpack_head = _HEAD.unpack_from
+    unpack_msg = _MSG.unpack_from
+    while p < n:
+        if p + 9 > n:
+            raise _Unsure("cut record head")
+        op, length = unpack_head(buf, p)
+        p += 9
+        if op == _OP_MESSAGE:
+            end = p + length
+            if length < 22 or end > n:
+                raise _Unsure("message length")
+            cid, _, log_time = unpack_msg(buf, p)
+            out.append((MESSAGE, cid, log_time, buf[p + 22:end] if wanted.get(cid) else None))
+            p = end
+        elif op == _OP_CHANNEL:
+            if p + 8 > n:
+                raise _Unsure("channel")
+            cid, _, k = _U16_U16_U32.unpack_from(buf, p)
+            p, topic = _string(buf, p + 8, k)
+            p, encoding = _string(buf, p + 4, _length(buf, p))
+            m_end = p + 4 + _length(buf, p)
+            p += 4
+            while p < m_end:                     # metadata: key, value strings
+                p, _ = _string(buf, p + 4, _length(buf, p))
+                p, _ = _string(buf, p + 4, _length(buf, p))
+            wanted[cid] = want(topic, encoding)
+            out.append((CHANNEL, cid, topic, encoding))
+        elif op == _OP_SCHEMA:
+            if p + 6 > n:
+                raise _Unsure("schema")
+            _, k = _U16_U32.unpack_from(buf, p)
+            p, _ = _string(buf, p + 6, k)            # name
+            p, _ = _string(buf, p + 4, _length(buf, p))     # encoding
+            p += 4 + _length(buf, p)                 # data
+            if p > n:
+                raise _Unsure("schema data")
+        else:
+            if length and p + length > n:
+                raise _Unsure("record length")
+            p += length
+    return out
+
+
+def _length(buf: bytes, p: int) -> int:
+    if p + 4 > len(buf):
+        raise _Unsure("cut length")
+    return _U32.unpack_from(buf, p)[0]
+
+
+def _string(buf: bytes, p: int, k: int) -> tuple[int, str]:
+    """(end, the k-byte UTF-8 string at p): read_prefixed_string after its length."""
+    if p + k > len(buf):
+        raise _Unsure("cut string")
+    return p + k, str(buf[p:p + k], "utf-8")

@@ -18,9 +18,19 @@ Wrench order used throughout: [u_z N, u_theta N.m, u_phi N.m, u_psi N.m].
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .config import Airframe, N_MOTORS, N_STATES
+
+try:
+    # The gufunc behind np.linalg.solve: the same LAPACK gesv call without the wrapper's
+    # per-call checks (about 3 us of a 4x4 solve). Private to numpy, hence the fallback.
+    from numpy.linalg import _umath_linalg as _la
+    _SOLVE1 = _la.solve1
+except (ImportError, AttributeError):     # pragma: no cover - other numpy layouts
+    _SOLVE1 = None
 
 N_INTEGRALS = 4
 N_AUG = N_INTEGRALS + N_STATES
@@ -63,6 +73,41 @@ def input_matrix(af: Airframe, mass_kg: float, eff=1.0, *, scaled: bool = False)
     B = np.zeros((N_STATES, N_MOTORS))
     B[list(DYNAMIC_ROWS), :] = wrench_to_accel(af, mass_kg) @ mixer(af) * af.km_n * eff
     return B * af.pwm_max if scaled else B
+
+
+def input_rows(af: Airframe, mass_kg: float, eff=1.0) -> np.ndarray:
+    """The rows DYNAMIC_ROWS of `input_matrix` (4x4, unscaled), equal to them bit for bit:
+    diag(1/m, 1/Iy, 1/Ix, 1/Iz) Mix is formed as the row scaling it is (the matrix product
+    with a diagonal has a single non-zero term per entry), then times Km and eff."""
+    b = np.array([[1.0 / mass_kg], [1.0 / af.iy_kg_m2], [1.0 / af.ix_kg_m2],
+                  [1.0 / af.iz_kg_m2]])
+    return b * mixer(af) * af.km_n * np.asarray(eff, dtype=float)
+
+
+def solve_list(a: np.ndarray, b: np.ndarray) -> list[float]:
+    """np.linalg.solve(a, b).tolist() for a float64 (n, n) matrix and (n,) vector, through
+    the same LAPACK call. A result that is not finite (a singular or non-finite system) is
+    recomputed by np.linalg.solve itself, so that it raises or returns exactly as it does."""
+    if _SOLVE1 is not None:
+        x = _SOLVE1(a, b, signature="dd->d").tolist()
+        if all(map(math.isfinite, x)):
+            return x
+    return np.linalg.solve(a, b).tolist()
+
+
+def frozen_new(cls, fields: dict):
+    """cls(**fields) for a frozen dataclass without defaults or __post_init__, made by
+    taking `fields` (a new dict, not used afterwards) as the instance dict: the generated
+    __init__ sets each field through object.__setattr__, most of the cost of the step's
+    three records. Every field must be given (tests/test_speed_equivalence.py checks the
+    records against cls(**fields))."""
+    obj = _new_object(cls)
+    _set_attribute(obj, "__dict__", fields)
+    return obj
+
+
+_new_object = object.__new__
+_set_attribute = object.__setattr__
 
 
 def gravity_vector() -> np.ndarray:

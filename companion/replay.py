@@ -37,6 +37,13 @@ DEFAULT_GAINS = "scenario2.json"
 GAP_S = 1.0          # no sample for longer than this is a gap (and restarts the state)
 
 
+def _nan_to_num(v: float) -> float:
+    """np.nan_to_num of one float: NaN -> 0, +-inf -> +-the largest float."""
+    if math.isfinite(v):
+        return v
+    return 0.0 if v != v else math.copysign(sys.float_info.max, v)
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="lpvftc replay", description=__doc__.split("\n\n")[0])
     ap.add_argument("log", type=Path, help="MCAP, tlog or ULog file")
@@ -135,7 +142,11 @@ def replay(log_path: Path, args) -> tuple[dict, list[dict]]:
     state = None
     last_t = math.nan          # vehicle time of the previous sample
     last_log_t = math.nan      # log time of the previous sample
-    u_applied = np.full(4, np.nan)
+    u_applied = [math.nan] * 4     # the command that drove the motors (PWM), as floats
+    u_known = False                # ... and whether all four are finite
+    no_input = [math.nan] * 4
+    zero_vel = np.zeros(3)
+    zero_vel.flags.writeable = False
     rows: list[dict] = []
     gaps: list[list[float]] = []
     detections: list[dict] = []
@@ -151,10 +162,12 @@ def replay(log_path: Path, args) -> tuple[dict, list[dict]]:
             state = None
             continue
         if kind == "MOTORS":
-            u_applied = np.asarray(rec.data.norm, dtype=float) * pwm_max
+            u_applied = [float(v) * pwm_max for v in rec.data.norm]
+            u_known = all(map(math.isfinite, u_applied))
             continue
         if kind == "COMMAND":
-            u_applied = np.asarray(rec.data.u_pwm, dtype=float)
+            u_applied = [float(v) for v in rec.data.u_pwm]
+            u_known = all(map(math.isfinite, u_applied))
             continue
         meas = asm.on_message(kind, rec.data)
         if meas is None:
@@ -172,10 +185,11 @@ def replay(log_path: Path, args) -> tuple[dict, list[dict]]:
         if math.isfinite(last_log_t) and t_log - last_log_t > GAP_S:
             gaps.append([last_log_t, t_log])
         # Hold the vehicle where it is: the setpoint does not enter the estimates.
-        pos = np.nan_to_num(meas.x[[0, 2, 4]])
-        sp = Setpoint(pos, np.zeros(3), float(np.nan_to_num(meas.x[10])))
-        inputs = u_applied if np.all(np.isfinite(u_applied)) else np.full(4, np.nan)
-        if not np.all(np.isfinite(inputs)):
+        x = meas.x.tolist()
+        sp = Setpoint(np.array([_nan_to_num(x[0]), _nan_to_num(x[2]), _nan_to_num(x[4])]),
+                      zero_vel, _nan_to_num(x[10]))
+        inputs = u_applied if u_known else no_input
+        if not u_known:
             skipped_no_input += 1
         out, state = control_step(state, meas, sp, params, dt, u_applied=inputs)
         if out.eff_v_outside:
@@ -186,10 +200,9 @@ def replay(log_path: Path, args) -> tuple[dict, list[dict]]:
                                           if abs(v - 1.0) > ctrl.detection.band]})
         rows.append({"t_s": t_log, "vehicle_t_s": meas.t_s, "voltage_v": out.voltage_v,
                      "eff_v": out.eff_v, "eff_v_outside": out.eff_v_outside,
-                     "l_hat": [float(v) for v in out.l_hat], "mass_kg": out.mass_kg,
+                     "l_hat": out.l_hat.tolist(), "mass_kg": out.mass_kg,
                      "mass_est_kg": out.mass_est_kg, "detected": out.detected,
-                     "inputs_known": bool(np.all(np.isfinite(inputs))),
-                     "x_hat": [float(v) for v in out.x_hat]})
+                     "inputs_known": u_known, "x_hat": out.x_hat.tolist()})
         last_log_t = t_log
     progress.done()
 

@@ -1,0 +1,741 @@
+"""The fast forms of the control core and of the log reader against plain references.
+
+The control step and the modules it calls are written for speed: Python floats for the
+4-vector recursions, constants precomputed in make_params, the Kalman filter's input gain
+Gd B from the structure of Gd, a screen in front of the estimator's divergence tests,
+records filled without the dataclass __init__, OSQP set up without its conversions, and
+an MCAP reader that cuts the records out of each chunk itself. Each is held here against
+a straightforward implementation of the same equations written in this file (plain numpy,
+filterpy's predict/update for the Kalman filter, explicit products and sums for the
+scheduling weights and the interpolation, OSQP set up the ordinary way, mcap's own
+StreamReader), on seeded random inputs, to 1e-10 (no stored numbers).
+
+Given, when, then: given the same inputs and state, when the fast and the reference
+forms run (over whole closed-loop runs for the step), then every output and every state
+field agrees.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import struct
+
+import numpy as np
+import osqp
+import pytest
+import scipy.sparse as sp
+from filterpy.kalman import predict as kf_predict, update as kf_update
+from filterpy.kalman import predict_steadystate, update_steadystate
+
+from companion import allocation, estimator, model, scheduling, state_estimator, voltage
+from companion.control import (ControllerState, Measurement, OracleTruth, Setpoint, StepOutput,
+                               control_step, initial_state, make_params)
+from companion.mcaplog import CHANNEL, MESSAGE, McapLog, json_loads, read_messages, scan
+from companion.model import IPSI, N_INTEGRALS, TRACKED
+
+TOL = 1e-10
+DT = 0.01
+SEED = 20240611
+
+
+def assert_same(a, b, what=""):
+    """a and b agree to TOL: arrays (NaN where the other is NaN), floats, the rest ==."""
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        np.testing.assert_allclose(np.asarray(a, dtype=float), np.asarray(b, dtype=float),
+                                   rtol=0.0, atol=TOL, err_msg=what)
+    elif isinstance(a, float) or isinstance(b, float):
+        if math.isnan(a) or math.isnan(b):
+            assert math.isnan(a) and math.isnan(b), what
+        else:
+            assert abs(a - b) <= TOL, (what, a, b)
+    elif dataclasses.is_dataclass(a):
+        assert type(a) is type(b), what
+        for f in dataclasses.fields(a):
+            assert_same(getattr(a, f.name), getattr(b, f.name), f"{what}.{f.name}")
+    else:
+        assert a == b, (what, a, b)
+
+
+# --------------------------------------------------------------------------- references
+
+
+def ref_regressor(p: estimator.EstimatorParams, x, u, eff_v, mass_kg):
+    """Phi = diag(c/m, 1/Iy, 1/Ix, 1/Iz) Km Mix diag(eff_v u), k(x) of the estimator."""
+    c = math.cos(x[model.ITHETA]) * math.cos(x[model.IPHI])
+    b = np.array([c / mass_kg, p.inv_inertia[0], p.inv_inertia[1], p.inv_inertia[2]])
+    phi = b[:, None] * p.km_mix * (eff_v * u)[None, :]
+    known = np.array([-p.gravity_m_s2 - p.drag[0] * x[model.IVZ] / mass_kg,
+                      -p.drag[1] * x[model.IQ] * p.inv_inertia[0],
+                      -p.drag[2] * x[model.IP] * p.inv_inertia[1],
+                      -p.drag[3] * x[model.IR] * p.inv_inertia[2]])
+    return phi, known
+
+
+def ref_divergence(p, s, residual):
+    if not (np.all(np.isfinite(s.M)) and np.all(np.isfinite(s.N))
+            and np.all(np.isfinite(s.x_obs)) and np.all(np.isfinite(s.phi_f))):
+        return "non-finite estimator state"
+    if residual > p.tuning.reset_residual:
+        return f"residual {residual:.3g} above {p.tuning.reset_residual:g}"
+    if np.max(np.abs(s.x_obs - s.x_obs.mean())) > 1e6:
+        return "observer diverged"
+    return ""
+
+
+def ref_estimator_update(p, s, x_hat, y, u, x_prev, eff_v, mass_kg, use_vertical,
+                         sliding=True, dt_s=None):
+    """The estimator step of companion/estimator.py in plain numpy, 12-row B included."""
+    t = p.tuning
+    rows = list(model.DYNAMIC_ROWS)
+    dt = p.dt_s if dt_s is None else dt_s
+    alpha = p.alpha if dt_s is None else 1.0 - math.exp(-dt / t.kappa_s)
+    beta = p.beta if dt_s is None else 1.0 - math.exp(-t.k_ff_1_s * dt)
+    beta_mass = p.beta_mass if dt_s is None else 1.0 - math.exp(-t.mass_k_ff_1_s * dt)
+    phi_prev, known_prev = ref_regressor(p, x_prev, u, eff_v, mass_kg)
+    phi_f = s.phi_f + alpha * (phi_prev - s.phi_f)
+    k_f = s.k_f + alpha * (known_prev - s.k_f)
+    x_r = x_hat[rows]
+    y_r = alpha * (x_r - s.x_f) / dt - k_f
+    x_f = s.x_f + alpha * (x_r - s.x_f)
+    w = p.row_norm if use_vertical else p.row_norm * np.array([0.0, 1.0, 1.0, 1.0])
+    phi_w = w[:, None] * phi_f
+    y_w = w * y_r
+    M = s.M + beta * (phi_w.T @ phi_w - s.M)
+    N = s.N + beta * (phi_w.T @ y_w - s.N)
+    B = np.zeros((12, 4))
+    B[rows, :] = phi_prev
+    innov = np.where(np.isnan(y), 0.0, s.x_obs - np.nan_to_num(y))
+    if dt <= 1.5 * p.dt_s:
+        k_full = np.zeros(12)
+        k_full[rows] = known_prev
+        x_obs = s.x_obs + dt * (p.A @ s.x_obs + B @ s.l_hat + k_full - p.Ko @ innov)
+    else:
+        x_obs = np.where(np.isnan(y), s.x_obs, y)
+    res = M @ s.l_hat - N
+    nrm = float(np.linalg.norm(res))
+    c = t.omega_f2 + (t.omega_f1 / max(nrm, t.sliding_boundary) if sliding else 0.0)
+    explicit = np.zeros(4)
+    if t.observer_weight > 0.0:
+        bw = np.zeros((12, 4))
+        bw[rows, :] = w[:, None] * phi_prev
+        explicit += t.observer_weight * (bw.T @ (p.P_obs @ innov))
+    h = dt * t.gamma
+    lhs = np.eye(4) + (h * c) * (M @ M)
+    rhs = s.l_hat + (h * c) * (M @ N) - h * explicit
+    l_hat = np.clip(np.linalg.solve(lhs, rhs), t.eff_min, 1.0)
+    hm = phi_f[0] @ l_hat * mass_kg
+    num = s.inv_mass_num + beta_mass * (hm * y_r[0] - s.inv_mass_num)
+    den = s.inv_mass_den + beta_mass * (hm * hm - s.inv_mass_den)
+    new = estimator.EstimatorState(l_hat=l_hat, x_f=x_f, k_f=k_f, phi_f=phi_f, M=M, N=N,
+                                   x_obs=x_obs, inv_mass_num=num, inv_mass_den=den,
+                                   resets=s.resets, last_reset=s.last_reset)
+    reason = ref_divergence(p, new, nrm)
+    if reason:
+        return dataclasses.replace(estimator.initial_state(x_hat), resets=s.resets + 1,
+                                   last_reset=reason)
+    return new
+
+
+def ref_mass_estimate(s, lo, hi):
+    if s.inv_mass_den <= 1e-9 or s.inv_mass_num <= 0.0:
+        return float("nan")
+    return float(np.clip(s.inv_mass_den / s.inv_mass_num, lo, hi))
+
+
+def ref_kf_step(p: state_estimator.KFParams, x, P, B, u, y, dt_s=None):
+    """The Kalman filter of companion/state_estimator.py through filterpy."""
+    if dt_s is None and not np.isnan(y).any():
+        x = predict_steadystate(x, F=p.F, u=u, B=p.Gd @ B) + p.g_d
+        return update_steadystate(x, y, p.K_ss, np.eye(12)), p.P_ss
+    F, Gd, Q, g_d = state_estimator.matrices(p, p.dt_s if dt_s is None else dt_s)
+    x, P = kf_predict(x, P, F=F, Q=Q, u=u, B=Gd @ B)
+    x = x + g_d
+    ok = ~np.isnan(y)
+    if not ok.any():
+        return x, P
+    return kf_update(x, P, y[ok], np.diag(p.R_diag[ok]), np.eye(12)[ok])
+
+
+def ref_weights(gains, battery, eff, mass_kg):
+    """Bounding-box weights by explicit products mu_v = prod_j (t_j or 1 - t_j)."""
+    t = []
+    for v in gains.variables:
+        if v.kind == "mass":
+            t.append((1.0 / v.lo - 1.0 / mass_kg) / (1.0 / v.lo - 1.0 / v.hi))
+        else:
+            lo, hi = scheduling.var_eff_range(v, battery)
+            t.append((float(np.mean([eff[m - 1] for m in v.motors])) - lo) / (hi - lo))
+    t = np.array(t)
+    outside = bool(np.any(t < -1e-12) or np.any(t > 1.0 + 1e-12))
+    t = np.clip(t, 0.0, 1.0)
+    mu = np.ones(len(gains.vertices))
+    for i, vert in enumerate(gains.vertices):
+        for j, bit in enumerate(vert.bits):
+            mu[i] *= t[j] if bit else 1.0 - t[j]
+    return mu, outside
+
+
+def ref_interpolate(mu, stack):
+    """sum_i mu_i M_i, as an explicit sum."""
+    out = np.zeros(stack.shape[1:])
+    for m, s in zip(mu, stack):
+        out = out + m * s
+    return out
+
+
+def ref_box_least_squares(E, w, pwm_max, weight):
+    Es = np.diag(weight) @ E * pwm_max
+    ws = weight * w
+    solver = osqp.OSQP()
+    solver.setup(P=sp.csc_matrix(Es.T @ Es), q=-Es.T @ ws, A=sp.identity(4, format="csc"),
+                 l=np.zeros(4), u=np.ones(4), verbose=False, eps_abs=1e-9, eps_rel=1e-9,
+                 polishing=True, max_iter=4000)
+    v = solver.solve(raise_error=False).x
+    if v is None or not np.all(np.isfinite(v)):
+        v = np.clip(np.linalg.lstsq(Es, ws, rcond=None)[0], 0.0, 1.0)
+    return np.clip(v, 0.0, 1.0) * pwm_max
+
+
+def ref_allocate(km_mix, eff, w, pwm_max, weight):
+    E = km_mix * eff[None, :]
+    u = np.linalg.solve(E, w)
+    if np.all(u >= 0.0) and np.all(u <= pwm_max) and np.all(np.isfinite(u)):
+        return u, False
+    return ref_box_least_squares(E, w, pwm_max, weight), True
+
+
+def _wrap(a):
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def ref_control_step(s, meas, sp_, p, dt_s, oracle=None, u_applied=None):
+    """companion.control.control_step in plain numpy on the references above."""
+    a = p.af.airframe
+    cfg = p.cfg
+    kind = p.kind
+    limit = np.array([1e4, 100.0, 1e4, 100.0, 1e4, 100.0, 4.0, 50.0, 4.0, 50.0, 4.0, 50.0])
+    y = np.asarray(meas.x, dtype=float)
+    rejected = int(np.count_nonzero(~np.isnan(y) & ~(np.abs(y) <= limit)))
+    if rejected:
+        y = np.where(np.abs(y) <= limit, y, np.nan)
+    first = s.steps == 0
+    u_last = s.u_prev if u_applied is None else np.asarray(u_applied, dtype=float)
+    inputs_known = bool(np.all(np.isfinite(u_last)))
+    if not inputs_known:
+        u_last = s.u_prev
+    dt_model = None if abs(dt_s - p.dt_s) < 1e-12 else dt_s
+    if first:
+        lag_mean, lag = s.lag, s.lag
+    else:
+        e = math.exp(-a.omega_m_rad_s * dt_s)
+        lag = u_last + (s.lag - u_last) * e
+        lag_mean = u_last + (s.lag - u_last) * ((1.0 - e) / (a.omega_m_rad_s * dt_s))
+    if first:
+        x_hat, P = np.where(np.isnan(y), s.x_hat, y), s.P
+    else:
+        B = model.input_matrix(a, s.mass_model, s.eff_model)
+        x_hat, P = ref_kf_step(p.kf, s.x_hat, s.P, B, lag_mean, y, dt_model)
+    v_filt = s.v_filt
+    if voltage.valid(cfg.voltage, meas.voltage_v):
+        v_filt = voltage.lowpass(s.v_filt, meas.voltage_v, cfg.voltage.lpf_tau_s, dt_s)
+    if math.isfinite(v_filt):
+        eff_v, eff_v_out = voltage.effectiveness(p.af.battery, v_filt, *p.eff_range)
+    else:
+        eff_v, eff_v_out = 1.0, False
+    mass_announced = s.mass_announced
+    if math.isfinite(meas.payload_kg) and 0.0 <= meas.payload_kg < 100.0:
+        mass_announced = a.mass_kg + meas.payload_kg
+    est = s.est
+    reset = ""
+    use_vertical = math.isfinite(mass_announced)
+    mass_est = math.nan
+    if est is not None:
+        m_reg = mass_announced if use_vertical else s.mass_model
+        x_est = np.where(np.isnan(y), x_hat, y)
+        if not first and inputs_known:
+            est = ref_estimator_update(p.est, est, x_est, y, lag_mean, s.x_est, eff_v, m_reg,
+                                       use_vertical, sliding=(kind != "lpv-nosm"),
+                                       dt_s=dt_model)
+            if est.resets != s.est.resets:
+                reset = est.last_reset
+        mass_est = ref_mass_estimate(est, *p.mass_range)
+        l_hat = est.l_hat
+    else:
+        l_hat = np.ones(4)
+        x_est = x_hat
+    t = meas.t_s
+    suspect_since = s.suspect_since
+    t_detect = s.t_detect
+    if kind == "oracle":
+        changed = (np.any(oracle.fault < 1.0) or
+                   abs(oracle.mass_kg - p.announced_mass_kg) > 1e-9)
+        if changed and not math.isfinite(t_detect):
+            t_detect = t
+    elif est is not None and not math.isfinite(t_detect):
+        out = np.abs(l_hat - 1.0) > cfg.detection.band
+        suspect_since = np.where(out, np.where(np.isnan(s.suspect_since), t,
+                                               s.suspect_since), math.nan)
+        if np.any(t - suspect_since[out] >= cfg.detection.dwell_s - 1e-9):
+            t_detect = t
+    detected = math.isfinite(t_detect)
+    if kind in ("baseline", "voltage-comp"):
+        eff_used = np.ones(4)
+        mass_used, mass_source = p.announced_mass_kg, "announced"
+    elif kind == "oracle":
+        eff_b, _ = voltage.effectiveness(p.af.battery, oracle.voltage_v, *p.eff_range)
+        eff_used = np.clip(eff_b * oracle.fault, p.eff_range[0], 1.0)
+        mass_used, mass_source = oracle.mass_kg, "truth"
+    else:
+        eff_used = eff_v * l_hat
+        eff_sched = eff_v * (l_hat if detected else np.ones(4))
+        if use_vertical:
+            mass_used, mass_source = mass_announced, "announced"
+        elif math.isfinite(mass_est):
+            mass_used, mass_source = mass_est, "estimated"
+        else:
+            mass_used, mass_source = p.gains.nominal_mass_kg, "nominal"
+    if kind in ("baseline", "voltage-comp"):
+        mu, outside = np.zeros(len(p.gains.vertices)), False
+        K, G_sched = p.K_b, p.G_b
+    else:
+        mu, outside = ref_weights(p.gains, p.af.battery,
+                                  eff_used if kind == "oracle" else eff_sched, mass_used)
+        K = ref_interpolate(mu, p.gains.K)
+        l_delta = ref_interpolate(mu, p.vertex_eff)
+        G_sched = (p.km_mix_v * l_delta[None, :]) @ K
+    D0 = s.D0
+    switch_factor = 1.0
+    if detected and kind not in ("baseline", "voltage-comp"):
+        if D0 is None:
+            D0 = (s.G_prev if s.G_prev is not None else G_sched) - G_sched
+        switch_factor = math.exp(-cfg.switching.tau_1_s * max(0.0, t - t_detect))
+        G = G_sched + D0 * switch_factor
+    else:
+        G = G_sched
+    x_ref = np.zeros(12)
+    x_ref[[0, 2, 4]] = sp_.pos_m
+    x_ref[[1, 3, 5]] = sp_.vel_m_s
+    x_ref[IPSI] = sp_.yaw_rad
+    x_err = x_hat - x_ref
+    x_err[IPSI] = _wrap(x_err[IPSI])
+    eps = s.eps
+    jump = (mass_announced != s.mass_announced or (detected and s.D0 is None)
+            or (kind == "oracle" and not np.array_equal(eff_used, s.eff_model)))
+    if (cfg.switching.bumpless and jump and s.G_prev is not None
+            and not np.array_equal(G, s.G_prev)):
+        target = s.G_prev[:, :N_INTEGRALS] @ eps + (s.G_prev[:, N_INTEGRALS:]
+                                                     - G[:, N_INTEGRALS:]) @ x_err
+        eps = np.linalg.lstsq(G[:, :N_INTEGRALS], target, rcond=None)[0]
+    x_a = np.concatenate((eps, x_err))
+    trim_mass = mass_used if cfg.switching.trim_feedforward else p.gains.nominal_mass_kg
+    w = G @ x_a
+    w[0] += trim_mass * a.gravity_m_s2
+    alloc_eff = eff_used if kind not in ("baseline", "voltage-comp") else np.ones(4)
+    u, saturated = ref_allocate(p.km_mix, alloc_eff, w, a.pwm_max, p.alloc_weight)
+    vc_ratio = s.vc_ratio
+    if kind == "voltage-comp" and math.isfinite(v_filt):
+        ratio = voltage.comp_ratio(cfg.voltage_comp, meas.voltage_v
+                                   if voltage.valid(cfg.voltage, meas.voltage_v) else v_filt)
+        vc_ratio = voltage.lowpass(s.vc_ratio, ratio,
+                                   1.0 / (2.0 * math.pi * cfg.voltage_comp.lpf_hz), dt_s)
+        u_scaled = u / voltage.lift_max(cfg.voltage_comp, vc_ratio)
+        saturated = saturated or bool(np.any(u_scaled > a.pwm_max))
+        u = np.clip(u_scaled, 0.0, a.pwm_max)
+    if not np.all(np.isfinite(u)):
+        u = np.full(4, a.hover_pwm(trim_mass))
+    u = np.clip(u, 0.0, a.pwm_max)
+    if not (cfg.switching.antiwindup and saturated):
+        e_int = (np.array([sp_.pos_m[0], sp_.pos_m[1], sp_.pos_m[2], sp_.yaw_rad])
+                 - x_hat[list(TRACKED)])
+        e_int[3] = _wrap(e_int[3])
+        eps = eps + dt_s * e_int
+    out = StepOutput(
+        u_pwm=u, x_hat=x_hat, voltage_v=v_filt, eff_v=eff_v, eff_v_outside=eff_v_out,
+        l_hat=l_hat, eff_used=eff_used, mass_kg=mass_used, mass_source=mass_source,
+        mass_est_kg=mass_est, mu=mu, sched_outside=outside, K=K, G=G,
+        switch_factor=switch_factor, detected=detected, t_detect=t_detect,
+        saturated=saturated, estimator_reset=reset, rejected_fields=rejected)
+    new = ControllerState(
+        t_s=t, x_hat=x_hat, x_est=x_est, P=P, eps=eps, u_prev=u, lag=lag, eff_model=alloc_eff,
+        mass_model=mass_used, v_filt=v_filt, vc_ratio=vc_ratio, est=est,
+        mass_announced=mass_announced, suspect_since=suspect_since, t_detect=t_detect,
+        G_prev=G, D0=D0, steps=s.steps + 1)
+    return out, new
+
+
+# --------------------------------------------------------------------------- the pieces
+
+
+def test_input_rows_and_input_gain_are_the_full_products(airframe_cfg, controller_cfg):
+    # Given random masses and effectiveness, the 4-row B and the structured Gd B equal
+    # input_matrix and Gd @ input_matrix.
+    af = airframe_cfg.airframe
+    kf = state_estimator.make_params(model.state_matrix(af), af.gravity_m_s2,
+                                     controller_cfg.state_estimator, DT)
+    assert kf.gd_structured          # one non-zero per row of Gd[:, DYNAMIC_ROWS]
+    rng = np.random.default_rng(SEED)
+    for _ in range(300):
+        m, eff = rng.uniform(0.5, 4.0), rng.uniform(0.2, 1.2, 4)
+        B = model.input_matrix(af, m, eff)
+        rows = model.input_rows(af, m, eff)
+        assert_same(rows, B[list(model.DYNAMIC_ROWS)])
+        assert_same(state_estimator.input_gain(kf, rows), kf.Gd @ B)
+
+
+def test_kalman_steady_step_is_filterpy(airframe_cfg, controller_cfg):
+    af = airframe_cfg.airframe
+    kf = state_estimator.make_params(model.state_matrix(af), af.gravity_m_s2,
+                                     controller_cfg.state_estimator, DT)
+    rng = np.random.default_rng(SEED + 1)
+    for _ in range(200):
+        x, y = rng.normal(0, 1, 12), rng.normal(0, 1, 12)
+        B = model.input_matrix(af, rng.uniform(1, 2), rng.uniform(0.4, 1, 4))
+        u = rng.uniform(0, af.pwm_max, 4)
+        P = np.diag(rng.uniform(1e-4, 1e-2, 12))
+        assert_same(state_estimator.step_steady(kf, x, kf.Gd @ B, u, y),
+                    ref_kf_step(kf, x, P, B, u, y)[0])
+        # and the full recursion (a state unmeasured, an irregular interval)
+        y[rng.integers(0, 12, 2)] = np.nan
+        dt = None if rng.random() < 0.5 else 0.013
+        xa, Pa = state_estimator.step(kf, x, P, B, u, y, dt)
+        xb, Pb = ref_kf_step(kf, x, P, B, u, y, dt)
+        assert_same(xa, xb)
+        assert_same(Pa, Pb)
+
+
+def test_weights_and_interpolation_are_explicit_products_and_sums(airframe_cfg, controller_cfg,
+                                                                 lqr_gains):
+    from companion.control import _weights_fast
+    rng = np.random.default_rng(SEED + 2)
+    for n in (1, 2, 3):
+        gains = lqr_gains(n)
+        p = make_params("lpv", airframe_cfg, controller_cfg, gains, DT, 1.6)
+        for _ in range(200):
+            eff = rng.uniform(0.3, 1.1, 4)
+            mass = rng.uniform(1.0, 2.5)
+            mu_ref, out_ref = ref_weights(gains, airframe_cfg.battery, eff, mass)
+            mu, outside = _weights_fast(p.derived, eff.tolist(), mass)
+            assert outside == out_ref
+            assert_same(np.array(mu), mu_ref)
+            assert abs(sum(mu) - 1.0) < 1e-12
+            mu = np.array(mu)
+            assert_same((mu @ p.derived.K_rows).reshape(p.derived.K_shape),
+                        ref_interpolate(mu, gains.K))
+            assert_same(scheduling.interpolate(mu, gains.K), ref_interpolate(mu, gains.K))
+
+
+def test_solve_clip_and_records(airframe_cfg):
+    rng = np.random.default_rng(SEED + 3)
+    for _ in range(300):
+        A, b = rng.normal(size=(4, 4)), rng.normal(size=4)
+        assert_same(np.array(model.solve_list(A, b)), np.linalg.solve(A, b))
+    with pytest.raises(np.linalg.LinAlgError), pytest.warns(RuntimeWarning):
+        model.solve_list(np.zeros((4, 4)), np.ones(4))
+    # frozen_new gives the record cls(**fields) gives
+    fields = {f.name: rng.normal() for f in dataclasses.fields(OracleTruth)}
+    made = model.frozen_new(OracleTruth, dict(fields))
+    assert made == OracleTruth(**fields) and set(vars(made)) == set(fields)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        made.mass_kg = 1.0
+
+
+def test_allocation_is_solve_then_osqp(airframe_cfg):
+    # Unsaturated and saturated demands alike: the same commands as the plain form.
+    af = airframe_cfg.airframe
+    km_mix = af.km_n * model.mixer(af)
+    weight = np.array([1.0, 10.0, 10.0, 0.1])
+    rng = np.random.default_rng(SEED + 4)
+    saturated = 0
+    for _ in range(150):
+        eff = rng.uniform(0.4, 1.0, 4)
+        w = np.array([rng.uniform(5, 40), *rng.normal(0, 0.6, 2), rng.normal(0, 0.05)])
+        al = allocation.allocate(km_mix, eff, w, af.pwm_max, weight)
+        u_ref, sat_ref = ref_allocate(km_mix, eff, w, af.pwm_max, weight)
+        assert al.saturated == sat_ref
+        assert_same(al.u_pwm, u_ref)
+        assert_same(al.wrench, (km_mix * eff[None, :]) @ u_ref)
+        saturated += sat_ref
+    assert 10 < saturated < 140
+    for _ in range(100):
+        X = rng.normal(size=(4, 4))
+        H = X.T @ X
+        H[0, 2] = H[2, 0] = 0.0
+        ref = sp.triu(sp.csc_matrix(H), format="csc")
+        ref.sort_indices()
+        mine = allocation._upper_csc(H)
+        assert np.array_equal(mine.indptr, ref.indptr)
+        assert np.array_equal(mine.indices, ref.indices)
+        assert_same(mine.data, ref.data)
+
+
+def _lpv_params(airframe_cfg, controller_cfg, gains, observer_weight=0.0):
+    cfg = controller_cfg
+    if observer_weight:
+        cfg = dataclasses.replace(cfg, estimator=dataclasses.replace(
+            cfg.estimator, observer_weight=observer_weight))
+    return make_params("lpv", airframe_cfg, cfg, gains, DT, 1.6)
+
+
+@pytest.mark.filterwarnings("ignore:invalid value:RuntimeWarning")   # the inf inputs
+@pytest.mark.parametrize("observer_weight", [0.0, 0.3])
+def test_estimator_update_is_the_plain_numpy_one(airframe_cfg, controller_cfg, lqr_gains,
+                                                 observer_weight):
+    # Given a chain of random samples (measured and not, regular and irregular intervals,
+    # with and without the vertical row and the sliding term, and inputs that make the
+    # estimator reset), the fast update follows the plain one step for step.
+    rng = np.random.default_rng(SEED + 5)
+    p = _lpv_params(airframe_cfg, controller_cfg, lqr_gains(2), observer_weight).est
+    af = airframe_cfg.airframe
+    x = np.zeros(12)
+    x[4] = 1.0
+    s_fast = s_ref = estimator.initial_state(x)
+    reasons = set()
+    for k in range(600):
+        x_prev = x
+        x = x_prev + rng.normal(0, 0.02, 12)
+        y = x + rng.normal(0, 0.01, 12)
+        if k % 7 == 3:
+            y[rng.integers(0, 12, 3)] = np.nan
+        u = rng.uniform(0.2, 1.0, 4) * af.pwm_max
+        dt = [None, None, None, 0.0123, 0.031][k % 5]
+        args = (x, y, u, x_prev, rng.uniform(0.8, 1.0), rng.uniform(1.2, 2.0),
+                bool(k % 3), bool(k % 4), dt)
+        if k % 97 == 50:                       # an implausible sample: the residual explodes
+            args = (x * 1e4,) + args[1:]
+        if k % 131 == 70:                      # a non-finite one
+            args = (x, y, u * np.inf) + args[3:]
+        s_fast = estimator.update(p, s_fast, *args[:7], sliding=args[7], dt_s=args[8])
+        s_ref = ref_estimator_update(p, s_ref, *args[:7], sliding=args[7], dt_s=args[8])
+        assert_same(s_fast, s_ref, f"step {k}")
+        reasons.add(s_fast.last_reset.split(" ")[0])
+        assert_same(estimator.mass_estimate(s_fast, 1.0, 3.0), ref_mass_estimate(s_ref, 1.0, 3.0))
+    assert {"residual", "non-finite"} <= reasons        # the exact tests did run
+
+
+# --------------------------------------------------------------------------- the step
+
+
+def _linear_plant(af, mass_kg, fault, dt=DT):
+    """ZOH of the design model with the motor lag (as in test_control)."""
+    import scipy.linalg
+    n = 16
+    A = np.zeros((n, n))
+    A[:12, :12] = model.state_matrix(af)
+    A[:12, 12:] = model.input_matrix(af, mass_kg, fault)
+    A[12:, 12:] = -af.omega_m_rad_s * np.eye(4)
+    B = np.zeros((n, 4))
+    B[12:, :] = af.omega_m_rad_s * np.eye(4)
+    d = np.zeros(n)
+    d[:12] = model.gravity_vector()[:, 0] * af.gravity_m_s2
+    big = np.zeros((n + 5, n + 5))
+    big[:n, :n], big[:n, n:n + 4], big[:n, n + 4] = A, B, d
+    E = scipy.linalg.expm(big * dt)
+    return E[:n, :n], E[:n, n:n + 4], E[:n, n + 4]
+
+
+@pytest.mark.parametrize("kind", ["baseline", "voltage-comp", "lpv", "lpv-nosm", "oracle"])
+@pytest.mark.parametrize("scenario", [1, 2, 3])
+def test_control_step_is_the_plain_numpy_step(airframe_cfg, controller_cfg, lqr_gains, kind,
+                                              scenario):
+    # Given a noisy closed loop on the linear model with a loss of effectiveness, a
+    # battery sag, a payload announcement, missing and implausible measurements,
+    # irregular sample intervals and (as in replay) known and unknown applied commands,
+    # when the fast step and the plain one run side by side, then every output and every
+    # state field agrees at every step.
+    af = airframe_cfg.airframe
+    rng = np.random.default_rng(SEED + 10 * scenario + len(kind))
+    p = make_params(kind, airframe_cfg, controller_cfg, lqr_gains(scenario), DT, 1.4)
+    fault = np.array([0.6, 0.75, 1.0, 0.9])
+    plants = {False: _linear_plant(af, 1.4, np.ones(4)), True: _linear_plant(af, 1.4, fault)}
+    z = np.zeros(16)
+    z[4] = 1.0
+    z[12:] = af.hover_pwm(1.4)
+    sp_ = Setpoint(np.array([0.0, 0.0, 1.0]), np.zeros(3), 0.0)
+    s_fast = s_ref = None
+    t = 0.0
+    events = set()
+    for k in range(260):
+        faulty = k >= 60
+        volt_true = 12.4 - 0.004 * k
+        volt = volt_true + rng.normal(0, 0.02)
+        x = z[:12] + rng.normal(0, 0.005, 12)
+        payload = math.nan
+        if k == 150:
+            payload = 0.3                                  # an announcement
+        if k % 37 == 5:
+            x[rng.integers(0, 12)] = np.nan                # a state not measured
+        if k % 53 == 9:
+            x[rng.integers(0, 12)] = 1e6                   # an implausible one
+        if k % 17 == 8:
+            volt = math.nan                                # no voltage in this sample
+        dt = DT if k % 23 != 11 else 0.017                 # an irregular interval
+        t += dt
+        if k % 41 == 20:                                   # a hard manoeuvre: saturation
+            sp_ = Setpoint(np.array([0.5, -0.5, 1.5]), np.zeros(3), 0.3)
+        meas = Measurement(t, x, volt, payload)
+        oracle = OracleTruth(fault if faulty else np.ones(4), 1.4, volt_true) \
+            if kind == "oracle" else None
+        u_applied = None
+        if k > 200:                                         # replay-like
+            u_applied = z[12:] if k % 3 else np.full(4, np.nan)
+        if s_fast is None:
+            s_fast = s_ref = initial_state(p, meas)
+        out_f, s_fast = control_step(s_fast, meas, sp_, p, dt, oracle, u_applied)
+        out_r, s_ref = ref_control_step(s_ref, meas, sp_, p, dt, oracle, u_applied)
+        assert_same(out_f, out_r, f"step {k} output")
+        assert_same(s_fast, s_ref, f"step {k} state")
+        assert set(vars(out_f)) == {f.name for f in dataclasses.fields(StepOutput)}
+        assert set(vars(s_fast)) == {f.name for f in dataclasses.fields(ControllerState)}
+        events |= {("saturated", out_f.saturated), ("detected", out_f.detected),
+                   ("rejected", out_f.rejected_fields > 0)}
+        F, G, d = plants[faulty]
+        z = F @ z + G @ out_f.u_pwm + d
+    assert ("saturated", True) in events and ("rejected", True) in events
+    if kind in ("lpv", "lpv-nosm", "oracle"):
+        assert ("detected", True) in events
+
+
+# --------------------------------------------------------------------------- MCAP reading
+
+
+def _reference_events(path, want):
+    """What mcap's StreamReader reads, as scan's events, and what it raises."""
+    from mcap.records import Channel, Message
+    from mcap.stream_reader import StreamReader
+    events, wanted = [], {}
+    with open(path, "rb") as fh:
+        try:
+            for rec in StreamReader(fh, skip_magic=False).records:
+                if isinstance(rec, Channel):
+                    wanted[rec.id] = want(rec.topic, rec.message_encoding)
+                    events.append((CHANNEL, rec.id, rec.topic, rec.message_encoding))
+                elif isinstance(rec, Message):
+                    events.append((MESSAGE, rec.channel_id, rec.log_time,
+                                   rec.data if wanted.get(rec.channel_id) else None))
+        except Exception as exc:       # noqa: BLE001 - compared with what scan raises
+            return events, (type(exc), str(exc))
+    return events, None
+
+
+def _scan_events(path, want):
+    events = []
+    with open(path, "rb") as fh:
+        try:
+            for ev in scan(fh, want):
+                events.append(ev)
+        except Exception as exc:       # noqa: BLE001
+            return events, (type(exc), str(exc))
+    return events, None
+
+
+def _messages(rng):
+    yield "/config", 0.0, {"controller": "lpv", "payload_kg": 0.0}
+    for k in range(400):
+        t = 0.01 * k
+        yield "/mavlink/ATTITUDE", t, {"time_boot_ms": 10 * k, "roll": rng.normal(),
+                                       "pitch": math.nan, "yaw": 0.1, "rollspeed": 0.0,
+                                       "pitchspeed": 0.0, "yawspeed": 0.0}
+        yield "/estimate", t, {"t_s": t, "x_hat": rng.normal(size=12), "mu": [0.5, 0.5]}
+        yield "/command", t, {"t_s": t, "u_pwm": rng.uniform(0, 0.05, 4)}
+        if k % 50 == 0:
+            yield "/events", t, {"t_s": t, "kind": "status", "text": "héllo"}
+
+
+def _write_log(path, flush_s):
+    """This project's log (LZ4 chunks) or, flush_s None, the same uncompressed with
+    metadata on the channels (where damaged bytes reach the record parser itself)."""
+    rng = np.random.default_rng(SEED + 20)
+    if flush_s is not None:
+        log = McapLog(path, flush_s=flush_s)
+        for topic, t, msg in _messages(rng):
+            log.log(topic, t, msg)
+        log.close()
+        return path.read_bytes()
+    from mcap.writer import CompressionType, Writer
+    from companion.mcaplog import _jsonable
+    with path.open("wb") as fh:
+        w = Writer(fh, compression=CompressionType.NONE, chunk_size=4096)
+        w.start(profile="lpvftc", library="test")
+        channels = {}
+        for topic, t, msg in _messages(rng):
+            if topic not in channels:
+                sid = w.register_schema(name=topic, encoding="jsonschema", data=b"{}")
+                channels[topic] = w.register_channel(topic=topic, message_encoding="json",
+                                                     schema_id=sid,
+                                                     metadata={"k": "v", "unit": "si"})
+            data = json.dumps(_jsonable(msg)).encode()
+            w.add_message(channel_id=channels[topic], log_time=int(t * 1e9),
+                          publish_time=int(t * 1e9), data=data)
+        w.finish()
+    return path.read_bytes()
+
+
+def _want(topic, encoding):
+    return encoding == "json" and topic in ("/mavlink/ATTITUDE", "/command")
+
+
+@pytest.mark.parametrize("flush_s", [0.0, 0.5, None])
+def test_mcap_scan_reads_what_the_stream_reader_reads(tmp_path, flush_s):
+    # Given a log of this project, whole, cut at many places and with damaged bytes,
+    # when scan and mcap's StreamReader read it, then the records, the payloads of the
+    # wanted channels and the error at the end are the same.
+    data = _write_log(tmp_path / "log.mcap", flush_s)
+    rng = np.random.default_rng(SEED + 21)
+    cases = {"whole": data, "trailing": data + b"junk"}
+    for cut in sorted(set(rng.integers(1, len(data), 25).tolist()) | {8, 9, len(data) - 8}):
+        cases[f"cut{cut}"] = data[:cut]
+    for k in range(40):
+        b = bytearray(data)
+        pos = int(rng.integers(8, len(data)))
+        b[pos] ^= int(rng.integers(1, 256))
+        cases[f"flip{pos}"] = bytes(b)
+    ends = set()
+    for name, content in cases.items():
+        f = tmp_path / f"{name}.mcap"
+        f.write_bytes(content)
+        ref, ref_exc = _reference_events(f, _want)
+        got, got_exc = _scan_events(f, _want)
+        assert got == ref, name
+        assert got_exc == ref_exc, name
+        ends.add(ref_exc[0].__name__ if ref_exc else None)
+    assert None in ends and len(ends) >= 2         # clean ends and errors
+    # read_messages decodes every message, as before
+    msgs = list(read_messages(tmp_path / "whole.mcap"))
+    assert [m for t, _, m in msgs if t == "/config"] == [{"controller": "lpv",
+                                                          "payload_kg": 0.0}]
+    assert sum(t == "/estimate" for t, _, _ in msgs) == 400
+
+
+def test_json_loads_is_json_loads():
+    cases = [b'{"a":1}', b"{}", b"{", b'{"a":NaN}', b"[1,2]", b'{"x":"\xc3\xa9"}',
+             b'{"x":"\xff"}', b'{\x00"a":1}', b' {"a":1}', b'{"a":1} x',
+             b'\xef\xbb\xbf{"a":1}', '{"a":1}'.encode("utf-16-le"), b'{"a":"\\ud800"}']
+
+    def run(f, c):
+        try:
+            return "ok", json.dumps(f(c))
+        except Exception as exc:   # noqa: BLE001 - compared
+            return type(exc), str(exc)
+    for c in cases:
+        assert run(json_loads, c) == run(json.loads, c), c
+
+
+def test_mcap_scan_vouches_only_for_exact_lengths(tmp_path):
+    # A Channel record whose declared length is longer than its fields: StreamReader
+    # reads the next record from where the fields end; scan does the same.
+    data = _write_log(tmp_path / "log.mcap", 0.5)
+    i = data.index(b"/mavlink/ATTITUDE") - 4 - 4 - 9         # the Channel record's start
+    op, length = struct.unpack_from("<BQ", data, i)
+    assert op == 4
+    bad = data[:i + 1] + struct.pack("<Q", length + 3) + data[i + 9:]
+    f = tmp_path / "bad.mcap"
+    f.write_bytes(bad)
+    assert _scan_events(f, _want) == _reference_events(f, _want)
+
+
+def test_replay_nan_to_num_is_numpys():
+    from companion.replay import _nan_to_num
+    for v in (0.0, -0.0, 1.5, -2.0, math.nan, math.inf, -math.inf, 1e308):
+        assert _nan_to_num(v) == float(np.nan_to_num(v))
+    assert json.dumps(_nan_to_num(-0.0)) == json.dumps(float(np.nan_to_num(-0.0)))
