@@ -3,6 +3,7 @@ gains of each vertex model: an independent reference controller, so the tests of
 control step do not depend on the LMI synthesis or on committed gain files."""
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +34,17 @@ def make_lqr_gainset(design_path: Path) -> GainSet:
                    P_obs=np.stack([np.eye(12)] * nv), measured=STATE_NAMES,
                    measured_idx=tuple(range(12)), nominal_mass_kg=d.weights.nominal_mass_kg,
                    input_scale_pwm=af.pwm_max, config_hash=d.hash, worst_real_part=-0.5)
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    """The real flight logs in ../shared/data. CI lays shared/ beside the clone, so
+    there a missing folder is a failure; elsewhere the tests that need it skip."""
+    if not SHARED_DATA.is_dir():
+        if os.environ.get("CI"):
+            pytest.fail(f"{SHARED_DATA} is missing")
+        pytest.skip("../shared/data is not beside this checkout")
+    return SHARED_DATA
 
 
 @pytest.fixture(scope="session")

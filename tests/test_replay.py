@@ -53,8 +53,8 @@ def test_replaying_own_log_reproduces_live_estimates(live_run, tmp_path):
     assert summary["detections"] and summary["detections"][0]["motors"] == [1, 2]
 
 
-def test_real_ardupilot_tlog_replays(tmp_path):
-    res = lpvftc("replay", str(TLOG), "--out", str(tmp_path / "r"))
+def test_real_ardupilot_tlog_replays(tmp_path, shared_data):
+    res = lpvftc("replay", str(shared_data / TLOG.name), "--out", str(tmp_path / "r"))
     assert res.returncode == 0, res.stderr
     s = json.loads((tmp_path / "r" / "summary.json").read_text())
     assert s["format"] == "tlog"
@@ -71,8 +71,8 @@ def test_real_ardupilot_tlog_replays(tmp_path):
     assert np.all(np.diff(t) >= 0)
 
 
-def test_px4_ulog_replays(tmp_path):
-    res = lpvftc("replay", str(ULOG), "--out", str(tmp_path / "r"), "--no-plot")
+def test_px4_ulog_replays(tmp_path, shared_data):
+    res = lpvftc("replay", str(shared_data / ULOG.name), "--out", str(tmp_path / "r"), "--no-plot")
     assert res.returncode == 0, res.stderr
     s = json.loads((tmp_path / "r" / "summary.json").read_text())
     assert s["format"] == "ulog" and s["samples"] > 100
