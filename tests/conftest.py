@@ -18,6 +18,25 @@ ROOT = Path(__file__).resolve().parent.parent
 SHARED_DATA = ROOT.parent / "shared" / "data"
 
 
+def linear_plant(af, mass_kg, fault, dt):
+    """Exact ZOH discretisation of the design model plus the first-order motor lag:
+    z = [x (12); rotor command after the lag (4)], the rotor thrust being Km l lag.
+    Returns (F, G, d) with z+ = F z + G u_pwm + d."""
+    n = 16
+    A = np.zeros((n, n))
+    A[:12, :12] = model.state_matrix(af)
+    A[:12, 12:] = model.input_matrix(af, mass_kg, fault)
+    A[12:, 12:] = -af.omega_m_rad_s * np.eye(4)
+    B = np.zeros((n, 4))
+    B[12:, :] = af.omega_m_rad_s * np.eye(4)
+    d = np.zeros(n)
+    d[:12] = model.gravity_vector()[:, 0] * af.gravity_m_s2
+    big = np.zeros((n + 5, n + 5))
+    big[:n, :n], big[:n, n:n + 4], big[:n, n + 4] = A, B, d
+    E = scipy.linalg.expm(big * dt)
+    return E[:n, :n], E[:n, n:n + 4], E[:n, n + 4]
+
+
 def make_lqr_gainset(design_path: Path) -> GainSet:
     d = load_design(design_path)
     af = d.airframe.airframe

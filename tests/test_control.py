@@ -14,28 +14,13 @@ from companion import allocation, model, voltage
 from companion.control import (CONTROLLERS, Measurement, Setpoint, control_step,
                                initial_state, make_params)
 from companion.model import mixer
+import conftest
 
 DT = 0.01
 
 
 def linear_plant(af, mass_kg, fault, dt=DT):
-    """Exact ZOH discretisation of the design model plus the first-order motor lag:
-    z = [x (12); rotor command after the lag (4)], the rotor thrust being Km l lag."""
-    n = 16
-    A = np.zeros((n, n))
-    A[:12, :12] = model.state_matrix(af)
-    A[:12, 12:] = model.input_matrix(af, mass_kg, fault)
-    A[12:, 12:] = -af.omega_m_rad_s * np.eye(4)
-    B = np.zeros((n, 4))
-    B[12:, :] = af.omega_m_rad_s * np.eye(4)
-    d = np.zeros(n)
-    d[:12] = model.gravity_vector()[:, 0] * af.gravity_m_s2
-    big = np.zeros((n + 5, n + 5))
-    big[:n, :n] = A
-    big[:n, n:n + 4] = B
-    big[:n, n + 4] = d
-    E = scipy.linalg.expm(big * dt)
-    return E[:n, :n], E[:n, n:n + 4], E[:n, n + 4]
+    return conftest.linear_plant(af, mass_kg, fault, dt)
 
 
 def hover_z(af, mass_kg, fault):

@@ -517,21 +517,8 @@ def test_estimator_update_is_the_plain_numpy_one(airframe_cfg, controller_cfg, l
 
 
 def _linear_plant(af, mass_kg, fault, dt=DT):
-    """ZOH of the design model with the motor lag (as in test_control)."""
-    import scipy.linalg
-    n = 16
-    A = np.zeros((n, n))
-    A[:12, :12] = model.state_matrix(af)
-    A[:12, 12:] = model.input_matrix(af, mass_kg, fault)
-    A[12:, 12:] = -af.omega_m_rad_s * np.eye(4)
-    B = np.zeros((n, 4))
-    B[12:, :] = af.omega_m_rad_s * np.eye(4)
-    d = np.zeros(n)
-    d[:12] = model.gravity_vector()[:, 0] * af.gravity_m_s2
-    big = np.zeros((n + 5, n + 5))
-    big[:n, :n], big[:n, n:n + 4], big[:n, n + 4] = A, B, d
-    E = scipy.linalg.expm(big * dt)
-    return E[:n, :n], E[:n, n:n + 4], E[:n, n + 4]
+    from conftest import linear_plant
+    return linear_plant(af, mass_kg, fault, dt)
 
 
 @pytest.mark.parametrize("kind", ["baseline", "voltage-comp", "lpv", "lpv-nosm", "oracle"])
