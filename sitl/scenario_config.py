@@ -25,7 +25,6 @@ Schedule functions (all pure): `truth_at(sc, t)` -> sitl.plant.Truth, `voltage_a
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, fields
 from pathlib import Path
 

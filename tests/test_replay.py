@@ -14,7 +14,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from companion.mcaplog import read_messages  # noqa: E402
-from conftest import ROOT, SHARED_DATA  # noqa: E402
+from conftest import SHARED_DATA  # noqa: E402
 
 PY = sys.executable
 TLOG = SHARED_DATA / "dronekit-flight.tlog"
