@@ -153,7 +153,6 @@ def replay(log_path: Path, args) -> tuple[dict, list[dict]]:
     restarts = 0
     skipped_no_input = 0
     out_of_range_s = 0.0
-    sp = Setpoint(np.zeros(3), np.zeros(3), 0.0)
     for rec in records:
         kind = rec.kind
         if kind == "RESTART":

@@ -153,6 +153,19 @@ def min_gamma(A, B, G, q_diag, r_diag) -> float:
     return hi
 
 
+
+def _solve(prob, what: str) -> float:
+    """Solve with the project's solver; returns the wall time. The status is checked
+    (and reported) by the caller, so the solver's own warnings are silenced."""
+    t0 = time.perf_counter()
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            prob.solve(solver=SOLVER, **SOLVER_SETTINGS)
+    except cp.error.SolverError as exc:
+        raise SynthesisError(f"{what}: solver failed ({exc})") from None
+    return time.perf_counter() - t0
+
 def solve_controller(plants, q_diag, r_diag, gamma: float, margin: float, mode: str,
                      progress: Callable[[str], None] | None = None) -> ControllerSolution:
     """Solve (43)-(44) over the plant vertices [(A_a, B_a, G_a), ...] in `mode`.
@@ -215,14 +228,7 @@ def solve_controller(plants, q_diag, r_diag, gamma: float, margin: float, mode: 
     if progress is not None:
         progress(f"solving controller LMIs (43)-(44) with {SOLVER}: {len(cons) - 2 * nx} "
                  f"LMIs of size {size}, {nx} X, {nv} Y ...")
-    t0 = time.perf_counter()
-    try:
-        with warnings.catch_warnings():  # the status is reported, not warned about
-            warnings.simplefilter("ignore", UserWarning)
-            prob.solve(solver=SOLVER, **SOLVER_SETTINGS)
-    except cp.error.SolverError as exc:
-        raise SynthesisError(f"controller LMIs: solver failed ({exc})") from None
-    solve_s = time.perf_counter() - t0
+    solve_s = _solve(prob, "controller LMIs")
     if prob.status not in ACCEPTED_STATUS:
         raise SynthesisError(f"controller LMIs (43)-(44) are {prob.status} for these Q, R, "
                              f"gamma = {gamma:g}, margin = {margin:g}")
@@ -260,14 +266,7 @@ def solve_observer(A: np.ndarray, C: np.ndarray, decay_1_s: float, max_eig_1_s: 
         _sym(cp.bmat([[s * np.eye(nm), F.T], [F, s * np.eye(n)]])) >> 0,
     ]
     prob = cp.Problem(cp.Minimize(s), cons)
-    t0 = time.perf_counter()
-    try:
-        with warnings.catch_warnings():  # the status is reported, not warned about
-            warnings.simplefilter("ignore", UserWarning)
-            prob.solve(solver=SOLVER, **SOLVER_SETTINGS)
-    except cp.error.SolverError as exc:
-        raise SynthesisError(f"observer LMI (23): solver failed ({exc})") from None
-    solve_s = time.perf_counter() - t0
+    solve_s = _solve(prob, "observer LMI (23)")
     if prob.status not in ACCEPTED_STATUS:
         raise SynthesisError(f"observer LMI (23) is {prob.status} for decay "
                              f"{decay_1_s:g} 1/s and disk radius {max_eig_1_s:g} 1/s")

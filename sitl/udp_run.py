@@ -38,11 +38,11 @@ def run_udp(sc, scenario_arg: str, controller: str, seed: int, out: Path, gains_
     proxy = None
     if link:
         comp_port = free_udp_port()
-        proxy = subprocess.Popen([sys.executable, "-m", "sitl.netem", "--listen",
-                                  f"127.0.0.1:{comp_port}", "--to", f"127.0.0.1:{port}",
-                                  "--seed", str(seed), *link],
-                                 stdout=open(out / f"netem_{controller}.json", "w"),
-                                 stderr=subprocess.DEVNULL)
+        with open(out / f"netem_{controller}.json", "w") as counts:
+            proxy = subprocess.Popen([sys.executable, "-m", "sitl.netem", "--listen",
+                                      f"127.0.0.1:{comp_port}", "--to", f"127.0.0.1:{port}",
+                                      "--seed", str(seed), *link],
+                                     stdout=counts, stderr=subprocess.DEVNULL)
     sitl_log = out / f"sitl_{controller}.mcap"
     comp_log = out / f"companion_{controller}.mcap"
     py = sys.executable
