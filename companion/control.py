@@ -39,6 +39,7 @@ saturates (anti-windup).
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -228,21 +229,45 @@ def _weights_fast(d: Derived, eff: list[float], mass_kg: float) -> tuple[list[fl
     return mu, outside
 
 
-def initial_state(p: ControllerParams, meas: Measurement) -> ControllerState:
-    """State before the first step, at rest on the first measurement."""
+def initial_state(p: ControllerParams, meas: Measurement,
+                  carry: ControllerState | None = None,
+                  u_applied: np.ndarray | None = None) -> ControllerState:
+    """State before the first step, at rest on the first measurement.
+
+    After a gap in the telemetry (the shell re-initialises on a stale link, a restart or
+    a long gap), `carry` is the state from before it: what is still true of the vehicle
+    is kept (the announced mass, the fault estimate and whether a fault was detected),
+    everything tied to the old time line (filters, integrators, the gain in use) starts
+    afresh. `u_applied` (PWM, 4) is what the motors are known to be driven with at this
+    instant (the vehicle's report of its applied command, e.g. its failsafe's): the
+    motor-lag model and the previous command start from it instead of the hover trim,
+    so the first regressions see the input that really acted."""
     x = np.asarray(meas.x, dtype=float)
     x0 = np.where(np.abs(x) <= MEAS_LIMIT, x, 0.0)
     a = p.af.airframe
-    u_trim = np.full(N_MOTORS, a.hover_pwm(p.announced_mass_kg))
+    mass = p.announced_mass_kg
+    if carry is not None and math.isfinite(carry.mass_announced):
+        mass = carry.mass_announced
+    u0 = None if u_applied is None else np.asarray(u_applied, dtype=float)
+    if u0 is not None and u0.shape == (N_MOTORS,) and np.all(np.isfinite(u0)):
+        u_start = np.clip(u0, 0.0, a.pwm_max)
+    else:
+        u_start = np.full(N_MOTORS, a.hover_pwm(mass))
     estimating = p.kind in ("lpv", "lpv-nosm")
+    est = estimator.initial_state(x0) if estimating else None
+    t_detect = math.nan
+    if carry is not None and est is not None and carry.est is not None:
+        l_keep = np.clip(np.asarray(carry.est.l_hat, dtype=float), p.cfg.estimator.eff_min, 1.0)
+        if np.all(np.isfinite(l_keep)):
+            est = dataclasses.replace(est, l_hat=l_keep)
+            t_detect = carry.t_detect
     return ControllerState(
         t_s=meas.t_s, x_hat=x0, x_est=x0, P=state_estimator.initial_covariance(p.kf),
-        eps=np.zeros(N_INTEGRALS), u_prev=u_trim, lag=u_trim.copy(),
-        eff_model=np.ones(N_MOTORS), mass_model=p.announced_mass_kg,
-        v_filt=math.nan, vc_ratio=math.nan,
-        est=estimator.initial_state(x0) if estimating else None,
-        mass_announced=p.announced_mass_kg, suspect_since=np.full(N_MOTORS, math.nan),
-        t_detect=math.nan, G_prev=None, D0=None, steps=0)
+        eps=np.zeros(N_INTEGRALS), u_prev=u_start, lag=u_start.copy(),
+        eff_model=np.ones(N_MOTORS), mass_model=mass,
+        v_filt=math.nan if carry is None else carry.v_filt, vc_ratio=math.nan,
+        est=est, mass_announced=mass, suspect_since=np.full(N_MOTORS, math.nan),
+        t_detect=t_detect, G_prev=None, D0=None, steps=0)
 
 
 def _wrap(a: float) -> float:

@@ -286,3 +286,32 @@ def test_kalman_steady_state_is_the_converged_full_filter(airframe_cfg, controll
         xs, _ = se.step(p, xs, p.P_ss, B, u, y)
         xf, Pf = se.step(p, xf, Pf, B, u, np.where(np.arange(12) == 0, y, y), dt_s=DT + 1e-13)
     np.testing.assert_allclose(xs, xf, atol=1e-9)
+
+
+def test_reinit_keeps_what_is_still_true_and_starts_from_the_applied_command(airframe_cfg, controller_cfg, lqr_gains):
+    """After a telemetry gap the shell re-initialises with `carry`: the announced mass and
+    the fault estimate survive, the integrators and filters restart, and the lag model
+    starts from the command the vehicle reports applying, not from the hover trim."""
+    af, ctrl = airframe_cfg, controller_cfg
+    p = make_params("lpv", af, ctrl, lqr_gains(2), DT, af.airframe.mass_kg + 0.2)
+    meas = Measurement(t_s=0.0, x=np.zeros(12))
+    s = initial_state(p, meas)
+    dropped = af.airframe.mass_kg + 0.05
+    faulty = np.array([1.0, 0.7, 1.0, 1.0])
+    before = dataclasses.replace(
+        s, mass_announced=dropped, eps=np.ones(4),
+        est=dataclasses.replace(s.est, l_hat=faulty), t_detect=3.0)
+    applied = np.array([0.01, 0.02, 0.03, 0.5])         # 0.5 is beyond pwm_max: clipped
+    s2 = initial_state(p, meas, carry=before, u_applied=applied)
+    assert s2.mass_announced == dropped and s2.mass_model == dropped
+    np.testing.assert_array_equal(s2.est.l_hat, faulty)
+    assert s2.t_detect == 3.0
+    np.testing.assert_array_equal(s2.eps, np.zeros(4))
+    np.testing.assert_allclose(s2.lag, np.clip(applied, 0.0, af.airframe.pwm_max))
+    np.testing.assert_allclose(s2.u_prev, s2.lag)
+    # Without a report the start is the trim at the carried (not the take-off) mass.
+    s3 = initial_state(p, meas, carry=before)
+    np.testing.assert_allclose(s3.lag, af.airframe.hover_pwm(dropped))
+    # A non-finite report is ignored.
+    s4 = initial_state(p, meas, u_applied=np.array([np.nan, 0.0, 0.0, 0.0]))
+    np.testing.assert_allclose(s4.lag, af.airframe.hover_pwm(p.announced_mass_kg))
