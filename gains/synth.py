@@ -48,6 +48,13 @@ be), so that property is checked after the solve (gains.verify, tests).
 A = model.state_matrix(af) (12x12) does not depend on mass or effectiveness, so the
 observer LMI is the same at every vertex; it is solved once per distinct A.
 
+Speed: the controller LMIs are solved in independent blocks (solve_controller, decouple):
+with equal effectiveness on all motors the design model splits, in the input basis of the
+wrench channels, into the x, y, z and psi channels, and the optimum over block-diagonal
+X, W and block-structured Y is the optimum of the full problem (a symmetry argument, not
+an approximation). For scenario 2 that is LMIs of size 12, 12, 9 and 8 instead of ten of
+size 41: well under a second instead of 15-20 s, with the same objective.
+
 Solver: cvxpy with CLARABEL. This module is never imported by `companion`.
 """
 from __future__ import annotations
@@ -75,9 +82,13 @@ SOLVER = "CLARABEL"
 OBSERVER_FORM = "continuous (23)"
 ACCEPTED_STATUS = (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
 # CLARABEL stops at a relative duality gap of 1e-6 (default 1e-8, which it stalls just
-# short of on these LMIs, reporting "inaccurate"); feasibility stays at its 1e-8 default.
+# short of on these LMIs in mode "common", reporting "inaccurate", decomposed or not);
+# feasibility stays at its 1e-8 default.
 # The result is re-checked with numpy (gains.verify) before it is accepted.
 SOLVER_SETTINGS = {"tol_gap_rel": 1e-6}
+# Entries of the vertex data below this, relative to the matrix's largest, are round-off
+# (of B T) when the coupling graph of the block decomposition is built.
+COUPLING_TOL = 1e-12
 
 
 class SynthesisError(RuntimeError):
@@ -93,6 +104,7 @@ class ControllerSolution:
     status: str
     objective: float
     solve_s: float
+    blocks: tuple = ()   # the independent blocks the LMIs were solved in (Block)
 
 
 @dataclass(frozen=True)
@@ -166,8 +178,100 @@ def _solve(prob, what: str) -> float:
         raise SynthesisError(f"{what}: solver failed ({exc})") from None
     return time.perf_counter() - t0
 
+@dataclass(frozen=True)
+class Block:
+    """One independent piece of the controller LMIs: indices of the augmented states
+    (into x_a), of the exogenous inputs (into omega_a) and of the transformed inputs
+    (into w, v = T w) that only couple among themselves at every vertex."""
+    states: tuple[int, ...]
+    exo: tuple[int, ...]
+    inputs: tuple[int, ...]
+
+
+def _nonzero(M: np.ndarray) -> np.ndarray:
+    """Entries that are not round-off: |M_ab| > COUPLING_TOL max |M|."""
+    M = np.abs(np.asarray(M, dtype=float))
+    return M > COUPLING_TOL * max(float(M.max(initial=0.0)), 1e-300)
+
+
+def _partition(plants, T: np.ndarray, r_diag: np.ndarray) -> list[Block]:
+    """Connected components of the coupling graph (states, exogenous inputs, inputs
+    w = T^-1 v): an edge wherever A_j, B_j T, G_j (any vertex j) or T' R T couples two
+    nodes. One block with everything when some piece would lack an input or an
+    exogenous input (nothing to decouple then)."""
+    n, m = plants[0][1].shape
+    w = plants[0][2].shape[1]
+    parent = list(range(n + w + m))          # nodes: states, then exo, then inputs
+
+    def find(a):
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    def join(rows, cols, mask):
+        for a, b in zip(*np.nonzero(mask)):
+            ra, rb = find(rows + a), find(cols + b)
+            if ra != rb:
+                parent[max(ra, rb)] = min(ra, rb)
+
+    for A, B, G in plants:
+        join(0, 0, _nonzero(A) | _nonzero(A).T)
+        join(0, n + w, _nonzero(B @ T))
+        join(0, n, _nonzero(G))
+    join(n + w, n + w, _nonzero(T.T @ np.diag(r_diag) @ T))
+    groups: dict[int, list[int]] = {}
+    for node in range(n + w + m):
+        groups.setdefault(find(node), []).append(node)
+    blocks = []
+    for nodes in groups.values():
+        st = tuple(k for k in nodes if k < n)
+        ex = tuple(k - n for k in nodes if n <= k < n + w)
+        ins = tuple(k - n - w for k in nodes if k >= n + w)
+        if not st or not ex or not ins:
+            return [Block(tuple(range(n)), tuple(range(w)), tuple(range(m)))]
+        blocks.append(Block(st, ex, ins))
+    return sorted(blocks, key=lambda b: b.states[0])
+
+
+def decouple(plants, r_diag) -> tuple[np.ndarray, list[Block]]:
+    """Input basis T (v = T w, unit columns) and the finest partition of the controller
+    LMIs into independent blocks (see solve_controller).
+
+    Candidates for T: the identity and, for each vertex j, the inverse of B_j on its
+    input-carrying rows (when there are as many such rows as inputs), which maps the
+    inputs onto the wrench channels. The candidate with the most blocks wins. With equal
+    effectiveness on all motors (scenarios 2, 3) that is the four channels x (int e_x,
+    x, vx, theta, q), y (int e_y, y, vy, phi, p), z (int e_z, z, vz) and psi (int e_psi,
+    psi, r); with motors 1, 2 scheduled alone (scenario 1), z and psi stay coupled.
+    """
+    n, m = plants[0][1].shape
+    r = np.asarray(r_diag, dtype=float)
+    rows = np.flatnonzero(np.any([_nonzero(B).any(axis=1) for _, B, _ in plants], axis=0))
+    candidates = [np.eye(m)]
+    if len(rows) == m:
+        for _, B, _ in plants:
+            Bs = B[rows]
+            if np.linalg.cond(Bs) < 1e8:
+                T = np.linalg.inv(Bs)
+                candidates.append(T / np.linalg.norm(T, axis=0))
+    best = None
+    for T in candidates:
+        blocks = _partition(plants, T, r)
+        if best is None or len(blocks) > len(best[1]):
+            best = (T, blocks)
+    return best
+
+
+def _sym_sqrt(M: np.ndarray) -> np.ndarray:
+    """Symmetric square root of a symmetric positive definite matrix."""
+    lam, V = np.linalg.eigh((M + M.T) / 2)
+    return (V * np.sqrt(lam)) @ V.T
+
+
 def solve_controller(plants, q_diag, r_diag, gamma: float, margin: float, mode: str,
-                     progress: Callable[[str], None] | None = None) -> ControllerSolution:
+                     progress: Callable[[str], None] | None = None,
+                     decompose: bool = True) -> ControllerSolution:
     """Solve (43)-(44) over the plant vertices [(A_a, B_a, G_a), ...] in `mode`.
 
     Numerics: the LMIs are solved in diagonally scaled states x~ = S^-1 x, with
@@ -177,6 +281,18 @@ def solve_controller(plants, q_diag, r_diag, gamma: float, margin: float, mode: 
     congruence diag(S, I, I, I) Xi~ diag(S, I, I, I): the same LMIs, better conditioned.
     The margins are mapped so that the unscaled LMIs keep -margin I, and the objective
     is trace(W) = trace(S^-1 W~ S^-1) of the unscaled problem.
+
+    Block decomposition (`decompose`, exact): in the input basis v = T w of `decouple`,
+    with Y = T Y_w and R_w = T' R T, the column Y' R^1/2 of Xi becomes Y_w' R_w^1/2 up
+    to an orthogonal factor (both have the Gram matrix Y' R Y), so Xi keeps its
+    eigenvalues. When every vertex's A, B T, G and R_w (Q is diagonal) are block diagonal
+    on a partition of states, exogenous and transformed inputs, flipping the sign of one
+    block's states, inputs and exogenous inputs maps the problem onto itself; the LMIs
+    are convex and the objective linear, so the average of a solution over these sign
+    flips is a solution with the same objective, with X, W block diagonal and Y_w block
+    structured. Restricted to such solutions, every Xi is (after a permutation) the
+    direct sum of the blocks' Xi, so Xi <= -margin I holds iff it holds on every block:
+    the same optimum, in LMIs of size 12, 12, 9 and 8 instead of 41 for scenario 2.
     """
     if mode not in MODES:
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
@@ -196,45 +312,74 @@ def solve_controller(plants, q_diag, r_diag, gamma: float, margin: float, mode: 
     si = 1.0 / s
     scaled = [(si[:, None] * A * s[None, :], si[:, None] * B, si[:, None] * G)
               for A, B, G in plants]
-    Qh = np.diag(np.sqrt(q) * s)
-    Rh = np.diag(np.sqrt(r))
+    if decompose:
+        T, blocks = decouple(scaled, r)
+    else:
+        w = plants[0][2].shape[1]
+        T, blocks = np.eye(m), [Block(tuple(range(n)), tuple(range(w)), tuple(range(m)))]
+    Rw = T.T @ np.diag(r) @ T
     # Xi = L Xi~ L' with L = diag(S, I, I, I) >= min(1, min s) I, so Xi~ <= -margin~ I
     # implies Xi <= -margin I; X = S X~ S >= margin I iff X~ >= margin S^-2.
     margin_s = margin / min(1.0, float(s.min())) ** 2
 
     nx = 1 if mode == "common" else nv
-    Xs = [cp.Variable((n, n), symmetric=True, name=f"X{k}") for k in range(nx)]
-    Ws = [cp.Variable((n, n), symmetric=True, name=f"W{k}") for k in range(nx)]
-    Y = [cp.Variable((m, n), name=f"Y{i}") for i in range(nv)]
+    cons, sizes = [], []
+    # Per block b: X[b][k], W[b][k] (k over the distinct X), Y[b][i] (i over vertices).
+    Xs, Ws, Ys = [], [], []
+    objective = 0
+    for bi, blk in enumerate(blocks):
+        st, ex, ins = list(blk.states), list(blk.exo), list(blk.inputs)
+        nb = len(st)
+        Xb = [cp.Variable((nb, nb), symmetric=True, name=f"X{k}_{bi}") for k in range(nx)]
+        Wb = [cp.Variable((nb, nb), symmetric=True, name=f"W{k}_{bi}") for k in range(nx)]
+        Yb = [cp.Variable((len(ins), nb), name=f"Y{i}_{bi}") for i in range(nv)]
+        Xs.append(Xb), Ws.append(Wb), Ys.append(Yb)
+        sub = [(A[np.ix_(st, st)], (B @ T)[np.ix_(st, ins)], G[np.ix_(st, ex)])
+               for A, B, G in scaled]
+        Qh = np.diag(np.sqrt(q[st]) * s[st])
+        Rh = _sym_sqrt(Rw[np.ix_(ins, ins)])
+        size = 2 * nb + len(ex) + len(ins)
+        sizes.append(size)
 
-    def X(i):
-        return Xs[0 if mode == "common" else i]
+        def X(i):
+            return Xb[0 if mode == "common" else i]
 
-    size = n + plants[0][2].shape[1] + m + n
-    cons = []
-    for k in range(nx):
-        cons.append(_sym(Xs[k]) >> np.diag(margin * si ** 2))
-        # [[W, I], [I, X]] >= 0 holds in either coordinates (congruence by diag(S, S^-1)).
-        cons.append(_sym(cp.bmat([[Ws[k], np.eye(n)], [np.eye(n), Xs[k]]])) >> 0)
-    for i in range(nv):
-        for j in range(i, nv):
-            M = _xi(*scaled[j], X(i), Y[i], Qh, Rh, gamma)
-            if j != i:
-                M = M + _xi(*scaled[i], X(j), Y[j], Qh, Rh, gamma)
-            cons.append(_sym(M) << -margin_s * np.eye(size))
-    # trace(W) with W = S^-1 W~ S^-1.
-    objective = sum(cp.sum(cp.multiply(cp.diag(Wk), si ** 2)) for Wk in Ws)
+        for k in range(nx):
+            cons.append(_sym(Xb[k]) >> np.diag(margin * si[st] ** 2))
+            # [[W, I], [I, X]] >= 0 holds in either coordinates (congruence by diag(S, S^-1)).
+            cons.append(_sym(cp.bmat([[Wb[k], np.eye(nb)], [np.eye(nb), Xb[k]]])) >> 0)
+            # trace(W) with W = S^-1 W~ S^-1.
+            objective = objective + cp.sum(cp.multiply(cp.diag(Wb[k]), si[st] ** 2))
+        for i in range(nv):
+            for j in range(i, nv):
+                M = _xi(*sub[j], X(i), Yb[i], Qh, Rh, gamma)
+                if j != i:
+                    M = M + _xi(*sub[i], X(j), Yb[j], Qh, Rh, gamma)
+                cons.append(_sym(M) << -margin_s * np.eye(size))
     prob = cp.Problem(cp.Minimize(objective), cons)
     if progress is not None:
-        progress(f"solving controller LMIs (43)-(44) with {SOLVER}: {len(cons) - 2 * nx} "
-                 f"LMIs of size {size}, {nx} X, {nv} Y ...")
+        n_lmi = nv * (nv + 1) // 2
+        progress(f"solving controller LMIs (43)-(44) with {SOLVER}: {n_lmi} LMIs of size "
+                 f"{sum(sizes)}, {nx} X, {nv} Y, in {len(blocks)} independent block(s) of "
+                 f"size {', '.join(map(str, sizes))} ...")
     solve_s = _solve(prob, "controller LMIs")
     if prob.status not in ACCEPTED_STATUS:
         raise SynthesisError(f"controller LMIs (43)-(44) are {prob.status} for these Q, R, "
                              f"gamma = {gamma:g}, margin = {margin:g}")
+    # Back to full matrices: block-diagonal X~, W~; Y~ = T Y_w.
+    Xt = [np.zeros((n, n)) for _ in range(nx)]
+    Wt = [np.zeros((n, n)) for _ in range(nx)]
+    Yw = [np.zeros((m, n)) for _ in range(nv)]
+    for blk, Xb, Wb, Yb in zip(blocks, Xs, Ws, Ys):
+        ss = np.ix_(blk.states, blk.states)
+        for k in range(nx):
+            Xt[k][ss] = (Xb[k].value + Xb[k].value.T) / 2
+            Wt[k][ss] = (Wb[k].value + Wb[k].value.T) / 2
+        for i in range(nv):
+            Yw[i][np.ix_(blk.inputs, blk.states)] = Yb[i].value
     S, Si = np.diag(s), np.diag(si)
-    Xv = [S @ ((Xk.value + Xk.value.T) / 2) @ S for Xk in Xs]
-    Wv = [Si @ ((Wk.value + Wk.value.T) / 2) @ Si for Wk in Ws]
+    Xv = [S @ Xk @ S for Xk in Xt]
+    Wv = [Si @ Wk @ Si for Wk in Wt]
     # W enters no other constraint: where the solver's tolerance leaves W - X^-1 slightly
     # indefinite, raise W by that amount times I (a valid, negligibly looser cost bound).
     for k in range(nx):
@@ -243,11 +388,12 @@ def solve_controller(plants, q_diag, r_diag, gamma: float, margin: float, mode: 
             Wv[k] = Wv[k] + (-gap * (1 + 1e-6) + 1e-12 * np.abs(Wv[k]).max()) * np.eye(n)
     Xl = [Xv[0 if mode == "common" else i] for i in range(nv)]
     Wl = [Wv[0 if mode == "common" else i] for i in range(nv)]
-    Yl = [np.array(Yi.value) @ S for Yi in Y]
+    Yl = [T @ Yi @ S for Yi in Yw]
     # K_i = Y_i X_i^-1 (49); X symmetric, so K' = X^-1 Y'.
     Kl = [np.linalg.solve(Xi, Yi.T).T for Xi, Yi in zip(Xl, Yl)]
     return ControllerSolution(X=Xl, Y=Yl, W=Wl, K=Kl, status=prob.status,
-                              objective=float(prob.value), solve_s=solve_s)
+                              objective=float(prob.value), solve_s=solve_s,
+                              blocks=tuple(blocks))
 
 
 def solve_observer(A: np.ndarray, C: np.ndarray, decay_1_s: float, max_eig_1_s: float,

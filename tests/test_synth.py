@@ -7,7 +7,9 @@
   grid and at random points of the box, evaluated here, not by gains.verify;
 - scheduling weights: non-negative, summing to one, one-hot at the vertices, and the
   1/m mass coordinate makes sum mu_i B_i the exact B(m, eff);
-- observer (LMI (23) + disk): decay >= alpha, poles in the disk, Euler step Schur.
+- observer (LMI (23) + disk): decay >= alpha, poles in the disk, Euler step Schur;
+- block decomposition: the blocks are the physical channels, a coupled plant stays whole,
+  and the block solution is the optimum of the full 41x41 LMIs and satisfies them.
 """
 from __future__ import annotations
 
@@ -23,7 +25,7 @@ import gains
 from companion import model, scheduling
 from companion.config import STATE_NAMES, load_airframe, load_design
 from companion.gainfile import parse_document
-from gains import synth
+from gains import synth, verify
 
 DESIGN_DIR = Path(gains.__file__).resolve().parent / "config"
 GRID = 21
@@ -266,3 +268,88 @@ def test_shipped_design_is_feasible_at_every_vertex(name):
             "has eigenvalues on the imaginary axis)")
         P = game_are_hamiltonian(A, B, G, np.diag(w.q_diag), np.diag(w.r_diag), w.gamma)
         assert np.linalg.eigvalsh(P).min() > 0, f"{name}: vertex {v.bits}: P not positive"
+
+
+# --------------------------------------------------------------------------- decomposition
+
+
+def _vertex_plants(name):
+    design = load_design(DESIGN_DIR / f"{name}.toml")
+    af, w = design.airframe.airframe, design.weights
+    verts = scheduling.vertex_table(design.variables, design.airframe.battery,
+                                    w.nominal_mass_kg)
+    return design, [model.augmented(af, v.mass_kg, v.eff, scaled=True) for v in verts]
+
+
+def _channel(*names):
+    """Indices into x_a = [int e_x, int e_y, int e_z, int e_psi; x] of a channel's states."""
+    integral = {"x": 0, "y": 1, "z": 2, "psi": 3}
+    out = []
+    for s in names:
+        out.append(integral[s[4:]] if s.startswith("int_") else
+                   model.N_INTEGRALS + STATE_NAMES.index(s))
+    return tuple(sorted(out))
+
+
+X_CHANNEL = _channel("int_x", "x", "vx", "theta", "q")
+Y_CHANNEL = _channel("int_y", "y", "vy", "phi", "p")
+Z_CHANNEL = _channel("int_z", "z", "vz")
+PSI_CHANNEL = _channel("int_psi", "psi", "r")
+
+
+@pytest.mark.parametrize("name, channels", [
+    # All four motors share one effectiveness: the four wrench channels decouple.
+    ("scenario2", [X_CHANNEL, Y_CHANNEL, Z_CHANNEL, PSI_CHANNEL]),
+    ("scenario3", [X_CHANNEL, Y_CHANNEL, Z_CHANNEL, PSI_CHANNEL]),
+    # Motors 1, 2 alone lose effectiveness: thrust and yaw stay coupled.
+    ("scenario1", [X_CHANNEL, Y_CHANNEL, tuple(sorted(Z_CHANNEL + PSI_CHANNEL))]),
+])
+def test_decouple_finds_the_physical_channels(name, channels):
+    design, plants = _vertex_plants(name)
+    T, blocks = synth.decouple(plants, design.weights.r_diag)
+    assert sorted(b.states for b in blocks) == sorted(channels)
+    assert abs(np.linalg.det(T)) > 1e-6
+    # Each block's inputs and exogenous inputs drive its states only, at every vertex.
+    for A, B, G in plants:
+        for b in blocks:
+            rest = [k for k in range(model.N_AUG) if k not in b.states]
+            BT = B @ T
+            assert np.abs(A[np.ix_(rest, b.states)]).max() == 0
+            assert np.abs(BT[np.ix_(rest, b.inputs)]).max() < 1e-12 * np.abs(BT).max()
+            assert np.abs(G[np.ix_(rest, b.exo)]).max() == 0
+
+
+def test_decouple_keeps_a_coupled_plant_whole(hover_plant):
+    # A random change of state coordinates couples every state with every other.
+    A, B, G = hover_plant
+    V = np.linalg.qr(np.random.default_rng(3).standard_normal((16, 16)))[0]
+    T, blocks = synth.decouple([(V.T @ A @ V, V.T @ B, V.T @ G)], R_TEST)
+    assert len(blocks) == 1 and blocks[0].states == tuple(range(16))
+
+
+@pytest.fixture(scope="module")
+def scenario1_both_ways():
+    design, plants = _vertex_plants("scenario1")
+    w = design.weights
+    return design, plants, [synth.solve_controller(plants, w.q_diag, w.r_diag, w.gamma,
+                                                   w.margin, "paper", decompose=d)
+                            for d in (True, False)]
+
+
+def test_decomposed_lmis_have_the_optimum_of_the_full_lmis(scenario1_both_ways):
+    """Paper mode (a unique optimum): the block solution equals the one of the full
+    41x41 LMIs, and it satisfies the full printed LMIs with their margin."""
+    design, plants, (blockwise, full) = scenario1_both_ways
+    assert len(blockwise.blocks) == 3 and len(full.blocks) == 1
+    assert blockwise.objective == pytest.approx(full.objective, rel=1e-4)
+    for Kb, Kf in zip(blockwise.K, full.K):
+        assert rel(Kb, Kf) < 1e-3
+    w = design.weights
+    worst = verify.controller_lmi_worst(plants, blockwise.X, blockwise.Y, w.q_diag,
+                                        w.r_diag, w.gamma, w.margin)
+    assert worst <= verify.LMI_TOL
+    # X is block diagonal on the channels, not merely close to it.
+    X = blockwise.X[0]
+    for b in blockwise.blocks:
+        rest = [k for k in range(model.N_AUG) if k not in b.states]
+        assert np.abs(X[np.ix_(b.states, rest)]).max() == 0
