@@ -44,7 +44,7 @@ Observer, the continuous-time LMI (23), not the discrete Stein form (19) (defect
     minimise ||F||_2 (the LMIs are homogeneous in (T, F); T >= I fixes the scale),
 Ko = T^-1 F. The disk bounds the observer poles for its 0.01 s Euler step. The disk
 |s| <= r alone does not make I + dt (A - Ko C) Schur (a pole at -alpha + j r would not
-be), so that property is checked after the solve (gains.verify, tests).
+be), so that property is checked after the solve (companion.certificate, tests).
 A = model.state_matrix(af) (12x12) does not depend on mass or effectiveness, so the
 observer LMI is the same at every vertex; it is solved once per distinct A.
 
@@ -76,7 +76,7 @@ import scipy.linalg
 from companion import model, scheduling
 from companion.config import ConfigError, DesignConfig, STATE_NAMES, load_design, read_toml
 from companion.gainfile import FORMAT, MODES, GainFileError, parse_document
-from gains import verify
+from companion import certificate
 
 SOLVER = "CLARABEL"
 OBSERVER_FORM = "continuous (23)"
@@ -84,7 +84,7 @@ ACCEPTED_STATUS = (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
 # CLARABEL stops at a relative duality gap of 1e-6 (default 1e-8, which it stalls just
 # short of on these LMIs in mode "common", reporting "inaccurate", decomposed or not);
 # feasibility stays at its 1e-8 default.
-# The result is re-checked with numpy (gains.verify) before it is accepted.
+# The result is re-checked with numpy (companion.certificate) before it is accepted.
 SOLVER_SETTINGS = {"tol_gap_rel": 1e-6}
 # Entries of the vertex data below this, relative to the matrix's largest, are round-off
 # (of B T) when the coupling graph of the block decomposition is built.
@@ -435,7 +435,7 @@ def synthesize(design: DesignConfig, mode: str,
 
     `progress`, if given, is called with one line per step (with elapsed seconds).
     Raises SynthesisError when an LMI is infeasible, the solver fails, or the result
-    does not pass the numpy checks of gains.verify (stability and certificates).
+    does not pass the numpy checks of companion.certificate (stability, certificates).
     """
     if mode not in MODES:
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
@@ -458,7 +458,7 @@ def synthesize(design: DesignConfig, mode: str,
         f"objective sum trace(W) = {ctrl.objective:.6g}")
 
     measured_idx = [STATE_NAMES.index(s) for s in design.observer.measured]
-    C = verify.measurement_matrix(measured_idx)
+    C = certificate.measurement_matrix(measured_idx)
     say(f"solving observer LMIs ({OBSERVER_FORM}), {len(measured_idx)} measured states ...")
     observers, cache, obs_s = [], {}, 0.0
     for v in vertices:
@@ -472,10 +472,10 @@ def synthesize(design: DesignConfig, mode: str,
     say(f"observer LMIs {observers[0].status} in {obs_s:.2f} s "
         f"({len(cache)} distinct problem(s) for {nv} vertices)")
 
-    say(f"grid check: {verify.GRID_POINTS} points per variable ...")
+    say(f"grid check: {certificate.GRID_POINTS} points per variable ...")
     K = np.stack(ctrl.K)
-    points = verify.grid_points(design.variables, bat, w.nominal_mass_kg)
-    worst = verify.closed_loop_worst(af, design.variables, bat, K, points)
+    points = certificate.grid_points(design.variables, bat, w.nominal_mass_kg)
+    worst = certificate.closed_loop_worst(af, design.variables, bat, K, points)
     say(f"grid check done: {len(points)} points, worst real part {worst:.4g}")
 
     doc = {
@@ -502,12 +502,12 @@ def synthesize(design: DesignConfig, mode: str,
         "solver": {"name": SOLVER, "status": ctrl.status,
                    "controller_solve_s": ctrl.solve_s, "observer_solve_s": obs_s,
                    "objective": ctrl.objective, "cvxpy_version": cp.__version__},
-        "check": {"grid_points_per_var": verify.GRID_POINTS, "worst_real_part": worst},
+        "check": {"grid_points_per_var": certificate.GRID_POINTS, "worst_real_part": worst},
     }
     # The same numpy checks `lpvftc verify` runs: a document this returns verifies.
     try:
         gs = parse_document(doc, design.source)
-        rows = verify.check_document(doc, gs, design.source)
+        rows = certificate.check_document(doc, gs, design.source)
     except GainFileError as exc:  # pragma: no cover - a bug in the document above
         raise SynthesisError(f"generated document is malformed: {exc}") from None
     failed = [r for r in rows if not r.ok]
