@@ -42,6 +42,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -301,23 +302,44 @@ def _gd_input(p: ControllerParams, mass_kg: float, eff: np.ndarray) -> np.ndarra
     return kf.gd_sel * (rows * eff)
 
 
-def control_step(s: ControllerState, meas: Measurement, sp: Setpoint, p: ControllerParams,
-                 dt_s: float, oracle: OracleTruth | None = None,
-                 u_applied: np.ndarray | None = None
-                 ) -> tuple[StepOutput, ControllerState]:
-    """One step. `u_applied` (PWM, 4) is the command that actually drove the motors over
-    the last period when it is known from elsewhere (log replay: the logged command or
-    the autopilot's motor outputs); None means the one this controller sent; NaN values
-    mean unknown, and then the estimator, which needs the input, is not updated.
+class Estimate(NamedTuple):
+    """What the estimation part of the step (`estimate_step`) finds: the fields of
+    StepOutput of the same names, then the ones the command part and the next step
+    take over (state fields and the scheduling point)."""
+    x_hat: np.ndarray             # (12,)
+    voltage_v: float              # filtered, NaN if never received
+    eff_v: float                  # voltage-derived effectiveness (clamped)
+    eff_v_outside: bool
+    l_hat: np.ndarray             # (4,) fault estimate (ones when not estimating)
+    eff_used: np.ndarray          # (4,) effectiveness used to allocate (and model B)
+    mass_kg: float                # mass used
+    mass_source: str
+    mass_est_kg: float
+    detected: bool
+    t_detect: float
+    estimator_reset: str
+    rejected_fields: int
+    # for the command part and the next step
+    t_s: float
+    P: np.ndarray                 # (12,12) Kalman covariance
+    x_est: np.ndarray             # (12,) what the fault estimator saw
+    lag: np.ndarray               # (4,) motor-lag model state
+    u_last: list                  # (4,) the command that drove the motors, PWM floats
+    est: estimator.EstimatorState | None
+    mass_announced: float
+    suspect_since: np.ndarray
+    eff_sched: list | None        # (4,) effectiveness of the gain schedule (floats)
+    eff_model: np.ndarray         # (4,) effectiveness the command is allocated with
+    v_valid: bool                 # this sample carried a valid voltage
 
-    The arithmetic on 4-vectors runs on Python floats and the products of matrices on
-    numpy, in the order of the equations, so the results are those of the plain numpy
-    form bit for bit (tests/test_speed_equivalence.py)."""
+
+def _estimate(s: ControllerState, meas: Measurement, p: ControllerParams, dt_s: float,
+              oracle: OracleTruth | None, u_applied) -> Estimate:
+    """Steps 1-6 and the scheduling point of step 7 of `control_step`: everything that
+    does not depend on the command computed in this step."""
     a = p.af.airframe
     cfg = p.cfg
     kind = p.kind
-    d = p.derived
-    pwm_max = a.pwm_max
     y = np.asarray(meas.x, dtype=float)
     plausible = np.abs(y) <= MEAS_LIMIT
     complete = np.count_nonzero(plausible) == y.size     # every state measured, plausible
@@ -416,6 +438,7 @@ def control_step(s: ControllerState, meas: Measurement, sp: Setpoint, p: Control
     detected = math.isfinite(t_detect)
 
     # 7. Scheduling point: what this controller believes.
+    eff_sched = None
     if kind in ("baseline", "voltage-comp"):
         eff_used = np.ones(N_MOTORS)
         mass_used, mass_source = p.announced_mass_kg, "announced"
@@ -436,12 +459,30 @@ def control_step(s: ControllerState, meas: Measurement, sp: Setpoint, p: Control
             mass_used, mass_source = mass_est, "estimated"
         else:
             mass_used, mass_source = p.gains.nominal_mass_kg, "nominal"
+    # the effectiveness the command is allocated with, and the next step's model B
+    eff_model = eff_used if kind not in ("baseline", "voltage-comp") else np.ones(N_MOTORS)
+    return Estimate(x_hat, v_filt, eff_v, eff_v_out, l_hat, eff_used, mass_used, mass_source,
+                    mass_est, detected, t_detect, reset, rejected, t, P, x_est, lag, u_last,
+                    est, mass_announced, suspect_since, eff_sched, eff_model, v_valid)
 
+
+def _command(s: ControllerState, e: Estimate, meas: Measurement, sp: Setpoint,
+             p: ControllerParams, dt_s: float) -> tuple[StepOutput, ControllerState]:
+    """The rest of step 7 and step 8 of `control_step`: gain schedule, smooth switching,
+    control law, allocation, voltage compensation and integrators, from the estimate."""
+    a = p.af.airframe
+    cfg = p.cfg
+    kind = p.kind
+    d = p.derived
+    pwm_max = a.pwm_max
+    x_hat, detected, t_detect, t = e.x_hat, e.detected, e.t_detect, e.t_s
+    mass_used, eff_used, alloc_eff = e.mass_kg, e.eff_used, e.eff_model
+    mass_announced, v_filt = e.mass_announced, e.voltage_v
     if kind in ("baseline", "voltage-comp"):
         mu, outside = np.zeros(len(p.gains.vertices)), False
         K, G_sched = p.K_b, p.G_b
     else:
-        mu_list, outside = _weights_fast(d, eff_sched, mass_used)
+        mu_list, outside = _weights_fast(d, e.eff_sched, mass_used)
         mu = np.array(mu_list)
         K = (mu @ d.K_rows).reshape(d.K_shape)                # scheduling.interpolate
         G_sched = (p.km_mix_v * (mu @ p.vertex_eff)) @ K      # Km pwm_max Mix diag(l) K
@@ -484,11 +525,10 @@ def control_step(s: ControllerState, meas: Measurement, sp: Setpoint, p: Control
     trim_mass = mass_used if cfg.switching.trim_feedforward else p.gains.nominal_mass_kg
     w = G @ x_a
     w[0] += trim_mass * a.gravity_m_s2
-    alloc_eff = eff_used if kind not in ("baseline", "voltage-comp") else np.ones(N_MOTORS)
     u, saturated = allocation.allocate_pwm(p.km_mix, alloc_eff, w, pwm_max, p.alloc_weight)
     vc_ratio = s.vc_ratio
     if kind == "voltage-comp" and math.isfinite(v_filt):
-        ratio = voltage.comp_ratio(cfg.voltage_comp, meas.voltage_v if v_valid else v_filt)
+        ratio = voltage.comp_ratio(cfg.voltage_comp, meas.voltage_v if e.v_valid else v_filt)
         vc_ratio = voltage.lowpass(s.vc_ratio, ratio, 1.0 / (2.0 * math.pi * cfg.voltage_comp.lpf_hz),
                                    dt_s)
         lift = voltage.lift_max(cfg.voltage_comp, vc_ratio)
@@ -507,16 +547,57 @@ def control_step(s: ControllerState, meas: Measurement, sp: Setpoint, p: Control
         eps = np.array([ei + dt_s * de for ei, de in zip(eps_list, e_int)])
 
     out = frozen_new(StepOutput, {
-        "u_pwm": u, "x_hat": x_hat, "voltage_v": v_filt, "eff_v": eff_v,
-        "eff_v_outside": eff_v_out, "l_hat": l_hat, "eff_used": eff_used,
-        "mass_kg": mass_used, "mass_source": mass_source, "mass_est_kg": mass_est,
+        "u_pwm": u, "x_hat": x_hat, "voltage_v": v_filt, "eff_v": e.eff_v,
+        "eff_v_outside": e.eff_v_outside, "l_hat": e.l_hat, "eff_used": eff_used,
+        "mass_kg": mass_used, "mass_source": e.mass_source, "mass_est_kg": e.mass_est_kg,
         "mu": mu, "sched_outside": outside, "K": K, "G": G, "switch_factor": switch_factor,
         "detected": detected, "t_detect": t_detect, "saturated": saturated,
-        "estimator_reset": reset, "rejected_fields": rejected})
+        "estimator_reset": e.estimator_reset, "rejected_fields": e.rejected_fields})
     new = frozen_new(ControllerState, {
-        "t_s": t, "x_hat": x_hat, "x_est": x_est, "P": P, "eps": eps, "u_prev": u,
-        "lag": lag, "eff_model": alloc_eff, "mass_model": mass_used, "v_filt": v_filt,
-        "vc_ratio": vc_ratio, "est": est, "mass_announced": mass_announced,
-        "suspect_since": suspect_since, "t_detect": t_detect, "G_prev": G, "D0": D0,
+        "t_s": t, "x_hat": x_hat, "x_est": e.x_est, "P": e.P, "eps": eps, "u_prev": u,
+        "lag": e.lag, "eff_model": alloc_eff, "mass_model": mass_used, "v_filt": v_filt,
+        "vc_ratio": vc_ratio, "est": e.est, "mass_announced": mass_announced,
+        "suspect_since": e.suspect_since, "t_detect": t_detect, "G_prev": G, "D0": D0,
         "steps": s.steps + 1})
     return out, new
+
+
+def control_step(s: ControllerState, meas: Measurement, sp: Setpoint, p: ControllerParams,
+                 dt_s: float, oracle: OracleTruth | None = None,
+                 u_applied: np.ndarray | None = None
+                 ) -> tuple[StepOutput, ControllerState]:
+    """One step: the estimation part (`estimate_step`'s), then the command part from its
+    estimate. `u_applied` (PWM, 4) is the command that actually drove the motors over
+    the last period when it is known from elsewhere (log replay: the logged command or
+    the autopilot's motor outputs); None means the one this controller sent; NaN values
+    mean unknown, and then the estimator, which needs the input, is not updated.
+
+    The arithmetic on 4-vectors runs on Python floats and the products of matrices on
+    numpy, in the order of the equations, so the results are those of the plain numpy
+    form bit for bit (tests/test_speed_equivalence.py)."""
+    return _command(s, _estimate(s, meas, p, dt_s, oracle, u_applied), meas, sp, p, dt_s)
+
+
+def estimate_step(s: ControllerState, meas: Measurement, p: ControllerParams, dt_s: float,
+                  u_applied: np.ndarray | None = None, oracle: OracleTruth | None = None
+                  ) -> tuple[Estimate, ControllerState]:
+    """The estimation part of `control_step` alone (log replay: the command that drove
+    the motors comes from the log, so the gain schedule, the control law and the
+    allocation are not needed). The estimate is control_step's, bit for bit.
+
+    The new state is the one control_step returns in every field the estimation reads
+    at the next step (the estimates and filters, mass_model and eff_model = the mass and
+    effectiveness used), except u_prev: here it is the command that drove the motors
+    (u_applied, or the previous u_prev when that is unknown), where control_step holds
+    its own command. The next step reads u_prev only when its own u_applied is unknown;
+    a caller that may step on with an unknown input must take control_step for the
+    steps before (companion.replay does, by re-running them). The command part's own
+    fields (eps, G_prev, D0, vc_ratio) are carried unchanged."""
+    e = _estimate(s, meas, p, dt_s, oracle, u_applied)
+    new = frozen_new(ControllerState, {
+        "t_s": e.t_s, "x_hat": e.x_hat, "x_est": e.x_est, "P": e.P, "eps": s.eps,
+        "u_prev": np.array(e.u_last), "lag": e.lag, "eff_model": e.eff_model,
+        "mass_model": e.mass_kg, "v_filt": e.voltage_v, "vc_ratio": s.vc_ratio,
+        "est": e.est, "mass_announced": e.mass_announced, "suspect_since": e.suspect_since,
+        "t_detect": e.t_detect, "G_prev": s.G_prev, "D0": s.D0, "steps": s.steps + 1})
+    return e, new
