@@ -19,6 +19,7 @@ SUBCOMMANDS = {
     "sitl": ("sitl.vehicle", "run the simulated quadrotor as a MAVLink vehicle over UDP"),
     "companion": ("companion.app", "fly a vehicle over MAVLink (SITL or a real autopilot)"),
     "replay": ("companion.replay", "run the estimator over a logged flight (MCAP, tlog, ULog)"),
+    "bench": ("sitl.bench", "measure hot-path speed and flight quality against the peers"),
 }
 
 USAGE = "usage: lpvftc {" + ",".join(SUBCOMMANDS) + "} [options]\n\n" + "\n".join(

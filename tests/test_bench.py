@@ -1,0 +1,252 @@
+"""`lpvftc bench --quick`: the structure and the internal consistency of its JSON.
+
+The figures themselves are times on a shared machine: nothing here asserts a speed.
+What is asserted would fail if the bench were wrong: counts as asked, p50 <= p99,
+every statistic and every lpv/peer ratio recomputed from the raw per-seed values the
+JSON holds, every target's verdict recomputed from its figure and limit.
+"""
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import ROOT
+from sitl import bench
+
+BENCH_TIMEOUT_S = 1200          # the quick run takes about a minute; a loaded box more
+
+
+def lpvftc(*args, timeout=120):
+    return subprocess.run([sys.executable, "-m", "companion.cli", *args], capture_output=True,
+                          text=True, timeout=timeout, cwd=ROOT)
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench") / "bench.json"
+    res = lpvftc("bench", "--quick", "--json", str(out), timeout=BENCH_TIMEOUT_S)
+    assert res.returncode == 0, res.stderr[-2000:]
+    return json.loads(out.read_text()), res.stdout
+
+
+def close(a, b, rel=1e-12):
+    return a is None and b is None or (a is not None and b is not None
+                                       and math.isclose(a, b, rel_tol=rel, abs_tol=1e-300))
+
+
+def walk_percentiles(node, where=""):
+    """Every dict holding both p50 and p99, with where it is."""
+    if isinstance(node, dict):
+        if "p50" in node and "p99" in node:
+            yield where, node
+        for k, v in node.items():
+            yield from walk_percentiles(v, f"{where}.{k}")
+    elif isinstance(node, list):
+        for i, v in enumerate(node):
+            yield from walk_percentiles(v, f"{where}[{i}]")
+
+
+def test_stages_machine_and_table(quick):
+    doc, stdout = quick
+    assert doc["quick"] is True
+    assert "synth" not in doc["stages"] and "synth_s" not in doc          # --quick
+    for key in ("control_step_us", "loop_latency_us", "sim_rtf", "lockstep_rtf",
+                "replay_rate", "quality", "targets"):
+        assert key in doc, key
+    m = doc["machine"]
+    assert m["cores"] >= 1 and m["python"] and m["numpy"] == np.__version__
+    assert m["git_commit"] is None or len(m["git_commit"]) == 40
+    for title in ("## control_step_us", "## loop_latency_us", "## sim_rtf", "## quality",
+                  "## targets"):
+        assert title in stdout
+
+
+def test_every_p50_at_most_its_p99(quick):
+    doc, _ = quick
+    found = list(walk_percentiles(doc))
+    assert len(found) >= 10
+    for where, s in found:
+        if s["p50"] is None:
+            continue
+        assert s["p50"] <= s["p99"], where
+        if "min" in s and "max" in s:
+            assert s["min"] <= s["p50"] and s["p99"] <= s["max"], where
+
+
+def test_control_step_counts_and_parts(quick):
+    doc, _ = quick
+    cs = doc["control_step_us"]
+    assert cs["seeds"] == [1]
+    for c in ("lpv", "baseline"):
+        s = cs["controllers"][c]
+        # one timing per step of the closed loop, all of them
+        assert s["n"] == sum(s["steps_per_run"]) == 3001
+        assert close(s["fraction_of_period_p50"], s["p50"] / cs["period_us"])
+        assert 0.0 < s["share_of_sim_wall"] < 1.0
+    assert close(cs["ratio_lpv_to_baseline_p50"],
+                 cs["controllers"]["lpv"]["p50"] / cs["controllers"]["baseline"]["p50"])
+    parts = cs["parts"]
+    assert parts["recorded_from"]["same_flight_as_timed_run"] is True
+    for p in bench.PARTS:
+        s = parts[p]
+        assert "skipped" not in s, (p, s)
+        # whole passes over the recorded inputs, at least min_samples calls
+        assert s["n"] >= parts["min_samples"] and s["n"] % s["inputs"] == 0, p
+        assert s["inputs"] >= 2999, p              # one call per step (not the first)
+    assert parts["gain"]["matches_step_K"] == parts["gain"]["inputs"]
+    assert close(parts["sum_of_p50"], sum(parts[p]["p50"] for p in bench.PARTS))
+
+
+def test_loop_latency_counts_and_rate_search(quick):
+    doc, _ = quick
+    ll = doc["loop_latency_us"]
+    runs = list(ll["at_100hz"].values()) + ll["search"]
+    assert "lpv" in ll["at_100hz"] and ll["search"]
+    for r in runs:
+        assert r["answered"] + r["missing"] == r["samples"]
+        assert r["missed"] == r["late"] + r["missing"] and r["late"] <= r["answered"]
+        assert r["latency_us"]["n"] == r["answered"]
+    assert ll["search"][0]["rate_hz"] == bench.RATE_START_HZ
+    tol = ll["miss_tolerance"]
+    for r in ll["search"]:
+        assert r["sustained"] == (r["missed"] <= math.floor(tol * r["samples"]))
+    sustained = [r["rate_hz"] for r in ll["search"] if r["sustained"]]
+    assert ll["max_sustained_hz"] == (max(sustained) if sustained else None)
+    failing = [r["rate_hz"] for r in ll["search"] if not r["sustained"]]
+    assert all(f > ll["max_sustained_hz"] for f in failing if sustained)
+    zero = [r["rate_hz"] for r in ll["search"] if r["missed"] == 0]
+    assert ll["max_hz_zero_misses"] == (max(zero) if zero else None)
+
+
+def test_rtf_and_replay(quick):
+    doc, _ = quick
+    sr = doc["sim_rtf"]
+    assert set(sr["controllers"]) == set(bench.QUALITY_CONTROLLERS)
+    for v in sr["controllers"].values():
+        assert len(v["wall_s"]) == sr["repeats"] == 1
+        assert all(close(r, sr["sim_s"] / w) for r, w in zip(v["rtf"], v["wall_s"]))
+        assert close(v["median"], float(np.median(v["rtf"])))
+    lpv = doc["lockstep_rtf"]["controllers"]["lpv"]
+    assert lpv["steps"] == 3001 and lpv["rtf"] > 0
+    rp = doc["replay_rate"]
+    assert rp["companion_mcap"]["samples"] == lpv["steps"]      # one sample per step
+    assert "skipped" in rp["tlog"] or rp["tlog"]["samples"] > 0
+
+
+def test_quality_statistics_recomputed_from_per_seed_values(quick):
+    doc, _ = quick
+    q = doc["quality"]
+    assert q["seeds"] == [1, 2, 3]
+    assert set(q["scenarios"]) == {"1", "2", "3"}
+    assert q["runs"] == 3 * 3 * len(bench.QUALITY_CONTROLLERS)
+    for n, sc in q["scenarios"].items():
+        assert set(sc["controllers"]) == set(bench.QUALITY_CONTROLLERS), n
+        for c, v in sc["controllers"].items():
+            for k in bench.QUALITY_METRICS:
+                vals = v["per_seed"][k]
+                assert len(vals) == 3, (n, c, k)
+                got = [x for x in vals if x is not None]
+                s = v["stats"][k]
+                assert s["n"] == len(got) and s["n_none"] == 3 - len(got)
+                if got:
+                    assert close(s["mean"], float(np.mean(got)))
+                    assert close(s["std"], float(np.std(got, ddof=1)) if len(got) > 1 else 0.0)
+                    assert s["min"] == min(got) and s["max"] == max(got)
+        # the headline metrics exist for every controller that flies
+        for c in bench.QUALITY_CONTROLLERS:
+            assert sc["controllers"][c]["stats"]["ise_pos_m2s"]["n"] == 3
+        lpv = sc["controllers"]["lpv"]["per_seed"]
+        for peer in bench.PEERS:
+            peer_vals = sc["controllers"][peer]["per_seed"]
+            for k in bench.QUALITY_METRICS:
+                r = sc["ratios_lpv_to"][peer][k]
+                want = [None if (a is None or b is None or b == 0.0) else a / b
+                        for a, b in zip(lpv[k], peer_vals[k])]
+                assert all(close(x, y) for x, y in zip(r["per_seed"], want)), (n, peer, k)
+                ok = [x for x in want if x is not None]
+                assert close(r["median"], float(np.median(ok)) if ok else None)
+                assert close(r["lpv_lower_frac"], sum(1 for x in ok if x < 1.0) / 3)
+
+
+def test_targets_recomputed(quick):
+    doc, _ = quick
+    names = {t["target"] for t in doc["targets"]}
+    assert "control_step_us p50 (lpv)" in names and "sustained loop rate" in names
+    assert not any(t["target"].startswith("synth_s") for t in doc["targets"])     # skipped
+    assert sum(1 for t in doc["targets"] if "ise_pos_m2s" in t["target"]) == 9
+    for t in doc["targets"]:
+        value = bench._dig(doc, tuple(t["figure"].split(".")))
+        assert close(t["value"], value), t["target"]
+        if value is None:
+            continue
+        ok = {"<=": value <= t["limit"], "<": value < t["limit"],
+              ">=": value >= t["limit"]}[t["op"]]
+        assert t["pass"] is ok, t["target"]
+        assert close(t["ratio_to_limit"], value / t["limit"])
+
+
+# ---------------------------------------------------------------- helpers and bad input
+
+
+def test_paired_ratios_and_spread():
+    assert bench.paired_ratios([1.0, 2.0, None, 3.0], [2.0, 0.0, 1.0, None]) == \
+        [0.5, None, None, None]
+    s = bench.spread([1.0, None, 3.0])
+    assert (s["n"], s["n_none"], s["mean"], s["min"], s["max"]) == (2, 1, 2.0, 1.0, 3.0)
+    assert close(s["std"], math.sqrt(2.0))
+    assert bench.spread([None])["mean"] is None
+    p = bench.percentiles(range(101))
+    assert (p["p50"], p["p99"], p["n"]) == (50.0, 99.0, 101)
+
+
+@pytest.mark.parametrize("value, op, limit, ok", [
+    (100.0, "<=", 100.0, True), (100.5, "<=", 100.0, False), (1.0, "<", 1.0, False),
+    (0.99, "<", 1.0, True), (500.0, ">=", 500.0, True), (499.0, ">=", 500.0, False)])
+def test_check_target_boundaries(value, op, limit, ok):
+    r = bench.check_target(value, op, limit)
+    assert r["pass"] is ok and close(r["diff"], value - limit)
+
+
+def test_failed_write_keeps_the_results_and_the_earlier_file(tmp_path):
+    doc = {"a": 1.5, "b": [float("nan"), np.float64(2.0)]}
+    folder = tmp_path / "results"
+    folder.mkdir()                       # the target is a folder: the rename must fail
+    with pytest.raises(bench.ConfigError) as exc:
+        bench.write_json(folder, doc)
+    kept = str(exc.value).rsplit("the results are in ", 1)[1]
+    try:
+        assert json.loads(open(kept).read()) == {"a": 1.5, "b": [None, 2.0]}
+    finally:
+        import os
+        os.unlink(kept)
+    earlier = tmp_path / "bench.json"
+    earlier.write_text('{"old": true}\n')
+    bench.write_json(earlier, doc)
+    assert json.loads(earlier.read_text())["a"] == 1.5
+    assert not list(tmp_path.glob(".bench.json.*"))
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--only", "nope"], "unknown stage"),
+    (["--jobs", "0"], "--jobs"),
+    (["--seeds", "0"], "--seeds"),
+])
+def test_bad_options_one_line(tmp_path, args, needle):
+    res = lpvftc("bench", "--json", str(tmp_path / "b.json"), *args)
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("lpvftc bench:") and needle in lines[0]
+    assert not (tmp_path / "b.json").exists()
+
+
+def test_missing_json_folder_refused_before_running(tmp_path):
+    target = tmp_path / "nowhere" / "b.json"
+    res = lpvftc("bench", "--quick", "--json", str(target))
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert "does not exist" in res.stderr and str(target) in res.stderr
+    assert "bench control_step" not in res.stderr          # nothing ran
