@@ -9,9 +9,24 @@ Messages read (from the vehicle: system 1, component 1 by default):
     BATTERY_STATUS       voltages[0] = pack mV (+ voltages[1] above 65534 mV)
     SYS_STATUS           voltage_battery mV, used while no BATTERY_STATUS has arrived
     NAMED_VALUE_FLOAT    "payload_kg": payload mass above the airframe's, kg
+    ACTUATOR_CONTROL_TARGET  the command the vehicle reports it applied to the motors
+                         over the period ending at the sample it precedes: group_mlx 0,
+                         controls[0..3] = motors 1..4 normalised to [0, 1] (PWM /
+                         pwm_max), time_usec = 1000 * time_boot_ms of that sample's
+                         ATTITUDE (the vehicle sends it before the ATTITUDE)
 Message written: SET_ACTUATOR_CONTROL_TARGET, group 0, controls[0..3] = motors 1..4 as
 normalised commands in [0, 1] (PWM / pwm_max), controls[4..7] = 0, time_usec = the
 time_boot_ms of the telemetry it answers, times 1000.
+
+Matching the applied command to a sample (`TelemetryAssembler.applied_norm`): after
+`on_message("ATTITUDE", m)` has returned a Measurement, `applied_norm` is the 4-tuple of
+the last valid ACTUATOR_CONTROL_TARGET if, and only if, its time_usec equals
+1000 * m.time_boot_ms; otherwise None (no report, a report of another sample, one that
+arrives after the ATTITUDE: the shell then assumes its own last command). A report is
+used for at most one sample; one that arrives after its sample is counted in
+`applied_late`. A report is refused, and counted in `rejected` by kind, when
+group_mlx is not 0, a motor control is not finite, or one lies outside [0, 1] by more
+than CONTROL_TOL (within it, it is clipped).
 """
 from __future__ import annotations
 
@@ -26,6 +41,8 @@ from .control import Measurement
 UINT16_MAX = 65535
 POSITION_MAX_AGE_S = 0.1    # a LOCAL_POSITION_NED older than this is not used
 MAX_SAMPLE_GAP_S = 1.0      # a longer gap between samples restarts the controller state
+CONTROL_TOL = 1e-6          # accepted slack outside [0, 1] on a reported motor control
+N_MOTOR_CONTROLS = 4        # controls[0..3] are motors 1..4
 
 
 def sample_interval(t_s: float, last_t_s: float) -> float | None:
@@ -50,6 +67,11 @@ class TelemetryAssembler:
     have_battery_status: bool = False
     payload_kg: float = math.nan
     last_att_t_s: float = -math.inf
+    last_att_ms: int = -1
+    applied_usec: int = -1      # time_usec of the stored applied-command report
+    applied_stored: tuple | None = None
+    applied_norm: tuple | None = None   # the report matched to the last sample, or None
+    applied_late: int = 0       # valid reports that came after their sample's ATTITUDE
     counts: dict = field(default_factory=dict)
     rejected: dict = field(default_factory=dict)
 
@@ -79,11 +101,23 @@ class TelemetryAssembler:
             name = m.name.decode() if isinstance(m.name, bytes) else str(m.name)
             if name.rstrip("\x00") == "payload_kg":
                 self.payload_kg = float(m.value)
+        elif mtype == "ACTUATOR_CONTROL_TARGET":
+            self._applied(m)
         elif mtype == "ATTITUDE":
+            self.applied_norm = None
             t = m.time_boot_ms / 1000.0
+            if not math.isfinite(t):
+                self._reject("attitude timestamp not finite")
+                return None
             if t <= self.last_att_t_s:
                 self._reject("attitude timestamp not increasing")
                 return None
+            usec = 1000 * int(m.time_boot_ms)
+            self.last_att_ms = int(m.time_boot_ms)
+            if self.applied_stored is not None and self.applied_usec <= usec:
+                if self.applied_usec == usec:
+                    self.applied_norm = self.applied_stored
+                self.applied_stored = None      # a report serves one sample at most
             self.last_att_t_s = t
             pos, vel = self.pos_ned, self.vel_ned
             if not (0.0 <= t - self.pos_t_s <= POSITION_MAX_AGE_S):
@@ -98,6 +132,33 @@ class TelemetryAssembler:
             self.payload_kg = math.nan
             return meas
         return None
+
+    def _applied(self, m) -> None:
+        """Validate and store an ACTUATOR_CONTROL_TARGET (see the module docstring)."""
+        try:
+            group = int(m.group_mlx)
+            usec = int(m.time_usec)
+            c = [float(v) for v in m.controls[:N_MOTOR_CONTROLS]]
+        except (AttributeError, TypeError, ValueError, OverflowError):
+            self._reject("actuator_control_target malformed")
+            return
+        if group != 0:
+            self._reject("actuator_control_target wrong group")
+            return
+        if len(c) < N_MOTOR_CONTROLS:
+            self._reject("actuator_control_target malformed")
+            return
+        if not all(map(math.isfinite, c)):
+            self._reject("actuator_control_target non-finite")
+            return
+        if any(v < -CONTROL_TOL or v > 1.0 + CONTROL_TOL for v in c):
+            self._reject("actuator_control_target out of range")
+            return
+        if usec <= 1000 * self.last_att_ms:
+            self.applied_late += 1              # its sample has been stepped already
+            return
+        self.applied_usec = usec
+        self.applied_stored = tuple(1.0 if v > 1.0 else (0.0 if v < 0.0 else v) for v in c)
 
 
 def command_controls(u_pwm: np.ndarray, pwm_max: float) -> list[float]:

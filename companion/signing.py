@@ -52,7 +52,7 @@ import stat
 import time
 from collections import Counter
 from pathlib import Path
-from typing import Callable, Mapping
+from typing import Callable, Mapping, NamedTuple
 
 from .config import ConfigError
 
@@ -268,10 +268,14 @@ def summary(counts: Mapping[str, int]) -> str:
 
 class RejectionReporter:
     """A status line at most every `every_s` seconds, and only when something was
-    rejected since the previous line. Time is passed in (monotonic s)."""
+    rejected since the previous line. Time is passed in (monotonic s). `label` opens
+    the line ("signing: rejected 3 messages since the last report (unsigned 3);
+    total 3")."""
 
-    def __init__(self, start_s: float, every_s: float = REPORT_EVERY_S):
+    def __init__(self, start_s: float, every_s: float = REPORT_EVERY_S,
+                 label: str = "signing"):
         self.every_s = every_s
+        self.label = label
         self._last_s = start_s - every_s          # the first rejection is told at once
         self._reported: Counter = Counter()
 
@@ -282,15 +286,83 @@ class RejectionReporter:
             return None
         self._reported = Counter({k: int(n) for k, n in counts.items()})
         self._last_s = now_s
-        return (f"signing: rejected {n_new} messages since the last report "
+        return (f"{self.label}: rejected {n_new} messages since the last report "
                 f"({summary(+new)}); total {sum(self._reported.values())}")
+
+    def due(self, now_s: float) -> bool:
+        """Whether `poll` may print now (so the caller can skip gathering counts)."""
+        return now_s - self._last_s >= self.every_s
 
     def poll(self, counts: Mapping[str, int], now_s: float) -> str | None:
         """The line to print now, or None."""
-        if now_s - self._last_s < self.every_s:
+        if not self.due(now_s):
             return None
         return self._line(counts, now_s)
 
     def flush(self, counts: Mapping[str, int], now_s: float) -> str | None:
         """At exit: a last line for anything not reported yet, regardless of time."""
         return self._line(counts, now_s)
+
+
+class StatusReport(NamedTuple):
+    """What StatusReporter tells: `line` for stderr, `parts` {group: text} for /events."""
+    line: str
+    parts: dict
+
+
+class StatusReporter:
+    """The periodic status line of a process over every kind of rejection it counts,
+    in groups: {group: {kind: count}} (e.g. "telemetry", "signing", "commands").
+
+    Same rule as RejectionReporter: at most every `every_s` seconds (monotonic time
+    passed in), only when some count grew since the last line, and a last line at exit
+    (`flush`) for anything not told yet. The line lists the new rejections and then the
+    totals of ALL groups by kind, each group as "<group>: rejected N (kind n, ...)":
+        rejected 3 since the last report (signing unsigned 2, telemetry bad data 1);
+        totals: signing: rejected 2 (unsigned 2) | telemetry: rejected 1 (bad data 1)
+    (one line). `parts` of the returned report holds, for each group with new
+    rejections, its own text, for a per-group /events record."""
+
+    def __init__(self, start_s: float, every_s: float = REPORT_EVERY_S):
+        self.every_s = every_s
+        self._last_s = start_s - every_s          # the first rejection is told at once
+        self._reported: dict[tuple[str, str], int] = {}
+
+    def due(self, now_s: float) -> bool:
+        return now_s - self._last_s >= self.every_s
+
+    def _report(self, groups: Mapping[str, Mapping[str, int]], now_s: float
+                ) -> StatusReport | None:
+        flat = {(g, k): int(n) for g, kinds in groups.items() for k, n in kinds.items()}
+        new = {gk: n - self._reported.get(gk, 0) for gk, n in flat.items()}
+        new = {gk: n for gk, n in new.items() if n > 0}
+        if not new:
+            return None
+        self._reported = flat
+        self._last_s = now_s
+        totals = []
+        parts = {}
+        for g, kinds in groups.items():
+            tot = sum(int(n) for n in kinds.values())
+            totals.append(f"{g}: rejected {tot} ({summary(kinds)})")
+            n_new = sum(n for (gg, _), n in new.items() if gg == g)
+            if n_new:
+                parts[g] = f"{g}: rejected {n_new} since the last report, total {tot} " \
+                           f"({summary(kinds)})"
+        told = ", ".join(f"{g} {k} {n}" for (g, k), n in new.items())
+        line = (f"rejected {sum(new.values())} since the last report ({told}); "
+                f"totals: " + " | ".join(totals))
+        return StatusReport(line, parts)
+
+    def poll(self, groups: Mapping[str, Mapping[str, int]], now_s: float
+             ) -> StatusReport | None:
+        """The report to tell now, or None."""
+        if not self.due(now_s):
+            return None
+        return self._report(groups, now_s)
+
+    def flush(self, groups: Mapping[str, Mapping[str, int]], now_s: float
+              ) -> StatusReport | None:
+        """At exit: a last report for anything not told yet, regardless of time."""
+        return self._report(groups, now_s)
+

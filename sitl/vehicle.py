@@ -14,6 +14,8 @@ Outputs (wire), each control period k, t_k = k / control_hz s, time_boot_ms =
       SYSTEM_TIME and HEARTBEAT at 1 Hz (sim time);
       NAMED_VALUE_FLOAT "payload_kg" = announced total mass - airframe mass, for every
         announced payload event in (t_{k-1}, t_k], repeated in the next 4 periods;
+      ACTUATOR_CONTROL_TARGET: the command actually applied to the motors over the
+        period (t_{k-1}, t_k] that just ended (see "Applied command" below);
       ATTITUDE (noisy, FRD in NED, rad and rad/s) LAST: the end of step k's telemetry.
     The same telemetry goes to the ground station link (--gcs).
 Parameters: the scenario (sitl/scenarios/*.toml), the airframe (companion/config/
@@ -27,6 +29,31 @@ by time_usec == 1000 * time_boot_ms of the step) for at most --lockstep-timeout 
 seconds, then holds the last valid command: same seed and same commands give the same
 truth. Without it the plant advances one control period every 1 / (control_hz * speed)
 wall seconds and a command takes effect at the physics substep it arrives in.
+
+Applied command: what an autopilot's own actuator-output log holds, not ground truth.
+    ACTUATOR_CONTROL_TARGET group_mlx 0, time_usec = 1000 * time_boot_ms of step k,
+    controls[0..3] = motors 1..4 as PWM / pwm_max in [0, 1], controls[4..7] = 0: the
+    companion's command, the command held after a lost or late one, or the failsafe's
+    (zeros once disarmed). When the command changed within the period (without
+    lockstep a command takes effect at the physics substep it arrives in, and the
+    failsafe may end mid-period) it is the time-weighted mean over the period's physics
+    substeps, which is what drives the regression of a first-order model over the
+    period; otherwise it is that command exactly. Step 0 reports the command held
+    before it (the initial hover trim). The MCAP log holds the same as "/applied":
+    {t_s = t_k, u_pwm (4), controls (4, in [0, 1]), source}, source "companion" (a
+    command of the companion took effect in the period), "hold" (the previous command
+    held: none arrived, or before the first) or "failsafe" (the fallback, or disarmed);
+    with several in one period, the last one's.
+
+Link blackout (--link-blackout T0:DURATION, sim seconds, repeatable; fault injection for
+tests): for steps with T0 <= t_k < T0 + DURATION nothing is sent on the companion link
+and everything received on it is dropped unread (counted as "blackout_dropped", not a
+sign of life), as if the radio were out; the GCS link is not affected. In lockstep the
+blacked-out steps are paced at real time (one control period of wall time each,
+instead of waiting for a command that cannot come), so the companion sees the gap in
+wall time as in flight and its stale-telemetry timeout (wall time) acts as it would;
+the blackout itself falls on the same steps in every run (sitl.netem's blackouts are
+in wall time since the proxy started, which in lockstep falls on arbitrary sim times).
 
 Offboard-loss failsafe (armed by the first valid command, as PX4 arms its offboard-loss
 check only once offboard has been engaged): with no valid command for
@@ -45,7 +72,11 @@ never acted on nor forwarded, signed or not ("setup_signing_refused").
 Pure core: `telemetry` (wire values of one step), `parse_command` (command
 validation), `fallback_pwm` (the autopilot's fallback controller). The rest is the shell:
 sockets, clocks, signals and the MCAP log (topics /truth, /measurement, /events, /stats,
-log time = sim time).
+log time = sim time). Rejections (invalid commands by reason, bad data per link,
+signing by kind and link) are counted; a stderr status line lists them all at most
+every 10 s while there are new ones, and again at exit (`companion.signing.
+StatusReporter`), with one /events record per group with new rejections; /stats holds
+them at exit as "rejections" {group: {kind: n}}.
 """
 from __future__ import annotations
 
@@ -75,7 +106,7 @@ from companion.config import (DEFAULT_AIRFRAME, N_MOTORS, N_STATES, Airframe,  #
 from companion.frames import ned_from_paper_state  # noqa: E402
 from companion.mcaplog import McapLog  # noqa: E402
 from companion.model import mixer  # noqa: E402
-from companion.signing import (SETUP_SIGNING_ID, RejectionReporter,  # noqa: E402
+from companion.signing import (SETUP_SIGNING_ID, StatusReporter,  # noqa: E402
                                guard_connection, load_key, new_link_id)
 
 from . import plant  # noqa: E402
@@ -103,6 +134,8 @@ STATUS_LOST = "offboard lost: failsafe"
 STATUS_REGAINED = "offboard regained"
 STATUS_DISARMED = "failsafe: landed, disarmed"
 REJECT_REASONS = ("malformed", "wrong_target", "wrong_group", "non_finite", "out_of_range")
+APPLIED_SOURCES = ("companion", "hold", "failsafe")
+STATUS_CHECK_S = 0.25             # wall s between checks of the status line
 _LINK_RE = re.compile(r"^(udpin|udpout):([^:\s]+):(\d{1,5})$")
 
 
@@ -222,6 +255,35 @@ def parse_command(fields, pwm_max: float):
     return np.clip(c, 0.0, 1.0) * float(pwm_max), "ok"
 
 
+def applied_report(segments, held_pwm, held_source: str, pwm_max: float):
+    """What the motors were driven with over one control period. Pure.
+
+    segments: ((n_substeps, pwm (4,), source), ...) in time order, as integrated; empty
+    for a period not integrated yet (step 0), then (held_pwm, held_source) is reported.
+    Returns (pwm (4,) PWM, controls: 8 floats of ACTUATOR_CONTROL_TARGET, source):
+    the single command when all segments carry the same one (bit for bit), otherwise
+    the substep-weighted mean sum n_i pwm_i / sum n_i; source of the last segment.
+    """
+    if not segments:
+        pwm, source = np.asarray(held_pwm, dtype=float), held_source
+    else:
+        first = np.asarray(segments[0][1], dtype=float)
+        if all(np.array_equal(first, seg[1]) for seg in segments[1:]):
+            pwm = first
+        else:
+            n = sum(seg[0] for seg in segments)
+            pwm = sum(seg[0] * np.asarray(seg[1], dtype=float) for seg in segments) / n
+        source = segments[-1][2]
+    pwm = np.clip(pwm, 0.0, pwm_max)
+    controls = [float(v) for v in np.clip(pwm / pwm_max, 0.0, 1.0)] + [0.0] * 4
+    return pwm, controls, source
+
+
+def in_blackout(t_s: float, blackouts) -> bool:
+    """True when t_s lies in one of the [t0, t1) windows (sim s)."""
+    return any(t0 - 1e-9 <= t_s < t1 - 1e-9 for t0, t1 in blackouts)
+
+
 @dataclass(frozen=True)
 class FallbackGains:
     """Gains of the vehicle's own fallback controller (`fallback_pwm`).
@@ -304,7 +366,23 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
                     help="MAVLink 2 signing: 32 raw bytes or 64 hex characters, mode 600; "
                          "sign everything sent, drop unsigned or badly signed input")
+    ap.add_argument("--link-blackout", action="append", default=[], metavar="T0:DURATION",
+                    help="fault injection: the companion link is dead from sim time T0 s "
+                         "for DURATION s (repeatable)")
     return ap
+
+
+def parse_blackout(text: str) -> tuple[float, float]:
+    """'T0:DURATION' (sim s) -> (t0, t1); ConfigError when malformed or out of range."""
+    t0, sep, dur = text.partition(":")
+    try:
+        a, d = float(t0), float(dur)
+    except ValueError:
+        a = d = math.nan
+    if not sep or not (math.isfinite(a) and math.isfinite(d) and a >= 0.0 and 0.0 < d <= 3600.0):
+        raise ConfigError(f"--link-blackout = {text!r}: expected T0:DURATION in sim seconds, "
+                          "T0 >= 0, 0 < DURATION <= 3600")
+    return a, a + d
 
 
 def _positive(name: str, value: float, hi: float) -> float:
@@ -339,6 +417,7 @@ class Options:
     duration_s: float
     wait_companion_s: float
     signing_key: bytes | None = None       # 32 bytes: sign and verify on both links
+    link_blackouts: tuple = ()             # ((t0, t1), ...) sim s: companion link dead
 
 
 def parse_options(argv) -> Options:
@@ -359,7 +438,8 @@ def parse_options(argv) -> Options:
         speed=_positive("--speed", a.speed, 1000.0),
         offboard_timeout_s=_positive("--offboard-timeout", a.offboard_timeout, 3600.0),
         lockstep_timeout_s=_positive("--lockstep-timeout", a.lockstep_timeout, 3600.0),
-        log=a.log, duration_s=duration, wait_companion_s=a.wait_companion, signing_key=key)
+        log=a.log, duration_s=duration, wait_companion_s=a.wait_companion, signing_key=key,
+        link_blackouts=tuple(parse_blackout(b) for b in a.link_blackout))
 
 
 def open_link(device: str):
@@ -432,6 +512,12 @@ class Vehicle:
             except ValueError as exc:
                 raise ConfigError(f"{self.sc.source}: cannot start hovering: {exc}") from None
         self.applied = self.cmd.copy()
+        self.applied_source = "hold"              # of self.applied, see APPLIED_SOURCES
+        self.segments: list = []                  # this period: (substeps, pwm, source)
+        self.blacked = False                      # the companion link is dead this step
+        self.blackout_wall0 = 0.0                 # lockstep: wall time and step at the
+        self.blackout_start_k = 0                 # current blackout's first step, and
+        self.blackout_last_k = -2                 # the last blacked-out step
         self.t_last_cmd: float | None = None     # sim time of the last valid command
         self.failsafe = False
         self.disarmed = False
@@ -456,14 +542,16 @@ class Vehicle:
             "steps", "commands_accepted", "commands_stale", "commands_future",
             "commands_while_disarmed", "lockstep_timeouts", "timesync_answered",
             "heartbeats_received", "failsafe_entries", "overruns", "impacts",
-            "setup_signing_refused")})
+            "setup_signing_refused", "blackout_steps", "blackout_dropped")})
+        self.bad_data: Counter = Counter()        # undecodable input, per link
         # Signing: one guard per link, one link id for the process.
         self.guards: dict = {}
         if opt.signing_key is not None:
             link_id = new_link_id()
             self.guards = {name: guard_connection(link, opt.signing_key, link_id)
                            for name, link in self.links}
-        self.reporter = RejectionReporter(time.monotonic())
+        self.reporter = StatusReporter(time.monotonic())
+        self.next_status_check = 0.0
 
     # ------------------------------------------------------------------ receiving
 
@@ -484,8 +572,10 @@ class Vehicle:
         for fd in ready:
             name, link = fds[fd]
             self._drain(name, link)
-        if self.guards:
-            self._report_signing(final=False)
+        now = time.monotonic()
+        if now >= self.next_status_check:
+            self.next_status_check = now + STATUS_CHECK_S
+            self._report_status(final=False)
 
     def _drain(self, name: str, link) -> None:
         for _ in range(10000):         # bounded: at most this many messages per call
@@ -499,10 +589,16 @@ class Vehicle:
             self._handle(name, link, msg)
 
     def _handle(self, name: str, link, msg) -> None:
+        if self.blacked and name == "companion":
+            self.count["blackout_dropped"] += 1    # the radio is out: never seen
+            return
         guard = self.guards.get(name)
         if guard is not None and guard.screen(msg):
             return                             # counted by the guard; not a sign of life
         kind = msg.get_type()
+        if kind == "BAD_DATA":
+            self.bad_data[name] += 1
+            return
         if msg.get_msgId() == SETUP_SIGNING_ID:
             self.count["setup_signing_refused"] += 1   # never acted on nor forwarded
             return
@@ -551,7 +647,9 @@ class Vehicle:
     # ------------------------------------------------------------------ sending
 
     def _each(self, send) -> None:
-        for _, link in self.links:
+        for name, link in self.links:
+            if self.blacked and name == "companion":
+                continue                           # the companion link is dead
             send(link.mav)
 
     def statustext(self, severity: int, text: str) -> None:
@@ -569,7 +667,9 @@ class Vehicle:
         self._each(lambda mav: mav.heartbeat_send(m.MAV_TYPE_QUADROTOR,
                                                   m.MAV_AUTOPILOT_GENERIC, base, 0, status))
 
-    def send_telemetry(self, tel: Telemetry) -> None:
+    def send_telemetry(self, tel: Telemetry, applied_controls=None) -> None:
+        """Step k's telemetry; applied_controls: the 8 controls of the command applied
+        over the period that just ended (ACTUATOR_CONTROL_TARGET, before ATTITUDE)."""
         ms = tel.time_boot_ms
         pos, vel = tel.pos_ned_m, tel.vel_ned_m_s
         self._each(lambda mav: mav.local_position_ned_send(ms, *pos, *vel))
@@ -584,6 +684,9 @@ class Vehicle:
             self.heartbeat()
         for ev_ms, value in tel.payloads:
             self._each(lambda mav: mav.named_value_float_send(ev_ms, PAYLOAD_NAME, value))
+        if applied_controls is not None:
+            self._each(lambda mav: mav.actuator_control_target_send(ms * 1000, 0,
+                                                                    applied_controls))
         att, rates = tel.att_frd_rad, tel.rates_frd_rad_s
         self._each(lambda mav: mav.attitude_send(ms, *att, *rates))   # last: end of step
 
@@ -596,12 +699,24 @@ class Vehicle:
                 out[kind if name == "companion" else f"{name} {kind}"] += n
         return out
 
-    def _report_signing(self, final: bool) -> None:
-        counts, now = self.signing_rejected(), time.monotonic()
-        line = self.reporter.flush(counts, now) if final else self.reporter.poll(counts, now)
-        if line:
-            print(f"{PROG}: {line}", file=sys.stderr, flush=True)
-            self._event(self.t, "signing", line)
+    def rejections(self) -> dict:
+        """Every rejection count by group and kind: {group: {kind: n}}."""
+        groups = {"commands": dict(self.rejected),
+                  "bad data": {name: self.bad_data[name] for name, _ in self.links}}
+        for name, guard in self.guards.items():
+            groups["signing" if name == "companion" else f"{name} signing"] = dict(guard.counts)
+        return groups
+
+    def _report_status(self, final: bool) -> None:
+        now = time.monotonic()
+        if not final and not self.reporter.due(now):
+            return
+        groups = self.rejections()
+        rep = self.reporter.flush(groups, now) if final else self.reporter.poll(groups, now)
+        if rep is not None:
+            print(f"{PROG}: {rep.line}", file=sys.stderr, flush=True)
+            for group, text in rep.parts.items():
+                self._event(self.t, group, text)
 
     # ------------------------------------------------------------------ logging
 
@@ -628,6 +743,7 @@ class Vehicle:
         self.cmd = pwm
         self.t_last_cmd = t_cmd
         self.applied = pwm
+        self.applied_source = "companion"
         if self.failsafe:
             self.failsafe = False
             self.statustext(mavutil.mavlink.MAV_SEVERITY_NOTICE, STATUS_REGAINED)
@@ -637,6 +753,7 @@ class Vehicle:
         """Enter the failsafe when commands stopped; set the command of the period."""
         if self.disarmed:
             self.applied = np.zeros(N_MOTORS)
+            self.applied_source = "failsafe"
             return
         if (not self.failsafe and self.t_last_cmd is not None
                 and t - self.t_last_cmd >= self.opt.offboard_timeout_s - 1e-9):
@@ -651,6 +768,7 @@ class Vehicle:
         if plant.on_ground(self.s):
             self.disarmed = True
             self.applied = np.zeros(N_MOTORS)
+            self.applied_source = "failsafe"
             self.s = self.s.copy()
             self.s[plant.THRUST] = 0.0
             self.statustext(mavutil.mavlink.MAV_SEVERITY_WARNING, STATUS_DISARMED)
@@ -659,17 +777,47 @@ class Vehicle:
             return
         z_target = self.fs_z0 - FALLBACK.descent_m_s * (t - self.fs_t0)
         self.applied = fallback_pwm(self.s, self.fs_collective, z_target, self.af)
+        self.applied_source = "failsafe"
 
     def _integrate(self, n: int) -> None:
         """Advance the plant by n physics substeps with the applied command."""
-        if n <= 0 or self.disarmed:
+        if n <= 0:
+            return
+        self.segments.append((n, self.applied, self.applied_source))
+        if self.disarmed:
             return
         self.s = plant.advance(self.s, self.applied, n * self.dt / self.n_sub, n, self.af,
                                self.battery, self.truth)
 
     # ------------------------------------------------------------------ periods
 
+    def _begin_period(self) -> None:
+        """A new period: nothing integrated yet; a command of an earlier period that
+        keeps driving the motors is now held."""
+        self.segments = []
+        if self.applied_source == "companion":
+            self.applied_source = "hold"
+
+    def _period_blackout_lockstep(self) -> None:
+        """Lockstep, companion link dead: one period of wall time per step (no command
+        can come), serving the GCS link meanwhile."""
+        if self.blackout_last_k != self.k - 1:
+            self.blackout_wall0 = time.monotonic()
+            self.blackout_start_k = self.k
+        self.blackout_last_k = self.k
+        deadline = self.blackout_wall0 + (self.k - self.blackout_start_k + 1) * self.dt
+        while not self.stop.flag:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0.0:
+                break
+            self.poll(min(remaining, POLL_MAX_S))
+        self._update_failsafe(self.t)
+        self._integrate(self.n_sub)
+
     def _period_lockstep(self) -> None:
+        if self.blacked:
+            self._period_blackout_lockstep()
+            return
         self.expect_usec = time_boot_ms(self.t) * 1000
         self.step_cmd = None
         now = time.monotonic()
@@ -749,7 +897,15 @@ class Vehicle:
             v_meas = self.truth.voltage_v + VOLTAGE_NOISE_STD_V * self.rng.standard_normal()
             self._scenario_events(self.t)
             self.tick_wall = time.monotonic()
-            self.send_telemetry(telemetry(y, v_meas, k, self.sc, self.af.mass_kg))
+            u_pwm, controls, source = applied_report(self.segments, self.applied,
+                                                     self.applied_source, self.af.pwm_max)
+            self.blacked = in_blackout(self.t, self.opt.link_blackouts)
+            if self.blacked:
+                self.count["blackout_steps"] += 1
+            self.send_telemetry(telemetry(y, v_meas, k, self.sc, self.af.mass_kg), controls)
+            self._log("/applied", self.t, {"t_s": self.t, "u_pwm": u_pwm,
+                                           "controls": controls[:N_MOTORS], "source": source})
+            self._begin_period()
             s_before = self.s
             if self.opt.lockstep:
                 self._period_lockstep()
@@ -760,6 +916,7 @@ class Vehicle:
                 self._event(self.t, "impact", "hard touchdown")
             self._log_step(s_before, y, v_meas)
             self.count["steps"] += 1
+        self.blacked = False                      # the end is told on every link
         completed = self.count["steps"] == n
         if completed:
             for i in range(3):
@@ -790,8 +947,10 @@ class Vehicle:
                  "ignored": dict(self.ignored), "gcs_ignored": dict(self.gcs_ignored),
                  "wall_s": wall_s,
                  "steps_per_wall_s": self.count["steps"] / wall_s if wall_s > 0 else 0.0}
+        self._report_status(final=True)
+        stats["rejections"] = self.rejections()
+        stats["bad_data"] = dict(self.bad_data)
         if self.guards:
-            self._report_signing(final=True)
             stats["signing_link_id"] = self.guards["companion"].link_id
             stats["signing_rejected"] = dict(self.guards["companion"].counts)
             if "gcs" in self.guards:

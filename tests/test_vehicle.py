@@ -8,6 +8,7 @@ wall-clock deadline.
 from __future__ import annotations
 
 import math
+import re
 import signal
 import socket
 import subprocess
@@ -541,8 +542,19 @@ def test_invalid_commands_are_rejected_and_the_last_valid_one_held(sitl):
         np.testing.assert_allclose(r["pwm"], np.array(last_valid) * PWM_MAX, rtol=1e-6)
     assert not any(r["failsafe"] for r in truth)
     assert max(abs(r["x_paper"][6]) + abs(r["x_paper"][8]) for r in truth) < 1e-6
-    summary = [e for e in v.records("/events") if e["kind"] == "commands"]
-    assert summary and "rejected 4 commands" in summary[0]["text"]
+    events = [e["text"] for e in v.records("/events") if e["kind"] == "commands"]
+    assert "rejected 4 commands: wrong_target 2, non_finite 1, out_of_range 1" in events
+    # The periodic status: each rejection told once in some line (and its /events
+    # record), and the last line's totals list every group by kind.
+    told = [int(re.search(r"rejected (\d+) since", e).group(1)) for e in events
+            if "since the last report" in e]
+    assert sum(told) == 4
+    lines = [ln for ln in (v.log.parent / f"sitl_{v.port}.out").read_text().splitlines()
+             if "since the last report" in ln]
+    assert len(lines) == len(told) and all(ln.startswith("lpvftc sitl: rejected") for ln in lines)
+    assert "commands: rejected 4 (wrong_target 2, non_finite 1, out_of_range 1)" in lines[-1]
+    assert "bad data: rejected 0 (none)" in lines[-1]
+    assert stats["rejections"]["commands"] == stats["commands_rejected"]
     assert len(of(msgs, "ATTITUDE")) == 41
 
 
@@ -628,3 +640,120 @@ def test_lockstep_without_companion_exits_2(sitl):
     text = (v.log.parent / f"sitl_{v.port}.out").read_text()
     lines = [ln for ln in text.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("lpvftc sitl: no HEARTBEAT")
+
+
+# --------------------------------------------------------------------------- applied command
+
+
+def test_applied_report_is_the_command_or_its_time_weighted_mean():
+    a, b = np.array([0.01, 0.02, 0.03, 0.04]), np.array([0.05, 0.0, 0.01, 0.02])
+    pwm, controls, source = vehicle.applied_report([(10, a, "companion")], b, "hold", PWM_MAX)
+    assert pwm.tolist() == a.tolist() and source == "companion"     # exactly, one segment
+    assert controls[:4] == (a / PWM_MAX).tolist() and controls[4:] == [0.0] * 4
+    pwm, _, _ = vehicle.applied_report([(3, a, "hold"), (7, a.copy(), "companion")], b,
+                                       "hold", PWM_MAX)
+    assert pwm.tolist() == a.tolist()                                # same command: exact
+    pwm, controls, source = vehicle.applied_report([(3, a, "hold"), (7, b, "companion")], a,
+                                                   "hold", PWM_MAX)
+    np.testing.assert_allclose(pwm, 0.3 * a + 0.7 * b, rtol=1e-15)   # substep-weighted
+    assert source == "companion" and all(0.0 <= c <= 1.0 for c in controls)
+    # Nothing integrated yet (step 0): the held command and its source.
+    pwm, _, source = vehicle.applied_report([], b, "failsafe", PWM_MAX)
+    assert pwm.tolist() == b.tolist() and source == "failsafe"
+
+
+@pytest.mark.parametrize("text", ["1.5", "a:1", "1:0", "-1:1", "1:nan", "1:4000"])
+def test_bad_link_blackout_is_one_line(text):
+    with pytest.raises(vehicle.ConfigError, match="--link-blackout"):
+        vehicle.parse_blackout(text)
+    assert vehicle.parse_blackout("13:1.5") == (13.0, 14.5)
+    assert vehicle.in_blackout(13.0, [(13.0, 14.5)]) and vehicle.in_blackout(14.49, [(13.0, 14.5)])
+    assert not vehicle.in_blackout(14.5, [(13.0, 14.5)])
+    assert not vehicle.in_blackout(12.99, [(13.0, 14.5)])
+
+
+def _reports_by_step(msgs):
+    """{k: controls} of ACTUATOR_CONTROL_TARGET, each checked to precede its ATTITUDE."""
+    out, pending = {}, {}
+    for m in msgs:
+        if m.get_type() == "ACTUATOR_CONTROL_TARGET":
+            assert m.group_mlx == 0 and list(m.controls[4:]) == [0.0] * 4
+            assert (m.get_srcSystem(), m.get_srcComponent()) == (1, 1)
+            pending[m.time_usec] = list(m.controls[:4])
+        elif m.get_type() == "ATTITUDE":
+            k = int(round(m.time_boot_ms / 10))
+            out[k] = pending.pop(m.time_boot_ms * 1000)      # sent before this ATTITUDE
+    return out
+
+
+def test_vehicle_reports_the_command_it_applied_held_and_failsafe(sitl):
+    """Answer steps 0..19, stay silent for 25 steps (the command is held, then the
+    failsafe flies from t = 0.19 + 0.2 s), answer again: the report of each period is
+    the command that drove the motors over it, whoever made it."""
+    silent = range(20, 45)
+    sent = {}
+
+    def respond(k, m):
+        if k in silent:
+            return None
+        sent[k] = _pattern(k, m)[0]["controls"]
+        return [{"controls": sent[k]}]
+    v = sitl("--lockstep", "--lockstep-timeout", "0.03", "--offboard-timeout", "0.2",
+             "--duration", "0.7", gcs=False)
+    peer = Peer(f"udpout:127.0.0.1:{v.port}")
+    try:
+        msgs = fly(peer, respond)
+        assert v.wait() == 0
+    finally:
+        peer.close()
+    rep = _reports_by_step(msgs)
+    assert sorted(rep) == list(range(71))
+    truth, applied = v.records("/truth"), v.records("/applied")
+    assert [a["t_s"] for a in applied] == [r["t_s"] for r in truth]
+    f32 = np.float32
+    for k in range(1, 71):
+        # /truth of step k-1 logs the command of the period (t_{k-1}, t_k].
+        np.testing.assert_array_equal(f32(rep[k]), f32(np.array(truth[k - 1]["pwm"]) / PWM_MAX))
+        np.testing.assert_array_equal(f32(applied[k]["controls"]), f32(rep[k]))
+        np.testing.assert_allclose(applied[k]["u_pwm"], np.array(applied[k]["controls"]) * PWM_MAX,
+                                   rtol=1e-12)
+        if k - 1 in sent:            # the companion's command, as it went on the wire
+            assert applied[k]["source"] == "companion"
+            np.testing.assert_array_equal(f32(rep[k]), f32(sent[k - 1]))
+        elif truth[k - 1]["failsafe"]:
+            assert applied[k]["source"] == "failsafe"
+        else:                        # lost: the previous one held
+            assert applied[k]["source"] == "hold" and rep[k] == rep[k - 1]
+    sources = [a["source"] for a in applied]
+    assert sources[0] == "hold" and "failsafe" in sources and sources.count("hold") >= 2
+    # The failsafe's commands are its own, not the held one.
+    fs = [k for k in range(1, 71) if applied[k]["source"] == "failsafe"]
+    assert any(rep[k] != rep[19 + 1] for k in fs)
+
+
+def test_link_blackout_silences_the_companion_link_only(sitl):
+    v = sitl("--lockstep", "--lockstep-timeout", "1", "--offboard-timeout", "0.1",
+             "--duration", "0.6", "--link-blackout", "0.2:0.2")
+    peer = Peer(f"udpout:127.0.0.1:{v.port}")
+    gcs = Peer(f"udpin:127.0.0.1:{v.gcs_port}")
+    try:
+        msgs = fly(peer, hover, hb_every_s=0.01)
+        assert v.wait() == 0
+        gcs_msgs = []
+        while (g := gcs.recv(0.05)) is not None and len(gcs_msgs) < 10000:
+            gcs_msgs.append(g)
+    finally:
+        peer.close()
+        gcs.close()
+    ms = [a.time_boot_ms for a in of(msgs, "ATTITUDE")]
+    assert ms == [t for t in range(0, 601, 10) if not 200 <= t < 400]
+    assert [a.time_boot_ms for a in of(gcs_msgs, "ATTITUDE")] == list(range(0, 601, 10))
+    stats = v.records("/stats")[0]
+    assert stats["blackout_steps"] == 20 and stats["blackout_dropped"] >= 1   # heartbeats
+    assert stats["lockstep_timeouts"] == 0 and stats["commands_accepted"] == 41
+    # 0.1 s after the last command (step 19) the failsafe flies; the first command
+    # after the blackout (step 40) ends it.
+    truth = v.records("/truth")
+    assert [round(r["t_s"] * 100) for r in truth if r["failsafe"]] == list(range(29, 40))
+    ev = [e["text"] for e in v.records("/events") if e["kind"] == "failsafe"]
+    assert ev == [vehicle.STATUS_LOST, vehicle.STATUS_REGAINED]
