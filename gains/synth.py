@@ -165,7 +165,6 @@ def min_gamma(A, B, G, q_diag, r_diag) -> float:
     return hi
 
 
-
 def _solve(prob, what: str) -> float:
     """Solve with the project's solver; returns the wall time. The status is checked
     (and reported) by the caller, so the solver's own warnings are silenced."""
@@ -177,6 +176,10 @@ def _solve(prob, what: str) -> float:
     except cp.error.SolverError as exc:
         raise SynthesisError(f"{what}: solver failed ({exc})") from None
     return time.perf_counter() - t0
+
+
+# --------------------------------------------------------------------------- controller
+
 
 @dataclass(frozen=True)
 class Block:

@@ -9,7 +9,7 @@ The checks themselves live in `companion.certificate` (so that the companion can
 a gain file whose certificate fails without importing gains/): file consistency,
 stability at the vertices and on a grid, the controller LMIs (43)-(44) and their
 certificate, the observer LMI (23) and its poles, and the config hash. This module is
-their command line; its names (check_document, verify_file, ...) stay importable here.
+their command line.
 
 This module imports neither cvxpy nor gains.synth (gains.synth imports it instead), so it
 runs on a companion board.
@@ -20,11 +20,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from companion.certificate import (  # noqa: F401  (re-exported for gains.synth and tests)
-    EQ_TOL, GRID_POINTS, LMI_TOL, OBSERVER_DT_S, POLE_TOL, Report, Row, airframe_from_doc,
-    certify_file, check_document, closed_loop_worst, controller_lmi_worst, grid_points,
-    hash_row, lmi_excess, measurement_matrix, observer_lmis, rel_err, resolve_design_file,
-    xi_matrix)
+from companion.certificate import Report, Row, certify_file
 from companion.gainfile import GainFileError, shipped_gain_files
 
 

@@ -22,10 +22,10 @@ import scipy.linalg
 from hypothesis import given, settings, strategies as st
 
 import gains
-from companion import model, scheduling
+from companion import certificate, model, scheduling
 from companion.config import STATE_NAMES, load_airframe, load_design
 from companion.gainfile import parse_document
-from gains import synth, verify
+from gains import synth
 
 DESIGN_DIR = Path(gains.__file__).resolve().parent / "config"
 GRID = 21
@@ -345,9 +345,9 @@ def test_decomposed_lmis_have_the_optimum_of_the_full_lmis(scenario1_both_ways):
     for Kb, Kf in zip(blockwise.K, full.K):
         assert rel(Kb, Kf) < 1e-3
     w = design.weights
-    worst = verify.controller_lmi_worst(plants, blockwise.X, blockwise.Y, w.q_diag,
+    worst = certificate.controller_lmi_worst(plants, blockwise.X, blockwise.Y, w.q_diag,
                                         w.r_diag, w.gamma, w.margin)
-    assert worst <= verify.LMI_TOL
+    assert worst <= certificate.LMI_TOL
     # X is block diagonal on the channels, not merely close to it.
     X = blockwise.X[0]
     for b in blockwise.blocks:
