@@ -3,9 +3,10 @@
 Input: a gain file (format "lpvftc-gains/1", `companion.gainfile`) or its parsed document.
 Output: one `Row` per check (check name, pass/fail, worst value, section) in a `Report`;
 `Report.ok` when all hold, `Report.reason` a one-line account of what failed. Nothing here
-imports cvxpy, gains/ or sitl/, so the companion runs it at start-up (about 70 ms for
-gains/scenario2.json on this machine, most of it the stability grid) and `lpvftc verify`
-(gains/verify.py) prints the same rows as a table.
+imports cvxpy, gains/ or sitl/, so the companion runs it at start-up and `lpvftc verify`
+(gains/verify.py) prints the same rows as a table. Cost: for gains/scenario2.json about
+40 times that of `load_gains` alone (well under a second), four fifths of it the 21 x 21
+stability grid (441 eigenvalue problems of size 16).
 
 Checks, all rebuilt from what the file stores (the airframe it was designed for, its
 polytope, its weights and its certificate), never from the solver; section in brackets:
