@@ -6,13 +6,33 @@ signals. Identity: system 1, component 191 (MAV_COMP_ID_ONBOARD_COMPUTER), HEART
 heartbeat, then runs one control step per ATTITUDE sample (see `link`), and sends
 SET_ACTUATOR_CONTROL_TARGET to the vehicle. With no new telemetry for
 --stale-timeout seconds it stops commanding and says so (the vehicle's own offboard-loss
-failsafe takes over), and resumes with a fresh controller state when telemetry returns.
+failsafe takes over), and resumes when telemetry returns.
+
+Applied command: the vehicle reports, before each ATTITUDE, the command that really
+drove its motors over the period ending there (ACTUATOR_CONTROL_TARGET, matched to the
+sample by `link.TelemetryAssembler.applied_norm`); the control step gets it as
+`u_applied` (PWM = control * pwm_max), so the estimator's regressor sees the held
+command after a lost one and the failsafe's after a gap. No matching report: None, the
+step assumes its own last command.
+
+Re-initialisation: after stale telemetry, or a gap longer than link.MAX_SAMPLE_GAP_S,
+the controller state starts again from the first new sample with
+`control.initial_state(..., carry=<the state before the gap>, u_applied=<the reported
+applied command, if matched>)`: the announced mass, the fault estimate and the detection
+survive; filters, integrators and the gain in use start afresh, the motor-lag model from
+what the motors are being driven with. A time line going back (a vehicle restart) starts
+from scratch.
 
 With --signing-key FILE (see `signing`) it signs everything it sends (a random link id
 per process, timestamps from the wall clock) and drops every message from the link that
 is unsigned, wrongly signed, replayed or too far in the future, counting them by kind
-(/stats "signing_rejected", and a stderr status line at most every 10 s while there are
-new rejections). SETUP_SIGNING is never acted on nor logged (it carries a key).
+(/stats "signing_rejected"). SETUP_SIGNING is never acted on nor logged (it carries a key).
+
+Rejections: the telemetry assembler's (by kind, bad data included), messages from other
+sources (other system, other component) and signing's (by kind) are told in one stderr
+status line at most every 10 s while there are new ones, and at exit
+(`signing.StatusReporter`), with one /events record per group with new rejections;
+/stats holds them at exit as "rejections" {group: {kind: n}}.
 """
 from __future__ import annotations
 
@@ -24,6 +44,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 
 from .config import (ConfigError, DEFAULT_AIRFRAME, DEFAULT_CONTROLLER, load_airframe,
                      load_controller)
@@ -32,10 +53,59 @@ from .gainfile import load_gains
 from .link import TelemetryAssembler, command_controls, sample_interval
 from .mcaplog import McapLog
 from .mission import load_mission, reference_at
-from .signing import (SETUP_SIGNING_ID, RejectionReporter, guard_connection, load_key,
+from .model import IPSI
+from .signing import (SETUP_SIGNING_ID, StatusReporter, guard_connection, load_key,
                       new_link_id, summary)
 
 COMPONENT_ID = 191          # MAV_COMP_ID_ONBOARD_COMPUTER
+STATUS_CHECK_S = 0.25       # wall s between checks of the status line
+# Rejoining the mission after a re-initialisation: the setpoint starts where the vehicle
+# is, moving as it moves (the failsafe levels it but lets it drift), and joins the
+# mission's reference smoothly; the duration keeps the mean speed of the move near the
+# mission's own pace (its moves are ~1.5 m in 4 s) and the deceleration from the drift
+# (4 |dv| / T at the start of a cubic) under REJOIN_ACC_M_S2.
+REJOIN_SPEED_M_S = 0.4
+REJOIN_ACC_M_S2 = 1.0
+REJOIN_MIN_S = 1.0
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def rejoin_duration(start_pos_m, start_vel_m_s, ref_pos_m, ref_vel_m_s) -> float:
+    """Seconds to rejoin the reference from (start_pos_m, start_vel_m_s) (paper frame)."""
+    d = float(np.linalg.norm(np.asarray(ref_pos_m, dtype=float) - np.asarray(start_pos_m)))
+    dv = float(np.linalg.norm(np.asarray(ref_vel_m_s, dtype=float) - np.asarray(start_vel_m_s)))
+    return max(REJOIN_MIN_S, d / REJOIN_SPEED_M_S, 4.0 * dv / REJOIN_ACC_M_S2)
+
+
+def rejoin_setpoint(ref, start, t_s: float):
+    """The setpoint while rejoining the mission: (pos_m (3,), vel_m_s (3,), yaw_rad).
+
+    ref = (pos, vel, yaw) of the mission at t_s; start = (t0_s, dur_s, e0 (3,), de0 (3,),
+    e_yaw0): the offsets from the mission's reference at t0, position e0 = p0 - ref_pos
+    (m), velocity de0 = v0 - ref_vel (m/s), yaw e_yaw0 (rad, wrapped). The offset decays
+    along the cubic Hermite curve with e(0) = e0, e'(0) = de0, e(T) = e'(T) = 0:
+        e(tau) = h00(tau) e0 + h10(tau) T de0,   tau = (t - t0) / T in [0, 1],
+        h00 = 2 tau^3 - 3 tau^2 + 1,   h10 = tau^3 - 2 tau^2 + tau,
+    pos = ref_pos + e, vel = ref_vel + e'; the yaw offset decays as h00 (the setpoint has
+    no yaw rate). From tau >= 1 on it is ref itself. Pure."""
+    pos, vel, yaw = ref
+    t0, dur, e0, de0, e_yaw0 = start
+    tau = (t_s - t0) / dur
+    if tau >= 1.0:
+        return pos, vel, yaw
+    tau = max(tau, 0.0)
+    h00 = (2.0 * tau - 3.0) * tau * tau + 1.0
+    h10 = ((tau - 2.0) * tau + 1.0) * tau
+    dh00 = (6.0 * tau - 6.0) * tau / dur
+    dh10 = (3.0 * tau - 4.0) * tau + 1.0
+    e0 = np.asarray(e0, dtype=float)
+    de0 = np.asarray(de0, dtype=float)
+    return (np.asarray(pos, dtype=float) + h00 * e0 + h10 * dur * de0,
+            np.asarray(vel, dtype=float) + dh00 * e0 + dh10 * de0,
+            yaw + h00 * e_yaw0)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -153,13 +223,35 @@ def main(argv: list[str]) -> int:
     last_t = math.nan
     last_rx_wall = time.monotonic()
     stale = False
+    carry = None               # the state before a gap, for the re-initialisation
+    rejoin = None              # (start pos, start yaw, t0, duration) after a re-init
     t_log = 0.0
     steps = 0
-    other_sources = 0
+    reinits = 0
+    applied_matched = 0
+    other_sources = {"other system": 0, "other component": 0}
     seen_vehicle = False
     exit_code = 0
     setup_signing_refused = 0
-    reporter = RejectionReporter(wall0)
+    pwm_max = af.airframe.pwm_max
+    reporter = StatusReporter(wall0)
+    next_status_check = wall0
+
+    def rejections() -> dict:
+        groups = {"telemetry": dict(asm.rejected), "other sources": dict(other_sources)}
+        if guard is not None:
+            groups["signing"] = dict(guard.counts)
+        return groups
+
+    def status(final: bool) -> None:
+        now = time.monotonic()
+        rep = reporter.flush(rejections(), now) if final else reporter.poll(rejections(), now)
+        if rep is not None:
+            print(f"lpvftc companion: {rep.line}", file=sys.stderr)
+            if log:
+                for group, text in rep.parts.items():
+                    log.log("/events", t_log, {"t_s": t_log, "kind": group, "text": text})
+
     if guard is not None:
         say(f"signing on: link id {guard.link_id}", t_log)
     try:
@@ -178,10 +270,10 @@ def main(argv: list[str]) -> int:
                     t_log)
                 exit_code = 1
                 break
-            if guard is not None:
-                line = reporter.poll(guard.counts, now)
-                if line:
-                    say(line, t_log)
+            if now >= next_status_check:
+                next_status_check = now + STATUS_CHECK_S
+                if reporter.due(now):
+                    status(final=False)
             msg = conn.recv_match(blocking=True, timeout=0.02)
             if msg is not None and guard is not None and guard.screen(msg):
                 msg = None     # counted in guard.counts; as good as nothing received
@@ -199,7 +291,8 @@ def main(argv: list[str]) -> int:
                 asm.rejected["bad data"] = asm.rejected.get("bad data", 0) + 1
                 continue
             if (msg.get_srcSystem(), msg.get_srcComponent()) != vehicle:
-                other_sources += 1
+                other_sources["other system" if msg.get_srcSystem() != vehicle[0]
+                              else "other component"] += 1
                 continue
             if not seen_vehicle and mtype == "HEARTBEAT":
                 seen_vehicle = True
@@ -217,17 +310,57 @@ def main(argv: list[str]) -> int:
             last_rx_wall = time.monotonic()
             t = meas.t_s
             t_log = t
+            # The command that drove the motors over the period ending at this sample,
+            # as the vehicle reports it (None: not reported in time, assume our own).
+            applied = asm.applied_norm
+            u_applied = None if applied is None else [v * pwm_max for v in applied]
+            if applied is not None:
+                applied_matched += 1
             if stale:
                 stale, healthy = False, True
-                state = None
+                carry, state = state, None
                 say("telemetry resumed: controller state re-initialised", t)
             dt = sample_interval(t, last_t)
-            if state is None or dt is None:
-                state = initial_state(params, meas)
+            if state is not None and dt is None:
+                # A gap (or time going back): start again, keeping what still holds.
+                carry, state = (state if t > last_t else None), None
+            if state is None:
+                if carry is not None:
+                    reinits += 1
+                    if log:
+                        log.log("/events", t, {
+                            "t_s": t, "kind": "reinit",
+                            "text": "controller state re-initialised, keeping the announced "
+                                    f"mass {carry.mass_announced:.3f} kg and the fault estimate; "
+                                    "lag model from the "
+                                    + ("reported applied command" if u_applied is not None
+                                       else "hover trim (no applied command reported)")})
+                    # Rejoin the mission from where the vehicle is: the failsafe
+                    # let it drift, and a step in the tracking error with the
+                    # integrators at zero saturates the motors.
+                    x0 = meas.x
+                    p0 = np.array([x0[0], x0[2], x0[4]], dtype=float)
+                    v0 = np.nan_to_num(np.array([x0[1], x0[3], x0[5]], dtype=float))
+                    if np.all(np.isfinite(p0)) and math.isfinite(x0[IPSI]):
+                        r_pos, r_vel, r_yaw = reference_at(mission, t)
+                        dur = rejoin_duration(p0, v0, r_pos, r_vel)
+                        rejoin = (t, dur, p0 - r_pos, v0 - r_vel, _wrap(x0[IPSI] - r_yaw))
+                        say(f"rejoining the mission from {np.round(p0, 2).tolist()} m, "
+                            f"{np.round(v0, 2).tolist()} m/s over {dur:.1f} s", t)
+                    else:
+                        rejoin = None
+                state = initial_state(params, meas, carry=carry, u_applied=u_applied)
+                carry = None
                 dt = dt_nom
             last_t = t
             pos, vel, yaw = reference_at(mission, t)
-            out, state = control_step(state, meas, Setpoint(pos, vel, yaw), params, dt)
+            if rejoin is not None:
+                if t >= rejoin[0] + rejoin[1]:
+                    rejoin = None
+                else:
+                    pos, vel, yaw = rejoin_setpoint((pos, vel, yaw), rejoin, t)
+            out, state = control_step(state, meas, Setpoint(pos, vel, yaw), params, dt,
+                                      u_applied=u_applied)
             controls = command_controls(out.u_pwm, af.airframe.pwm_max)
             time_usec = int(round(t * 1000.0)) * 1000
             mav.set_actuator_control_target_send(time_usec, 0, vehicle[0], vehicle[1], controls)
@@ -235,19 +368,20 @@ def main(argv: list[str]) -> int:
             if log:
                 log.log("/estimate", t, _estimate_record(out, t))
                 log.log("/command", t, {"t_s": t, "time_usec": time_usec, "u_pwm": out.u_pwm,
-                                        "controls": controls[:4], "ref_pos_m": pos,
+                                        "controls": controls[:4],
+                                        "u_applied": ([math.nan] * 4 if u_applied is None
+                                                      else u_applied), "ref_pos_m": pos,
                                         "ref_yaw_rad": yaw})
                 if out.estimator_reset:
                     log.log("/events", t, {"t_s": t, "kind": "estimator_reset",
                                            "text": out.estimator_reset})
     finally:
-        if guard is not None:
-            line = reporter.flush(guard.counts, time.monotonic())
-            if line:
-                say(line, t_log)
+        status(final=True)
         if log:
             stats = {"steps": steps, "received": asm.counts, "rejected": asm.rejected,
-                     "other_sources": other_sources}
+                     "other_sources": sum(other_sources.values()),
+                     "rejections": rejections(), "reinits": reinits,
+                     "applied_matched": applied_matched, "applied_late": asm.applied_late}
             if setup_signing_refused:
                 stats["setup_signing_refused"] = setup_signing_refused
             if guard is not None:
@@ -259,5 +393,5 @@ def main(argv: list[str]) -> int:
     signed = (f", signing rejected {guard.total()} ({summary(guard.counts)})"
               if guard is not None else "")
     print(f"lpvftc companion: {steps} steps, rejected {sum(asm.rejected.values())}, "
-          f"other sources {other_sources}{signed}", file=sys.stderr)
+          f"other sources {sum(other_sources.values())}{signed}", file=sys.stderr)
     return exit_code

@@ -56,7 +56,9 @@ def build_parser() -> argparse.ArgumentParser:
     link.add_argument("--delay-ms", type=float, default=0.0)
     link.add_argument("--jitter-ms", type=float, default=0.0)
     link.add_argument("--blackout", action="append", default=[], metavar="T0:DURATION",
-                      help="drop everything from T0 s (wall, after start) for DURATION s")
+                      help="drop everything from T0 s for DURATION s: sim time in lockstep "
+                           "(the vehicle's --link-blackout), wall time since start with "
+                           "--speed (the proxy)")
     link.add_argument("--speed", type=float, default=None,
                       help="udp: run in real time at this factor instead of lockstep")
     link.add_argument("--lockstep-timeout", type=float, default=None,
@@ -89,12 +91,16 @@ def _one(job):
             link += ["--delay-ms", repr(args.delay_ms)]
         if args.jitter_ms:
             link += ["--jitter-ms", repr(args.jitter_ms)]
+        sim_blackouts = []
         for b in args.blackout:
-            link += ["--blackout", b]
+            if args.speed:
+                link += ["--blackout", b]      # real time: the proxy's wall clock
+            else:
+                sim_blackouts.append(b)        # lockstep: the vehicle's sim clock
         timeout = args.lockstep_timeout or (0.05 if link else 0.5)
         log, _ = run_udp(sc, args.number, name, args.seed, args.out, gains_path,
                          args.airframe, args.config, link=link or None, speed=args.speed,
-                         lockstep_timeout_s=timeout)
+                         lockstep_timeout_s=timeout, blackouts=sim_blackouts)
     else:
         log = runner.run(sc, name, args.seed, af, ctrl, gains)
     return name, log, time.perf_counter() - t0
@@ -114,6 +120,12 @@ def main(argv: list[str]) -> int:
         if "oracle" in names:
             raise ConfigError("--controller oracle needs the plant's truth: use --transport "
                               "inproc")
+    if args.blackout:
+        if args.transport != "udp":
+            raise ConfigError("--blackout needs --transport udp")
+        from .vehicle import parse_blackout     # ConfigError on a malformed window
+        for b in args.blackout:
+            parse_blackout(b)
     sc, af, ctrl, gains, gains_path = _load(args)   # validate before forking
     try:
         args.out.mkdir(parents=True, exist_ok=True)

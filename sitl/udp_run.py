@@ -1,8 +1,21 @@
 """A scenario over the MAVLink chain: `lpvftc sitl` and `lpvftc companion` as two OS
 processes on loopback UDP (lockstep), then the same metrics as in process, computed
-from the two MCAP logs (the vehicle's ground truth and the companion's estimates)."""
+from the two MCAP logs (the vehicle's ground truth and the companion's estimates).
+
+Blackouts: sitl.netem drops everything in windows of *wall* time since the proxy
+started. In real time (speed given) that is the flight's time line give or take the
+start-up of the processes. In lockstep it is not: the sim runs several times faster
+than real time while answered, and during a blackout each step waits
+--lockstep-timeout wall seconds for a command, so a wall window of D s stands for about
+D / timeout steps starting at an arbitrary sim time, and the vehicle's failsafe
+(sim time) and the companion's stale timeout (wall time) no longer see the same gap.
+Lockstep runs therefore take their blackouts in sim time from the vehicle itself
+(`lpvftc sitl --link-blackout T0:DURATION`: the companion link dead from t = T0 for
+DURATION s, paced at real time), which falls on the same steps in every run.
+"""
 from __future__ import annotations
 
+import bisect
 import math
 import socket
 import subprocess
@@ -27,12 +40,16 @@ def free_udp_port() -> int:
 
 def run_udp(sc, scenario_arg: str, controller: str, seed: int, out: Path, gains_path: Path,
             airframe: Path, config: Path, link: list[str] | None = None,
-            speed: float | None = None, lockstep_timeout_s: float = 0.5
+            speed: float | None = None, lockstep_timeout_s: float = 0.5,
+            blackouts: list[str] | None = None, companion_args: list[str] | None = None
             ) -> tuple[runner.RunLog, dict]:
     """Fly one controller over UDP; returns (RunLog, info with paths and wall time).
 
-    link: arguments for `sitl.netem` (loss, jitter, blackouts) to put a lossy proxy
-    between the two processes; speed: real time at that factor instead of lockstep."""
+    link: arguments for `sitl.netem` (loss, jitter, wall-time blackouts) to put a lossy
+    proxy between the two processes; speed: real time at that factor instead of
+    lockstep; blackouts: "T0:DURATION" windows of sim time in which the vehicle's
+    companion link is dead (`lpvftc sitl --link-blackout`); companion_args: more
+    options for `lpvftc companion`."""
     port = free_udp_port()
     comp_port = port
     proxy = None
@@ -51,13 +68,15 @@ def run_udp(sc, scenario_arg: str, controller: str, seed: int, out: Path, gains_
                 "--log", str(sitl_log), "--airframe", str(airframe)]
     sitl_cmd += (["--speed", repr(speed)] if speed else
                  ["--lockstep", "--lockstep-timeout", repr(lockstep_timeout_s)])
+    for b in blackouts or ():
+        sitl_cmd += ["--link-blackout", b]
     comp_cmd = [py, "-m", "companion.cli", "companion", "--connect",
                 f"udpout:127.0.0.1:{comp_port}", "--controller", controller, "--gains",
                 str(gains_path), "--mission", str(sc.source), "--payload-kg",
                 repr(sc.announced_mass_kg - load_airframe(airframe).airframe.mass_kg),
                 "--airframe",
                 str(airframe), "--config", str(config), "--control-hz", str(sc.control_hz),
-                "--log", str(comp_log), "--exit-on-complete"]
+                "--log", str(comp_log), "--exit-on-complete", *(companion_args or ())]
     t0 = time.perf_counter()
     with open(out / f"sitl_{controller}.stderr", "w") as e1, \
             open(out / f"companion_{controller}.stderr", "w") as e2:
@@ -90,10 +109,21 @@ def log_from_mcap(sc, controller: str, sitl_log: Path, comp_log: Path,
                   pwm_max: float) -> runner.RunLog:
     """Rebuild the in-process RunLog from the vehicle's truth and the companion's log."""
     truth = [m for topic, _, m in read_messages(sitl_log) if topic == "/truth"]
-    est = {round(m["t_s"], 6): m for topic, _, m in read_messages(comp_log)
-           if topic == "/estimate"}
+    est_list = sorted((round(m["t_s"], 6), i, m) for i, (topic, _, m)
+                      in enumerate(read_messages(comp_log)) if topic == "/estimate")
     n = len(truth)
     t = np.array([m["t_s"] for m in truth])
+    # What the companion believed at each step: its latest estimate at or before t_k.
+    # A step without a sample of its own (telemetry lost, a blackout) holds the previous
+    # estimate, as the companion does; before the first estimate there is none (NaN).
+    # (Counting such steps as "no estimate" would make every lost packet look like a
+    # departure from convergence.)
+    est_t = [e[0] for e in est_list]
+    est = {}
+    for ti in t:
+        j = bisect.bisect_right(est_t, round(float(ti), 6)) - 1
+        if j >= 0:
+            est[round(float(ti), 6)] = est_list[j][2]
 
     def col(key, width=None):
         return np.array([[np.nan if v is None else v for v in m[key]] if width else

@@ -3,6 +3,7 @@ vehicle, over real loopback UDP with real pymavlink on both ends."""
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -78,6 +79,64 @@ def test_payload_announcement_reaches_one_sample():
     a.on_message("NAMED_VALUE_FLOAT", SimpleNamespace(name="payload_kg", value=0.2))
     assert a.on_message("ATTITUDE", _att(10)).payload_kg == pytest.approx(0.2)
     assert np.isnan(a.on_message("ATTITUDE", _att(20)).payload_kg)
+
+
+def _act(t_ms, controls, group=0):
+    return SimpleNamespace(time_usec=1000 * t_ms, group_mlx=group,
+                           controls=list(controls) + [0.0] * (8 - len(controls)))
+
+
+def test_applied_report_matched_only_to_its_own_sample():
+    a = TelemetryAssembler()
+    c = [0.25, 0.5, 0.75, 1.0]
+    # Matched: the report of the period ending at 10 ms, before that ATTITUDE.
+    a.on_message("ACTUATOR_CONTROL_TARGET", _act(10, c))
+    assert a.on_message("ATTITUDE", _att(10)) is not None
+    assert a.applied_norm == tuple(c)
+    # Missing: nothing reported for 20 ms; the 10 ms report is not used again.
+    a.on_message("ATTITUDE", _att(20))
+    assert a.applied_norm is None
+    # Late (reordered): the 30 ms report after its ATTITUDE serves neither that sample
+    # nor the next one.
+    a.on_message("ATTITUDE", _att(30))
+    a.on_message("ACTUATOR_CONTROL_TARGET", _act(30, c))
+    assert a.applied_norm is None and a.applied_late == 1
+    a.on_message("ATTITUDE", _att(40))
+    assert a.applied_norm is None
+    # A report of another sample (here the next one, arrived early) is not this one's,
+    # and is kept for its own.
+    a.on_message("ACTUATOR_CONTROL_TARGET", _act(60, c))
+    a.on_message("ATTITUDE", _att(50))
+    assert a.applied_norm is None
+    a.on_message("ATTITUDE", _att(60))
+    assert a.applied_norm == tuple(c)
+    # A rejected ATTITUDE (time going back) clears the match: nothing stepped.
+    a.on_message("ACTUATOR_CONTROL_TARGET", _act(70, c))
+    assert a.on_message("ATTITUDE", _att(55)) is None and a.applied_norm is None
+    assert a.on_message("ATTITUDE", _att(70)) is not None and a.applied_norm == tuple(c)
+    assert a.rejected == {"attitude timestamp not increasing": 1}
+
+
+@pytest.mark.parametrize("controls, group, kind", [
+    ([0.5, float("nan"), 0.5, 0.5], 0, "actuator_control_target non-finite"),
+    ([0.5, 0.5, float("inf"), 0.5], 0, "actuator_control_target non-finite"),
+    ([0.5, 0.5, 0.5, 1.01], 0, "actuator_control_target out of range"),
+    ([-0.01, 0.5, 0.5, 0.5], 0, "actuator_control_target out of range"),
+    ([0.5, 0.5, 0.5, 0.5], 1, "actuator_control_target wrong group"),
+])
+def test_invalid_applied_report_is_rejected_and_counted(controls, group, kind):
+    a = TelemetryAssembler()
+    a.on_message("ACTUATOR_CONTROL_TARGET", _act(10, [0.5] * 4))
+    a.on_message("ACTUATOR_CONTROL_TARGET", _act(20, controls, group))
+    assert a.rejected == {kind: 1}
+    a.on_message("ATTITUDE", _att(10))
+    assert a.applied_norm == (0.5,) * 4         # the earlier valid one still serves
+    a.on_message("ATTITUDE", _att(20))
+    assert a.applied_norm is None               # the invalid one never does
+    # Within the 1e-6 tolerance of the wire's float32: accepted and clipped.
+    a.on_message("ACTUATOR_CONTROL_TARGET", _act(30, [1.0 + 5e-7, -5e-7, 0.5, 0.5]))
+    a.on_message("ATTITUDE", _att(30))
+    assert a.applied_norm == (1.0, 0.0, 0.5, 0.5)
 
 
 def test_command_controls_are_normalised_and_bounded():
@@ -228,3 +287,108 @@ def test_companion_notices_stale_telemetry_and_recovers(tmp_path):
     assert "telemetry stale" in err and "telemetry resumed" in err
     assert got["before"] > 20 and got["after"] > 20
     assert got["during"] <= 2            # at most what was in flight when it stopped
+
+
+# --------------------------------------------------------------------------- blackouts
+# Lockstep, scenario 2 (fault and payload drop at 12 s, announced), the companion link
+# dead from 13 s: blackouts in sim time from the vehicle itself (lpvftc sitl
+# --link-blackout, used by `lpvftc scenario --blackout` in lockstep), paced at real time
+# so that the companion's stale timeout (0.3 s of wall time) sees the gap as in flight,
+# while the vehicle's failsafe (0.5 s of sim time) falls on the same step in every run.
+
+BLACKOUT_T0_S = 13.0
+STALE_S = 0.3                 # the companion's default --stale-timeout
+OFFBOARD_S = 0.5              # the vehicle's default --offboard-timeout
+H10_MAX = 4.0 / 27.0          # max of the Hermite basis h10 on [0, 1] (companion.app)
+
+
+def _scenario_run(out, *extra):
+    res = subprocess.run([PY, "-m", "companion.cli", "scenario", "2", "--transport", "udp",
+                          "--controller", "lpv", "--seed", "3", "--out", str(out),
+                          "--no-plots", *extra], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    sitl = list(read_messages(out / "sitl_lpv.mcap"))
+    comp = list(read_messages(out / "companion_lpv.mcap"))
+    return SimpleNamespace(
+        metrics=_metrics(out)["runs"]["lpv"],
+        truth=[m for t, _, m in sitl if t == "/truth"],
+        sitl_events=[m for t, _, m in sitl if t == "/events"],
+        sitl_stats=[m for t, _, m in sitl if t == "/stats"][0],
+        comp_events=[m for t, _, m in comp if t == "/events"],
+        comp_stats=[m for t, _, m in comp if t == "/stats"][0],
+        estimates=[m for t, _, m in comp if t == "/estimate"])
+
+
+@pytest.fixture(scope="module")
+def blackout_runs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("blackouts")
+    return {name: _scenario_run(d / name, *extra) for name, extra in (
+        ("clean", ()), ("short", ("--blackout", f"{BLACKOUT_T0_S}:0.2")),
+        ("long", ("--blackout", f"{BLACKOUT_T0_S}:1.5")))}
+
+
+def _z_err(run, t_from, t_to=math.inf):
+    return max(abs(r["x_paper"][4] - r["ref_pos_m"][2]) for r in run.truth
+               if t_from <= r["t_s"] <= t_to)
+
+
+def test_200_ms_blackout_is_ridden_through(blackout_runs):
+    clean, short = blackout_runs["clean"], blackout_runs["short"]
+    assert short.sitl_stats["blackout_steps"] == 20
+    # 0.2 s < the stale timeout (wall, paced at real time) and < the failsafe's.
+    texts = [e["text"] for e in short.comp_events]
+    assert not any("stale" in t for t in texts), texts
+    assert short.sitl_stats["failsafe_entries"] == 0 and short.comp_stats["reinits"] == 0
+    assert not any(e["kind"] == "failsafe" for e in short.sitl_events)
+    # The vehicle held the last command for 0.2 s: a held command is off the thrust
+    # the vehicle needs by well under 10 % of its weight (1 m/s^2), which moves it by
+    # at most 1/2 a T^2 = 0.02 m over T = 0.2 s more than on the clean link.
+    drift = 0.5 * 1.0 * 0.2 ** 2
+    m, c = short.metrics, clean.metrics
+    assert not m["crashed"]
+    assert m["z_max_dev_after_fault_m"] <= c["z_max_dev_after_fault_m"] + drift
+    assert m["xy_max_dev_after_fault_m"] <= c["xy_max_dev_after_fault_m"] + drift
+    assert m["fdd"]["t_conv_s"] is not None
+    assert np.allclose(m["fdd"]["est_final"], m["fdd"]["true"], atol=0.03)
+
+
+def test_long_blackout_trips_stale_and_failsafe_then_recovers(blackout_runs):
+    clean, long = blackout_runs["clean"], blackout_runs["long"]
+    t_end = BLACKOUT_T0_S + 1.5
+    assert long.sitl_stats["blackout_steps"] == 150
+    # Both sides noticed: the companion's stale handling, the vehicle's failsafe 0.5 s
+    # (sim) after the last command (the answer to step 12.99 s), ended by the first
+    # command after the gap.
+    ctexts = [(e["t_s"], e["text"]) for e in long.comp_events]
+    stale = [t for t, x in ctexts if "telemetry stale" in x]
+    resumed = [t for t, x in ctexts if "telemetry resumed" in x]
+    assert len(stale) == 1 and len(resumed) == 1 and resumed[0] == pytest.approx(t_end)
+    assert [e["kind"] for e in long.comp_events].count("reinit") == 1
+    fs = [(e["t_s"], e["text"]) for e in long.sitl_events if e["kind"] == "failsafe"]
+    assert fs == [(pytest.approx(BLACKOUT_T0_S - 0.01 + OFFBOARD_S), "offboard lost: failsafe"),
+                  (pytest.approx(t_end), "offboard regained")]
+    assert long.sitl_stats["failsafe_entries"] == 1
+    assert not long.metrics["crashed"] and long.sitl_stats["impacts"] == 0
+    # The fault estimate and the detection survive the re-initialisation.
+    est = {round(e["t_s"], 2): e for e in long.estimates}
+    before, after = est[round(BLACKOUT_T0_S - 0.01, 2)], est[round(t_end, 2)]
+    assert after["l_hat"] == pytest.approx(before["l_hat"], abs=1e-9)
+    assert after["detected"] and after["t_detect_s"] == before["t_detect_s"]
+    assert after["mass_kg"] == pytest.approx(1.4)        # the drop announced at 12 s
+    m = long.metrics
+    assert m["fdd"]["t_conv_s"] is not None
+    assert np.allclose(m["fdd"]["est_final"], m["fdd"]["true"], atol=0.03)
+    # While rejoining: the setpoint leaves the vehicle's state at the resume along a
+    # cubic that overshoots by at most H10_MAX T |vz| (companion.app.rejoin_setpoint),
+    # so the altitude error stays below the error at the resume plus that, plus a
+    # tracking margin of 0.05 m.
+    rejoin = [x for _, x in ctexts if x.startswith("rejoining")]
+    assert len(rejoin) == 1
+    dur = float(rejoin[0].rsplit("over ", 1)[1].split(" s")[0])
+    r0 = next(r for r in long.truth if r["t_s"] == pytest.approx(t_end))
+    e0 = abs(r0["x_paper"][4] - r0["ref_pos_m"][2])
+    assert _z_err(long, t_end, t_end + dur) <= e0 + H10_MAX * dur * abs(r0["x_paper"][5]) + 0.05
+    # Once rejoined (and 2 s to settle), as on the clean link.
+    t_back = t_end + dur + 2.0
+    assert t_back < 28.0
+    assert _z_err(long, t_back) <= 3.0 * _z_err(clean, t_back)
