@@ -310,7 +310,7 @@ def _record_parts(number: int, seed: int) -> tuple[dict, list, float]:
         first = result[0] if isinstance(result, tuple) else result
         if hasattr(first, "mu") and hasattr(first, "K"):
             outs.append(first)
-    return calls, outs, runner.metrics(sc, log)["ise_pos_m2s"]
+    return calls, steps, outs, runner.metrics(sc, log)["ise_pos_m2s"]
 
 
 def _time_calls(fn, arg_list: list, min_samples: int) -> list[int]:
@@ -325,6 +325,20 @@ def _time_calls(fn, arg_list: list, min_samples: int) -> list[int]:
             t0 = clock()
             fn(*args, **kwargs)
             out.append(clock() - t0)
+    return out
+
+
+def timing_stats(ns: list[int], inputs: int) -> dict:
+    """percentiles in us of calls timed in whole passes over `inputs` recorded inputs,
+    plus p99_best_of_passes: the p99 over inputs of each input's fastest pass. A tail
+    that the inputs cause stays in it; one that preemption by other processes causes
+    (a different call in each pass) leaves it."""
+    out = {k: (v / 1000.0 if k != "n" and v is not None else v)
+           for k, v in percentiles(ns).items()}
+    if inputs and ns and len(ns) % inputs == 0 and len(ns) // inputs >= 2:
+        best = np.asarray(ns, dtype=float).reshape(-1, inputs).min(axis=0)
+        out["p99_best_of_passes"] = float(np.percentile(best, 99.0)) / 1000.0
+        out["passes"] = len(ns) // inputs
     return out
 
 
@@ -373,7 +387,7 @@ def bench_control_step(seeds: list[int], min_part_samples: int) -> dict:
     out["ratio_lpv_to_baseline_p99"] = lpv["p99"] / base["p99"]
 
     # Each part alone, on the inputs it got in closed loop (lpv, the first seed).
-    calls, outs, ise_rec = _record_parts(STEP_SCENARIO, seeds[0])
+    calls, steps, outs, ise_rec = _record_parts(STEP_SCENARIO, seeds[0])
     prog.step("parts recorded")
     timed_ise = runs["lpv"][0]["ise_pos_m2s"]
     parts = {"recorded_from": {"controller": "lpv", "scenario": STEP_SCENARIO,
@@ -399,11 +413,12 @@ def bench_control_step(seeds: list[int], min_part_samples: int) -> dict:
         else:
             fn, via = getattr(mod, attr), f"{mod.__name__}.{attr}"
         ns = _time_calls(fn, recorded, min_part_samples)
-        parts[part] = {"via": via, "inputs": len(recorded),
-                       **{k: (v / 1000.0 if k != "n" and v is not None else v)
-                          for k, v in percentiles(ns).items()}}
+        parts[part] = {"via": via, "inputs": len(recorded), **timing_stats(ns, len(recorded))}
         if part == "allocation":
-            parts[part]["saturated_inputs"] = sum(1 for _, _, r in calls[part] if r[1])
+            sat = [(a, k) for a, k, r in calls[part] if r[1]]
+            parts[part]["saturated_inputs"] = len(sat)
+            parts[part]["saturated_only"] = timing_stats(
+                _time_calls(fn, sat, 20 * len(sat)), len(sat)) if sat else None
         prog.step(part)
     mus = _gain_inputs(outs, gains)
     args = [((mu, gains.K, p_lpv.vertex_eff, p_lpv.km_mix_v), {}) for mu in mus]
@@ -413,10 +428,28 @@ def bench_control_step(seeds: list[int], min_part_samples: int) -> dict:
                                                  p_lpv.km_mix_v)[0], o.K, rtol=1e-12,
                                atol=1e-12))
     parts["gain"] = {"via": "companion.scheduling.interpolate (K) and the wrench gain G",
-                     "inputs": len(mus), "matches_step_K": same,
-                     **{k: (v / 1000.0 if k != "n" and v is not None else v)
-                        for k, v in percentiles(ns).items()}}
+                     "inputs": len(mus), "matches_step_K": same, **timing_stats(ns, len(mus))}
     prog.step("gain")
+    # The whole step again, replayed on its recorded inputs (the same calls, in passes),
+    # and the estimation part alone (control.estimate_step) on the same inputs.
+    fns = runner_step_functions()
+    if len(fns) == 1:
+        (name, fn), = fns.items()
+        rec = [(a, k) for a, k, _ in steps]
+        ns = _time_calls(fn, rec, min_part_samples)
+        out["controllers"]["lpv"]["replayed"] = {"via": f"sitl.runner.{name}", "inputs": len(rec),
+                                                 **timing_stats(ns, len(rec))}
+        if name == "control_step" and hasattr(control, "estimate_step"):
+            est_rec = [((a[0], a[1], a[3], a[4]), {}) for a, _, _ in steps]
+            try:
+                ns = _time_calls(control.estimate_step, est_rec, min_part_samples)
+            except TypeError as exc:      # its signature changed: say so, time the rest
+                parts["estimation_part"] = {"skipped": f"control.estimate_step: {exc}"}
+            else:
+                parts["estimation_part"] = {
+                    "via": "companion.control.estimate_step (state, fault estimate, voltage, "
+                           "detection; overlaps the parts above)", "inputs": len(est_rec),
+                    **timing_stats(ns, len(est_rec))}
     done = [p for p in PARTS if "p50" in parts.get(p, {})]
     parts["sum_of_p50"] = sum(parts[p]["p50"] for p in done)
     parts["step_p50_minus_sum_of_part_p50"] = lpv["p50"] - parts["sum_of_p50"]
@@ -612,10 +645,13 @@ def _flight_telemetry(number: int, seed: int) -> list:
 
 
 class _Clock:
-    """Sample times on the wire, increasing across trials (a gap restarts the companion)."""
+    """Sample times on the wire, increasing across trials (a gap restarts the companion).
+    They start after the mission's last waypoint (hold_ms), where its reference is
+    constant, so the reference the companion flies to is the one the recorded flight had
+    for every sample of a trial window (those start there too)."""
 
-    def __init__(self):
-        self.next_ms = 1000
+    def __init__(self, hold_ms: int):
+        self.next_ms = hold_ms + TRIAL_GAP_MS
 
     def stamps(self, n: int) -> list[int]:
         ms = [self.next_ms + SAMPLE_MS * j for j in range(n)]
@@ -623,9 +659,10 @@ class _Clock:
         return ms
 
 
-def _trial_window(n_flight: int, n: int, t_fault_index: int) -> int:
-    """First flight sample of a trial of n samples, placed so that it spans the fault."""
-    return max(0, min(n_flight - n, t_fault_index - n // 4))
+def _trial_window(n_flight: int, n: int, fault_k: int, hold_k: int) -> int:
+    """First flight sample of a trial of n samples: from the hold on (sample hold_k), and
+    spanning the fault (sample fault_k) where the flight is long enough."""
+    return max(hold_k, min(n_flight - n, fault_k - n // 4))
 
 
 def _run_trial(veh, tel, clock: _Clock, n: int, rate_hz: float, i0: int) -> dict:
@@ -637,6 +674,62 @@ def _run_trial(veh, tel, clock: _Clock, n: int, rate_hz: float, i0: int) -> dict
     return res
 
 
+def companion_work(tel: list, n: int, i0: int, hold_ms: int) -> dict:
+    """The companion's work per sample without the operating system's wake-up: the
+    sample's datagrams are queued on an in-process pymavlink udpin connection first, then
+    timed from the first recv_match to the end of the command's send, through the same
+    calls as companion.app (recv_match, TelemetryAssembler, mission reference,
+    control_step, command_controls, set_actuator_control_target_send)."""
+    from pymavlink import mavutil
+    from companion.link import TelemetryAssembler, command_controls
+    from companion.mission import load_mission, reference_at
+    from .udp_run import free_udp_port
+    sc, af, ctrl, gains = scenario_setup(STEP_SCENARIO)
+    params = control.make_params("lpv", af, ctrl, gains, 1.0 / sc.control_hz,
+                                 sc.announced_mass_kg)
+    mission = load_mission(sc.source)
+    port = free_udp_port()
+    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=1,
+                                      source_component=191, dialect="common")
+    veh = BenchVehicle()
+    veh.peer = ("127.0.0.1", port)
+    asm, state, last_t = TelemetryAssembler(), None, math.nan
+    clock = time.perf_counter_ns
+    ns = []
+    try:
+        for j in range(min(n, len(tel) - i0)):
+            for buf in veh.encode(tel[i0 + j], hold_ms + SAMPLE_MS * j):
+                veh.sock.sendto(buf, veh.peer)
+            t0 = clock()
+            meas = None
+            while meas is None:
+                msg = conn.recv_match(blocking=False)
+                if msg is None:
+                    break
+                meas = asm.on_message(msg.get_type(), msg)
+            if meas is None:
+                raise RuntimeError("companion_work: a sample without its ATTITUDE")
+            dt = meas.t_s - last_t
+            if state is None:
+                state, dt = control.initial_state(params, meas), 1.0 / sc.control_hz
+            last_t = meas.t_s
+            pos, vel, yaw = reference_at(mission, meas.t_s)
+            out, state = control.control_step(state, meas, control.Setpoint(pos, vel, yaw),
+                                              params, dt)
+            conn.mav.set_actuator_control_target_send(
+                int(round(meas.t_s * 1000.0)) * 1000, 0, 1, 1,
+                command_controls(out.u_pwm, af.airframe.pwm_max))
+            ns.append(clock() - t0)
+            veh.receive()
+    finally:
+        conn.close()
+        veh.close()
+    return {"how": companion_work.__doc__.split("\n\n")[0].replace("\n", " "),
+            "flight_samples": [i0, i0 + len(ns)],
+            **{k: (v / 1000.0 if k != "n" and v is not None else v)
+               for k, v in percentiles(ns).items()}}
+
+
 def _sustained(res: dict, tolerance: float) -> bool:
     return res["missed"] <= math.floor(tolerance * res["samples"])
 
@@ -645,6 +738,8 @@ def bench_loop_latency(quick: bool, workdir: Path, tolerance: float) -> dict:
     sc, _, _, _ = scenario_setup(STEP_SCENARIO)
     tel = _flight_telemetry(STEP_SCENARIO, 1)
     fault_k = int(round(sc.t_fault_s * sc.control_hz))
+    hold_k = int(math.ceil(sc.waypoints[-1].t_s * sc.control_hz))   # reference constant
+    hold_ms = hold_k * SAMPLE_MS
     n100 = 300 if quick else 2000
     n_rate = 200 if quick else 2000
     bisections = 1 if quick else 3
@@ -655,28 +750,30 @@ def bench_loop_latency(quick: bool, workdir: Path, tolerance: float) -> dict:
                     "recvfrom, in the bench process",
            "deadline": "answer before the next sample is due", "miss_tolerance": tolerance,
            "at_100hz": {}, "search": []}
-    prog = Progress("loop_latency", len(variants) + 6 + bisections)
+    prog = Progress("loop_latency", len(variants) + 7 + bisections)
+    i0 = _trial_window(len(tel), n100, fault_k, hold_k)
+    i_rate = _trial_window(len(tel), n_rate, fault_k, hold_k)
+    out["companion_work_in_process_us"] = companion_work(tel, n100, i0, hold_ms)
+    prog.step("companion work in process")
     for controller, log in variants:
         veh = BenchVehicle()
         comp = CompanionProcess(veh, controller, workdir, log)
         try:
             if not veh.wait_peer(COMPANION_START_S, comp.alive):
                 raise RuntimeError(f"the companion did not start: {comp.tail()}")
-            clock = _Clock()
-            _run_trial(veh, tel, clock, WARMUP_SAMPLES, 100.0, 0)
+            clock = _Clock(hold_ms)
+            _run_trial(veh, tel, clock, WARMUP_SAMPLES, 100.0, hold_k)
             key = controller + (" --log" if log else "")
-            i0 = 0 if n100 >= len(tel) else _trial_window(len(tel), n100, fault_k)
             out["at_100hz"][key] = _run_trial(veh, tel, clock, n100, 100.0, i0)
             prog.step(key + " at 100 Hz")
             if (controller, log) != ("lpv", False):
                 continue
             # Up in rate, doubling while sustained, then bisecting the last step.
             lo, hi, rate = None, None, RATE_START_HZ
-            i0 = _trial_window(len(tel), n_rate, fault_k)
             while rate <= RATE_MAX_HZ:
                 if not comp.alive():
                     raise RuntimeError(f"the companion stopped: {comp.tail()}")
-                res = _run_trial(veh, tel, clock, n_rate, rate, i0)
+                res = _run_trial(veh, tel, clock, n_rate, rate, i_rate)
                 res["sustained"] = _sustained(res, tolerance)
                 out["search"].append(res)
                 prog.step(f"{rate:.0f} Hz: {res['missed']} missed")
@@ -688,7 +785,7 @@ def bench_loop_latency(quick: bool, workdir: Path, tolerance: float) -> dict:
                 rate = round(math.sqrt(lo * hi))
                 if rate in (lo, hi):
                     break
-                res = _run_trial(veh, tel, clock, n_rate, float(rate), i0)
+                res = _run_trial(veh, tel, clock, n_rate, float(rate), i_rate)
                 res["sustained"] = _sustained(res, tolerance)
                 out["search"].append(res)
                 prog.step(f"{rate:.0f} Hz: {res['missed']} missed")
@@ -960,19 +1057,31 @@ def format_report(doc: dict) -> str:
         out += _table(["controller", "steps", "p50 us", "p99 us", "max us",
                        "p50 % of 10 ms", "p99 % of 10 ms"], rows)
         parts = cs["parts"]
+        names = list(PARTS) + ["estimation_part"]
         rows = [[p, parts[p].get("n", "-"), parts[p].get("p50"), parts[p].get("p99"),
-                 parts[p].get("via", parts[p].get("skipped", ""))] for p in PARTS
+                 parts[p].get("p99_best_of_passes"),
+                 parts[p].get("via", parts[p].get("skipped", ""))] for p in names
                 if p in parts]
-        rows.append(["sum of part p50", "", parts["sum_of_p50"], "", ""])
-        out += [f"Parts alone (lpv), on the inputs of the closed loop (seed "
-                f"{parts['recorded_from']['seed']}):", ""]
-        out += _table(["part", "calls", "p50 us", "p99 us", "timed"], rows)
+        rep = cs["controllers"]["lpv"].get("replayed")
+        if rep:
+            rows.append(["whole step (lpv)", rep["n"], rep["p50"], rep["p99"],
+                         rep.get("p99_best_of_passes"), rep["via"]])
+        rows.append(["sum of the five part p50", "", parts["sum_of_p50"], "", "", ""])
+        out += [f"Parts alone (lpv), re-timed in passes on the inputs they got in the closed "
+                f"loop (seed {parts['recorded_from']['seed']}); best of passes: the p99 over "
+                "inputs of each input's fastest pass (preemption removed):", ""]
+        out += _table(["part", "calls", "p50 us", "p99 us", "p99 best of passes us", "timed"],
+                      rows)
     ll = doc.get("loop_latency_us")
     if ll:
         out += ["## loop_latency_us (loopback UDP, real companion process)", ""]
         rows = [[k, r["samples"], r["latency_us"]["p50"], r["latency_us"]["p99"],
                  r["latency_us"]["max"], r["late"], r["missing"]]
                 for k, r in ll["at_100hz"].items()]
+        w = ll.get("companion_work_in_process_us")
+        if w:
+            rows.append(["(lpv work in process, no wake-up)", w["n"], w["p50"], w["p99"],
+                         w["max"], "", ""])
         out += _table(["companion at 100 Hz", "samples", "p50 us", "p99 us", "max us", "late",
                        "missing"], rows)
         rows = [[r["rate_hz"], r["samples"], r["latency_us"]["p50"], r["latency_us"]["p99"],
@@ -1160,7 +1269,7 @@ def main(argv: list[str]) -> int:
         workdir = Path(tmp)
         if "control_step" in opt.stages:
             doc["control_step_us"] = bench_control_step(
-                [1] if opt.quick else [1, 2, 3, 4], 3000 if opt.quick else 10000)
+                [1] if opt.quick else [1, 2, 3, 4], 6000 if opt.quick else 10000)
         if "loop_latency" in opt.stages:
             doc["loop_latency_us"] = bench_loop_latency(opt.quick, workdir, opt.miss_tolerance)
         if "sim_rtf" in opt.stages:

@@ -98,6 +98,12 @@ def test_control_step_counts_and_parts(quick):
         # whole passes over the recorded inputs, at least min_samples calls
         assert s["n"] >= parts["min_samples"] and s["n"] % s["inputs"] == 0, p
         assert s["inputs"] >= 2999, p              # one call per step (not the first)
+    for s in [parts[p] for p in bench.PARTS] + [parts["estimation_part"],
+                                                 cs["controllers"]["lpv"]["replayed"]]:
+        # each input's fastest pass is no slower than the slowest call
+        assert s["passes"] >= 2 and s["p99_best_of_passes"] <= s["max"]
+    rep = cs["controllers"]["lpv"]["replayed"]
+    assert rep["inputs"] == 3001 and rep["n"] == rep["passes"] * 3001
     assert parts["gain"]["matches_step_K"] == parts["gain"]["inputs"]
     assert close(parts["sum_of_p50"], sum(parts[p]["p50"] for p in bench.PARTS))
 
@@ -112,6 +118,12 @@ def test_loop_latency_counts_and_rate_search(quick):
         assert r["missed"] == r["late"] + r["missing"] and r["late"] <= r["answered"]
         assert r["latency_us"]["n"] == r["answered"]
     assert ll["search"][0]["rate_hz"] == bench.RATE_START_HZ
+    work = ll["companion_work_in_process_us"]
+    assert work["n"] == ll["at_100hz"]["lpv"]["samples"]
+    # every window of the flight lies where the mission's reference holds (after 6 s)
+    for r in runs + [work]:
+        i0, i1 = r["flight_samples"]
+        assert 600 <= i0 < i1 <= 3001
     tol = ll["miss_tolerance"]
     for r in ll["search"]:
         assert r["sustained"] == (r["missed"] <= math.floor(tol * r["samples"]))
