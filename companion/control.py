@@ -114,6 +114,8 @@ class Derived:
     GdB_healthy: np.ndarray       # (12,4) Gd B at the announced mass and effectiveness 1
     gd_rows: dict                 # memo mass_kg -> (12,4) rows p.kf.gd_src of
                                   # input_rows(mass, 1) (see _gd_input); pure memoisation
+    kf_mats: dict                 # memo dt_s -> state_estimator.matrices(kf, dt_s) of the
+                                  # irregular intervals met (see _kf_matrices)
 
 
 @dataclass(frozen=True)
@@ -194,7 +196,7 @@ def make_params(kind: str, af: AirframeConfig, cfg: ControllerConfig, gains, dt_
         K_shape=tuple(gains.K.shape[1:]),
         mix=mixer(a), inv_inertia=(1.0 / a.iy_kg_m2, 1.0 / a.ix_kg_m2, 1.0 / a.iz_kg_m2),
         GdB_healthy=kf.Gd @ input_matrix(a, announced_mass_kg, np.ones(N_MOTORS)),
-        gd_rows={})
+        gd_rows={}, kf_mats={})
     return ControllerParams(
         kind=kind, af=af, cfg=cfg, gains=gains, dt_s=dt_s,
         announced_mass_kg=announced_mass_kg,
@@ -374,7 +376,8 @@ def _estimate(s: ControllerState, meas: Measurement, p: ControllerParams, dt_s: 
         x_hat, P = state_estimator.step_steady(p.kf, s.x_hat, GdB, lag_mean, y), p.kf.P_ss
     else:
         B = input_matrix(a, s.mass_model, s.eff_model)
-        x_hat, P = state_estimator.step(p.kf, s.x_hat, s.P, B, lag_mean, y, dt_model)
+        x_hat, P = state_estimator.step(p.kf, s.x_hat, s.P, B, lag_mean, y, dt_model,
+                                        _kf_matrices(p, dt_model))
 
     # 3. Voltage: validated, filtered, mapped to effectiveness.
     v_filt = s.v_filt
@@ -560,6 +563,25 @@ def _command(s: ControllerState, e: Estimate, meas: Measurement, sp: Setpoint,
         "suspect_since": e.suspect_since, "t_detect": t_detect, "G_prev": G, "D0": D0,
         "steps": s.steps + 1})
     return out, new
+
+
+_KF_MATS_MAX = 2048         # intervals kept in Derived.kf_mats (ms-stamped logs: < 1001)
+
+
+def _kf_matrices(p: ControllerParams, dt_model: float | None) -> tuple | None:
+    """state_estimator.matrices(p.kf, dt_model), kept per interval (read only); None for
+    the nominal period (step takes p.kf's own)."""
+    if dt_model is None:
+        return None
+    memo = p.derived.kf_mats
+    mats = memo.get(dt_model)
+    if mats is None:
+        mats = state_estimator.matrices(p.kf, dt_model)
+        for m in mats:
+            m.flags.writeable = False
+        if len(memo) < _KF_MATS_MAX:
+            memo[dt_model] = mats
+    return mats
 
 
 def control_step(s: ControllerState, meas: Measurement, sp: Setpoint, p: ControllerParams,

@@ -25,11 +25,14 @@ NaN passes through unchanged (unmeasured components).
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .config import N_STATES
 
 _D = np.array([1.0, -1.0, -1.0])   # diag of the NED <-> NWU (and FRD <-> FLU) rotation
+_F64 = np.dtype(np.float64)
 
 
 def wrap_pi(angle_rad):
@@ -141,12 +144,39 @@ def body_rates_from_euler_rates(att_rad, euler_rates_rad_s) -> np.ndarray:
 # --------------------------------------------------------------------------- whole state
 
 
+_PI = math.pi
+_TWO_PI = 2.0 * math.pi
+
+
+def _wrap_pi_float(a: float) -> float:
+    """wrap_pi of a Python float, on floats: the same operations (Python's float % is
+    numpy's np.mod for floats: fmod, then + the divisor when the signs differ), the same
+    result bit for bit, NaN and infinities included."""
+    w = _PI - (_PI - a) % _TWO_PI
+    return w + _TWO_PI if w <= -_PI else w
+
+
 def paper_state_from_ned(pos_ned_m, vel_ned_m_s, att_frd_rad, rates_frd_rad_s) -> np.ndarray:
     """Paper state (12,) in companion.config.STATE_NAMES order from NED/FRD quantities.
 
     pos_ned_m, vel_ned_m_s: (3,) NED; att_frd_rad: (roll, pitch, yaw); rates_frd_rad_s:
     (roll, pitch, yaw) rates, mapped with the signs of `frd_to_paper_rates`.
+    Four float64 arrays of shape (3,) (what the telemetry assembler passes, at every
+    sample) take a path on Python floats: the signs are exact negations, so the result
+    is that of the array path bit for bit (tests/test_frames.py).
     """
+    if (type(pos_ned_m) is np.ndarray and type(vel_ned_m_s) is np.ndarray
+            and type(att_frd_rad) is np.ndarray and type(rates_frd_rad_s) is np.ndarray
+            and pos_ned_m.shape == vel_ned_m_s.shape == att_frd_rad.shape
+            == rates_frd_rad_s.shape == (3,)
+            and pos_ned_m.dtype == vel_ned_m_s.dtype == att_frd_rad.dtype
+            == rates_frd_rad_s.dtype == _F64):
+        pn, pe, pd = pos_ned_m.tolist()
+        vn, ve, vd = vel_ned_m_s.tolist()
+        roll, pitch, yaw = att_frd_rad.tolist()
+        rr, pr, yr = rates_frd_rad_s.tolist()
+        return np.array([pn, vn, -pe, -ve, -pd, -vd, roll, rr, -pitch, -pr,
+                         _wrap_pi_float(-yaw), -yr])
     pos = ned_to_paper_pos(pos_ned_m)
     vel = ned_to_paper_vel(vel_ned_m_s)
     att = _vec3(att_frd_rad, "att_frd_rad")

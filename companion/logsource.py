@@ -117,7 +117,8 @@ ULOG_RATE_MAX_AGE_S = 0.1       # vehicle_angular_velocity older than this -> Na
 ULOG_EPOCH_US = 10**15          # ULog timestamps above this (31 years) are Unix time
 
 KINDS = ("ATTITUDE", "LOCAL_POSITION_NED", "BATTERY_STATUS", "SYS_STATUS",
-         "NAMED_VALUE_FLOAT", "HEARTBEAT", "MOTORS", "COMMAND", "RESTART", "STATUSTEXT")
+         "NAMED_VALUE_FLOAT", "HEARTBEAT", "MOTORS", "COMMAND", "RESTART", "STATUSTEXT",
+         "ACTUATOR_CONTROL_TARGET")
 # The fields of Record.data, per kind (MAVLink names and units).
 KIND_FIELDS = {
     "ATTITUDE": ("time_boot_ms", "roll", "pitch", "yaw", "rollspeed", "pitchspeed",
@@ -131,6 +132,7 @@ KIND_FIELDS = {
     "COMMAND": ("u_pwm", "time_usec"),
     "RESTART": ("reason",),
     "STATUSTEXT": ("text",),
+    "ACTUATOR_CONTROL_TARGET": ("time_usec", "group_mlx", "controls"),
 }
 # MAVLink messages passed on unchanged (the fields of KIND_FIELDS copied).
 _PASS_THROUGH = ("ATTITUDE", "LOCAL_POSITION_NED", "BATTERY_STATUS", "SYS_STATUS",
@@ -179,6 +181,18 @@ class SourceStats:
                  f"other sources: {fmt(self.other_sources) or 'none'}"]
         lines += [f"note: {n}" for n in self.notes]
         return "\n".join(lines)
+
+
+_new_object = object.__new__
+_set_attribute = object.__setattr__
+
+
+def _record(t_s: float, src: tuple[int, int], kind: str, data: SimpleNamespace) -> Record:
+    """Record(t_s, src, kind, data), without the frozen dataclass __init__ (it sets each
+    field through object.__setattr__: most of the cost of a record)."""
+    r = _new_object(Record)
+    _set_attribute(r, "__dict__", {"t_s": t_s, "src": src, "kind": kind, "data": data})
+    return r
 
 
 def _bump(d: dict[str, int], key: str, n: int = 1) -> None:
@@ -289,7 +303,9 @@ class _MavlinkHandler:
     MCAP dicts) into Records; shared by the tlog and the MCAP readers."""
 
     def __init__(self, stats: SourceStats, motor_map: tuple[int, ...],
-                 pwm_range_us: tuple[float, float]):
+                 pwm_range_us: tuple[float, float], pass_through: tuple = _PASS_THROUGH):
+        self.pass_through = frozenset(pass_through)
+        self.pass_fields = {k: KIND_FIELDS[k] for k in pass_through}
         self.stats = stats
         self.vehicle = stats.vehicle
         self.motor_map = motor_map
@@ -349,26 +365,58 @@ class _MavlinkHandler:
                   f"{int(prev[0])} to {int(tb)} ms")
         return Record(t_s, self.vehicle, "RESTART", SimpleNamespace(reason=reason))
 
-    def _convert(self, t_s: float, mtype: str, m: Any) -> Record | None:
-        if mtype in _PASS_THROUGH:
-            d = {f: getattr(m, f) for f in KIND_FIELDS[mtype]}
-            if mtype == "BATTERY_STATUS":
-                d["voltages"] = list(d["voltages"])
-                v = d["voltages"]
-                if v[0] != UINT16_MAX:
-                    extra = v[1] if v[0] >= UINT16_MAX - 1 and v[1] != UINT16_MAX else 0
-                    if _voltage_out_of_range((v[0] + extra) / 1000.0):
-                        self.stats.voltage_out_of_range += 1
-            elif mtype == "SYS_STATUS":
-                if d["voltage_battery"] != UINT16_MAX and \
-                        _voltage_out_of_range(d["voltage_battery"] / 1000.0):
+    def handle_dict(self, t_s: float, mtype: str, d: dict) -> list[Record]:
+        """`handle` for a message of the vehicle given as the dict of its fields (an MCAP
+        /mavlink/<TYPE> record, JSON null already NaN): the same records and counts,
+        without a namespace of every field (a missing field is a bad message)."""
+        fields = self.pass_fields.get(mtype)
+        if fields is None:
+            return self.handle(t_s, self.vehicle, mtype, SimpleNamespace(**d))
+        st = self.stats
+        try:
+            out: list[Record] = []
+            tb = d.get("time_boot_ms")
+            if isinstance(tb, (int, float)) and math.isfinite(tb):
+                r = self._restart(t_s, mtype, tb)
+                if r is not None:
+                    out.append(r)
+            rec = self._pass(t_s, mtype, {f: d[f] for f in fields})
+        except (KeyError, AttributeError, TypeError, ValueError, IndexError):
+            st.messages_bad += 1
+            self._bad_fields += 1
+            return []
+        used = st.messages_used
+        used[mtype] = used.get(mtype, 0) + 1
+        out.append(rec)
+        return out
+
+    def _pass(self, t_s: float, mtype: str, d: dict) -> Record:
+        """The Record of a _PASS_THROUGH message from the dict of its KIND_FIELDS."""
+        if mtype == "ATTITUDE":
+            pass
+        elif mtype == "LOCAL_POSITION_NED":
+            self._on_real_lpn(t_s, d)
+        elif mtype == "BATTERY_STATUS":
+            d["voltages"] = list(d["voltages"])
+            v = d["voltages"]
+            if v[0] != UINT16_MAX:
+                extra = v[1] if v[0] >= UINT16_MAX - 1 and v[1] != UINT16_MAX else 0
+                if _voltage_out_of_range((v[0] + extra) / 1000.0):
                     self.stats.voltage_out_of_range += 1
-            elif mtype in ("NAMED_VALUE_FLOAT", "STATUSTEXT"):
-                key = "name" if mtype == "NAMED_VALUE_FLOAT" else "text"
-                d[key] = _text(d[key])
-            elif mtype == "LOCAL_POSITION_NED":
-                self._on_real_lpn(t_s, d)
-            return Record(t_s, self.vehicle, mtype, SimpleNamespace(**d))
+        elif mtype == "SYS_STATUS":
+            if d["voltage_battery"] != UINT16_MAX and \
+                    _voltage_out_of_range(d["voltage_battery"] / 1000.0):
+                self.stats.voltage_out_of_range += 1
+        elif mtype in ("NAMED_VALUE_FLOAT", "STATUSTEXT"):
+            key = "name" if mtype == "NAMED_VALUE_FLOAT" else "text"
+            d[key] = _text(d[key])
+        elif mtype == "ACTUATOR_CONTROL_TARGET":
+            d["controls"] = list(d["controls"])
+        return _record(t_s, self.vehicle, mtype, SimpleNamespace(**d))
+
+    def _convert(self, t_s: float, mtype: str, m: Any) -> Record | None:
+        if mtype in self.pass_through:
+            return self._pass(t_s, mtype, {f: getattr(m, f) for f in KIND_FIELDS[mtype]})
         if mtype == "GLOBAL_POSITION_INT":
             return self._from_gps(t_s, m)
         if mtype == "SERVO_OUTPUT_RAW":
@@ -559,11 +607,11 @@ def _tlog_connection(path: Path):
 
 
 def _tlog_messages(conn, path: Path, tail: dict[str, int]) -> Iterator[tuple[Any, int]]:
-    """(message, bytes skipped before it). pymavlink re-synchronises after damage by
-    scanning for a plausible timestamp, dropping the bytes in between without a
-    BAD_DATA: those are found as file bytes not accounted for by 8 timestamp bytes plus
-    the frame (or bad data) of each message. At the end, tail["bytes"] = the bytes after
-    the last message (a cut record)."""
+    """(message, bytes skipped before it), by pymavlink alone. pymavlink re-synchronises
+    after damage by scanning for a plausible timestamp, dropping the bytes in between
+    without a BAD_DATA: those are found as file bytes not accounted for by 8 timestamp
+    bytes plus the frame (or bad data) of each message. At the end, tail["bytes"] = the
+    bytes after the last message (a cut record). `_tlog_events` is the fast form."""
     pos, buffered = 0, 0
     try:
         while True:
@@ -579,6 +627,170 @@ def _tlog_messages(conn, path: Path, tail: dict[str, int]) -> Iterator[tuple[Any
         raise LogError(f"{path}: read error: {exc.strerror or exc}") from None
 
 
+_NO_STAMP = object()        # a vehicle message without time_boot_ms, not converted
+
+
+class _Stamp:
+    """A vehicle message replay does not convert, reduced to its time_boot_ms (for the
+    restart rule)."""
+    __slots__ = ("time_boot_ms",)
+
+    def __init__(self, time_boot_ms: int):
+        self.time_boot_ms = time_boot_ms
+
+
+def _time_boot_offsets(mavlink_map: dict) -> dict[int, int]:
+    """msgid -> byte offset of the uint32 time_boot_ms in the payload (wire order), for
+    every message that has one."""
+    import re
+    import struct
+    out = {}
+    for msgid, cls in mavlink_map.items():
+        names = list(getattr(cls, "ordered_fieldnames", ()))
+        if "time_boot_ms" not in names:
+            continue
+        codes = re.findall(r"\d*[a-zA-Z?]", cls.unpacker.format.lstrip("<"))
+        k = names.index("time_boot_ms")
+        if len(codes) != len(names) or codes[k] != "I":
+            continue                       # not the plain layout: decoded in full instead
+        out[msgid] = struct.calcsize("<" + "".join(codes[:k]))
+    return out
+
+
+def _tlog_events(conn, path: Path, tail: dict[str, int], vehicle: tuple[int, int],
+                 wanted: frozenset) -> Iterator[tuple]:
+    """What `_tlog_messages` yields, as (type, t_s, src, message, skipped, bad_bytes),
+    without letting pymavlink parse every record.
+
+    Each tlog record is [8-byte big-endian us timestamp][MAVLink frame]. Where
+    pymavlink's reader is in step with the records (its buffer empty after a valid
+    message), a record it would read as one valid message is framed here: STX, length,
+    a known message id, a frame no shorter than pymavlink's first read (`expected_length`,
+    else it reads into the next record), no incompat flag (signed frames go to pymavlink)
+    and a valid CRC. Of those, only the vehicle's messages of the `wanted` types are
+    decoded, by pymavlink's own decode; the vehicle's other messages pass as their
+    time_boot_ms only (`_Stamp`), everything else as its type name (message None).
+    Anything else (damage, a cut, an unknown id, a signature) is handed to pymavlink at
+    that record, in the state it would be in there, until it is in step again: the
+    messages, BAD_DATA and skipped bytes are exactly pymavlink's. bad_bytes is the size
+    of a BAD_DATA (type "BAD_DATA", t_s None)."""
+    from pymavlink.generator import mavcrc
+    crc = mavcrc.mcrf4xx          # fastcrc's CRC-16/MCRF4XX, what pymavlink's x25crc uses
+    if crc is None:
+        def crc(buf: bytes, acc: int) -> int:
+            c = mavcrc.x25crc()
+            c.crc = acc
+            c.accumulate(buf)
+            return c.crc
+    mod = _mavlink2_module()
+    mmap_ = mod.mavlink_map
+    mav = conn.mav
+    decode = mav.decode
+    tb_off = _time_boot_offsets(mmap_)
+    tb_decode = {k for k, c in mmap_.items()           # time_boot_ms, not at a plain offset
+                 if "time_boot_ms" in getattr(c, "ordered_fieldnames", ()) and k not in tb_off}
+    extra = {k: bytes([c.crc_extra]) for k, c in mmap_.items()}
+    names = {k: c.msgname for k, c in mmap_.items()}
+    vsys, vcomp = vehicle
+    try:
+        fh = path.open("rb")
+        data = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
+    except (OSError, ValueError) as exc:
+        raise LogError(f"{path}: {getattr(exc, 'strerror', None) or exc}") from None
+    n = len(data)
+    pos = 0
+    expected = mav.expected_length        # pymavlink's first read of the next frame
+    last_t = None                         # timestamp of the last valid message
+    last_msg = None
+    try:
+        while True:
+            # ---- records framed here while pymavlink would read them as valid
+            while pos + 11 <= n:
+                f0 = pos + 8
+                stx = data[f0]
+                if stx == MAVLINK1_STX:
+                    end, hlen = f0 + 8 + data[f0 + 1], 6
+                elif stx == MAVLINK2_STX and data[f0 + 2] == 0:
+                    end, hlen = f0 + 12 + data[f0 + 1], 10
+                else:
+                    break
+                if end - f0 < expected or end > n:
+                    break
+                if hlen == 6:
+                    sysid, comp, msgid = data[f0 + 3], data[f0 + 4], data[f0 + 5]
+                else:
+                    sysid, comp = data[f0 + 5], data[f0 + 6]
+                    msgid = data[f0 + 7] | (data[f0 + 8] << 8) | (data[f0 + 9] << 16)
+                if msgid not in mmap_:
+                    break
+                body = data[f0 + 1:end - 2]
+                if crc(extra[msgid], crc(body, 0xFFFF)) != data[end - 2] | (data[end - 1] << 8):
+                    break
+                t = int.from_bytes(data[pos:f0], "big") * 1.0e-6
+                if sysid == vsys and comp == vcomp:
+                    name = names[msgid]
+                    if name in wanted or msgid in tb_decode:
+                        try:
+                            msg = decode(bytearray(data[f0:end]))
+                        except Exception:       # noqa: BLE001 - pymavlink's to judge
+                            break
+                        msg._timestamp = t
+                    elif msgid in tb_off:
+                        o = hlen - 1 + tb_off[msgid]
+                        stamp = bytes(body[o:o + 4]).ljust(4, b"\x00")
+                        msg = _Stamp(int.from_bytes(stamp, "little"))
+                    else:
+                        msg = _NO_STAMP
+                    yield name, t, (sysid, comp), msg, 0, 0
+                else:
+                    yield names[msgid], t, (sysid, comp), None, 0, 0
+                last_t, last_msg = t, True
+                expected = hlen + 2
+                pos = end
+            # ---- pymavlink from this record on, in the state it would have here
+            conn.f.seek(pos)
+            mav.buf = bytearray()
+            mav.buf_index = 0
+            mav.expected_length = expected
+            mav.have_prefix_error = False
+            conn._last_timestamp = last_t
+            if last_t is not None:
+                conn._timestamp = last_t
+            if last_msg is True:                # a valid message was the last one
+                last_msg = mod.MAVLink_heartbeat_message(0, 0, 0, 0, 0, 0)
+            conn._last_message = last_msg
+            fpos, buffered = pos, 0
+            while True:
+                msg = conn.recv_msg()
+                if msg is None:
+                    tail["bytes"] = conn.filesize - fpos
+                    return
+                now, now_buffered = conn.f.tell(), mav.buf_len()
+                skipped = max((now - fpos) - (now_buffered - buffered) - 8
+                              - len(msg.get_msgbuf()), 0)
+                fpos, buffered = now, now_buffered
+                mtype = msg.get_type()
+                if mtype == "BAD_DATA":
+                    yield mtype, None, None, msg, skipped, len(msg.get_msgbuf())
+                    continue
+                yield mtype, msg._timestamp, (msg.get_srcSystem(), msg.get_srcComponent()), \
+                    msg, skipped, 0
+                if now_buffered == 0:        # in step again
+                    pos, expected = now, mav.expected_length
+                    last_t, last_msg = msg._timestamp, msg
+                    break
+    except OSError as exc:
+        raise LogError(f"{path}: read error: {exc.strerror or exc}") from None
+    finally:
+        data.close()
+        fh.close()
+
+
+# The MAVLink types `_MavlinkHandler` converts (the others only count, and give their
+# time_boot_ms to the restart rule).
+_TLOG_DECODED = frozenset(_PASS_THROUGH) | {"GLOBAL_POSITION_INT", "SERVO_OUTPUT_RAW"}
+
+
 def _open_tlog(path: Path, vehicle, pwm_range_us, motor_map):
     notes: list[str] = []
     if vehicle is None:
@@ -586,11 +798,11 @@ def _open_tlog(path: Path, vehicle, pwm_range_us, motor_map):
     stats = SourceStats(format="tlog", vehicle=vehicle, notes=notes)
     conn = _tlog_connection(path)
     tail: dict[str, int] = {"bytes": 0}
-    msgs = _tlog_messages(conn, path, tail)
+    events = _tlog_events(conn, path, tail, vehicle, _TLOG_DECODED)
     head = []
-    for item in msgs:                   # read up to the first valid message now
-        head.append(item)
-        if item[0].get_type() != "BAD_DATA":
+    for ev in events:                   # read up to the first valid message now
+        head.append(ev)
+        if ev[0] != "BAD_DATA":
             break
     else:
         conn.close()
@@ -599,30 +811,45 @@ def _open_tlog(path: Path, vehicle, pwm_range_us, motor_map):
 
     def records() -> Iterator[Record]:
         clock = _Clock(relative=True)
+        handle = handler.handle
+        restart = handler._restart
+        other, ignored = stats.other_sources, stats.ignored
         bad_frames = bad_bytes = skips = skipped_bytes = 0
         try:
-            for msg, skipped in chain(head, msgs):
+            for mtype, t_raw, src, msg, skipped, nbad in chain(head, events):
                 if skipped:             # an unparseable block: one bad "message"
                     stats.messages_total += 1
                     stats.messages_bad += 1
                     skips += 1
                     skipped_bytes += skipped
                 stats.messages_total += 1
-                mtype = msg.get_type()
                 if mtype == "BAD_DATA":
                     stats.messages_bad += 1
                     bad_frames += 1
-                    bad_bytes += len(msg.get_msgbuf())
+                    bad_bytes += nbad
                     continue
-                t = clock(msg._timestamp)
-                src = (msg.get_srcSystem(), msg.get_srcComponent())
-                yield from handler.handle(t, src, mtype, msg)
+                t = clock(t_raw)
+                if msg is None:         # not the vehicle's: what handle does with it
+                    key = f"{src[0]}/{src[1]}"
+                    other[key] = other.get(key, 0) + 1
+                    ignored[mtype] = ignored.get(mtype, 0) + 1
+                    continue
+                if msg is _NO_STAMP or type(msg) is _Stamp:
+                    # the vehicle's, not converted: what handle does with it
+                    if msg is not _NO_STAMP:
+                        r = restart(t, mtype, msg.time_boot_ms)
+                        if r is not None:
+                            yield r
+                    ignored[mtype] = ignored.get(mtype, 0) + 1
+                    continue
+                yield from handle(t, src, mtype, msg)
             if tail["bytes"]:
                 stats.messages_total += 1
                 stats.messages_bad += 1
                 notes.append(f"file ends inside a record ({tail['bytes']} bytes left): "
                              "truncated, counted as one bad message")
         finally:
+            events.close()
             conn.close()
         stats.duration_s = clock.duration_s
         if bad_frames:
@@ -644,16 +871,61 @@ def _open_tlog(path: Path, vehicle, pwm_range_us, motor_map):
 # --------------------------------------------------------------------------- MCAP
 
 
+# Topics of the SITL's own log (sitl/vehicle.py) that replay reads: what the vehicle
+# sent to the companion (/measurement) and what drove its motors (/applied). /truth (the
+# plant's ground truth) is never read: it is counted as ignored like /events and /stats.
+SITL_MEASUREMENT, SITL_APPLIED = "/measurement", "/applied"
+# MAVLink types passed on from this project's MCAP logs besides _PASS_THROUGH: the
+# vehicle's report of the command it applied (sitl/vehicle.py; companion/link.py matches
+# it to its sample). Not taken from tlogs, where group 0 is an autopilot's own controls.
+_MCAP_PASS_THROUGH = _PASS_THROUGH + ("ACTUATOR_CONTROL_TARGET",)
+
+
 def _mcap_used(topic: str, encoding: str) -> bool:
-    """The MCAP channels whose messages are decoded: JSON MAVLink and /command."""
-    return encoding == "json" and (topic.startswith("/mavlink/") or topic == "/command")
+    """The MCAP channels whose messages are decoded: JSON MAVLink, /command, and the
+    SITL log's /measurement and /applied."""
+    return encoding == "json" and (topic.startswith("/mavlink/") or topic in (
+        "/command", SITL_MEASUREMENT, SITL_APPLIED))
+
+
+def _nan_list(v, n: int) -> list:
+    """n floats from a JSON list (null = NaN); ValueError if it is not n numbers."""
+    if type(v) is not list or len(v) != n:
+        raise ValueError(f"expected {n} numbers")
+    return [math.nan if x is None else float(x) for x in v]
+
+
+def _sitl_measurement(t_s: float, vehicle, d: dict, stats: SourceStats) -> list[Record]:
+    """A SITL /measurement record {t_s, x_paper_noisy (12, paper frame, null where not
+    measured), voltage_v} as the telemetry the vehicle sends for it: LOCAL_POSITION_NED
+    and ATTITUDE (NED / FRD, companion.frames), BATTERY_STATUS (mV), time_boot_ms from the
+    sim time as the vehicle stamps it (round(1000 t))."""
+    from .frames import ned_from_paper_state
+    x = np.array(_nan_list(d["x_paper_noisy"], 12))
+    t_sim = float(d["t_s"])
+    v = d.get("voltage_v")
+    v = math.nan if v is None else float(v)
+    if not math.isfinite(t_sim):
+        raise ValueError("t_s not finite")
+    tb = int(round(t_sim * 1000.0))
+    pos, vel, att, rates = (a.tolist() for a in ned_from_paper_state(x))
+    if _voltage_out_of_range(v):
+        stats.voltage_out_of_range += 1
+    return [
+        _record(t_s, vehicle, "LOCAL_POSITION_NED", SimpleNamespace(
+            time_boot_ms=tb, x=pos[0], y=pos[1], z=pos[2], vx=vel[0], vy=vel[1], vz=vel[2])),
+        _record(t_s, vehicle, "BATTERY_STATUS", SimpleNamespace(
+            voltages=battery_voltages_mv(v))),
+        _record(t_s, vehicle, "ATTITUDE", SimpleNamespace(
+            time_boot_ms=tb, roll=att[0], pitch=att[1], yaw=att[2], rollspeed=rates[0],
+            pitchspeed=rates[1], yawspeed=rates[2]))]
 
 
 def _open_mcap(path: Path, vehicle, pwm_range_us, motor_map):
     from .mcaplog import CHANNEL, json_loads, scan
     vehicle = (1, 1) if vehicle is None else vehicle
     stats = SourceStats(format="mcap", vehicle=vehicle)
-    handler = _MavlinkHandler(stats, motor_map, pwm_range_us)
+    handler = _MavlinkHandler(stats, motor_map, pwm_range_us, _MCAP_PASS_THROUGH)
     try:
         fh = path.open("rb")
     except OSError as exc:
@@ -661,47 +933,79 @@ def _open_mcap(path: Path, vehicle, pwm_range_us, motor_map):
 
     def records() -> Iterator[Record]:
         clock = _Clock(relative=False)
-        channels: dict[int, tuple[str, str]] = {}
-        ignored = stats.ignored
+        # channel id -> (topic, what it is: MAVLink type for /mavlink/<TYPE>, "" for
+        # /command, the topic for the SITL's, None for a topic not read)
+        channels: dict[int, tuple[str, str | None]] = {}
+        ignored, used = stats.ignored, stats.messages_used
+        handle_dict = handler.handle_dict
         nan = math.nan
+        sitl_notes = set()
         try:
             try:
                 # mcaplog.scan reads the file as mcap's StreamReader does, without
                 # copying the payload of the messages of other topics (counted only)
                 for ev in scan(fh, _mcap_used):
                     if ev[0] == CHANNEL:
-                        channels[ev[1]] = (ev[2], ev[3])
+                        topic = ev[2]
+                        what = None
+                        if _mcap_used(topic, ev[3]):
+                            what = (topic[9:] if topic.startswith("/mavlink/")
+                                    else "" if topic == "/command" else topic)
+                        channels[ev[1]] = (topic, what)
                         continue
                     stats.messages_total += 1
-                    topic, enc = channels.get(ev[1], ("?", "?"))
+                    topic, what = channels.get(ev[1], ("?", None))
                     t = clock(ev[2] / 1e9)
-                    if not _mcap_used(topic, enc):
+                    if what is None:
                         ignored[topic] = ignored.get(topic, 0) + 1
                         continue
                     try:
                         d = json_loads(ev[3])
-                        if not isinstance(d, dict):
+                        if type(d) is not dict:
                             raise ValueError("not a JSON object")
                     except (ValueError, UnicodeDecodeError):
                         stats.messages_bad += 1
                         continue
-                    # JSON null back to NaN (_none_to_nan), the common values directly
-                    ns = SimpleNamespace(**{k: nan if v is None else
-                                            (_none_to_nan(v) if type(v) is list else v)
-                                            for k, v in d.items()})
-                    if topic[0:9] == "/mavlink/":
-                        yield from handler.handle(t, vehicle, topic[9:], ns)
+                    if what:
+                        if what[0] != "/":
+                            # JSON null back to NaN (_none_to_nan), common values directly
+                            for k, v in d.items():
+                                if v is None:
+                                    d[k] = nan
+                                elif type(v) is list:
+                                    d[k] = _none_to_nan(v)
+                            yield from handle_dict(t, what, d)
+                            continue
+                        try:
+                            if what == SITL_MEASUREMENT:
+                                recs = _sitl_measurement(t, vehicle, d, stats)
+                            else:                # SITL_APPLIED: the vehicle's outputs
+                                norm = tuple(_nan_list(d["controls"], 4))
+                                raw = tuple(_nan_list(d["u_pwm"], 4))
+                                recs = [_record(t, vehicle, "MOTORS", SimpleNamespace(
+                                    norm=norm, raw=raw))]
+                                stats.has_motor_outputs = True
+                        except (KeyError, AttributeError, TypeError, ValueError,
+                                OverflowError):
+                            stats.messages_bad += 1
+                            continue
+                        if what not in sitl_notes:
+                            sitl_notes.add(what)
+                        used[topic] = used.get(topic, 0) + 1
+                        yield from recs
                         continue
                     try:
-                        u = tuple(float(x) for x in ns.u_pwm)
+                        u = tuple(float(nan if x is None else x) for x in d["u_pwm"])
                         if len(u) != 4:
                             raise ValueError("u_pwm: expected 4 values")
-                        cmd = SimpleNamespace(u_pwm=u, time_usec=ns.time_usec)
-                    except (AttributeError, TypeError, ValueError):
+                        tu = d["time_usec"]
+                        cmd = SimpleNamespace(u_pwm=u, time_usec=nan if tu is None else tu)
+                    except (KeyError, AttributeError, TypeError, ValueError):
                         stats.messages_bad += 1
                         continue
-                    _bump(stats.messages_used, topic)
-                    yield Record(t, vehicle, "COMMAND", cmd)
+                    used[topic] = used.get(topic, 0) + 1
+                    stats.has_motor_outputs = True
+                    yield _record(t, vehicle, "COMMAND", cmd)
             except OSError as exc:
                 raise LogError(f"{path}: read error: {exc.strerror or exc}") from None
             except Exception as exc:    # noqa: BLE001
@@ -716,6 +1020,13 @@ def _open_mcap(path: Path, vehicle, pwm_range_us, motor_map):
         stats.duration_s = clock.duration_s
         if clock.note():
             stats.notes.append(clock.note())
+        if SITL_MEASUREMENT in sitl_notes:
+            stats.notes.append(
+                "SITL log: telemetry from /measurement (what the vehicle sent the companion, "
+                "as LOCAL_POSITION_NED, ATTITUDE and BATTERY_STATUS at every step; payload "
+                "announcements are not in it), motor commands from /applied"
+                + ("" if SITL_APPLIED in sitl_notes else " (none in this log)")
+                + "; /truth (the plant's ground truth) not read")
         handler.finish()
 
     return records(), stats

@@ -28,7 +28,7 @@ import numpy as np
 
 from .config import (ConfigError, DEFAULT_AIRFRAME, DEFAULT_CONTROLLER, load_airframe,
                      load_controller)
-from .control import Setpoint, control_step, initial_state, make_params
+from .control import Setpoint, control_step, estimate_step, initial_state, make_params
 from .gainfile import load_gains, shipped_gain_files
 from .link import TelemetryAssembler, sample_interval
 from .mcaplog import McapLog
@@ -42,6 +42,18 @@ def _nan_to_num(v: float) -> float:
     if math.isfinite(v):
         return v
     return 0.0 if v != v else math.copysign(sys.float_info.max, v)
+
+
+_ZERO_VEL = np.zeros(3)
+_ZERO_VEL.flags.writeable = False
+
+
+def _hold(meas) -> Setpoint:
+    """Hold the vehicle where it is: the setpoint of a replayed step (it does not enter
+    the estimates, only the command part of the step)."""
+    x = meas.x.tolist()
+    return Setpoint(np.array([_nan_to_num(x[0]), _nan_to_num(x[2]), _nan_to_num(x[4])]),
+                    _ZERO_VEL, _nan_to_num(x[10]))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -117,8 +129,10 @@ class Progress:
             print(f"\rreplay [{'#' * 40}] 100.0 %", file=sys.stderr)
 
 
-def replay(log_path: Path, args) -> tuple[dict, list[dict]]:
-    """Run the estimator over the log; returns (summary, rows)."""
+def replay(log_path: Path, args, estimate_only: bool = True) -> tuple[dict, list[dict]]:
+    """Run the estimator over the log; returns (summary, rows). `estimate_only=False`
+    takes the whole control step at every sample (the same estimates, slower: the
+    reference the estimate-only path is tested against)."""
     from .logsource import open_log
     own = _own_config(log_path)
     controller = args.controller or own.get("controller") or "lpv"
@@ -139,69 +153,105 @@ def replay(log_path: Path, args) -> tuple[dict, list[dict]]:
                               motor_map=tuple(args.motor_map))
     progress = Progress(getattr(stats, "duration_s", 0.0) or 0.0)
     asm = TelemetryAssembler()
+    on_message = asm.on_message
+    band = ctrl.detection.band
     state = None
     last_t = math.nan          # vehicle time of the previous sample
     last_log_t = math.nan      # log time of the previous sample
     u_applied = [math.nan] * 4     # the command that drove the motors (PWM), as floats
     u_known = False                # ... and whether all four are finite
     no_input = [math.nan] * 4
-    zero_vel = np.zeros(3)
-    zero_vel.flags.writeable = False
     rows: list[dict] = []
     gaps: list[list[float]] = []
     detections: list[dict] = []
     restarts = 0
     skipped_no_input = 0
     out_of_range_s = 0.0
+    was_detected = False
+    # Estimate-only steps (control.estimate_step) where the log gives the input. The
+    # command part of the step matters to the estimates only through u_prev, which a
+    # step reads when its input is unknown; for such a step the steps since the last
+    # full-step state (`anchor`) are re-run with control_step first (`pending`), so
+    # the estimates and the state are those of control_step at every step.
+    anchor = carry = None
+    pending: list[tuple] = []
+    u_reported = False         # u_applied is the vehicle's report (MOTORS), not a command
     for rec in records:
         kind = rec.kind
-        if kind == "RESTART":
-            restarts += 1
-            asm = TelemetryAssembler()
-            state = None
-            continue
         if kind == "MOTORS":
             u_applied = [float(v) * pwm_max for v in rec.data.norm]
             u_known = all(map(math.isfinite, u_applied))
+            u_reported = True
             continue
         if kind == "COMMAND":
             u_applied = [float(v) for v in rec.data.u_pwm]
             u_known = all(map(math.isfinite, u_applied))
+            u_reported = False
             continue
-        meas = asm.on_message(kind, rec.data)
+        if kind == "RESTART":
+            restarts += 1
+            asm = TelemetryAssembler()
+            on_message = asm.on_message
+            state = carry = None
+            continue
+        meas = on_message(kind, rec.data)
         if meas is None:
             continue
         t_log = float(rec.t_s)
         progress.update(t_log)
+        # The vehicle's report of the command it applied over the period ending at this
+        # sample (ACTUATOR_CONTROL_TARGET, matched by the assembler, as live), else the
+        # log's: the autopilot's outputs (foreign logs) or the companion's command.
+        applied = getattr(asm, "applied_norm", None)
+        if applied is not None:
+            inputs = [v * pwm_max for v in applied]
+            known, reported = True, True
+        else:
+            inputs, known, reported = u_applied, u_known, u_reported
         dt = sample_interval(meas.t_s, last_t)
-        if state is None or dt is None:
-            state = initial_state(params, meas)
+        if state is not None and dt is None:
+            # A gap (or time going back): start again keeping what still holds, as the
+            # live companion does (control.initial_state's carry).
+            carry, state = (state if meas.t_s > last_t else None), None
+        if state is None:
+            state = anchor = initial_state(params, meas, carry=carry,
+                                           u_applied=inputs if reported and known else None)
+            carry = None
+            pending = []
             dt = dt_nom
             was_detected = False
-        else:
-            was_detected = rows[-1]["detected"] if rows else False
         last_t = meas.t_s
-        if math.isfinite(last_log_t) and t_log - last_log_t > GAP_S:
+        if t_log - last_log_t > GAP_S:             # False while last_log_t is NaN
             gaps.append([last_log_t, t_log])
-        # Hold the vehicle where it is: the setpoint does not enter the estimates.
-        x = meas.x.tolist()
-        sp = Setpoint(np.array([_nan_to_num(x[0]), _nan_to_num(x[2]), _nan_to_num(x[4])]),
-                      zero_vel, _nan_to_num(x[10]))
-        inputs = u_applied if u_known else no_input
-        if not u_known:
+        if not known:
+            inputs = no_input
             skipped_no_input += 1
-        out, state = control_step(state, meas, sp, params, dt, u_applied=inputs)
+        if estimate_only and (known or state.steps == 0):
+            out, state = estimate_step(state, meas, params, dt, inputs)
+            pending.append((meas, dt, inputs))
+        else:
+            if pending:
+                state = anchor
+                for args_k in pending:
+                    _, state = control_step(state, args_k[0], _hold(args_k[0]), params,
+                                            args_k[1], u_applied=args_k[2])
+                pending = []
+            out, state = control_step(state, meas, _hold(meas), params, dt, u_applied=inputs)
+            anchor = state
         if out.eff_v_outside:
             out_of_range_s += dt
-        if out.detected and not was_detected:
-            detections.append({"t_s": t_log, "l_hat": [float(v) for v in out.l_hat],
-                               "motors": [i + 1 for i, v in enumerate(out.l_hat)
-                                          if abs(v - 1.0) > ctrl.detection.band]})
+        detected = out.detected
+        if detected and not was_detected:
+            l_hat = out.l_hat.tolist()
+            detections.append({"t_s": t_log, "l_hat": l_hat,
+                               "motors": [i + 1 for i, v in enumerate(l_hat)
+                                          if abs(v - 1.0) > band]})
+        was_detected = detected
         rows.append({"t_s": t_log, "vehicle_t_s": meas.t_s, "voltage_v": out.voltage_v,
                      "eff_v": out.eff_v, "eff_v_outside": out.eff_v_outside,
                      "l_hat": out.l_hat.tolist(), "mass_kg": out.mass_kg,
-                     "mass_est_kg": out.mass_est_kg, "detected": out.detected,
-                     "inputs_known": u_known, "x_hat": out.x_hat.tolist()})
+                     "mass_est_kg": out.mass_est_kg, "detected": detected,
+                     "inputs_known": known, "x_hat": out.x_hat.tolist()})
         last_log_t = t_log
     progress.done()
 

@@ -117,14 +117,17 @@ def step_steady(p: KFParams, x: np.ndarray, GdB: np.ndarray, u_pwm: np.ndarray,
 
 
 def step(p: KFParams, x: np.ndarray, P: np.ndarray, B: np.ndarray, u_pwm: np.ndarray,
-         y: np.ndarray, dt_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+         y: np.ndarray, dt_s: float | None = None, mats: tuple | None = None
+         ) -> tuple[np.ndarray, np.ndarray]:
     """Predict over the last period (dt_s, default nominal) with input u_pwm, then
     update with y. With every state measured at the nominal period the filter runs on
     its steady-state gain (the covariance has converged there; filterpy's steady-state
-    form, `step_steady`), otherwise on the full covariance recursion."""
+    form, `step_steady`), otherwise on the full covariance recursion. `mats`: what
+    matrices(p, dt_s) returns, when the caller keeps it (log replay meets the same
+    irregular intervals again and again)."""
     if dt_s is None and not np.isnan(y).any():
         return step_steady(p, x, p.Gd @ B, u_pwm, y), p.P_ss
-    F, Gd, Q, g_d = matrices(p, p.dt_s if dt_s is None else dt_s)
+    F, Gd, Q, g_d = mats if mats is not None else matrices(p, p.dt_s if dt_s is None else dt_s)
     x, P = kf_predict(x, P, F=F, Q=Q, u=u_pwm, B=Gd @ B)
     x = x + g_d
     ok = ~np.isnan(y)

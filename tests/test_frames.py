@@ -148,3 +148,41 @@ def test_frd_roll_with_heading_east_accelerates_south():
     # which is south.
     v_n, v_e, _ = _fly_from_ned_attitude((0.1, 0.0, math.pi / 2))
     assert v_n < -0.1 and abs(v_e) < 1e-6
+
+
+# --------------------------------------------------------------------------- the fast path
+
+any_float = st.one_of(st.floats(allow_nan=True, allow_infinity=True),
+                      st.sampled_from([0.0, -0.0, math.pi, -math.pi, 2 * math.pi,
+                                       -2 * math.pi, 1e-300, -1e-300, 3 * math.pi]))
+any_vec3 = st.tuples(any_float, any_float, any_float).map(np.array)
+
+
+def _array_path(pos, vel, att, rates):
+    """paper_state_from_ned's general path (taken for inputs that are not four float64
+    (3,) arrays): here through lists."""
+    return frames.paper_state_from_ned(list(pos), list(vel), list(att), list(rates))
+
+
+@settings(max_examples=400)
+@given(any_vec3, any_vec3, any_vec3, any_vec3)
+def test_fast_whole_state_is_the_array_path_bit_for_bit(pos, vel, att, rates):
+    # Given any floats (NaN, infinities, signed zeros, multiples of pi), when the
+    # assembler's input (four float64 arrays) takes the float path, then every element
+    # has the bits of the numpy path's, wrap_pi included.
+    with np.errstate(invalid="ignore"):
+        fast = frames.paper_state_from_ned(pos, vel, att, rates)
+        ref = _array_path(pos, vel, att, rates)
+    assert fast.dtype == ref.dtype and fast.shape == ref.shape == (12,)
+    assert fast.tobytes() == ref.tobytes() or all(
+        (a != a and b != b) or np.float64(a).tobytes() == np.float64(b).tobytes()
+        for a, b in zip(fast.tolist(), ref.tolist()))
+
+
+@settings(max_examples=400)
+@given(any_float)
+def test_wrap_pi_float_is_wrap_pi(a):
+    with np.errstate(invalid="ignore"):
+        ref = frames.wrap_pi(a)
+    got = frames._wrap_pi_float(a)
+    assert (got != got and ref != ref) or np.float64(got).tobytes() == np.float64(ref).tobytes()

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import struct
 import subprocess
@@ -117,3 +118,190 @@ def test_not_a_log_is_refused_with_one_line(tmp_path, content):
     assert res.returncode == 2 and "Traceback" not in res.stderr
     lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and str(f) in lines[0]
+
+
+# --------------------------------------------------------------------------- estimate-only
+
+
+def _dump(v) -> str:
+    """Exact text of rows or a summary (float repr round-trips; NaN equals NaN)."""
+    return json.dumps(v, sort_keys=True)
+
+
+def _args(log, out):
+    from companion.replay import build_parser
+    return build_parser().parse_args([str(log), "--out", str(out), "--no-plot"])
+
+
+def _servo(t_us, pwm):
+    return {"time_usec": t_us, "port": 0,
+            **{f"servo{i}_raw": (None if pwm is None else pwm[i - 1]) for i in range(1, 17)}}
+
+
+def _own_mcap_with_input_stretches(path):
+    """A made-up own MCAP of a vehicle hovering with motor outputs that are unknown at
+    the start, known, unknown again (JSON null = NaN), known: the estimate-only path
+    must hand over to the whole step where the input is unknown."""
+    from companion.mcaplog import McapLog
+    rng = np.random.default_rng(7)
+    log = McapLog(path)
+    log.log("/mavlink/HEARTBEAT", 0.0, {"type": 2, "autopilot": 12})
+    for k in range(400):
+        t = 0.01 * k
+        tb = 10 * k
+        if k % 10 == 0:
+            log.log("/mavlink/SYS_STATUS", t, {"voltage_battery": 12300 - k})
+        unknown = k < 20 or 150 <= k < 170 or k == 300
+        pwm = None if unknown else [1450 + int(rng.integers(-30, 30)) for _ in range(16)]
+        log.log("/mavlink/SERVO_OUTPUT_RAW", t, _servo(1000 * tb, pwm))
+        log.log("/mavlink/LOCAL_POSITION_NED", t, {
+            "time_boot_ms": tb, "x": 0.01 * rng.normal(), "y": 0.01 * rng.normal(),
+            "z": -1.0 + 0.01 * rng.normal(), "vx": 0.0, "vy": 0.0, "vz": 0.02 * rng.normal()})
+        log.log("/mavlink/ATTITUDE", t, {
+            "time_boot_ms": tb, "roll": 0.01 * rng.normal(), "pitch": 0.01 * rng.normal(),
+            "yaw": 0.3, "rollspeed": 0.05 * rng.normal(), "pitchspeed": 0.05 * rng.normal(),
+            "yawspeed": 0.0})
+    log.close()
+
+
+@pytest.mark.parametrize("which", ["stretches", "no_outputs", "dronekit"])
+def test_estimate_only_replay_is_the_whole_step_replay(tmp_path, which):
+    # Given logs with the input known throughout, unknown at times, never known, and a
+    # real flight (gaps, a restart, irregular intervals), when replay runs estimate-only
+    # and with the whole control step at every sample, then every row and the summary
+    # are identical (estimates equal as floats).
+    from companion.replay import replay
+    if which == "stretches":
+        log = tmp_path / "stretches.mcap"
+        _own_mcap_with_input_stretches(log)
+    elif which == "no_outputs":
+        log = tmp_path / "att_only.tlog"
+        msgs = []
+        for k in range(200):
+            if k % 100 == 0:
+                msgs.append((10_000 * k, mavlink2.MAVLink_heartbeat_message(2, 3, 0, 0, 4, 3)))
+            msgs.append((10_000 * k, mavlink2.MAVLink_attitude_message(
+                10 * k, 0.01 * math.sin(k / 9), 0.0, 0.0, 0.0, 0.0, 0.0)))
+        _tlog(log, msgs)
+    else:
+        if not TLOG.exists():
+            pytest.skip("shared fixture missing")
+        log = TLOG
+    fast, rows_fast = replay(log, _args(log, tmp_path / "a"))
+    full, rows_full = replay(log, _args(log, tmp_path / "b"), estimate_only=False)
+    assert _dump(rows_fast) == _dump(rows_full) and len(rows_fast) > 100
+    assert _dump(fast) == _dump(full)
+    if which == "stretches":
+        # the input was unknown at 41 samples, 40 of them after known ones
+        assert fast["samples_without_input"] == 41 and fast["has_motor_outputs"]
+        assert [r["inputs_known"] for r in rows_fast].count(False) == 41
+
+
+# --------------------------------------------------------------------------- SITL's log
+
+
+def _rewrite(src, dst, keep=lambda topic, msg: msg):
+    """Copy an MCAP log record by record; keep(topic, msg) returns the message to write
+    or None to leave it out."""
+    from companion.mcaplog import McapLog
+    out = McapLog(dst)
+    for topic, t, msg in read_messages(src):
+        m = keep(topic, msg)
+        if m is not None:
+            out.log(topic, t, m)
+    out.close()
+
+
+@pytest.fixture(scope="module")
+def sitl_log(tmp_path_factory):
+    """A few seconds of sim time of `lpvftc sitl --lockstep` flown by `lpvftc companion`
+    on free loopback ports, the SITL's own MCAP log."""
+    from conftest import ROOT
+    from sitl.udp_run import free_udp_port
+    d = tmp_path_factory.mktemp("sitl")
+    port = free_udp_port()
+    sitl_cmd = [PY, "-m", "companion.cli", "sitl", "--scenario", "2", "--seed", "3",
+                "--listen", f"udpin:127.0.0.1:{port}", "--gcs", "none", "--lockstep",
+                "--duration", "3", "--log", str(d / "sitl.mcap")]
+    comp_cmd = [PY, "-m", "companion.cli", "companion", "--connect",
+                f"udpout:127.0.0.1:{port}", "--gains", str(ROOT / "gains" / "scenario2.json"),
+                "--mission", str(ROOT / "sitl" / "scenarios" / "scenario2.toml"),
+                "--payload-kg", "0.2", "--exit-on-complete"]
+    sitl = subprocess.Popen(sitl_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    comp = subprocess.Popen(comp_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        _, err = sitl.communicate(timeout=300)
+        comp.wait(timeout=60)
+    finally:
+        for p in (sitl, comp):
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    assert sitl.returncode == 0, err.decode()[-2000:]
+    return d / "sitl.mcap"
+
+
+def _topics(path):
+    from collections import Counter
+    return Counter(topic for topic, _, _ in read_messages(path))
+
+
+def test_sitl_log_replays_from_its_measurements_and_applied_commands(sitl_log, tmp_path):
+    res = lpvftc("replay", str(sitl_log), "--out", str(tmp_path / "r"), "--no-plot",
+                 "--payload-kg", "0.2")
+    assert res.returncode == 0, res.stderr
+    s = json.loads((tmp_path / "r" / "summary.json").read_text())
+    n = _topics(sitl_log)
+    assert n["/measurement"] > 250 and n["/applied"] == n["/measurement"]
+    # one sample per /measurement record, each with the /applied command before it
+    assert s["format"] == "mcap" and s["samples"] == n["/measurement"]
+    assert s["messages_used"] == {"/measurement": n["/measurement"], "/applied": n["/applied"]}
+    assert s["messages_ignored"] == {k: v for k, v in n.items()
+                                     if k not in ("/measurement", "/applied")}
+    assert "/truth" in s["messages_ignored"]
+    assert s["messages_total"] == sum(n.values()) and s["messages_bad"] == 0
+    assert s["has_motor_outputs"] and s["samples_without_input"] == 0
+    assert s["duration_s"] == pytest.approx(3.0, abs=0.011) and not s["gaps"]
+    rows = [m for t, _, m in read_messages(tmp_path / "r" / "estimates.mcap")
+            if t == "/replay/estimate"]
+    meas = [m for t, _, m in read_messages(sitl_log) if t == "/measurement"]
+    assert [r["vehicle_t_s"] for r in rows] == pytest.approx([m["t_s"] for m in meas],
+                                                             abs=5e-4)
+    # the vehicle hovers healthy at 1.6 kg for these 3 s: the estimate stays near 1
+    l_hat = np.array([r["l_hat"] for r in rows])
+    assert np.all(np.abs(l_hat[50:] - 1.0) < 0.1) and not s["detections"]
+
+
+def test_sitl_log_truth_never_reaches_the_estimator(sitl_log, tmp_path):
+    # Given the same log with the plant's ground truth scrambled, the estimates are
+    # identical: replay reads /truth for nothing.
+    from companion.replay import replay
+    rng = np.random.default_rng(11)
+
+    def scramble(topic, msg):
+        if topic != "/truth":
+            return msg
+        return {k: (rng.normal(size=len(v)).tolist() if isinstance(v, list)
+                    else float(rng.normal()) if isinstance(v, float) else v)
+                for k, v in msg.items()}
+    other = tmp_path / "scrambled.mcap"
+    _rewrite(sitl_log, other, scramble)
+    assert _topics(other) == _topics(sitl_log)
+    _, rows = replay(sitl_log, _args(sitl_log, tmp_path / "a"))
+    _, rows_scrambled = replay(other, _args(other, tmp_path / "b"))
+    assert len(rows) > 250
+    # (t_s, the log time, may differ by 1 ns: the copy rewrites it from floats)
+    assert _dump([{k: v for k, v in r.items() if k != "t_s"} for r in rows]) == \
+        _dump([{k: v for k, v in r.items() if k != "t_s"} for r in rows_scrambled])
+
+
+def test_sitl_log_without_applied_commands_skips_estimation(sitl_log, tmp_path):
+    f = tmp_path / "no_applied.mcap"
+    _rewrite(sitl_log, f, lambda topic, msg: None if topic == "/applied" else msg)
+    res = lpvftc("replay", str(f), "--out", str(tmp_path / "r"), "--no-plot")
+    assert res.returncode == 0, res.stderr
+    s = json.loads((tmp_path / "r" / "summary.json").read_text())
+    assert s["samples"] == _topics(f)["/measurement"] > 250
+    assert not s["has_motor_outputs"] and "skipped" in s["estimation"]
+    assert s["samples_without_input"] == s["samples"]
+    assert s["effectiveness"]["final"] is not None        # the voltage map still runs
