@@ -511,8 +511,10 @@ class BenchVehicle:
                     return True
         return False
 
-    def encode(self, tel, time_boot_ms: int) -> list[bytes]:
-        """The datagrams of one step, in sitl.vehicle.Vehicle.send_telemetry's order."""
+    def encode(self, tel, time_boot_ms: int, applied=None) -> list[bytes]:
+        """The datagrams of one step, in sitl.vehicle.Vehicle.send_telemetry's order;
+        applied: the 8 controls of the command applied over the period that just ended
+        (ACTUATOR_CONTROL_TARGET, before ATTITUDE), or None for no report."""
         from .vehicle import INT16_MAX, PAYLOAD_NAME
         m, tx = self.m, self.tx
         out = [tx.local_position_ned_encode(time_boot_ms, *tel.pos_ned_m,
@@ -530,6 +532,9 @@ class BenchVehicle:
                                            m.MAV_STATE_ACTIVE).pack(tx))
         for _, value in tel.payloads:
             out.append(tx.named_value_float_encode(time_boot_ms, PAYLOAD_NAME, value).pack(tx))
+        if applied is not None:
+            out.append(tx.actuator_control_target_encode(time_boot_ms * 1000, 0,
+                                                         list(applied)).pack(tx))
         out.append(tx.attitude_encode(time_boot_ms, *tel.att_frd_rad,
                                       *tel.rates_frd_rad_s).pack(tx))       # last
         return out
@@ -632,16 +637,22 @@ class CompanionProcess:
 
 
 def _flight_telemetry(number: int, seed: int) -> list:
-    """Wire values (sitl.vehicle.telemetry) of the measurements of the lpv closed loop:
-    the telemetry a vehicle would have sent in that flight."""
+    """(wire values of sitl.vehicle.telemetry, applied controls or None) of each sample
+    of the lpv closed loop: the telemetry a vehicle would have sent in that flight, with
+    the command that drove the motors over the period before each sample (the one the
+    controller sent at the previous sample; none reported before the first)."""
+    from companion.link import command_controls
     from .vehicle import telemetry
     sc, af, ctrl, gains = scenario_setup(number)
-    meas = []
-    reps = [(runner, name, _recorded(fn, meas)) for name, fn in runner_step_functions().items()]
+    calls = []
+    reps = [(runner, name, _recorded(fn, calls)) for name, fn in runner_step_functions().items()]
     with patched(reps):
-        runner.run(sc, "lpv", seed, af, ctrl, gains)
-    ms = [next(a for a in args if isinstance(a, control.Measurement)) for args, _, _ in meas]
-    return [telemetry(m.x, m.voltage_v, k, sc, af.airframe.mass_kg) for k, m in enumerate(ms)]
+        log = runner.run(sc, "lpv", seed, af, ctrl, gains)
+    ms = [next(a for a in args if isinstance(a, control.Measurement)) for args, _, _ in calls]
+    pwm_max = af.airframe.pwm_max
+    return [(telemetry(m.x, m.voltage_v, k, sc, af.airframe.mass_kg),
+             command_controls(log.u_pwm[k - 1], pwm_max) if k > 0 else None)
+            for k, m in enumerate(ms)]
 
 
 class _Clock:
@@ -668,7 +679,7 @@ def _trial_window(n_flight: int, n: int, fault_k: int, hold_k: int) -> int:
 def _run_trial(veh, tel, clock: _Clock, n: int, rate_hz: float, i0: int) -> dict:
     n = min(n, len(tel) - i0)
     ms = clock.stamps(n)
-    packets = [veh.encode(tel[i0 + j], ms[j]) for j in range(n)]
+    packets = [veh.encode(tel[i0 + j][0], ms[j], tel[i0 + j][1]) for j in range(n)]
     res = latency_trial(veh, packets, [t * 1000 for t in ms], rate_hz)
     res["flight_samples"] = [i0, i0 + n]
     return res
@@ -696,9 +707,11 @@ def companion_work(tel: list, n: int, i0: int, hold_ms: int) -> dict:
     asm, state, last_t = TelemetryAssembler(), None, math.nan
     clock = time.perf_counter_ns
     ns = []
+    matched = 0
     try:
         for j in range(min(n, len(tel) - i0)):
-            for buf in veh.encode(tel[i0 + j], hold_ms + SAMPLE_MS * j):
+            tel_j, applied = tel[i0 + j]
+            for buf in veh.encode(tel_j, hold_ms + SAMPLE_MS * j, applied):
                 veh.sock.sendto(buf, veh.peer)
             t0 = clock()
             meas = None
@@ -713,9 +726,12 @@ def companion_work(tel: list, n: int, i0: int, hold_ms: int) -> dict:
             if state is None:
                 state, dt = control.initial_state(params, meas), 1.0 / sc.control_hz
             last_t = meas.t_s
+            applied = getattr(asm, "applied_norm", None)
+            matched += applied is not None
+            u_applied = None if applied is None else [v * af.airframe.pwm_max for v in applied]
             pos, vel, yaw = reference_at(mission, meas.t_s)
             out, state = control.control_step(state, meas, control.Setpoint(pos, vel, yaw),
-                                              params, dt)
+                                              params, dt, u_applied=u_applied)
             conn.mav.set_actuator_control_target_send(
                 int(round(meas.t_s * 1000.0)) * 1000, 0, 1, 1,
                 command_controls(out.u_pwm, af.airframe.pwm_max))
@@ -724,7 +740,7 @@ def companion_work(tel: list, n: int, i0: int, hold_ms: int) -> dict:
     finally:
         conn.close()
         veh.close()
-    return {"how": companion_work.__doc__.split("\n\n")[0].replace("\n", " "),
+    return {"how": " ".join(companion_work.__doc__.split()), "applied_matched": matched,
             "flight_samples": [i0, i0 + len(ns)],
             **{k: (v / 1000.0 if k != "n" and v is not None else v)
                for k, v in percentiles(ns).items()}}

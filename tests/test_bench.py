@@ -120,6 +120,7 @@ def test_loop_latency_counts_and_rate_search(quick):
     assert ll["search"][0]["rate_hz"] == bench.RATE_START_HZ
     work = ll["companion_work_in_process_us"]
     assert work["n"] == ll["at_100hz"]["lpv"]["samples"]
+    assert work["applied_matched"] == work["n"]     # each sample's applied-command report
     # every window of the flight lies where the mission's reference holds (after 6 s)
     for r in runs + [work]:
         i0, i1 = r["flight_samples"]
