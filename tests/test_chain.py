@@ -392,3 +392,72 @@ def test_long_blackout_trips_stale_and_failsafe_then_recovers(blackout_runs):
     t_back = t_end + dur + 2.0
     assert t_back < 28.0
     assert _z_err(long, t_back) <= 3.0 * _z_err(clean, t_back)
+
+
+# --------------------------------------------------------------------------- lossy link
+
+
+def _short_scenario2(tmp_path):
+    """Scenario 2 shortened: hover at 1 m, the fault and the announced drop at 3 s, 9 s."""
+    text = SCEN2.read_text()
+    text = text.replace("duration_s = 30.0", "duration_s = 9.0")
+    text = text.replace("t_fault_s = 12.0", "t_fault_s = 3.0").replace("t_s = 12.0", "t_s = 3.0")
+    text = text[:text.index("[[waypoint]]\nt_s = 2.0")]
+    assert text.count("t_s = 3.0") == 3 and "[[waypoint]]" in text   # t_fault_s, fault, drop
+    f = tmp_path / "scenario2_short.toml"
+    f.write_text(text)
+    return f
+
+
+def _lhat_errors(out):
+    """(t, |l_hat - true| per motor) at every vehicle step, the companion's latest
+    estimate held between its samples (what it believed then)."""
+    truth = [m for t, _, m in read_messages(out / "sitl_lpv.mcap") if t == "/truth"]
+    est = sorted((m["t_s"], m["l_hat"]) for t, _, m in read_messages(out / "companion_lpv.mcap")
+                 if t == "/estimate")
+    ts, rows, j = [], [], -1
+    for r in truth:
+        while j + 1 < len(est) and est[j + 1][0] <= r["t_s"] + 1e-9:
+            j += 1
+        if j >= 0:
+            ts.append(r["t_s"])
+            rows.append(np.abs(np.array(est[j][1]) - np.array(r["fault"])))
+    return np.array(ts), np.array(rows)
+
+
+def test_lossy_link_the_companion_uses_what_the_vehicle_applied(tmp_path):
+    """10 % loss and 20 ms jitter both ways: lost commands make the vehicle hold the
+    previous one; the companion's regressor gets the vehicle's report whenever it came
+    before its ATTITUDE, and the fault estimate converges as on a clean link."""
+    scen = _short_scenario2(tmp_path)
+    runs = {}
+    for name, extra in (("clean", ()), ("lossy", ("--loss", "0.1", "--jitter-ms", "20"))):
+        out = tmp_path / name
+        res = subprocess.run([PY, "-m", "companion.cli", "scenario", str(scen), "--transport",
+                              "udp", "--controller", "lpv", "--seed", "1", "--out", str(out),
+                              "--no-plots", *extra], capture_output=True, text=True, timeout=600)
+        assert res.returncode == 0, res.stderr[-2000:]
+        runs[name] = out
+    lossy = runs["lossy"]
+    applied = {round(m["t_s"], 6): m for t, _, m in read_messages(lossy / "sitl_lpv.mcap")
+               if t == "/applied"}
+    cmds = [m for t, _, m in read_messages(lossy / "companion_lpv.mcap") if t == "/command"]
+    matched = [c for c in cmds if c["u_applied"][0] is not None]
+    assert len(cmds) > 300 and len(matched) > 100          # about half come in time
+    held = 0
+    for c in matched:
+        a = applied[round(c["t_s"], 6)]
+        np.testing.assert_allclose(c["u_applied"], a["u_pwm"], rtol=1e-6, atol=1e-12)
+        held += a["source"] != "companion"
+    assert held > 0          # lost commands happened, and the companion knew what was held
+    stats = [m for t, _, m in read_messages(lossy / "sitl_lpv.mcap") if t == "/stats"][0]
+    assert stats["lockstep_timeouts"] > 0
+    # Convergence as on a clean link: after the first second from the fault, the RMS
+    # error of the estimate at most twice the clean run's, and the last second's mean
+    # estimate within the convergence tolerance (0.03) of the truth.
+    rms = {}
+    for name, out in runs.items():
+        t, err = _lhat_errors(out)
+        rms[name] = float(np.sqrt(np.mean(err[t >= 4.0] ** 2)))
+        assert np.all(np.mean(err[t >= 8.0], axis=0) <= 0.03), name
+    assert rms["lossy"] <= 2.0 * rms["clean"], rms
