@@ -619,3 +619,146 @@ def test_records_feed_the_telemetry_assembler(which, dronekit, px4):
     assert np.nanmin(volts) > 3.0 and np.nanmax(volts) < 60.0
     with_pos = sum(np.isfinite(m.x[0]) for m in meas)
     assert with_pos > 0
+
+
+# --------------------------------------------------------------------------- fast framing
+
+
+def _pymavlink_events(path: Path):
+    """What pymavlink alone reads (logsource._tlog_messages): per message (type, t_s,
+    src, skipped, bytes of a BAD_DATA, the message), and the bytes after the last one."""
+    conn = logsource._tlog_connection(path)
+    tail = {"bytes": 0}
+    out = []
+    try:
+        for msg, skipped in logsource._tlog_messages(conn, path, tail):
+            mtype = msg.get_type()
+            if mtype == "BAD_DATA":
+                out.append((mtype, None, None, skipped, len(msg.get_msgbuf()), msg))
+            else:
+                out.append((mtype, msg._timestamp, (msg.get_srcSystem(), msg.get_srcComponent()),
+                            skipped, 0, msg))
+    finally:
+        conn.close()
+    return out, tail["bytes"]
+
+
+def _fast_events(path: Path, vehicle):
+    conn = logsource._tlog_connection(path)
+    tail = {"bytes": 0}
+    try:
+        out = list(logsource._tlog_events(conn, path, tail, vehicle, logsource._TLOG_DECODED))
+    finally:
+        conn.close()
+    return out, tail["bytes"]
+
+
+def assert_fast_framing_is_pymavlink(path: Path, vehicle=(1, 1)) -> Counter:
+    """Every event of the fast framer against pymavlink's own pass: the same messages,
+    BAD_DATA, skipped bytes, times and sources; the decoded messages equal field by field,
+    the others reduced to their time_boot_ms (the vehicle's) or to nothing (others)."""
+    ref, ref_tail = _pymavlink_events(path)
+    got, got_tail = _fast_events(path, vehicle)
+    assert got_tail == ref_tail
+    assert len(got) == len(ref)
+    how = Counter()
+    for i, (g, r) in enumerate(zip(got, ref)):
+        # fast: (type, t_s, src, message, skipped, bad bytes)
+        assert (g[0], g[1], g[2], g[4], g[5]) == r[:5], (i, g, r[:5])
+        msg, rmsg = g[3], r[5]
+        if g[0] == "BAD_DATA":
+            assert msg.get_msgbuf() == rmsg.get_msgbuf()
+            how["bad"] += 1
+        elif msg is None:
+            assert g[2] != vehicle
+            how["other source"] += 1
+        elif msg is logsource._NO_STAMP:
+            assert g[2] == vehicle and "time_boot_ms" not in rmsg.get_fieldnames()
+            how["no stamp"] += 1
+        elif isinstance(msg, logsource._Stamp):
+            assert g[0] not in logsource._TLOG_DECODED
+            assert msg.time_boot_ms == rmsg.time_boot_ms
+            how["stamp"] += 1
+        else:
+            assert msg.to_dict() == rmsg.to_dict() and msg.get_msgbuf() == rmsg.get_msgbuf()
+            how["decoded"] += 1
+    return how
+
+
+@needs_tlog
+def test_fast_framing_of_the_dronekit_log_is_pymavlinks():
+    how = assert_fast_framing_is_pymavlink(TLOG)
+    assert how["bad"] > 1000 and how["other source"] > 1000
+    assert how["stamp"] > 10_000 and how["no stamp"] > 10_000 and how["decoded"] > 10_000
+
+
+def _mixed_frames(rng):
+    """(t_us, frame) of two systems, MAVLink 1 and 2, decoded and counted types, frames
+    shorter than pymavlink's first read after a MAVLink 2 frame, signed frames and an id
+    the dialect does not know."""
+    mod = mav2()
+    veh = mod.MAVLink(None, srcSystem=1, srcComponent=1)
+    gcs = mod.MAVLink(None, srcSystem=255, srcComponent=0)
+    signer = mod.MAVLink(None, srcSystem=1, srcComponent=1)
+    signer.signing.secret_key = bytes(range(1, 33))
+    signer.signing.sign_outgoing = True
+    signer.signing.link_id = 1
+    signer.signing.timestamp = 1
+    out, t = [], T0_US
+    for k in range(300):
+        t += 10_000
+        tb = 10 * k
+        v1 = bool(k % 7 == 3)
+        out.append((t, mod.MAVLink_attitude_message(tb, 0.1 * rng.normal(), 0.0, 0.0, 0.0, 0.0,
+                                                    0.0).pack(veh, force_mavlink1=v1)))
+        out.append((t, mod.MAVLink_scaled_pressure_message(tb, 1000.0, 0.0, 2000, 0)
+                    .pack(veh, force_mavlink1=not v1)))
+        out.append((t, mod.MAVLink_raw_imu_message(1000 * tb, 1, 2, 3, 4, 5, 6, 7, 8, 9)
+                    .pack(veh)))
+        if k % 10 == 0:
+            out.append((t, mod.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(gcs)))
+            out.append((t, mod.MAVLink_sys_status_message(0, 0, 0, 0, 11800, -1, -1, 0, 0,
+                                                          0, 0, 0, 0).pack(veh)))
+            # 10-byte MAVLink 1 frame (2-byte payload) after MAVLink 2 frames
+            out.append((t, mod.MAVLink_param_request_list_message(1, 1)
+                        .pack(gcs, force_mavlink1=True)))
+        if k % 25 == 5:
+            out.append((t, mod.MAVLink_attitude_message(tb, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+                        .pack(signer)))
+        if k % 40 == 7:        # an id the dialect does not know, with a valid-looking frame
+            payload = bytes(5)
+            hdr = bytes([0xFD, len(payload), 0, 0, k % 256, 1, 1]) + (60_001).to_bytes(3, "little")
+            out.append((t, hdr + payload + b"\x12\x34"))
+        if k % 50 == 9:
+            out.append((t, mod.MAVLink_heartbeat_message(2, 3, 0, 0, 4, 3).pack(veh)))
+    return out
+
+
+def test_fast_framing_of_messy_tlogs_is_pymavlinks(tmp_path):
+    # Given a clean mixed log and the same cut, with flipped bytes, garbage inserted and
+    # records lost, when the fast framer and pymavlink alone read it, then they yield the
+    # same messages, BAD_DATA, skipped bytes and tails.
+    rng = np.random.default_rng(29)
+    data = tlog(_mixed_frames(rng))
+    cases = {"clean": data}
+    for k in range(12):
+        b = bytearray(data)
+        for pos in rng.integers(0, len(b), 1 + k):
+            b[pos] ^= int(rng.integers(1, 256))
+        cases[f"flip{k}"] = bytes(b)
+        i = int(rng.integers(0, len(data)))
+        cases[f"garbage{k}"] = data[:i] + rng.integers(0, 256, 40 * k + 1,
+                                                       dtype=np.uint8).tobytes() + data[i:]
+        j = int(rng.integers(0, len(data) - 100))
+        cases[f"lost{k}"] = data[:j] + data[j + int(rng.integers(1, 100)):]
+        cases[f"cut{k}"] = data[:int(rng.integers(20, len(data)))]
+    total = Counter()
+    for name, content in cases.items():
+        f = tmp_path / f"{name}.tlog"
+        f.write_bytes(content)
+        try:
+            total += assert_fast_framing_is_pymavlink(f)
+        except AssertionError as exc:
+            raise AssertionError(f"{name}: {exc}") from None
+    assert total["bad"] > 20 and total["decoded"] > 1000 and total["stamp"] > 1000
+    assert total["no stamp"] > 1000 and total["other source"] > 100
