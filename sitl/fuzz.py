@@ -1,0 +1,1053 @@
+"""A wire fuzzer for the two processes: malformed and hostile MAVLink datagrams into
+`lpvftc companion` and `lpvftc sitl` through their real UDP sockets, on loopback only.
+
+Generators (pure: functions of a seeded `numpy.random.Generator` and a context):
+    `companion_hostile(kind, rng, ctx)` what a hostile vehicle side sends the companion;
+    `sitl_hostile(kind, rng, ctx)`      what a hostile companion side sends the vehicle.
+    Each returns a list of `Hostile(kind, sub, data, expect)`: the datagram bytes, the
+    sub-kind (what exactly was done), and `expect`, the rejection the receiving process
+    must count for it (a key of COMPANION_COUNTERS / SITL_COUNTERS), or None when the
+    datagram may be accepted (then only liveness and the output are checked).
+    Valid parts are built with pymavlink (MAVLink 2, dialect common), then corrupted.
+
+Kinds (KINDS): garbage, bad_crc, truncated, oversized (up to MAX_DATAGRAM bytes),
+unknown_msgid, wrong_source, non_finite, battery (0 V, 60 V, 65535 mV "unknown"; the
+companion only), bad_text (invalid UTF-8 in char fields; the companion only),
+bad_command (negative, > 1, wrong target, wrong group; the vehicle only), time_back,
+time_stall, time_forward, duplicate, reorder, flood (10x the normal rate), mavlink1,
+signed (signed frames while signing is off).
+
+Sessions (the shell: sockets, a child process, wall clock):
+    `fuzz_companion(...)`: plays the vehicle (HEARTBEAT, LOCAL_POSITION_NED, BATTERY_STATUS,
+        SYS_STATUS, ATTITUDE per 10 ms step, as sitl/vehicle.py does), interleaved with
+        hostile datagrams, one step at a time (it waits up to STEP_WAIT_S for the
+        command answering each step). Checks every SET_ACTUATOR_CONTROL_TARGET: finite,
+        controls[0..3] in [0, 1], controls[4..7] = 0, addressed to the vehicle (1, 1).
+    `fuzz_sitl(...)`: plays the companion (HEARTBEAT, and per step the lockstep command
+        time_usec = 1000 * time_boot_ms, from a harness stabiliser), interleaved with
+        hostile datagrams; afterwards reads the vehicle's MCAP /truth (this is a test
+        harness: the applied command is what is checked) for non-finite or out-of-range
+        applied commands, and for commands applied that the companion never sent.
+    Both: crash = the process exits by itself (its stderr tail is kept, and the last
+    datagrams sent, in hex, as a reproducer); stall = no output (command, or telemetry)
+    for more than STALL_S while valid input kept going in. The rejections each process
+    counted come from its /stats record (written at exit, on SIGTERM).
+
+Bounded: `n_hostile` datagrams at most, and `max_wall_s` wall seconds at most.
+Loopback only: every socket binds or sends to 127.0.0.1.
+"""
+from __future__ import annotations
+
+import math
+import os
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import time
+from collections import Counter, deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+
+from companion.config import DEFAULT_AIRFRAME, load_airframe  # noqa: E402
+from companion.frames import ned_from_paper_state, paper_state_from_ned  # noqa: E402
+from companion.mcaplog import read_messages  # noqa: E402
+from companion.mission import load_mission, reference_at  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+LOOPBACK = "127.0.0.1"
+GAINS = ROOT / "gains" / "scenario2.json"
+SCENARIO = ROOT / "sitl" / "scenarios" / "scenario2.toml"
+PAYLOAD_KG = 0.2                  # scenario 2: 1.6 kg at take-off, airframe 1.4 kg
+VEHICLE = (1, 1)                  # system, component of the vehicle
+COMPANION = (1, 191)              # system, component of the companion
+CONTROL_HZ = 100
+STEP_MS = 1000 // CONTROL_HZ
+MAX_DATAGRAM = 65507              # largest UDP payload over IPv4
+MAX_FRAME_V2 = 10 + 255 + 2 + 13  # header, payload, CRC, signature
+STALL_S = 1.0                     # no output this long while fed = a stall
+LOCKSTEP_TIMEOUT_S = 0.5          # sitl: wall s it waits for a step's command (its default)
+STEP_WAIT_S = 0.02                # companion: wait at most this long for a step's command
+RECOVER_STEPS = 10                # clean steps answered in a row after the fuzz = recovered
+RECOVER_MAX_S = 15.0              # longest wait for that
+START_TIMEOUT_S = 90.0            # process start-up on a loaded machine
+STOP_TIMEOUT_S = 30.0             # SIGTERM to exit, /stats written
+FLOOD_FACTOR = 10                 # flood: 10x the normal datagrams of a step
+REPRO_KEEP = 40                   # datagrams kept as a crash reproducer
+HOSTILE_PER_STEP = 5              # mean hostile datagrams per step
+UINT16_MAX = 65535
+MSG_ID_COMMAND = 139              # SET_ACTUATOR_CONTROL_TARGET
+HEADER_V2 = 10
+HEADER_V1 = 6
+
+COMMON_KINDS = ("garbage", "bad_crc", "truncated", "oversized", "unknown_msgid",
+                "wrong_source", "non_finite", "time_back", "time_stall", "duplicate",
+                "reorder", "flood", "mavlink1", "signed")
+COMPANION_KINDS = COMMON_KINDS + ("battery", "bad_text", "time_forward")
+SITL_KINDS = COMMON_KINDS + ("bad_command", "time_forward")
+KINDS = tuple(dict.fromkeys(COMPANION_KINDS + SITL_KINDS))
+
+# Rejection vocabulary -> where each process counts it in its /stats record.
+COMPANION_COUNTERS = {
+    "bad_data": ("rejected", "bad data"),
+    "other_source": ("other_sources",),
+    "attitude_not_increasing": ("rejected", "attitude timestamp not increasing"),
+    "battery_unknown": ("rejected", "battery_status without pack voltage"),
+}
+SITL_COUNTERS = {
+    "bad_data": [("bad_data", "companion"), ("ignored", "BAD_DATA")],
+    "unknown_id": ("ignored", "UNKNOWN_*"),
+    "non_finite": ("commands_rejected", "non_finite"),
+    "out_of_range": ("commands_rejected", "out_of_range"),
+    "wrong_target": ("commands_rejected", "wrong_target"),
+    "wrong_group": ("commands_rejected", "wrong_group"),
+    # a command for another step: before its step is due it is "future", once the
+    # step has its command (the genuine one went first) it is "stale"
+    "other_step": {("commands_stale",), ("commands_future",)},
+}
+NASTY_FLOATS = (math.nan, math.inf, -math.inf, -math.nan)
+HUGE_FLOAT = 3.4e38               # largest float32, finite
+
+
+@dataclass(frozen=True)
+class Hostile:
+    kind: str
+    sub: str
+    data: bytes
+    expect: str | None = None
+
+
+# --------------------------------------------------------------------------- frames
+
+
+def _mav(src: tuple[int, int], seq: int = 0, key: bytes | None = None,
+         link_id: int = 0, ts: int = 0):
+    mav = mavlink2.MAVLink(None, srcSystem=src[0], srcComponent=src[1])
+    mav.seq = seq % 256
+    if key is not None:
+        mav.signing.secret_key = key
+        mav.signing.sign_outgoing = True
+        mav.signing.link_id = link_id
+        mav.signing.timestamp = ts
+    return mav
+
+
+def pack(msg, src: tuple[int, int], seq: int = 0, mavlink1: bool = False,
+         key: bytes | None = None, link_id: int = 0, ts: int = 0) -> bytes:
+    """One frame of `msg` as (system, component) src: MAVLink 2 (signed with `key` if
+    given) or MAVLink 1."""
+    return bytes(msg.pack(_mav(src, seq, key, link_id, ts), force_mavlink1=mavlink1))
+
+
+def declared_length(frame: bytes) -> int:
+    """Frame length its header announces (header + payload + CRC [+ signature])."""
+    if frame[0] == mavlink2.PROTOCOL_MARKER_V2:
+        return HEADER_V2 + frame[1] + 2 + (13 if frame[2] & 0x01 else 0)
+    return HEADER_V1 + frame[1] + 2
+
+
+def crc_of(frame: bytes, crc_extra: int) -> int:
+    """X.25 CRC over the frame's header (without the magic) and payload, plus crc_extra."""
+    n = (HEADER_V2 if frame[0] == mavlink2.PROTOCOL_MARKER_V2 else HEADER_V1) + frame[1]
+    crc = mavlink2.x25crc(bytes(frame[1:n]))
+    crc.accumulate(bytes([crc_extra]))
+    return crc.crc
+
+
+def with_bad_crc(frame: bytes, rng: np.random.Generator) -> bytes:
+    """The frame with its CRC replaced by a different 16-bit value."""
+    n = (HEADER_V2 if frame[0] == mavlink2.PROTOCOL_MARKER_V2 else HEADER_V1) + frame[1]
+    old = int.from_bytes(frame[n:n + 2], "little")
+    new = (old + int(rng.integers(1, 65536))) % 65536
+    return frame[:n] + new.to_bytes(2, "little") + frame[n + 2:]
+
+
+def truncated(frame: bytes, rng: np.random.Generator) -> bytes:
+    """The first 3..len-1 bytes of the frame: shorter than its header says."""
+    return frame[:int(rng.integers(3, len(frame)))]
+
+
+def unknown_frame(rng: np.random.Generator, src: tuple[int, int]) -> bytes:
+    """A MAVLink 2 frame with a message id the common dialect does not define, a random
+    payload and a CRC computed with a random crc_extra (no one can know the right one)."""
+    while True:
+        msg_id = int(rng.integers(0, 1 << 24))
+        if msg_id not in mavlink2.mavlink_map:
+            break
+    payload = rng.integers(0, 256, int(rng.integers(0, 256)), dtype=np.uint8).tobytes()
+    hdr = struct.pack("<BBBBBBB", mavlink2.PROTOCOL_MARKER_V2, len(payload), 0, 0,
+                      int(rng.integers(0, 256)), src[0], src[1]) + msg_id.to_bytes(3, "little")
+    frame = hdr + payload
+    return frame + crc_of(frame + b"\0\0", int(rng.integers(0, 256))).to_bytes(2, "little")
+
+
+def garbage(rng: np.random.Generator, n: int) -> bytes:
+    """n random bytes; a few of them MAVLink start markers, so that the parser tries
+    to read headers out of it."""
+    b = rng.integers(0, 256, n, dtype=np.uint8)
+    marks = rng.integers(0, n, max(1, n // 64))
+    b[marks] = rng.choice([mavlink2.PROTOCOL_MARKER_V1, mavlink2.PROTOCOL_MARKER_V2],
+                          marks.size)
+    return b.tobytes()
+
+
+def _nasty(rng: np.random.Generator, n: int, huge: bool = True) -> list[float]:
+    """n float fields of which at least one is NaN or +-inf (and maybe +-HUGE_FLOAT)."""
+    pool = list(NASTY_FLOATS) + ([HUGE_FLOAT, -HUGE_FLOAT] if huge else [])
+    vals = [float(v) for v in rng.normal(0.0, 0.1, n)]
+    k = int(rng.integers(1, n + 1))
+    for i in rng.choice(n, k, replace=False):
+        vals[int(i)] = float(pool[int(rng.integers(0, len(pool)))])
+    j = int(rng.integers(0, n))
+    if math.isfinite(vals[j]):
+        vals[j] = float(NASTY_FLOATS[int(rng.integers(0, len(NASTY_FLOATS)))])
+    return vals
+
+
+def _src_other(rng: np.random.Generator, expected: tuple[int, int]) -> tuple[int, int]:
+    while True:
+        src = (int(rng.integers(0, 256)), int(rng.integers(0, 256)))
+        if src != expected:
+            return src
+
+
+# --------------------------------------------------------------------------- contexts
+
+
+@dataclass
+class VehicleStep:
+    """The fuzzer's vehicle at one step: the genuine datagrams it has sent."""
+    t_ms: int
+    genuine: list              # datagrams of this step, ATTITUDE last
+    previous: list             # those of the step before (for reorder)
+    seq: int = 0
+
+
+@dataclass
+class CommandStep:
+    """The fuzzer's companion at one step of the vehicle."""
+    t_ms: int                  # time_boot_ms of the vehicle's step being answered
+    controls: list             # the genuine 8 controls
+    genuine: bytes             # the genuine command datagram
+    previous: list             # earlier genuine command datagrams (most recent last)
+    seq: int = 0
+
+
+def _attitude(t_ms, vals=None, rng=None):
+    v = vals if vals is not None else [float(x) for x in rng.normal(0.0, 0.01, 6)]
+    return mavlink2.MAVLink_attitude_message(t_ms, *v)
+
+
+def _command_msg(time_usec, controls, target=VEHICLE, group=0):
+    return mavlink2.MAVLink_set_actuator_control_target_message(
+        time_usec, group, target[0], target[1], list(controls))
+
+
+def _sign_random(rng):
+    key = rng.integers(0, 256, 32, dtype=np.uint8).tobytes()
+    return dict(key=key, link_id=int(rng.integers(0, 256)),
+                ts=int(rng.integers(1, 1 << 40)))
+
+
+# ------------------------------------------------------------- hostile: to the companion
+
+
+def _companion_message(kind, rng, ctx: VehicleStep):
+    """(message, src, expect) for the kinds carried by one well-formed message."""
+    t, v = ctx.t_ms, VEHICLE
+    between = t + int(rng.integers(1, STEP_MS))           # strictly between two steps
+    if kind == "wrong_source":
+        src = _src_other(rng, VEHICLE)
+        choice = int(rng.integers(0, 4))
+        if choice == 0:
+            m = _attitude(between, [float(x) for x in rng.uniform(-3, 3, 6)])
+        elif choice == 1:
+            m = mavlink2.MAVLink_local_position_ned_message(
+                between, *[float(x) for x in rng.uniform(-100, 100, 6)])
+        elif choice == 2:
+            m = mavlink2.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3)
+        else:
+            m = mavlink2.MAVLink_battery_status_message(
+                0, 0, 0, 32767, [0] + [UINT16_MAX] * 9, -1, -1, -1, -1)
+        return m, src, "other_source", ("attitude", "position", "heartbeat", "battery")[choice]
+    if kind == "non_finite":
+        choice = int(rng.integers(0, 3))
+        if choice == 0:
+            return _attitude(between, _nasty(rng, 6)), v, None, "attitude"
+        if choice == 1:
+            return (mavlink2.MAVLink_local_position_ned_message(between, *_nasty(rng, 6)),
+                    v, None, "position")
+        value = float([math.nan, math.inf, -math.inf, HUGE_FLOAT, -HUGE_FLOAT, -5.0][
+            int(rng.integers(0, 6))])
+        return (mavlink2.MAVLink_named_value_float_message(between, b"payload_kg", value),
+                v, None, "payload_kg")
+    if kind == "battery":
+        mv = int([0, 60000, UINT16_MAX][int(rng.integers(0, 3))])
+        sub = {0: "0V", 60000: "60V", UINT16_MAX: "unknown"}[mv]
+        if rng.random() < 0.5:
+            return (mavlink2.MAVLink_battery_status_message(
+                0, 0, 0, 32767, [mv] + [UINT16_MAX] * 9, -1, -1, -1, -1), v,
+                "battery_unknown" if mv == UINT16_MAX else None, f"battery_status {sub}")
+        return (mavlink2.MAVLink_sys_status_message(0, 0, 0, 0, mv, -1, -1, 0, 0, 0, 0, 0, 0),
+                v, None, f"sys_status {sub}")
+    if kind == "bad_text":
+        bad = bytes(int(b) for b in rng.integers(0x80, 256, 10))     # not UTF-8
+        if rng.random() < 0.5:
+            return (mavlink2.MAVLink_named_value_float_message(between, bad, 0.1), v, None,
+                    "named_value_float name")
+        return mavlink2.MAVLink_statustext_message(4, bad * 5), v, None, "statustext"
+    if kind == "time_back":
+        back = int(rng.integers(1, 1000)) * STEP_MS
+        return _attitude(max(t - back, 0), rng=rng), v, "attitude_not_increasing", "attitude"
+    if kind == "time_stall":
+        return _attitude(t, rng=rng), v, "attitude_not_increasing", "attitude"
+    if kind == "time_forward":
+        ahead = int(rng.integers(10, 100_000)) * 1000
+        return _attitude(t + ahead, rng=rng), v, None, "attitude"
+    raise ValueError(kind)
+
+
+def companion_hostile(kind: str, rng: np.random.Generator, ctx: VehicleStep) -> list[Hostile]:
+    """Hostile datagrams for the companion at step ctx (sent after the step's genuine
+    datagrams, before its command is awaited)."""
+    att = ctx.genuine[-1]
+    if kind == "garbage":
+        return [Hostile(kind, "random", garbage(rng, int(rng.integers(1, 300))), "bad_data")]
+    if kind == "bad_crc":
+        return [Hostile(kind, "attitude", with_bad_crc(
+            pack(_attitude(ctx.t_ms + 1, rng=rng), VEHICLE, ctx.seq), rng), "bad_data")]
+    if kind == "truncated":
+        return [Hostile(kind, "attitude", truncated(
+            pack(_attitude(ctx.t_ms + 1, rng=rng), VEHICLE, ctx.seq), rng), "bad_data")]
+    if kind == "oversized":
+        return [_oversized(rng, pack(mavlink2.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3),
+                                     VEHICLE, ctx.seq))]
+    if kind == "unknown_msgid":
+        src = VEHICLE if rng.random() < 0.5 else _src_other(rng, VEHICLE)
+        return [Hostile(kind, "unknown id", unknown_frame(rng, src), "other_source")]
+    if kind == "duplicate":
+        return [Hostile(kind, "attitude", att, "attitude_not_increasing")]
+    if kind == "reorder":
+        late = [d for d in ctx.previous if d[0] == mavlink2.PROTOCOL_MARKER_V2]
+        return [Hostile(kind, "previous step", d,
+                        "attitude_not_increasing" if d is ctx.previous[-1] else None)
+                for d in late]
+    if kind == "flood":
+        out = []
+        for i in range(FLOOD_FACTOR * len(ctx.genuine)):
+            d = ctx.genuine[i % len(ctx.genuine)]
+            out.append(Hostile(kind, "copy of the step", d,
+                               "attitude_not_increasing" if d is att else None))
+        return out
+    if kind in ("mavlink1", "signed"):
+        inner = ["wrong_source", "non_finite", "time_back", "time_stall", "battery"][
+            int(rng.integers(0, 5))]
+        m, src, expect, sub = _companion_message(inner, rng, ctx)
+        if kind == "mavlink1":
+            data = pack(m, src, ctx.seq, mavlink1=True)
+        else:
+            data = pack(m, src, ctx.seq, **_sign_random(rng))
+        return [Hostile(kind, f"{inner} {sub}", data, expect)]
+    m, src, expect, sub = _companion_message(kind, rng, ctx)
+    return [Hostile(kind, sub, pack(m, src, ctx.seq), expect)]
+
+
+def _oversized(rng, frame: bytes) -> Hostile:
+    n = int(rng.integers(MAX_FRAME_V2 + 1, MAX_DATAGRAM + 1))
+    if rng.random() < 0.5:
+        return Hostile("oversized", "random", garbage(rng, n), "bad_data")
+    reps = max(n // len(frame), 2)                     # one datagram, many frames
+    return Hostile("oversized", "repeated frames", (frame * reps)[:MAX_DATAGRAM], None)
+
+
+# ---------------------------------------------------------------- hostile: to the vehicle
+
+
+def _sitl_message(kind, rng, ctx: CommandStep):
+    usec = ctx.t_ms * 1000
+    c, src = ctx.controls, COMPANION
+    if kind == "wrong_source":
+        vals = [float(x) for x in rng.uniform(0.0, 1.0, 4)] + [0.0] * 4
+        return _command_msg(usec, vals), _src_other(rng, COMPANION), None, "command"
+    if kind == "non_finite":
+        return _command_msg(usec, _nasty(rng, 4, huge=False) + [0.0] * 4), src, \
+            "non_finite", "command"
+    if kind == "bad_command":
+        choice = int(rng.integers(0, 4))
+        if choice == 0:
+            vals = list(c[:4])
+            vals[int(rng.integers(0, 4))] = -float(10 ** rng.uniform(-2, 6))
+            return _command_msg(usec, vals + [0.0] * 4), src, "out_of_range", "negative"
+        if choice == 1:
+            vals = list(c[:4])
+            vals[int(rng.integers(0, 4))] = 1.0 + float(10 ** rng.uniform(-2, 6))
+            return _command_msg(usec, vals + [0.0] * 4), src, "out_of_range", "above one"
+        if choice == 2:
+            target = _src_other(rng, VEHICLE)
+            return _command_msg(usec, c, target=target), src, "wrong_target", "wrong target"
+        return (_command_msg(usec, c, group=int(rng.integers(1, 256))), src, "wrong_group",
+                "wrong group")
+    if kind == "time_back":
+        back = int(rng.integers(1, 1000)) * STEP_MS * 1000
+        return _command_msg(max(usec - back, 0), c), src, "other_step", "command"
+    if kind == "time_stall":
+        return _command_msg(usec, c), src, "other_step", "command again"
+    if kind == "time_forward":
+        ahead = int(rng.integers(1, 100_000)) * STEP_MS * 1000
+        return _command_msg(usec + ahead, c), src, "other_step", "command"
+    raise ValueError(kind)
+
+
+def sitl_hostile(kind: str, rng: np.random.Generator, ctx: CommandStep) -> list[Hostile]:
+    """Hostile datagrams for the vehicle at step ctx. The fuzzer sends them after the
+    genuine command of the step (so those that repeat it are stale), except
+    `wrong_source` ones, sent before it: a vehicle that took a command from anyone would
+    apply them."""
+    if kind == "garbage":
+        return [Hostile(kind, "random", garbage(rng, int(rng.integers(1, 300))), "bad_data")]
+    if kind == "bad_crc":
+        return [Hostile(kind, "command", with_bad_crc(
+            pack(_command_msg(ctx.t_ms * 1000, [0.0] * 8), COMPANION, ctx.seq), rng),
+            "bad_data")]
+    if kind == "truncated":
+        return [Hostile(kind, "command", truncated(
+            pack(_command_msg(ctx.t_ms * 1000, [0.0] * 8), COMPANION, ctx.seq), rng),
+            "bad_data")]
+    if kind == "oversized":
+        return [_oversized(rng, pack(mavlink2.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3),
+                                     COMPANION, ctx.seq))]
+    if kind == "unknown_msgid":
+        src = COMPANION if rng.random() < 0.5 else _src_other(rng, COMPANION)
+        return [Hostile(kind, "unknown id", unknown_frame(rng, src), "unknown_id")]
+    if kind == "duplicate":
+        return [Hostile(kind, "command", ctx.genuine, "other_step")]
+    if kind == "reorder":
+        return [Hostile(kind, "earlier command", d, "other_step") for d in ctx.previous[-2:]]
+    if kind == "flood":
+        out = []
+        for i in range(FLOOD_FACTOR * 2):
+            r = i % 3
+            if r == 0:
+                out.append(Hostile(kind, "command copy", ctx.genuine, "other_step"))
+            elif r == 1:
+                out.append(Hostile(kind, "heartbeat", pack(
+                    mavlink2.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3), COMPANION,
+                    ctx.seq + i)))
+            else:
+                out.append(Hostile(kind, "timesync request", pack(
+                    mavlink2.MAVLink_timesync_message(0, int(rng.integers(1, 1 << 62))),
+                    COMPANION, ctx.seq + i)))
+        return out
+    if kind in ("mavlink1", "signed"):
+        inner = ["non_finite", "bad_command", "time_back", "time_forward"][
+            int(rng.integers(0, 4))]
+        m, src, expect, sub = _sitl_message(inner, rng, ctx)
+        if kind == "mavlink1":
+            data = pack(m, src, ctx.seq, mavlink1=True)
+        else:
+            data = pack(m, src, ctx.seq, **_sign_random(rng))
+        return [Hostile(kind, f"{inner} {sub}", data, expect)]
+    m, src, expect, sub = _sitl_message(kind, rng, ctx)
+    return [Hostile(kind, sub, pack(m, src, ctx.seq), expect)]
+
+
+class KindPicker:
+    """Chooses kinds so that each gets about the same number of datagrams: the kind
+    with the fewest so far, ties broken by the generator."""
+
+    def __init__(self, kinds, rng: np.random.Generator):
+        self.kinds = list(kinds)
+        self.rng = rng
+        self.sent = Counter({k: 0 for k in self.kinds})
+
+    def pick(self) -> str:
+        low = min(self.sent[k] for k in self.kinds)
+        tied = [k for k in self.kinds if self.sent[k] == low]
+        return tied[int(self.rng.integers(0, len(tied)))]
+
+    def count(self, kind: str, n: int) -> None:
+        self.sent[kind] += n
+
+
+def _batch(picker: KindPicker, make, n: int, room: int) -> list[Hostile]:
+    """About n hostile datagrams (never more than room), kinds from the picker. A kind
+    that has nothing to send at this step (reorder at the first) is skipped; at most
+    4 n + 4 attempts, so the batch always ends."""
+    items: list[Hostile] = []
+    for _ in range(4 * n + 4):
+        if len(items) >= min(n, room):
+            break
+        kind = picker.pick()
+        new = make(kind)[:room - len(items)]
+        picker.count(kind, max(len(new), 1))
+        items += new
+    return items
+
+
+# --------------------------------------------------------------------------- results
+
+
+@dataclass
+class SessionResult:
+    target: str                                   # "companion" or "sitl"
+    kinds: list
+    seed: int
+    tried: Counter = field(default_factory=Counter)          # datagrams per kind
+    expected: Counter = field(default_factory=Counter)       # must-count per counter key
+    counted: dict = field(default_factory=dict)              # counter key -> counted
+    stats: dict = field(default_factory=dict)                # the process's /stats
+    crashed: bool = False
+    exit_code: int | None = None
+    stalls: list = field(default_factory=list)    # [{"at_s", "gap_s", "kinds"}]
+    bad_out: list = field(default_factory=list)   # [{"why", "controls"...}] bad commands
+    foreign_applied: int = 0                      # sitl: commands applied not from us
+    steps: int = 0                                # genuine steps sent
+    recovered: bool = False                       # answered RECOVER_STEPS clean steps after
+    recovery_s: float = 0.0                       # ... within this many seconds
+    max_gap_s: float = 0.0                        # longest time without output
+    lost: int = 0                                 # genuine steps unanswered / lockstep timeouts
+    late: int = 0                                 # companion: answers > STALL_S after the sample
+    latencies: list = field(default_factory=list)  # companion: s from sample to its answer
+    answered: int = 0                             # genuine steps answered
+    outputs: int = 0                              # commands (companion) / steps (sitl)
+    failsafe: int = 0
+    wall_s: float = 0.0
+    stderr_tail: str = ""
+    reproducer: list = field(default_factory=list)   # [(kind, sub, hex)] before a crash
+    log_readable: bool = False
+
+    @property
+    def total_tried(self) -> int:
+        return sum(self.tried.values())
+
+    def as_dict(self) -> dict:
+        return {"target": self.target, "kinds": self.kinds, "seed": self.seed,
+                "tried": dict(self.tried), "total_tried": self.total_tried,
+                "expected": dict(self.expected), "counted": self.counted,
+                "crashed": self.crashed, "exit_code": self.exit_code,
+                "stalls": self.stalls, "bad_out": self.bad_out[:20],
+                "n_bad_out": len(self.bad_out), "foreign_applied": self.foreign_applied,
+                "steps": self.steps, "answered": self.answered, "outputs": self.outputs,
+                "recovered": self.recovered, "recovery_s": self.recovery_s,
+                "max_gap_s": self.max_gap_s, "late": self.late, "lost": self.lost,
+                "latency_p50_s": _pct(self.latencies, 50), "latency_max_s": _pct(self.latencies, 100),
+                "failsafe": self.failsafe, "wall_s": round(self.wall_s, 2),
+                "log_readable": self.log_readable, "stderr_tail": self.stderr_tail,
+                "reproducer": self.reproducer, "stats": _short(self.stats)}
+
+
+def _short(stats: dict, keep: int = 40) -> dict:
+    """/stats with every dict of more than `keep` entries (one per unknown message id)
+    summarised as {"keys": n, "total": sum}."""
+    out = {}
+    for k, v in stats.items():
+        if isinstance(v, dict) and len(v) > keep:
+            out[k] = {"keys": len(v), "total": sum(x for x in v.values()
+                                                  if isinstance(x, (int, float)))}
+        elif isinstance(v, dict):
+            out[k] = _short(v, keep)
+        else:
+            out[k] = v
+    return out
+
+
+def _pct(xs, q):
+    return round(float(np.percentile(xs, q)), 4) if xs else None
+
+
+def _present(stats: dict, path: tuple) -> bool:
+    v = stats
+    for k in path:
+        if not isinstance(v, dict) or (k not in v and not k.endswith("*")):
+            return False
+        v = v.get(k)
+    return True
+
+
+def counter_value(stats: dict, path: tuple) -> int:
+    """A count from a /stats record; '*' at the end of a key sums the keys it prefixes.
+    A list of paths: the first one present in the record; a set of paths: their sum."""
+    if isinstance(path, (set, frozenset)):
+        return sum(counter_value(stats, p) for p in path)
+    if isinstance(path, list):
+        for p in path:
+            if _present(stats, p):
+                return counter_value(stats, p)
+        return 0
+    v = stats
+    for i, k in enumerate(path):
+        if not isinstance(v, dict):
+            return 0
+        if k.endswith("*") and i == len(path) - 1:
+            return int(sum(n for name, n in v.items() if name.startswith(k[:-1])))
+        v = v.get(k, 0)
+    return int(v) if isinstance(v, (int, float)) else 0
+
+
+def check_command(controls, target) -> str | None:
+    """Why a companion's SET_ACTUATOR_CONTROL_TARGET is bad, or None."""
+    c = [float(x) for x in controls]
+    if not all(math.isfinite(x) for x in c):
+        return "non-finite control"
+    if any(x < 0.0 or x > 1.0 for x in c[:4]):
+        return "motor control outside [0, 1]"
+    if any(x != 0.0 for x in c[4:]):
+        return "controls[4..7] not 0"
+    if tuple(target) != VEHICLE:
+        return f"addressed to {tuple(target)}"
+    return None
+
+
+# --------------------------------------------------------------------------- shell
+
+
+def _udp_socket() -> socket.socket:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+    s.bind((LOOPBACK, 0))
+    return s
+
+
+def _parse_datagram(data: bytes) -> list:
+    """The messages of one datagram (a fresh parser each time: UDP carries whole
+    frames)."""
+    mav = mavlink2.MAVLink(None)
+    mav.robust_parsing = True
+    try:
+        msgs = mav.parse_buffer(data) or []
+    except Exception:          # a peer's bug must not stop the fuzzer
+        return []
+    return [m for m in msgs if m.get_type() != "BAD_DATA"]
+
+
+class _Child:
+    """A child process with its stderr in a file; `crashed()` when it exited itself."""
+
+    def __init__(self, argv, err_path: Path):
+        self.err_path = err_path
+        self._err = err_path.open("w")
+        self.p = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL,
+                                  stderr=self._err, start_new_session=True)
+        self.stopped_by_us = False
+
+    def alive(self) -> bool:
+        return self.p.poll() is None
+
+    def stop(self) -> int | None:
+        self.stopped_by_us = self.alive()
+        if self.stopped_by_us:
+            self.p.send_signal(signal.SIGTERM)
+        try:
+            rc = self.p.wait(timeout=STOP_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            self.p.kill()
+            rc = self.p.wait(timeout=STOP_TIMEOUT_S)
+        self._err.close()
+        return rc
+
+    def stderr(self) -> str:
+        try:
+            return self.err_path.read_text(errors="replace")
+        except OSError:
+            return ""
+
+
+def _stats_from(log: Path) -> tuple[dict, bool]:
+    try:
+        stats = [m for t, _, m in read_messages(log) if t == "/stats"]
+    except OSError:
+        return {}, False
+    return (stats[-1] if stats else {}), bool(stats)
+
+
+class _Sender:
+    """Sends datagrams from one socket, counts them per kind, keeps the last few."""
+
+    def __init__(self, sock, result: SessionResult):
+        self.sock = sock
+        self.result = result
+        self.recent: deque = deque(maxlen=REPRO_KEEP)
+        self.recent_kinds: deque = deque()       # (wall, kind) for stall attribution
+
+    def send(self, data: bytes, addr, item: Hostile | None = None) -> None:
+        try:
+            self.sock.sendto(data, addr)
+        except OSError:
+            pass
+        if item is not None:
+            self.result.tried[item.kind] += 1
+            if item.expect:
+                self.result.expected[item.expect] += 1
+            now = time.monotonic()
+            self.recent.append((item.kind, item.sub, data.hex()))
+            self.recent_kinds.append((now, item.kind))
+            while self.recent_kinds and now - self.recent_kinds[0][0] > 3 * STALL_S:
+                self.recent_kinds.popleft()
+
+    def kinds_since(self, t0: float) -> list:
+        return sorted({k for t, k in self.recent_kinds if t >= t0 - STALL_S})
+
+
+def fuzz_companion(out_dir: Path, n_hostile: int, seed: int, kinds=COMPANION_KINDS,
+                   max_wall_s: float = 120.0, per_step: float = HOSTILE_PER_STEP,
+                   controller: str = "lpv") -> SessionResult:
+    """Fuzz `lpvftc companion` through its UDP socket; see the module docstring."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    res = SessionResult("companion", list(kinds), seed)
+    mission = load_mission(SCENARIO)
+    sock = _udp_socket()
+    port = sock.getsockname()[1]
+    log = out_dir / f"companion_fuzz_{seed}.mcap"
+    child = _Child([sys.executable, "-m", "companion.cli", "companion", "--connect",
+                    f"udpout:{LOOPBACK}:{port}", "--controller", controller, "--gains",
+                    str(GAINS), "--mission", str(SCENARIO), "--payload-kg", repr(PAYLOAD_KG),
+                    "--log", str(log), "--wait", str(START_TIMEOUT_S)],
+                   out_dir / f"companion_fuzz_{seed}.stderr")
+    sender = _Sender(sock, res)
+    picker = KindPicker(kinds, rng)
+    t_start = time.monotonic()
+    try:
+        addr = _wait_first_datagram(sock, child, START_TIMEOUT_S)
+        if addr is None:
+            res.crashed = not child.alive()
+            return res
+        seq = 0
+        hb = pack(mavlink2.MAVLink_heartbeat_message(2, 12, 129, 0, 4, 3), VEHICLE, seq)
+        sender.send(hb, addr)
+        t_wall0 = time.monotonic()
+        last_out = time.monotonic()
+        stalled_since = None
+        previous: list = []
+        k = 0
+        sent_hostile = 0
+        genuine_usec: dict = {}             # time_usec of each genuine step -> wall sent
+        answered_usec: set = set()
+        drain = 0                           # clean steps answered in a row after the fuzz
+        t_end = None                        # wall time the fuzz ended
+        while drain < RECOVER_STEPS:
+            now = time.monotonic()
+            if not child.alive():
+                res.crashed = True
+                break
+            if t_end is None and (sent_hostile >= n_hostile or now - t_wall0 >= max_wall_s):
+                t_end = now                 # the fuzz is over: clean steps only
+            if t_end is not None and now - t_end > RECOVER_MAX_S:
+                break
+            t_ms = 1000 + k * STEP_MS       # the clock starts at 1 s
+            genuine_usec[t_ms * 1000] = time.monotonic()
+            genuine = _vehicle_step(rng, mission, t_ms, k, seq)
+            seq += len(genuine)
+            for d in genuine:
+                sender.send(d, addr)
+            res.steps += 1
+            ctx = VehicleStep(t_ms, genuine, previous, seq)
+            n_now = 0 if t_end is not None else int(rng.poisson(per_step))
+            items = _batch(picker, lambda kind: companion_hostile(kind, rng, ctx), n_now,
+                           n_hostile - sent_hostile)
+            for it in items:
+                sender.send(it.data, addr, it)
+            sent_hostile += len(items)
+            seq += len(items)
+            previous = genuine
+            # Wait for the command answering this step; check everything that comes.
+            deadline = time.monotonic() + STEP_WAIT_S
+            answered = False
+            while time.monotonic() < deadline and not answered:
+                for msg in _recv_all(sock, deadline):
+                    if msg.get_type() != "SET_ACTUATOR_CONTROL_TARGET":
+                        continue
+                    res.outputs += 1
+                    last_out = time.monotonic()
+                    why = check_command(msg.controls,
+                                        (msg.target_system, msg.target_component))
+                    if why:
+                        res.bad_out.append({"why": why, "controls": list(msg.controls),
+                                            "time_usec": msg.time_usec})
+                    if msg.time_usec in genuine_usec and msg.time_usec not in answered_usec:
+                        answered_usec.add(msg.time_usec)
+                        lag = time.monotonic() - genuine_usec[msg.time_usec]
+                        res.latencies.append(lag)
+                        res.late += lag > STALL_S
+                    if msg.time_usec == t_ms * 1000:
+                        answered = True
+                if not child.alive():
+                    break
+            if t_end is not None:
+                drain = drain + 1 if answered else 0
+                res.recovery_s = round(time.monotonic() - t_end, 3)
+            res.max_gap_s = max(res.max_gap_s, round(time.monotonic() - last_out, 3))
+            now = time.monotonic()
+            if now - last_out > STALL_S:
+                if stalled_since is None:
+                    stalled_since = last_out
+                    res.stalls.append({"at_s": round(last_out - t_wall0, 3), "gap_s": 0.0,
+                                       "kinds": sender.kinds_since(last_out)})
+                res.stalls[-1]["gap_s"] = round(now - stalled_since, 3)
+            elif answered:
+                stalled_since = None
+            k += 1
+        res.answered = len(answered_usec)
+        res.lost = res.steps - res.answered
+        res.recovered = drain >= RECOVER_STEPS
+        if not child.alive():
+            res.crashed = True
+    finally:
+        res.wall_s = time.monotonic() - t_start
+        res.exit_code = child.stop()
+        sock.close()
+        res.stderr_tail = child.stderr()[-2000:]
+        if res.crashed or "Traceback" in res.stderr_tail:
+            res.crashed = True
+            res.reproducer = list(sender.recent)
+    res.stats, res.log_readable = _stats_from(log)
+    res.counted = {key: counter_value(res.stats, path) for key, path in COMPANION_COUNTERS.items()}
+    return res
+
+
+def _wait_first_datagram(sock, child: _Child, timeout_s: float):
+    """The address of the first datagram from the child (its HEARTBEAT), or None."""
+    end = time.monotonic() + timeout_s
+    sock.settimeout(0.2)
+    while time.monotonic() < end and child.alive():
+        try:
+            _, addr = sock.recvfrom(65535)
+            return addr
+        except socket.timeout:
+            continue
+    return None
+
+
+def _recv_all(sock, deadline: float) -> list:
+    """Messages of every datagram waiting, waiting for the first until `deadline`."""
+    msgs = []
+    sock.settimeout(max(0.0, min(deadline - time.monotonic(), 0.05)) or 0.0001)
+    try:
+        data, _ = sock.recvfrom(65535)
+    except (socket.timeout, BlockingIOError):
+        return msgs
+    except OSError:
+        return msgs
+    msgs += _parse_datagram(data)
+    sock.setblocking(False)
+    for _ in range(1000):
+        try:
+            data, _ = sock.recvfrom(65535)
+        except (BlockingIOError, OSError):
+            break
+        msgs += _parse_datagram(data)
+    return msgs
+
+
+def _vehicle_step(rng, mission, t_ms: int, k: int, seq: int) -> list[bytes]:
+    """The genuine datagrams of one step of a vehicle hovering on the mission's
+    reference with small noise: LOCAL_POSITION_NED, BATTERY_STATUS and SYS_STATUS at
+    10 Hz, HEARTBEAT at 1 Hz, ATTITUDE last."""
+    pos, vel, yaw = reference_at(mission, t_ms / 1000.0)
+    x = np.zeros(12)
+    x[0::2][:3] = pos
+    x[1::2][:3] = vel
+    x[10] = yaw
+    x = x + rng.normal(0.0, 0.005, 12)
+    p, v, att, rates = ned_from_paper_state(x)
+    out = [pack(mavlink2.MAVLink_local_position_ned_message(t_ms, *p, *v), VEHICLE, seq)]
+    if k % 10 == 0:
+        out.append(pack(mavlink2.MAVLink_battery_status_message(
+            0, 0, 0, 32767, [12500] + [UINT16_MAX] * 9, -1, -1, -1, -1), VEHICLE, seq + 1))
+        out.append(pack(mavlink2.MAVLink_sys_status_message(
+            0, 0, 0, 0, 12500, -1, -1, 0, 0, 0, 0, 0, 0), VEHICLE, seq + 2))
+    if k % 100 == 0:
+        out.append(pack(mavlink2.MAVLink_heartbeat_message(2, 12, 129, 0, 4, 3), VEHICLE,
+                        seq + 3))
+    out.append(pack(mavlink2.MAVLink_attitude_message(t_ms, *att, *rates), VEHICLE, seq + 4))
+    return out
+
+
+def stabiliser_controls(x12, af, mass_kg: float, z_target_m: float) -> list[float]:
+    """The harness's own genuine commands for the vehicle fuzz: level, hold altitude,
+    from the telemetry (paper frame): the vehicle's fallback law with a fixed hover
+    collective. Normalised to [0, 1]."""
+    from .vehicle import fallback_pwm
+    x = np.nan_to_num(np.asarray(x12, dtype=float))
+    pwm = fallback_pwm(x, af.hover_pwm(mass_kg), z_target_m, af)
+    return [float(u) for u in np.clip(pwm / af.pwm_max, 0.0, 1.0)] + [0.0] * 4
+
+
+def fuzz_sitl(out_dir: Path, n_hostile: int, seed: int, kinds=SITL_KINDS,
+              max_wall_s: float = 120.0, per_step: float = HOSTILE_PER_STEP) -> SessionResult:
+    """Fuzz `lpvftc sitl --lockstep` through its UDP socket; see the module docstring."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    res = SessionResult("sitl", list(kinds), seed)
+    af = load_airframe(DEFAULT_AIRFRAME).airframe
+    mass = af.mass_kg + PAYLOAD_KG
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind((LOOPBACK, 0))
+        port = probe.getsockname()[1]
+    log = out_dir / f"sitl_fuzz_{seed}.mcap"
+    child = _Child([sys.executable, "-m", "companion.cli", "sitl", "--scenario", "2",
+                    "--lockstep", "--listen", f"udpin:{LOOPBACK}:{port}", "--gcs", "none",
+                    "--duration", "3600", "--log", str(log),
+                    "--lockstep-timeout", repr(LOCKSTEP_TIMEOUT_S),
+                    "--wait-companion", str(START_TIMEOUT_S)],
+                   out_dir / f"sitl_fuzz_{seed}.stderr")
+    sock = _udp_socket()
+    addr = (LOOPBACK, port)
+    sender = _Sender(sock, res)
+    picker = KindPicker(kinds, rng)
+    hb = mavlink2.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3)
+    sent: dict[int, list] = {}          # t_ms -> genuine controls
+    foreign: dict[int, list] = {}       # t_ms -> [controls of wrong-source commands]
+    t_start = time.monotonic()
+    seq = 0
+    try:
+        # Start-up: heartbeats until the vehicle talks back.
+        end = time.monotonic() + START_TIMEOUT_S
+        first = None
+        while time.monotonic() < end and child.alive() and first is None:
+            sender.send(pack(hb, COMPANION, seq), addr)
+            seq += 1
+            for msg in _recv_all(sock, time.monotonic() + 0.5):
+                if msg.get_type() == "ATTITUDE":
+                    first = msg
+                    break
+        if first is None:
+            res.crashed = not child.alive()
+            return res
+        t_wall0 = last_out = time.monotonic()
+        stalled_since = None
+        previous: list = []
+        pos = None
+        att = first
+        sent_hostile = 0
+        last_hb = time.monotonic()
+        z_target = 1.0
+        t_end = None                        # wall time the fuzz ended
+        fast = 0                            # clean steps in a row answered at once
+        while fast < RECOVER_STEPS:
+            now = time.monotonic()
+            if not child.alive():
+                res.crashed = True
+                break
+            if t_end is None and (sent_hostile >= n_hostile or now - t_wall0 >= max_wall_s):
+                t_end = now                 # the fuzz is over: clean steps only
+            if t_end is not None and now - t_end > RECOVER_MAX_S:
+                break
+            t_step = now
+            t_ms = att.time_boot_ms
+            x = paper_state_from_ned(
+                [pos.x, pos.y, pos.z] if pos is not None else [0.0, 0.0, -z_target],
+                [pos.vx, pos.vy, pos.vz] if pos is not None else [0.0, 0.0, 0.0],
+                [att.roll, att.pitch, att.yaw], [att.rollspeed, att.pitchspeed, att.yawspeed])
+            controls = stabiliser_controls(x, af, mass, z_target)
+            genuine = pack(_command_msg(t_ms * 1000, controls), COMPANION, seq)
+            seq += 1
+            ctx = CommandStep(t_ms, controls, genuine, previous, seq)
+            n_now = 0 if t_end is not None else int(rng.poisson(per_step))
+            items = _batch(picker, lambda kind: sitl_hostile(kind, rng, ctx), n_now,
+                           n_hostile - sent_hostile)
+            before = [it for it in items if it.kind == "wrong_source"]
+            after = [it for it in items if it.kind != "wrong_source"]
+            for it in before:
+                sender.send(it.data, addr, it)
+                m = _parse_datagram(it.data)
+                if m:
+                    foreign.setdefault(t_ms, []).append(list(m[0].controls[:4]))
+            sender.send(genuine, addr)
+            sent[t_ms] = controls[:4]
+            for it in after:
+                sender.send(it.data, addr, it)
+            sent_hostile += len(items)
+            seq += len(items)
+            previous = (previous + [genuine])[-4:]
+            res.steps += 1
+            if time.monotonic() - last_hb >= 1.0:
+                sender.send(pack(hb, COMPANION, seq), addr)
+                seq += 1
+                last_hb = time.monotonic()
+            # Wait for the next step's telemetry (its ATTITUDE ends it).
+            nxt = None
+            deadline = time.monotonic() + 2 * STALL_S
+            while nxt is None and time.monotonic() < deadline and child.alive():
+                for msg in _recv_all(sock, deadline):
+                    typ = msg.get_type()
+                    if typ == "LOCAL_POSITION_NED":
+                        pos = msg
+                    elif typ == "ATTITUDE" and msg.time_boot_ms > t_ms:
+                        nxt = msg
+                now = time.monotonic()
+                if now - last_out > STALL_S and stalled_since is None:
+                    stalled_since = last_out
+                    res.stalls.append({"at_s": round(last_out - t_wall0, 3), "gap_s": 0.0,
+                                       "kinds": sender.kinds_since(last_out)})
+                if stalled_since is not None:
+                    res.stalls[-1]["gap_s"] = round(now - stalled_since, 3)
+                if nxt is None and now - last_hb >= 1.0:    # keep feeding while waiting
+                    sender.send(pack(hb, COMPANION, seq), addr)
+                    sender.send(genuine, addr)
+                    seq += 1
+                    last_hb = now
+            if nxt is None:
+                continue
+            res.outputs += 1
+            last_out = time.monotonic()
+            res.max_gap_s = max(res.max_gap_s, round(last_out - t_step, 3))
+            if t_end is not None:
+                # A step answered well inside the lockstep timeout: our command was taken.
+                fast = fast + 1 if last_out - t_step < LOCKSTEP_TIMEOUT_S / 2 else 0
+                res.recovery_s = round(last_out - t_end, 3)
+            stalled_since = None
+            att = nxt
+        res.recovered = fast >= RECOVER_STEPS
+        if not child.alive():
+            res.crashed = True
+    finally:
+        res.wall_s = time.monotonic() - t_start
+        res.exit_code = child.stop()
+        sock.close()
+        res.stderr_tail = child.stderr()[-2000:]
+        if res.crashed or "Traceback" in res.stderr_tail:
+            res.crashed = True
+            res.reproducer = list(sender.recent)
+    res.stats, res.log_readable = _stats_from(log)
+    res.counted = {key: counter_value(res.stats, path) for key, path in SITL_COUNTERS.items()}
+    res.answered = counter_value(res.stats, ("commands_accepted",))
+    res.lost = counter_value(res.stats, ("lockstep_timeouts",))
+    _check_truth(res, log, af.pwm_max, sent, foreign)
+    return res
+
+
+def _check_truth(res: SessionResult, log: Path, pwm_max: float, sent: dict,
+                 foreign: dict) -> None:
+    """From the vehicle's /truth: every applied command finite and in [0, pwm_max];
+    steps whose applied command is one of the wrong-source commands of that step (and
+    not the genuine one)."""
+    try:
+        truth = [m for t, _, m in read_messages(log) if t == "/truth"]
+    except OSError:
+        return
+    f32 = np.float32
+    for m in truth:
+        pwm = [math.nan if v is None else float(v) for v in m["pwm"]]
+        if not all(math.isfinite(v) and -1e-12 <= v <= pwm_max + 1e-12 for v in pwm):
+            res.bad_out.append({"why": "applied command non-finite or out of range",
+                                "t_s": m["t_s"], "pwm": pwm})
+        res.failsafe += bool(m.get("failsafe"))
+        t_ms = int(round(m["t_s"] * 1000.0))
+        if m.get("failsafe") or t_ms not in foreign:
+            continue
+        applied = np.array(pwm) / pwm_max
+        genuine = np.asarray(sent.get(t_ms, [math.nan] * 4), dtype=f32)
+        if np.allclose(applied, genuine, atol=1e-6):
+            continue
+        if any(np.allclose(applied, np.asarray(c, dtype=f32), atol=1e-6)
+               for c in foreign[t_ms]):
+            res.foreign_applied += 1
