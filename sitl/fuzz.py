@@ -283,8 +283,7 @@ def _companion_message(kind, rng, ctx: VehicleStep):
         if choice == 1:
             return (mavlink2.MAVLink_local_position_ned_message(between, *_nasty(rng, 6)),
                     v, None, "position")
-        value = float([math.nan, math.inf, -math.inf, HUGE_FLOAT, -HUGE_FLOAT, -5.0][
-            int(rng.integers(0, 6))])
+        value = float(NASTY_FLOATS[int(rng.integers(0, len(NASTY_FLOATS)))])
         return (mavlink2.MAVLink_named_value_float_message(between, b"payload_kg", value),
                 v, None, "payload_kg")
     if kind == "battery":
@@ -297,7 +296,7 @@ def _companion_message(kind, rng, ctx: VehicleStep):
         return (mavlink2.MAVLink_sys_status_message(0, 0, 0, 0, mv, -1, -1, 0, 0, 0, 0, 0, 0),
                 v, None, f"sys_status {sub}")
     if kind == "bad_text":
-        bad = bytes(int(b) for b in rng.integers(0x80, 256, 10))     # not UTF-8
+        bad = bytes(int(b) for b in rng.integers(0xF8, 256, 10))     # never in UTF-8
         if rng.random() < 0.5:
             return (mavlink2.MAVLink_named_value_float_message(between, bad, 0.1), v, None,
                     "named_value_float name")
