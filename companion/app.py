@@ -49,7 +49,8 @@ import numpy as np
 from .config import (ConfigError, DEFAULT_AIRFRAME, DEFAULT_CONTROLLER, load_airframe,
                      load_controller)
 from .control import CONTROLLERS, Setpoint, control_step, initial_state, make_params
-from .gainfile import load_gains
+from .certificate import airframe_from_doc, check_document
+from .gainfile import parse_document, read_gain_document
 from .link import TelemetryAssembler, command_controls, sample_interval
 from .mcaplog import McapLog
 from .mission import load_mission, reference_at
@@ -139,7 +140,24 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
                     help="MAVLink 2 signing: 32 raw bytes or 64 hex characters, mode 600; "
                          "sign everything sent, drop unsigned or badly signed input")
+    ap.add_argument("--force-gains", action="store_true",
+                    help="fly a gain file whose certificate fails (see lpvftc verify) or "
+                         "that was designed for another airframe; a warning is logged")
     return ap
+
+
+def certified_gains(path: Path, af):
+    """(GainSet, problems): the gain file parsed, and what stands against flying it: every
+    failed check of its certificate (companion.certificate, without the design-file hash,
+    as design files are not deployed) and an airframe other than the one flown."""
+    doc = read_gain_document(path)
+    gains = parse_document(doc, path)
+    problems = [f"{r.check} ({r.worst})" for r in check_document(doc, gains, str(path))
+                if not r.ok]
+    designed = airframe_from_doc(doc, path)
+    if designed != (af.airframe, af.battery):
+        problems.append(f"designed for another airframe than {af.source}")
+    return gains, problems
 
 
 def _estimate_record(out, t: float) -> dict:
@@ -170,7 +188,10 @@ def main(argv: list[str]) -> int:
     key = load_key(args.signing_key) if args.signing_key is not None else None
     af = load_airframe(args.airframe)
     ctrl = load_controller(args.config)
-    gains = load_gains(args.gains)
+    gains, problems = certified_gains(args.gains, af)
+    if problems and not args.force_gains:
+        raise ConfigError(f"{args.gains}: refused: {'; '.join(problems)} "
+                          f"(--force-gains flies it anyway)")
     mission = load_mission(args.mission)
     dt_nom = 1.0 / args.control_hz
     params = make_params(args.controller, af, ctrl, gains, dt_nom,
@@ -254,6 +275,9 @@ def main(argv: list[str]) -> int:
 
     if guard is not None:
         say(f"signing on: link id {guard.link_id}", t_log)
+    if problems:
+        say(f"WARNING: flying {args.gains} although {'; '.join(problems)} (--force-gains)",
+            t_log)
     try:
         while not stop["now"]:
             now = time.monotonic()

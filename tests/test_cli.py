@@ -69,3 +69,47 @@ def test_corrupt_gain_file(tmp_path):
     line = one_line_error(lpvftc("scenario", "1", "--gains", str(f), "--out",
                                  str(tmp_path / "o")))
     assert str(f) in line
+
+
+def _tampered_gains(tmp_path):
+    """gains/scenario2.json with one gain entry scaled: its certificate fails."""
+    import json
+    from conftest import ROOT
+    doc = json.loads((ROOT / "gains" / "scenario2.json").read_text())
+    doc["vertices"][0]["K"][0][0] *= 1.5
+    f = tmp_path / "tampered.json"
+    f.write_text(json.dumps(doc))
+    return f, doc
+
+
+def _companion(gains, *extra):
+    from conftest import ROOT
+    # Nothing listens on the discard port: a companion that gets past its checks waits
+    # --wait seconds for a heartbeat and exits 1.
+    return lpvftc("companion", "--connect", "udpout:127.0.0.1:9", "--gains", str(gains),
+                  "--mission", str(ROOT / "sitl" / "scenarios" / "scenario2.toml"),
+                  "--wait", "0.5", *extra)
+
+
+def test_companion_refuses_a_gain_file_whose_certificate_fails(tmp_path):
+    f, _ = _tampered_gains(tmp_path)
+    line = one_line_error(_companion(f))
+    assert str(f) in line and "K = Y X^-1" in line and "--force-gains" in line
+    # Forced, it goes on (and waits for a vehicle), saying what it flies.
+    res = _companion(f, "--force-gains")
+    assert res.returncode == 1, res.stderr
+    assert "WARNING" in res.stderr and "K = Y X^-1" in res.stderr
+    assert "no heartbeat" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_companion_refuses_gains_designed_for_another_airframe(tmp_path):
+    from conftest import ROOT
+    text = (ROOT / "companion" / "config" / "airframe.toml").read_text()
+    assert "km_n = 120.0" in text
+    af = tmp_path / "airframe.toml"
+    af.write_text(text.replace("km_n = 120.0", "km_n = 110.0"))
+    line = one_line_error(_companion(ROOT / "gains" / "scenario2.json", "--airframe", str(af)))
+    assert "another airframe" in line and str(af) in line
+    # The shipped file with its own airframe is accepted (and waits for a vehicle).
+    res = _companion(ROOT / "gains" / "scenario2.json")
+    assert res.returncode == 1 and "no heartbeat" in res.stderr, res.stderr
