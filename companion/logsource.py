@@ -3,13 +3,22 @@
 Shell code (owns files, knows wire formats and units). Three formats, told apart by
 their content, not by the file name:
 
-- MCAP (magic ``\\x89MCAP0\\r\\n``): this project's companion log. Topics
+- MCAP (magic ``\\x89MCAP0\\r\\n``): this project's logs. The companion's: topics
   ``/mavlink/<TYPE>`` hold the vehicle's MAVLink messages as JSON dicts (null = NaN),
-  ``/command`` holds ``u_pwm`` (4 motor PWM values in [0, 0.05]) and ``time_usec``; the
-  other topics (``/estimate``, ``/events``, ``/stats``) are counted as ignored.
+  ``/command`` holds ``u_pwm`` (4 motor PWM values in [0, 0.05]) and ``time_usec``. The
+  SITL's (sitl/vehicle.py): ``/measurement`` {t_s, x_paper_noisy (12, paper frame),
+  voltage_v}, what the vehicle sent the companion, becomes LOCAL_POSITION_NED, ATTITUDE
+  (NED / FRD through companion.frames, time_boot_ms = round(1000 t_s)) and BATTERY_STATUS
+  (mV) at every step; ``/applied`` {t_s, u_pwm, controls, source}, the command the
+  vehicle applied over the period ending at t_s (what an autopilot's actuator-output
+  log holds), becomes MOTORS (norm = controls, raw = u_pwm as PWM in [0, 0.05]).
+  ``/truth`` (the plant's ground truth) is never read. The other topics (``/estimate``,
+  ``/truth``, ``/events``, ``/stats``, ``/config``) are counted as ignored.
   t_s = the MCAP log_time (s), as written (not made relative).
-- tlog (a sequence of [8-byte big-endian timestamp, us][MAVLink 1 or 2 frame]), read with
-  pymavlink. t_s = tlog timestamp (s) relative to the first valid message.
+- tlog (a sequence of [8-byte big-endian timestamp, us][MAVLink 1 or 2 frame]): the
+  records are framed here and only the vehicle's messages replay converts are decoded,
+  by pymavlink (`_tlog_events`); damage goes to pymavlink's own reader, so that every
+  count is pymavlink's. t_s = tlog timestamp (s) relative to the first valid message.
 - ULog (magic ``ULog\\x01\\x12\\x35``), read with pyulog (imported only for a ULog).
   t_s = ULog timestamp (us) relative to the header's start timestamp, in s.
 
@@ -35,6 +44,8 @@ MOTORS              SERVO_OUTPUT_RAW (port 0)                actuator_outputs
 COMMAND             /command (MCAP only)                     --
 RESTART             time_boot_ms went back (autopilot restarted)
 STATUSTEXT          STATUSTEXT                               logged messages
+ACTUATOR_CONTROL_   ACTUATOR_CONTROL_TARGET (the SITL vehicle's  --
+TARGET              report of its applied command)
 =================== ======================================= ==========================
 
 MOTORS: ``raw`` = the 4 output values driving paper motors 1..4 (``motor_map[i]`` is the
@@ -137,6 +148,11 @@ KIND_FIELDS = {
 # MAVLink messages passed on unchanged (the fields of KIND_FIELDS copied).
 _PASS_THROUGH = ("ATTITUDE", "LOCAL_POSITION_NED", "BATTERY_STATUS", "SYS_STATUS",
                  "NAMED_VALUE_FLOAT", "HEARTBEAT", "STATUSTEXT")
+# ... and, besides: the vehicle's report of the command it applied (sitl/vehicle.py sends
+# it; companion/link.py matches it to its sample by time_usec == 1000 time_boot_ms, so
+# an autopilot's own group-0 controls, attitude and thrust in [-1, 1] on PX4, neither
+# match nor pass its checks in practice).
+_MAV_PASS_THROUGH = _PASS_THROUGH + ("ACTUATOR_CONTROL_TARGET",)
 
 
 class LogError(ConfigError):
@@ -788,7 +804,7 @@ def _tlog_events(conn, path: Path, tail: dict[str, int], vehicle: tuple[int, int
 
 # The MAVLink types `_MavlinkHandler` converts (the others only count, and give their
 # time_boot_ms to the restart rule).
-_TLOG_DECODED = frozenset(_PASS_THROUGH) | {"GLOBAL_POSITION_INT", "SERVO_OUTPUT_RAW"}
+_TLOG_DECODED = frozenset(_MAV_PASS_THROUGH) | {"GLOBAL_POSITION_INT", "SERVO_OUTPUT_RAW"}
 
 
 def _open_tlog(path: Path, vehicle, pwm_range_us, motor_map):
@@ -807,7 +823,7 @@ def _open_tlog(path: Path, vehicle, pwm_range_us, motor_map):
     else:
         conn.close()
         raise LogError(f"{path}: no valid MAVLink message: not a MCAP, tlog or ULog file")
-    handler = _MavlinkHandler(stats, motor_map, pwm_range_us)
+    handler = _MavlinkHandler(stats, motor_map, pwm_range_us, _MAV_PASS_THROUGH)
 
     def records() -> Iterator[Record]:
         clock = _Clock(relative=True)
@@ -875,10 +891,6 @@ def _open_tlog(path: Path, vehicle, pwm_range_us, motor_map):
 # sent to the companion (/measurement) and what drove its motors (/applied). /truth (the
 # plant's ground truth) is never read: it is counted as ignored like /events and /stats.
 SITL_MEASUREMENT, SITL_APPLIED = "/measurement", "/applied"
-# MAVLink types passed on from this project's MCAP logs besides _PASS_THROUGH: the
-# vehicle's report of the command it applied (sitl/vehicle.py; companion/link.py matches
-# it to its sample). Not taken from tlogs, where group 0 is an autopilot's own controls.
-_MCAP_PASS_THROUGH = _PASS_THROUGH + ("ACTUATOR_CONTROL_TARGET",)
 
 
 def _mcap_used(topic: str, encoding: str) -> bool:
@@ -925,7 +937,7 @@ def _open_mcap(path: Path, vehicle, pwm_range_us, motor_map):
     from .mcaplog import CHANNEL, json_loads, scan
     vehicle = (1, 1) if vehicle is None else vehicle
     stats = SourceStats(format="mcap", vehicle=vehicle)
-    handler = _MavlinkHandler(stats, motor_map, pwm_range_us, _MCAP_PASS_THROUGH)
+    handler = _MavlinkHandler(stats, motor_map, pwm_range_us, _MAV_PASS_THROUGH)
     try:
         fh = path.open("rb")
     except OSError as exc:

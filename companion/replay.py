@@ -1,17 +1,28 @@
 """`lpvftc replay LOG --out DIR`: run the companion's estimator over logged telemetry.
 
-Input: this project's own MCAP logs, MAVLink telemetry logs (.tlog, MAVLink 1 or 2) or
-PX4 ULog (.ulg), read by `companion.logsource` into one ordered stream. Each ATTITUDE
-sample goes through the same `TelemetryAssembler` and `control.control_step` as in the
-live companion, in log time (the vehicle's time_boot_ms for the sample intervals, the
-log's own clock for the time axis), with the command that really drove the motors:
-- this project's logs: the logged command (so replaying a companion log reproduces
-  the estimates it logged live, sample for sample);
+Input: this project's own MCAP logs (the companion's, and the SITL's: its /measurement
+and /applied, never its /truth), MAVLink telemetry logs (.tlog, MAVLink 1 or 2) or PX4
+ULog (.ulg), read by `companion.logsource` into one ordered stream. Each ATTITUDE sample
+goes through the same `TelemetryAssembler` and the estimation part of the control step
+(`control.estimate_step`, the estimates of `control.control_step` bit for bit) as in
+the live companion, in log time (the vehicle's time_boot_ms for the sample intervals,
+the log's own clock for the time axis), with the command that really drove the motors:
+- the vehicle's report of it, matched to the sample by the assembler as live
+  (ACTUATOR_CONTROL_TARGET in a companion log), else:
+- this project's logs: the logged command (/command; the SITL's /applied), so that
+  replaying a companion log reproduces the estimates it logged live, sample for sample;
 - foreign logs: the autopilot's motor outputs (SERVO_OUTPUT_RAW in us, ULog
   actuator_outputs) normalised with --pwm-range-us (default 1000-2000 us) and mapped
   to the paper's motors with --motor-map;
 - no motor outputs at all: the parts that need the commanded input (fault and mass
   estimation) are skipped, which the summary says; the voltage map still runs.
+The command part of the step (gain schedule, control law, allocation) does not enter
+the estimates except through the command a step assumes when its input is unknown: for
+such a step the steps since the last whole one are re-run with control_step, so the
+estimates are those of the whole step everywhere. Gaps re-initialise the state as the
+live companion does (control.initial_state keeps the announced mass, the fault
+estimate and the detection, and starts the lag model from a reported applied command);
+a restart (time going back) starts from scratch.
 Output in DIR: estimates.csv, estimates.mcap, replay.png, summary.json.
 """
 from __future__ import annotations
@@ -176,6 +187,7 @@ def replay(log_path: Path, args, estimate_only: bool = True) -> tuple[dict, list
     anchor = carry = None
     pending: list[tuple] = []
     u_reported = False         # u_applied is the vehicle's report (MOTORS), not a command
+    reports_matched = 0        # samples with the vehicle's applied-command report
     for rec in records:
         kind = rec.kind
         if kind == "MOTORS":
@@ -206,6 +218,7 @@ def replay(log_path: Path, args, estimate_only: bool = True) -> tuple[dict, list
         if applied is not None:
             inputs = [v * pwm_max for v in applied]
             known, reported = True, True
+            reports_matched += 1
         else:
             inputs, known, reported = u_applied, u_known, u_reported
         dt = sample_interval(meas.t_s, last_t)
@@ -256,6 +269,7 @@ def replay(log_path: Path, args, estimate_only: bool = True) -> tuple[dict, list
     progress.done()
 
     eff = np.array([r["eff_v"] for r in rows]) if rows else np.array([])
+    has_outputs = bool(stats.has_motor_outputs) or reports_matched > 0
     summary = {
         "log": str(log_path), "format": stats.format,
         "duration_s": float(stats.duration_s), "samples": len(rows),
@@ -269,10 +283,11 @@ def replay(log_path: Path, args, estimate_only: bool = True) -> tuple[dict, list
                            "final": float(eff[-1])} if eff.size else
                           {"min": None, "max": None, "final": None}),
         "detections": detections,
-        "has_motor_outputs": bool(stats.has_motor_outputs),
+        "has_motor_outputs": has_outputs,
+        "applied_reports_matched": reports_matched,
         "samples_without_input": skipped_no_input,
         "estimation": ("fault and mass estimates from the logged motor commands"
-                       if stats.has_motor_outputs else
+                       if has_outputs else
                        "no motor outputs in the log: fault and mass estimation skipped, "
                        "voltage map only"),
         "rejected": dict(asm.rejected),
