@@ -30,7 +30,7 @@ from filterpy.kalman import predict_steadystate, update_steadystate
 
 from companion import allocation, estimator, model, scheduling, state_estimator, voltage
 from companion.control import (ControllerState, Measurement, OracleTruth, Setpoint, StepOutput,
-                               control_step, initial_state, make_params)
+                               control_step, estimate_step, initial_state, make_params)
 from companion.mcaplog import CHANNEL, MESSAGE, McapLog, json_loads, read_messages, scan
 from companion.model import IPSI, N_INTEGRALS, TRACKED
 
@@ -726,3 +726,94 @@ def test_replay_nan_to_num_is_numpys():
     for v in (0.0, -0.0, 1.5, -2.0, math.nan, math.inf, -math.inf, 1e308):
         assert _nan_to_num(v) == float(np.nan_to_num(v))
     assert json.dumps(_nan_to_num(-0.0)) == json.dumps(float(np.nan_to_num(-0.0)))
+
+
+# --------------------------------------------------------------------------- estimate_step
+
+ESTIMATE_FIELDS = ("x_hat", "voltage_v", "eff_v", "eff_v_outside", "l_hat", "eff_used",
+                   "mass_kg", "mass_source", "mass_est_kg", "detected", "t_detect",
+                   "estimator_reset", "rejected_fields")
+COMMAND_STATE_FIELDS = ("eps", "u_prev", "G_prev", "D0", "vc_ratio")
+
+
+def bits(v):
+    """A value as exact bits (arrays and floats by their bytes: NaN, -0.0 told apart)."""
+    if isinstance(v, np.ndarray):
+        return (v.dtype.str, v.shape, v.tobytes())
+    if isinstance(v, float):
+        return struct.pack("<d", v)
+    if dataclasses.is_dataclass(v):
+        return tuple((f.name, bits(getattr(v, f.name))) for f in dataclasses.fields(v))
+    return v
+
+
+@pytest.mark.parametrize("kind", ["baseline", "voltage-comp", "lpv", "lpv-nosm", "oracle"])
+@pytest.mark.parametrize("scenario", [2, 3])
+def test_estimate_step_is_the_estimation_part_of_control_step(airframe_cfg, controller_cfg,
+                                                              lqr_gains, kind, scenario):
+    # Given the closed loop of the step test (faults, sag, announcements, missing and
+    # implausible measurements, irregular intervals), when a replay-like chain of
+    # estimate_step runs beside control_step on the same samples with the applied command
+    # known, then the estimate equals control_step's outputs of the same names bit for
+    # bit, and the states agree bit for bit in every field but the command part's.
+    af = airframe_cfg.airframe
+    rng = np.random.default_rng(SEED + 40 + scenario + len(kind))
+    p = make_params(kind, airframe_cfg, controller_cfg, lqr_gains(scenario), DT, 1.4)
+    fault = np.array([0.6, 0.75, 1.0, 0.9])
+    plants = {False: _linear_plant(af, 1.4, np.ones(4)), True: _linear_plant(af, 1.4, fault)}
+    z = np.zeros(16)
+    z[4] = 1.0
+    z[12:] = af.hover_pwm(1.4)
+    sp_ = Setpoint(np.array([0.0, 0.0, 1.0]), np.zeros(3), 0.0)
+    s_full = s_est = None
+    t = 0.0
+    u_applied = None
+    seen = set()
+    for k in range(240):
+        faulty = k >= 60
+        volt_true = 12.4 - 0.004 * k
+        x = z[:12] + rng.normal(0, 0.005, 12)
+        if k % 37 == 5:
+            x[rng.integers(0, 12)] = np.nan
+        if k % 53 == 9:
+            x[rng.integers(0, 12)] = 1e6
+        dt = DT if k % 23 != 11 else 0.017
+        t += dt
+        meas = Measurement(t, x, volt_true + rng.normal(0, 0.02) if k % 17 != 8 else math.nan,
+                           0.3 if k == 150 else math.nan)
+        oracle = OracleTruth(fault if faulty else np.ones(4), 1.4, volt_true) \
+            if kind == "oracle" else None
+        if s_full is None:
+            s_full = s_est = initial_state(p, meas)
+        out, s_full = control_step(s_full, meas, sp_, p, dt, oracle, u_applied)
+        est, s_est = estimate_step(s_est, meas, p, dt, u_applied, oracle)
+        for f in ESTIMATE_FIELDS:
+            assert bits(getattr(est, f)) == bits(getattr(out, f)), (k, f)
+        for f in dataclasses.fields(ControllerState):
+            if f.name not in COMMAND_STATE_FIELDS:
+                assert bits(getattr(s_est, f.name)) == bits(getattr(s_full, f.name)), (k, f.name)
+        if u_applied is not None:          # the applied command, not a command of its own
+            assert bits(s_est.u_prev) == bits(u_applied)
+        seen |= {("detected", est.detected), ("rejected", est.rejected_fields > 0)}
+        F, G, d = plants[faulty]
+        z = F @ z + G @ out.u_pwm + d
+        u_applied = out.u_pwm.copy()       # the command that drove the motors, as logged
+    assert ("rejected", True) in seen
+    if kind in ("lpv", "lpv-nosm", "oracle"):
+        assert ("detected", True) in seen
+
+
+def test_estimate_step_state_holds_the_applied_command(airframe_cfg, controller_cfg, lqr_gains):
+    # u_prev of an estimate-only state is the command that drove the motors (u_applied);
+    # with the input unknown, the previous one is kept.
+    p = make_params("lpv", airframe_cfg, controller_cfg, lqr_gains(2), DT, 1.4)
+    x = np.zeros(12)
+    x[4] = 1.0
+    s = initial_state(p, Measurement(0.0, x, 12.4))
+    u = np.array([0.02, 0.021, 0.022, 0.023])
+    _, s1 = estimate_step(s, Measurement(DT, x, 12.4), p, DT, u)
+    assert bits(s1.u_prev) == bits(u)
+    _, s2 = estimate_step(s1, Measurement(2 * DT, x, 12.4), p, DT, np.full(4, np.nan))
+    assert bits(s2.u_prev) == bits(u) and s2.est.l_hat.tolist() == s1.est.l_hat.tolist()
+    for f in COMMAND_STATE_FIELDS[:1] + COMMAND_STATE_FIELDS[2:]:
+        assert bits(getattr(s2, f)) == bits(getattr(s, f))
