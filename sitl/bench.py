@@ -342,6 +342,22 @@ def timing_stats(ns: list[int], inputs: int) -> dict:
     return out
 
 
+def _slowest(ns: list[int], rec: list, outs: list, count: int = 12) -> list[dict]:
+    """The inputs slowest in their fastest pass (what the code, not preemption, makes
+    slow): step index, sample time, best-of-passes us, and whether the step's allocation
+    saturated (the OSQP fallback)."""
+    if not rec or len(ns) % len(rec) or len(outs) != len(rec):
+        return []
+    best = np.asarray(ns, dtype=float).reshape(-1, len(rec)).min(axis=0)
+    rows = []
+    for i in np.argsort(best)[::-1][:count]:
+        meas = next((a for a in rec[i][0] if isinstance(a, control.Measurement)), None)
+        rows.append({"step": int(i), "t_s": None if meas is None else meas.t_s,
+                     "best_us": best[i] / 1000.0, "saturated": bool(outs[i].saturated),
+                     "detected": bool(outs[i].detected)})
+    return rows
+
+
 def _gain_inputs(outs: list, gains) -> list:
     """The scheduling weights mu of each step that scheduled the gain (lpv: all)."""
     return [o.mu for o in outs if len(o.mu) == gains.K.shape[0] and np.any(o.mu)]
@@ -438,7 +454,8 @@ def bench_control_step(seeds: list[int], min_part_samples: int) -> dict:
         rec = [(a, k) for a, k, _ in steps]
         ns = _time_calls(fn, rec, min_part_samples)
         out["controllers"]["lpv"]["replayed"] = {"via": f"sitl.runner.{name}", "inputs": len(rec),
-                                                 **timing_stats(ns, len(rec))}
+                                                 **timing_stats(ns, len(rec)),
+                                                 "slowest_inputs": _slowest(ns, rec, outs)}
         if name == "control_step" and hasattr(control, "estimate_step"):
             est_rec = [((a[0], a[1], a[3], a[4]), {}) for a, _, _ in steps]
             try:
@@ -1083,11 +1100,21 @@ def format_report(doc: dict) -> str:
             rows.append(["whole step (lpv)", rep["n"], rep["p50"], rep["p99"],
                          rep.get("p99_best_of_passes"), rep["via"]])
         rows.append(["sum of the five part p50", "", parts["sum_of_p50"], "", "", ""])
+        slow = (rep or {}).get("slowest_inputs") or []
         out += [f"Parts alone (lpv), re-timed in passes on the inputs they got in the closed "
                 f"loop (seed {parts['recorded_from']['seed']}); best of passes: the p99 over "
                 "inputs of each input's fastest pass (preemption removed):", ""]
         out += _table(["part", "calls", "p50 us", "p99 us", "p99 best of passes us", "timed"],
                       rows)
+        if slow:
+            sat = [r for r in slow if r["saturated"]]
+            out += ["Slowest steps in their fastest pass: "
+                    + ", ".join(f"t = {_f(r['t_s'])} s {_f(r['best_us'])} us"
+                                + (" (saturated)" if r["saturated"] else "")
+                                for r in slow[:8])
+                    + f"; {len(sat)} of the {len(slow)} slowest saturated the allocation "
+                    f"({parts['allocation'].get('saturated_inputs')} saturated steps in all).",
+                    ""]
     ll = doc.get("loop_latency_us")
     if ll:
         out += ["## loop_latency_us (loopback UDP, real companion process)", ""]

@@ -104,6 +104,12 @@ def test_control_step_counts_and_parts(quick):
         assert s["passes"] >= 2 and s["p99_best_of_passes"] <= s["max"]
     rep = cs["controllers"]["lpv"]["replayed"]
     assert rep["inputs"] == 3001 and rep["n"] == rep["passes"] * 3001
+    slow = rep["slowest_inputs"]
+    best = [r["best_us"] for r in slow]
+    assert len(slow) == 12 and best == sorted(best, reverse=True)
+    assert best[0] <= rep["max"]
+    assert sum(r["saturated"] for r in slow) <= parts["allocation"]["saturated_inputs"]
+    assert all(0.0 <= r["t_s"] <= 30.0 and 0 <= r["step"] < 3001 for r in slow)
     assert parts["gain"]["matches_step_K"] == parts["gain"]["inputs"]
     assert close(parts["sum_of_p50"], sum(parts[p]["p50"] for p in bench.PARTS))
 
