@@ -171,12 +171,8 @@ def paper_state_from_ned(pos_ned_m, vel_ned_m_s, att_frd_rad, rates_frd_rad_s) -
             == rates_frd_rad_s.shape == (3,)
             and pos_ned_m.dtype == vel_ned_m_s.dtype == att_frd_rad.dtype
             == rates_frd_rad_s.dtype == _F64):
-        pn, pe, pd = pos_ned_m.tolist()
-        vn, ve, vd = vel_ned_m_s.tolist()
-        roll, pitch, yaw = att_frd_rad.tolist()
-        rr, pr, yr = rates_frd_rad_s.tolist()
-        return np.array([pn, vn, -pe, -ve, -pd, -vd, roll, rr, -pitch, -pr,
-                         _wrap_pi_float(-yaw), -yr])
+        return paper_state_from_ned_floats(*pos_ned_m.tolist(), *vel_ned_m_s.tolist(),
+                                           *att_frd_rad.tolist(), *rates_frd_rad_s.tolist())
     pos = ned_to_paper_pos(pos_ned_m)
     vel = ned_to_paper_vel(vel_ned_m_s)
     att = _vec3(att_frd_rad, "att_frd_rad")
@@ -189,6 +185,18 @@ def paper_state_from_ned(pos_ned_m, vel_ned_m_s, att_frd_rad, rates_frd_rad_s) -
     x[0::2] = [pos[0], pos[1], pos[2], phi, theta, psi]
     x[1::2] = [vel[0], vel[1], vel[2], p, q, r]
     return x
+
+
+def paper_state_from_ned_floats(n_m: float, e_m: float, d_m: float, vn_m_s: float,
+                                ve_m_s: float, vd_m_s: float, roll_rad: float,
+                                pitch_rad: float, yaw_rad: float, roll_rate_rad_s: float,
+                                pitch_rate_rad_s: float, yaw_rate_rad_s: float) -> np.ndarray:
+    """`paper_state_from_ned` of twelve Python floats (NED position and velocity, FRD
+    attitude and rates), bit for bit: the signs are exact negations and the yaw wrap is
+    `_wrap_pi_float`. For a caller that holds the wire values as floats (the telemetry
+    assembler), without building four arrays first."""
+    return np.array([n_m, vn_m_s, -e_m, -ve_m_s, -d_m, -vd_m_s, roll_rad, roll_rate_rad_s,
+                     -pitch_rad, -pitch_rate_rad_s, _wrap_pi_float(-yaw_rad), -yaw_rate_rad_s])
 
 
 def ned_from_paper_state(x12):

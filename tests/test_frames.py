@@ -173,6 +173,9 @@ def test_fast_whole_state_is_the_array_path_bit_for_bit(pos, vel, att, rates):
     with np.errstate(invalid="ignore"):
         fast = frames.paper_state_from_ned(pos, vel, att, rates)
         ref = _array_path(pos, vel, att, rates)
+    floats = frames.paper_state_from_ned_floats(*pos.tolist(), *vel.tolist(), *att.tolist(),
+                                                *rates.tolist())
+    assert fast.tobytes() == floats.tobytes()
     assert fast.dtype == ref.dtype and fast.shape == ref.shape == (12,)
     assert fast.tobytes() == ref.tobytes() or all(
         (a != a and b != b) or np.float64(a).tobytes() == np.float64(b).tobytes()
