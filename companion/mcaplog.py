@@ -144,12 +144,24 @@ def _everything(topic: str, encoding: str) -> bool:
 _JSON_DECODER = json.JSONDecoder()          # json.loads' own decoder (no hooks)
 
 
+_SCAN_ONCE = _JSON_DECODER.scan_once           # what its raw_decode calls
+
+
 def json_loads(data: bytes):
     """json.loads(data) for a payload (bytes): one that opens like a JSON object, "{"
     and a non-zero byte (for which json.detect_encoding answers UTF-8), is decoded
-    without that sniffing; anything else goes to json.loads itself."""
+    without that sniffing, and when the object ends the text (this project's payloads)
+    without decode's whitespace and end checks (decode would return that same object);
+    anything else goes to the decoder or json.loads itself, which raise as they do."""
     if data[:1] == b"{" and len(data) > 1 and data[1]:
-        return _JSON_DECODER.decode(data.decode("utf-8", "surrogatepass"))
+        s = data.decode("utf-8", "surrogatepass")
+        try:
+            obj, end = _SCAN_ONCE(s, 0)
+        except StopIteration:
+            end = -1
+        if end == len(s):
+            return obj
+        return _JSON_DECODER.decode(s)
     return json.loads(data)
 
 

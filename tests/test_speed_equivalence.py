@@ -697,7 +697,9 @@ def test_mcap_scan_reads_what_the_stream_reader_reads(tmp_path, flush_s):
 def test_json_loads_is_json_loads():
     cases = [b'{"a":1}', b"{}", b"{", b'{"a":NaN}', b"[1,2]", b'{"x":"\xc3\xa9"}',
              b'{"x":"\xff"}', b'{\x00"a":1}', b' {"a":1}', b'{"a":1} x',
-             b'\xef\xbb\xbf{"a":1}', '{"a":1}'.encode("utf-16-le"), b'{"a":"\\ud800"}']
+             b'\xef\xbb\xbf{"a":1}', '{"a":1}'.encode("utf-16-le"), b'{"a":"\\ud800"}',
+             b'{"a":1}  ', b'{"a":1}\n', b'{"a":1}{"b":2}', b'{"a":[1,null,2.5e-300,-0.0]}',
+             b'{"a":1e400}', b'{"a":NaN,"b":-Infinity}', b'{"a":1', b'{ }', b'{"a":"x"} \x00']
 
     def run(f, c):
         try:
