@@ -188,6 +188,7 @@ def replay(log_path: Path, args, estimate_only: bool = True) -> tuple[dict, list
     pending: list[tuple] = []
     u_reported = False         # u_applied is the vehicle's report (MOTORS), not a command
     reports_matched = 0        # samples with the vehicle's applied-command report
+    rejected_before: dict[str, int] = {}   # the assemblers' rejections before a restart
     for rec in records:
         kind = rec.kind
         if kind == "MOTORS":
@@ -202,6 +203,8 @@ def replay(log_path: Path, args, estimate_only: bool = True) -> tuple[dict, list
             continue
         if kind == "RESTART":
             restarts += 1
+            for why, n in asm.rejected.items():      # kept over the new assembler
+                rejected_before[why] = rejected_before.get(why, 0) + n
             asm = TelemetryAssembler()
             on_message = asm.on_message
             state = carry = None
@@ -290,7 +293,8 @@ def replay(log_path: Path, args, estimate_only: bool = True) -> tuple[dict, list
                        if has_outputs else
                        "no motor outputs in the log: fault and mass estimation skipped, "
                        "voltage map only"),
-        "rejected": dict(asm.rejected),
+        "rejected": {why: rejected_before.get(why, 0) + asm.rejected.get(why, 0)
+                     for why in {**rejected_before, **asm.rejected}},
         "controller": controller, "gains": str(gains_path), "payload_kg": payload,
         "pwm_range_us": list(args.pwm_range_us), "motor_map": list(args.motor_map),
         "notes": list(stats.notes) + [

@@ -603,18 +603,26 @@ def test_records_feed_the_telemetry_assembler(which, dronekit, px4):
     from companion.link import TelemetryAssembler
     records = (dronekit if which == "tlog" else px4)[0]
     asm, meas, rejected = TelemetryAssembler(), [], 0
+
+    def refused(a) -> int:
+        # samples refused: a sample that starts a new time line is counted as refused
+        # and as a "time line reset", and is taken
+        resets = a.rejected.get("attitude time line reset", 0)
+        return sum(v for k, v in a.rejected.items() if k.startswith("attitude")) - 2 * resets
     for r in records:
         if r.kind == "RESTART":
-            rejected += sum(asm.rejected.values())
+            rejected += refused(asm)
             asm = TelemetryAssembler()
         elif r.kind in ("ATTITUDE", "LOCAL_POSITION_NED", "BATTERY_STATUS", "SYS_STATUS",
                         "NAMED_VALUE_FLOAT"):
             m = asm.on_message(r.kind, r.data)
             if m is not None:
                 meas.append(m)
-    rejected += sum(asm.rejected.values())
+    rejected += refused(asm)
     n_att = sum(r.kind == "ATTITUDE" for r in records)
-    assert len(meas) == n_att - rejected and rejected <= 2
+    # a few at most: the samples a time-line change costs (link.TIMELINE_SWITCH per gap
+    # longer than link.MAX_SAMPLE_GAP_S, where the assembler has that rule)
+    assert len(meas) == n_att - rejected and rejected <= 10
     volts = np.array([m.voltage_v for m in meas])
     assert np.nanmin(volts) > 3.0 and np.nanmax(volts) < 60.0
     with_pos = sum(np.isfinite(m.x[0]) for m in meas)

@@ -61,8 +61,13 @@ def test_real_ardupilot_tlog_replays(tmp_path, shared_data):
     assert s["format"] == "tlog"
     assert s["messages_bad"] > 0 and s["restarts"] >= 1
     assert s["vehicle"] == [1, 1] and s["other_sources"]
-    # Every sample is one accepted ATTITUDE of the vehicle.
-    assert s["samples"] == s["messages_used"]["ATTITUDE"] - sum(s["rejected"].values())
+    # Every sample is one accepted ATTITUDE of the vehicle: those the assembler refused
+    # are counted by kind; a sample that starts a new time line is counted as refused
+    # and as a "time line reset", and is taken.
+    rej = s["rejected"]
+    resets = rej.get("attitude time line reset", 0)
+    refused = sum(v for k, v in rej.items() if k.startswith("attitude")) - 2 * resets
+    assert s["samples"] == s["messages_used"]["ATTITUDE"] - refused
     # A 3S pack sagging to ~8.4 V is far below the map's range: flagged, and clamped.
     assert s["time_out_of_range_s"] > 0 and s["effectiveness"]["min"] >= 0.4 - 1e-12
     assert (tmp_path / "r" / "replay.png").stat().st_size > 10_000
