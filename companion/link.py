@@ -18,6 +18,16 @@ Message written: SET_ACTUATOR_CONTROL_TARGET, group 0, controls[0..3] = motors 1
 normalised commands in [0, 1] (PWM / pwm_max), controls[4..7] = 0, time_usec = the
 time_boot_ms of the telemetry it answers, times 1000.
 
+Time: a sample is taken when it is later than the last accepted one by at most
+`max_jump_s` (MAX_SAMPLE_GAP_S); otherwise it is refused and counted ("attitude
+timestamp not increasing": duplicates, reordering, stalls; "attitude timestamp jumped
+ahead"). When TIMELINE_SWITCH refused samples in a row agree among themselves (each
+later than the one before, by at most MAX_SAMPLE_GAP_S), theirs becomes the time line
+("attitude time line reset"): an autopilot restart, or the link back after a gap longer
+than MAX_SAMPLE_GAP_S, costs that many samples, and a stray sample stamped in the
+future (one ATTITUDE forged or corrupted, which used to lock every genuine sample after
+it out) is refused without disturbing the genuine ones.
+
 Matching the applied command to a sample (`TelemetryAssembler.applied_norm`): after
 `on_message("ATTITUDE", m)` has returned a Measurement, `applied_norm` is the 4-tuple of
 the last valid ACTUATOR_CONTROL_TARGET if, and only if, its time_usec equals
@@ -41,6 +51,8 @@ from .control import Measurement
 UINT16_MAX = 65535
 POSITION_MAX_AGE_S = 0.1    # a LOCAL_POSITION_NED older than this is not used
 MAX_SAMPLE_GAP_S = 1.0      # a longer gap between samples restarts the controller state
+TIMELINE_SWITCH = 5         # consistent samples off the accepted time line that make
+                            # theirs the new one (see the module docstring)
 CONTROL_TOL = 1e-6          # accepted slack outside [0, 1] on a reported motor control
 N_MOTOR_CONTROLS = 4        # controls[0..3] are motors 1..4
 
@@ -68,6 +80,9 @@ class TelemetryAssembler:
     payload_kg: float = math.nan
     last_att_t_s: float = -math.inf
     last_att_ms: int = -1
+    max_jump_s: float = MAX_SAMPLE_GAP_S   # a sample further ahead waits for confirmation
+    other_t_s: float = math.nan     # last sample of a time line other than the accepted one
+    other_run: int = 0              # how many consistent samples it has had in a row
     applied_usec: int = -1      # time_usec of the stored applied-command report
     applied_stored: tuple | None = None
     applied_norm: tuple | None = None   # the report matched to the last sample, or None
@@ -109,9 +124,24 @@ class TelemetryAssembler:
             if not math.isfinite(t):
                 self._reject("attitude timestamp not finite")
                 return None
-            if t <= self.last_att_t_s:
-                self._reject("attitude timestamp not increasing")
-                return None
+            if self.last_att_t_s != -math.inf and \
+                    not (self.last_att_t_s < t <= self.last_att_t_s + self.max_jump_s):
+                self._reject("attitude timestamp not increasing" if t <= self.last_att_t_s
+                             else "attitude timestamp jumped ahead")
+                if self.other_run and self.other_t_s < t <= self.other_t_s + MAX_SAMPLE_GAP_S:
+                    self.other_run += 1
+                else:
+                    self.other_run = 1
+                self.other_t_s = t
+                if self.other_run < TIMELINE_SWITCH:
+                    return None
+                # A time line of its own: the vehicle restarted, the link came back after
+                # a long gap, or the accepted line was a stray sample. Follow it (the
+                # shell re-initialises its state on the jump).
+                self._reject("attitude time line reset")
+                self.last_att_ms = -1
+                self.applied_stored = None
+            self.other_run = 0
             usec = 1000 * int(m.time_boot_ms)
             self.last_att_ms = int(m.time_boot_ms)
             if self.applied_stored is not None and self.applied_usec <= usec:

@@ -353,8 +353,11 @@ def test_200_ms_blackout_is_ridden_through(blackout_runs):
 
 
 def test_long_blackout_trips_stale_and_failsafe_then_recovers(blackout_runs):
+    from companion.link import TIMELINE_SWITCH
     clean, long = blackout_runs["clean"], blackout_runs["long"]
-    t_end = BLACKOUT_T0_S + 1.5
+    # The first sample after a gap over MAX_SAMPLE_GAP_S starts a time line that the
+    # companion follows at its TIMELINE_SWITCH-th sample (link.py): it resumes then.
+    t_end = BLACKOUT_T0_S + 1.5 + 0.01 * (TIMELINE_SWITCH - 1)
     assert long.sitl_stats["blackout_steps"] == 150
     # Both sides noticed: the companion's stale handling, the vehicle's failsafe 0.5 s
     # (sim) after the last command (the answer to step 12.99 s), ended by the first
@@ -461,3 +464,31 @@ def test_lossy_link_the_companion_uses_what_the_vehicle_applied(tmp_path):
         rms[name] = float(np.sqrt(np.mean(err[t >= 4.0] ** 2)))
         assert np.all(np.mean(err[t >= 8.0], axis=0) <= 0.03), name
     assert rms["lossy"] <= 2.0 * rms["clean"], rms
+
+
+def test_time_line_rules_of_the_assembler():
+    """A stray ATTITUDE stamped far in the future is refused without disturbing the
+    genuine samples; a real jump (restart, the link back after a long gap) is followed
+    once TIMELINE_SWITCH samples agree on it; duplicates and a stalled clock never are."""
+    from companion.link import MAX_SAMPLE_GAP_S, TIMELINE_SWITCH
+    a = TelemetryAssembler()
+    assert a.on_message("ATTITUDE", _att(1000)) is not None
+    assert a.on_message("ATTITUDE", _att(4_000_000)) is None          # the stray one
+    assert all(a.on_message("ATTITUDE", _att(1000 + 10 * k)) is not None for k in range(1, 20))
+    assert a.rejected == {"attitude timestamp jumped ahead": 1}
+    # The link back after a gap longer than MAX_SAMPLE_GAP_S: followed at the
+    # TIMELINE_SWITCH-th sample of the new line.
+    t0 = 1190 + int(1000 * MAX_SAMPLE_GAP_S) + 500
+    got = [a.on_message("ATTITUDE", _att(t0 + 10 * k)) for k in range(2 * TIMELINE_SWITCH)]
+    assert [m is not None for m in got] == [False] * (TIMELINE_SWITCH - 1) + \
+        [True] * (TIMELINE_SWITCH + 1)
+    assert a.rejected["attitude time line reset"] == 1
+    # An autopilot restart (time back to 0), likewise.
+    got = [a.on_message("ATTITUDE", _att(10 * k)) for k in range(2 * TIMELINE_SWITCH)]
+    assert sum(m is not None for m in got) == TIMELINE_SWITCH + 1
+    assert a.rejected["attitude time line reset"] == 2
+    # A stalled clock (the same stamp again and again) never becomes a time line.
+    b = TelemetryAssembler()
+    b.on_message("ATTITUDE", _att(5000))
+    assert all(b.on_message("ATTITUDE", _att(4000)) is None for _ in range(5 * TIMELINE_SWITCH))
+    assert "attitude time line reset" not in b.rejected
