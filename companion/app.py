@@ -57,6 +57,7 @@ from .mission import load_mission, reference_at
 from .model import IPSI
 from .signing import (SETUP_SIGNING_ID, StatusReporter, guard_connection, load_key,
                       new_link_id, summary)
+from .udpframing import align_datagrams
 
 COMPONENT_ID = 191          # MAV_COMP_ID_ONBOARD_COMPUTER
 STATUS_CHECK_S = 0.25       # wall s between checks of the status line
@@ -213,6 +214,7 @@ def main(argv: list[str]) -> int:
         except ConfigError:
             conn.close()
             raise
+    framing = align_datagrams(conn)       # UDP: one datagram at a time (udpframing)
     mav = conn.mav
     log = McapLog(args.log) if args.log else None
 
@@ -260,6 +262,8 @@ def main(argv: list[str]) -> int:
 
     def rejections() -> dict:
         groups = {"telemetry": dict(asm.rejected), "other sources": dict(other_sources)}
+        if framing is not None:
+            groups["framing"] = dict(framing.counts)
         if guard is not None:
             groups["signing"] = dict(guard.counts)
         return groups

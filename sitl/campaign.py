@@ -36,19 +36,14 @@ FULL_N = 12000                     # ... full mode (the issue asks for at least 
 PROBE_N = 200                      # per known-failing kind
 SCENARIO_TIMEOUT_S = 1200.0
 # Kinds each process is known to fail on (see the report of issue 5): probed alone.
-PROBES = {
-    "companion": {
-        "time_forward": "one ATTITUDE from the vehicle's ids stamped in the future makes "
-                        "link.TelemetryAssembler refuse every genuine ATTITUDE after it "
-                        "('attitude timestamp not increasing'): no command any more",
-        "oversized": "a 64 KB datagram of ~3000 valid frames is handled frame by frame "
-                     "(each HEARTBEAT logged): at a few per step the companion falls "
-                     "seconds behind the telemetry",
-    },
-    "sitl": {
-        "wrong_source": "the vehicle applies a SET_ACTUATOR_CONTROL_TARGET from any "
-                        "system/component id (vehicle._handle checks only the target)",
-    },
+PROBES: dict = {
+    # kind -> why, for kinds a process is known to fail on: probed alone so that the mix
+    # still says something. Empty now: the three the first campaign found (one ATTITUDE
+    # stamped in the future locked the companion out; the vehicle obeyed commands from
+    # any id; a 64 KB datagram of tiny frames put the companion seconds behind) are fixed
+    # (link.TIMELINE_SWITCH, vehicle --companion-id, companion.udpframing) and in the mix.
+    "companion": {},
+    "sitl": {},
 }
 LINK_RUNS = (
     ("clean", "baseline,lpv", []),

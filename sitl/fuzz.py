@@ -59,6 +59,7 @@ from companion.config import DEFAULT_AIRFRAME, load_airframe  # noqa: E402
 from companion.frames import ned_from_paper_state, paper_state_from_ned  # noqa: E402
 from companion.mcaplog import read_messages  # noqa: E402
 from companion.mission import load_mission, reference_at  # noqa: E402
+from companion.udpframing import MAX_DATAGRAM_BYTES  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 LOOPBACK = "127.0.0.1"
@@ -99,10 +100,15 @@ COMPANION_COUNTERS = {
     "other_source": ("other_sources",),
     "attitude_not_increasing": ("rejected", "attitude timestamp not increasing"),
     "battery_unknown": ("rejected", "battery_status without pack voltage"),
+    "partial_frame": ("rejections", "framing", "partial frame dropped"),
+    "oversized_datagram": ("rejections", "framing", "oversized datagram"),
 }
 SITL_COUNTERS = {
     "bad_data": [("bad_data", "companion"), ("ignored", "BAD_DATA")],
-    "unknown_id": ("ignored", "UNKNOWN_*"),
+    "unknown_id": ("ignored", "UNKNOWN*"),
+    "wrong_source": ("commands_rejected", "wrong_source"),
+    "partial_frame": ("rejections", "framing", "partial frame dropped"),
+    "oversized_datagram": ("rejections", "framing", "oversized datagram"),
     "non_finite": ("commands_rejected", "non_finite"),
     "out_of_range": ("commands_rejected", "out_of_range"),
     "wrong_target": ("commands_rejected", "wrong_target"),
@@ -323,7 +329,7 @@ def companion_hostile(kind: str, rng: np.random.Generator, ctx: VehicleStep) -> 
             pack(_attitude(ctx.t_ms + 1, rng=rng), VEHICLE, ctx.seq), rng), "bad_data")]
     if kind == "truncated":
         return [Hostile(kind, "attitude", truncated(
-            pack(_attitude(ctx.t_ms + 1, rng=rng), VEHICLE, ctx.seq), rng), "bad_data")]
+            pack(_attitude(ctx.t_ms + 1, rng=rng), VEHICLE, ctx.seq), rng), "partial_frame")]
     if kind == "oversized":
         return [_oversized(rng, pack(mavlink2.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3),
                                      VEHICLE, ctx.seq))]
@@ -360,7 +366,9 @@ def companion_hostile(kind: str, rng: np.random.Generator, ctx: VehicleStep) -> 
 def _oversized(rng, frame: bytes) -> Hostile:
     n = int(rng.integers(MAX_FRAME_V2 + 1, MAX_DATAGRAM + 1))
     if rng.random() < 0.5:
-        return Hostile("oversized", "random", garbage(rng, n), "bad_data")
+        # Over udpframing.MAX_DATAGRAM_BYTES it is dropped whole, unparsed.
+        return Hostile("oversized", "random", garbage(rng, n),
+                       "oversized_datagram" if n > MAX_DATAGRAM_BYTES else "bad_data")
     reps = max(n // len(frame), 2)                     # one datagram, many frames
     return Hostile("oversized", "repeated frames", (frame * reps)[:MAX_DATAGRAM], None)
 
@@ -373,7 +381,7 @@ def _sitl_message(kind, rng, ctx: CommandStep):
     c, src = ctx.controls, COMPANION
     if kind == "wrong_source":
         vals = [float(x) for x in rng.uniform(0.0, 1.0, 4)] + [0.0] * 4
-        return _command_msg(usec, vals), _src_other(rng, COMPANION), None, "command"
+        return _command_msg(usec, vals), _src_other(rng, COMPANION), "wrong_source", "command"
     if kind == "non_finite":
         return _command_msg(usec, _nasty(rng, 4, huge=False) + [0.0] * 4), src, \
             "non_finite", "command"
@@ -417,7 +425,7 @@ def sitl_hostile(kind: str, rng: np.random.Generator, ctx: CommandStep) -> list[
     if kind == "truncated":
         return [Hostile(kind, "command", truncated(
             pack(_command_msg(ctx.t_ms * 1000, [0.0] * 8), COMPANION, ctx.seq), rng),
-            "bad_data")]
+            "partial_frame")]
     if kind == "oversized":
         return [_oversized(rng, pack(mavlink2.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3),
                                      COMPANION, ctx.seq))]

@@ -6,7 +6,10 @@ telemetry and sends per-motor commands. The truth (faults, mass, voltage) stays 
 State: the plant state s (16,) of `sitl.plant` (paper frame, SI units), the held motor
     command (PWM, [0, pwm_max]), the offboard-loss failsafe mode and the counters.
 Inputs (wire): SET_ACTUATOR_CONTROL_TARGET (motors 1..4 as controls[0..3], normalized
-    to [0, 1]: PWM = controls[i] * pwm_max), TIMESYNC requests, HEARTBEAT.
+    to [0, 1]: PWM = controls[i] * pwm_max), TIMESYNC requests, HEARTBEAT; on the
+    companion link only from the companion's ids (--companion-id, default 1/191): a
+    command from any other id is refused ("wrong_source") and nothing from another id
+    counts as a sign of life.
 Outputs (wire), each control period k, t_k = k / control_hz s, time_boot_ms =
     round(1000 t_k), in this order:
       LOCAL_POSITION_NED (noisy, NED, m and m/s);
@@ -106,6 +109,7 @@ from companion.config import (DEFAULT_AIRFRAME, N_MOTORS, N_STATES, Airframe,  #
 from companion.frames import ned_from_paper_state  # noqa: E402
 from companion.mcaplog import McapLog  # noqa: E402
 from companion.model import mixer  # noqa: E402
+from companion.udpframing import align_datagrams  # noqa: E402
 from companion.signing import (SETUP_SIGNING_ID, StatusReporter,  # noqa: E402
                                guard_connection, load_key, new_link_id)
 
@@ -133,7 +137,8 @@ STATUS_COMPLETE = "scenario complete"
 STATUS_LOST = "offboard lost: failsafe"
 STATUS_REGAINED = "offboard regained"
 STATUS_DISARMED = "failsafe: landed, disarmed"
-REJECT_REASONS = ("malformed", "wrong_target", "wrong_group", "non_finite", "out_of_range")
+REJECT_REASONS = ("malformed", "wrong_target", "wrong_group", "non_finite", "out_of_range",
+                  "wrong_source")
 APPLIED_SOURCES = ("companion", "hold", "failsafe")
 STATUS_CHECK_S = 0.25             # wall s between checks of the status line
 _LINK_RE = re.compile(r"^(udpin|udpout):([^:\s]+):(\d{1,5})$")
@@ -366,6 +371,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
                     help="MAVLink 2 signing: 32 raw bytes or 64 hex characters, mode 600; "
                          "sign everything sent, drop unsigned or badly signed input")
+    ap.add_argument("--companion-id", type=int, nargs=2, default=(1, 191),
+                    metavar=("SYS", "COMP"),
+                    help="MAVLink system and component id of the companion: commands from "
+                         "any other id are refused, and its messages are no sign of life")
     ap.add_argument("--link-blackout", action="append", default=[], metavar="T0:DURATION",
                     help="fault injection: the companion link is dead from sim time T0 s "
                          "for DURATION s (repeatable)")
@@ -418,6 +427,7 @@ class Options:
     wait_companion_s: float
     signing_key: bytes | None = None       # 32 bytes: sign and verify on both links
     link_blackouts: tuple = ()             # ((t0, t1), ...) sim s: companion link dead
+    companion_id: tuple = (1, 191)         # (system, component) whose commands are obeyed
 
 
 def parse_options(argv) -> Options:
@@ -439,7 +449,15 @@ def parse_options(argv) -> Options:
         offboard_timeout_s=_positive("--offboard-timeout", a.offboard_timeout, 3600.0),
         lockstep_timeout_s=_positive("--lockstep-timeout", a.lockstep_timeout, 3600.0),
         log=a.log, duration_s=duration, wait_companion_s=a.wait_companion, signing_key=key,
-        link_blackouts=tuple(parse_blackout(b) for b in a.link_blackout))
+        link_blackouts=tuple(parse_blackout(b) for b in a.link_blackout),
+        companion_id=_mavlink_id("--companion-id", a.companion_id))
+
+
+def _mavlink_id(name: str, ids) -> tuple[int, int]:
+    sys_id, comp_id = ids
+    if not (1 <= sys_id <= 255 and 0 <= comp_id <= 255):
+        raise ConfigError(f"{name} = {sys_id} {comp_id}: system 1..255, component 0..255")
+    return int(sys_id), int(comp_id)
 
 
 def open_link(device: str):
@@ -454,9 +472,11 @@ def open_link(device: str):
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
             probe.bind((m.group(2), int(m.group(3))))
     mavutil.set_dialect("common")
-    return mavutil.mavlink_connection(device, source_system=SYSTEM_ID,
+    conn = mavutil.mavlink_connection(device, source_system=SYSTEM_ID,
                                       source_component=COMPONENT_ID, robust_parsing=True,
                                       udp_timeout=UDP_CLIENT_TIMEOUT_S)
+    conn.framing = align_datagrams(conn)      # one datagram at a time (udpframing)
+    return conn
 
 
 class _Stop:
@@ -602,6 +622,18 @@ class Vehicle:
         if msg.get_msgId() == SETUP_SIGNING_ID:
             self.count["setup_signing_refused"] += 1   # never acted on nor forwarded
             return
+        if kind.startswith("UNKNOWN"):
+            # An id outside the dialect: pymavlink gives it no source ids; never acted on.
+            (self.ignored if name == "companion" else self.gcs_ignored)["UNKNOWN"] += 1
+            return
+        if name == "companion" and \
+                (msg.get_srcSystem(), msg.get_srcComponent()) != self.opt.companion_id:
+            # Someone else on the companion's port: never obeyed, no sign of life.
+            if kind == "SET_ACTUATOR_CONTROL_TARGET":
+                self.rejected["wrong_source"] += 1
+            else:
+                self.ignored["other source"] += 1
+            return
         if kind == "TIMESYNC":
             if msg.tc1 == 0:
                 link.mav.timesync_send(self.vehicle_time_ns(), msg.ts1)
@@ -703,6 +735,11 @@ class Vehicle:
         """Every rejection count by group and kind: {group: {kind: n}}."""
         groups = {"commands": dict(self.rejected),
                   "bad data": {name: self.bad_data[name] for name, _ in self.links}}
+        for name, link in self.links:
+            framing = getattr(link, "framing", None)
+            if framing is not None:
+                groups["framing" if name == "companion" else f"{name} framing"] = \
+                    dict(framing.counts)
         for name, guard in self.guards.items():
             groups["signing" if name == "companion" else f"{name} signing"] = dict(guard.counts)
         return groups

@@ -307,25 +307,27 @@ def test_campaign_bad_arguments_one_line_exit_2(tmp_path):
     assert len(lines) == 1 and "--n 0" in lines[0] and "Traceback" not in res.stderr
 
 
-# ------------------------------------------------------------------- known failures
+# ------------------------------------------- failures the first campaign found (fixed)
 
 
-@pytest.mark.xfail(strict=True, reason=campaign.PROBES["companion"]["time_forward"])
 def test_companion_survives_a_future_timestamp(tmp_path):
+    """One ATTITUDE stamped in the future locked the companion out for good (every
+    genuine sample after it was 'not increasing'); link.TIMELINE_SWITCH bounds it."""
     r = fuzz.fuzz_companion(tmp_path, 20, 1, kinds=["time_forward"], max_wall_s=60)
     assert not r.crashed
     assert r.stalls == [] and r.recovered
 
 
-@pytest.mark.xfail(strict=True, reason=campaign.PROBES["sitl"]["wrong_source"])
 def test_vehicle_ignores_commands_from_other_ids(tmp_path):
+    """The vehicle obeyed a command for the current step from any system/component."""
     r = fuzz.fuzz_sitl(tmp_path, 50, 1, kinds=["wrong_source"], max_wall_s=60)
     assert not r.crashed and r.steps > 0
     assert r.foreign_applied == 0
 
 
-@pytest.mark.xfail(strict=False, reason=campaign.PROBES["companion"]["oversized"])
 def test_companion_keeps_up_with_oversized_datagrams(tmp_path):
+    """64 KB datagrams of ~3000 valid frames each put the companion seconds behind the
+    telemetry; companion.udpframing drops them whole (and caps frames per datagram)."""
     r = fuzz.fuzz_companion(tmp_path, 200, 1, kinds=["oversized"], max_wall_s=60)
     assert not r.crashed
     assert r.stalls == [] and r.late == 0

@@ -251,9 +251,16 @@ class Peer:
         m = self.conn.recv_match(blocking=True, timeout=timeout)
         return None if m is None or m.get_type() == "BAD_DATA" else m
 
-    def command(self, time_boot_ms, controls, ts=1, tc=1):
+    def command(self, time_boot_ms, controls, ts=1, tc=1, src=None):
         c = list(controls) + [0.0] * (8 - len(controls))
-        self.conn.mav.set_actuator_control_target_send(int(time_boot_ms) * 1000, 0, ts, tc, c)
+        mav = self.conn.mav
+        own = (mav.srcSystem, mav.srcComponent)
+        if src is not None:                       # sent as someone else
+            mav.srcSystem, mav.srcComponent = src
+        try:
+            mav.set_actuator_control_target_send(int(time_boot_ms) * 1000, 0, ts, tc, c)
+        finally:
+            mav.srcSystem, mav.srcComponent = own
 
     def close(self):
         self.conn.close()
@@ -517,7 +524,9 @@ def test_invalid_commands_are_rejected_and_the_last_valid_one_held(sitl):
     bad = {10: {"controls": [HOVER_16, math.nan, HOVER_16, HOVER_16]},
            11: {"controls": [HOVER_16, 1.5, HOVER_16, HOVER_16]},
            12: {"controls": [HOVER_16] * 4, "tc": COMPANION_COMP},
-           13: {"controls": [HOVER_16] * 4, "ts": 2}}
+           13: {"controls": [HOVER_16] * 4, "ts": 2},
+           14: {"controls": [HOVER_16 * 0.5] * 4, "src": (1, 1)},       # another id
+           15: {"controls": [HOVER_16 * 0.5] * 4, "src": (2, COMPANION_COMP)}}
     last_valid = [HOVER_16 * 0.99] * 4
 
     v = sitl("--lockstep", "--lockstep-timeout", "0.1", "--duration", "0.4", gcs=False)
@@ -534,25 +543,28 @@ def test_invalid_commands_are_rejected_and_the_last_valid_one_held(sitl):
         peer.close()
     stats = v.records("/stats")[0]
     assert stats["commands_rejected"] == {"malformed": 0, "wrong_target": 2, "wrong_group": 0,
-                                          "non_finite": 1, "out_of_range": 1}
-    assert stats["lockstep_timeouts"] == 4 and stats["commands_accepted"] == 41 - 4
+                                          "non_finite": 1, "out_of_range": 1,
+                                          "wrong_source": 2}
+    assert stats["lockstep_timeouts"] == 6 and stats["commands_accepted"] == 41 - 6
     assert stats["failsafe_entries"] == 0 and stats["ignored"] == {"PARAM_REQUEST_LIST": 1}
     truth = v.records("/truth")
-    for r in truth[10:14]:                     # the last valid command was held
+    for r in truth[10:16]:                     # the last valid command was held
         np.testing.assert_allclose(r["pwm"], np.array(last_valid) * PWM_MAX, rtol=1e-6)
     assert not any(r["failsafe"] for r in truth)
     assert max(abs(r["x_paper"][6]) + abs(r["x_paper"][8]) for r in truth) < 1e-6
     events = [e["text"] for e in v.records("/events") if e["kind"] == "commands"]
-    assert "rejected 4 commands: wrong_target 2, non_finite 1, out_of_range 1" in events
+    assert ("rejected 6 commands: wrong_target 2, non_finite 1, out_of_range 1, "
+            "wrong_source 2") in events
     # The periodic status: each rejection told once in some line (and its /events
     # record), and the last line's totals list every group by kind.
     told = [int(re.search(r"rejected (\d+) since", e).group(1)) for e in events
             if "since the last report" in e]
-    assert sum(told) == 4
+    assert sum(told) == 6
     lines = [ln for ln in (v.log.parent / f"sitl_{v.port}.out").read_text().splitlines()
              if "since the last report" in ln]
     assert len(lines) == len(told) and all(ln.startswith("lpvftc sitl: rejected") for ln in lines)
-    assert "commands: rejected 4 (wrong_target 2, non_finite 1, out_of_range 1)" in lines[-1]
+    assert ("commands: rejected 6 (wrong_target 2, non_finite 1, out_of_range 1, "
+            "wrong_source 2)" in lines[-1])
     assert "bad data: rejected 0 (none)" in lines[-1]
     assert stats["rejections"]["commands"] == stats["commands_rejected"]
     assert len(of(msgs, "ATTITUDE")) == 41
