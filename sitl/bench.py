@@ -94,8 +94,11 @@ PARTS = ("state_estimate", "fault_estimate", "weights", "gain", "allocation")
 
 # Loop latency
 COMPANION_START_S = 90.0        # wall seconds a companion may take to start (loaded box)
-ANSWER_DRAIN_S = 0.5            # after the last sample, wait this long for answers
-TRIAL_GAP_MS = 5000             # sample-time jump between trials: the companion restarts
+ANSWER_DRAIN_S = 2.0            # after the last sample, wait at most this for answers
+TRIAL_GAP_MS = 500              # sample-time step between trials: within the assembler's
+                                # 1 s rule (a longer jump costs refused samples)
+TRIAL_PAUSE_S = 0.6             # wall pause before a trial: beyond the companion's stale
+                                # timeout (0.3 s), so each trial starts from a fresh state
 SAMPLE_MS = 10                  # sample-time step on the wire (the 100 Hz flight)
 WARMUP_SAMPLES = 100
 RATE_START_HZ = 100.0
@@ -673,7 +676,8 @@ def _flight_telemetry(number: int, seed: int) -> list:
 
 
 class _Clock:
-    """Sample times on the wire, increasing across trials (a gap restarts the companion).
+    """Sample times on the wire, increasing across trials by less than the assembler's
+    1 s limit (the wall pause between trials restarts the companion's state).
     They start after the mission's last waypoint (hold_ms), where its reference is
     constant, so the reference the companion flies to is the one the recorded flight had
     for every sample of a trial window (those start there too)."""
@@ -697,6 +701,10 @@ def _run_trial(veh, tel, clock: _Clock, n: int, rate_hz: float, i0: int) -> dict
     n = min(n, len(tel) - i0)
     ms = clock.stamps(n)
     packets = [veh.encode(tel[i0 + j][0], ms[j], tel[i0 + j][1]) for j in range(n)]
+    end = time.monotonic() + TRIAL_PAUSE_S
+    while time.monotonic() < end:                  # the companion goes stale, and restarts
+        select.select([veh.sock], [], [], 0.05)
+        veh.receive()
     res = latency_trial(veh, packets, [t * 1000 for t in ms], rate_hz)
     res["flight_samples"] = [i0, i0 + n]
     return res

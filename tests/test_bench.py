@@ -119,6 +119,8 @@ def test_loop_latency_counts_and_rate_search(quick):
     ll = doc["loop_latency_us"]
     runs = list(ll["at_100hz"].values()) + ll["search"]
     assert "lpv" in ll["at_100hz"] and ll["search"]
+    # on loopback every sample is answered (late perhaps, under load, but answered)
+    assert all(r["missing"] == 0 for r in runs), [r["missing"] for r in runs]
     for r in runs:
         assert r["answered"] + r["missing"] == r["samples"]
         assert r["missed"] == r["late"] + r["missing"] and r["late"] <= r["answered"]
