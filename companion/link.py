@@ -126,14 +126,14 @@ class TelemetryAssembler:
                 return None
             if self.last_att_t_s != -math.inf and \
                     not (self.last_att_t_s < t <= self.last_att_t_s + self.max_jump_s):
-                self._reject("attitude timestamp not increasing" if t <= self.last_att_t_s
-                             else "attitude timestamp jumped ahead")
                 if self.other_run and self.other_t_s < t <= self.other_t_s + MAX_SAMPLE_GAP_S:
                     self.other_run += 1
                 else:
                     self.other_run = 1
                 self.other_t_s = t
                 if self.other_run < TIMELINE_SWITCH:
+                    self._reject("attitude timestamp not increasing" if t <= self.last_att_t_s
+                                 else "attitude timestamp jumped ahead")
                     return None
                 # A time line of its own: the vehicle restarted, the link came back after
                 # a long gap, or the accepted line was a stray sample. Follow it (the

@@ -483,6 +483,7 @@ def test_time_line_rules_of_the_assembler():
     assert [m is not None for m in got] == [False] * (TIMELINE_SWITCH - 1) + \
         [True] * (TIMELINE_SWITCH + 1)
     assert a.rejected["attitude time line reset"] == 1
+    assert a.rejected["attitude timestamp jumped ahead"] == 1 + TIMELINE_SWITCH - 1
     # An autopilot restart (time back to 0), likewise.
     got = [a.on_message("ATTITUDE", _att(10 * k)) for k in range(2 * TIMELINE_SWITCH)]
     assert sum(m is not None for m in got) == TIMELINE_SWITCH + 1
