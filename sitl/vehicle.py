@@ -294,6 +294,10 @@ class FallbackGains:
     """Gains of the vehicle's own fallback controller (`fallback_pwm`).
 
     Attitude: critically damped at 4 rad/s, well inside the 15 rad/s motor lag.
+    Horizontal: the velocity is braked at brake_1_s (1 rad/s, well below the attitude
+    loop) through a tilt reference limited to max_tilt_rad (PX4's failsafe descends
+    with its position controller holding; a level-only fallback kept the drift a
+    companion's failure had left, 3 m/s in one campaign run).
     Vertical: PD on the error to a target descending at descent_m_s.
     """
     att_kp_1_s2: float = 16.0      # rad/s^2 per rad, roll and pitch
@@ -303,6 +307,8 @@ class FallbackGains:
     z_kd_1_s: float = 2.5          # m/s^2 per m/s
     descent_m_s: float = 0.3       # m/s, descent speed
     min_tilt_cos: float = 0.5      # tilt compensation is limited to 1 / 0.5
+    brake_1_s: float = 1.0         # m/s^2 per m/s, horizontal velocity braking
+    max_tilt_rad: float = 0.2      # rad, limit of the braking tilt reference
 
 
 FALLBACK = FallbackGains()
@@ -310,7 +316,7 @@ FALLBACK = FallbackGains()
 
 def fallback_pwm(s, collective_pwm: float, z_target_m: float, af: Airframe,
                  gains: FallbackGains = FALLBACK) -> np.ndarray:
-    """The autopilot's fallback: PWM (4,) that levels the vehicle and descends. Pure.
+    """The autopilot's fallback: PWM (4,) that brakes the vehicle level and descends. Pure.
 
     s: true plant state (16,), paper frame (the autopilot knows its own state);
     collective_pwm: mean of the last valid command, the hover thrust it held, PWM;
@@ -318,20 +324,26 @@ def fallback_pwm(s, collective_pwm: float, z_target_m: float, af: Airframe,
     Nominal model only (no knowledge of faults or battery):
         T_hold = 4 Km collective,  m_hat = T_hold / g
         u_z     = (T_hold + m_hat (kp_z (z_t - z) + kd_z (-v_d - vz))) / (cos phi cos theta)
-        u_phi   = Ix (-kp phi - kd p),   u_theta = Iy (-kp theta - kd q),
+        theta_r = clip(-brake vx / g, +-max_tilt), phi_r = clip(brake vy / g, +-max_tilt)
+                  (x_ddot = g theta, y_ddot = -g phi: both give v_dot = -brake v)
+        u_phi   = Ix (kp (phi_r - phi) - kd p),   u_theta = Iy (kp (theta_r - theta) - kd q),
         u_psi   = Iz (-kd_r r)
         thrusts = Mix^-1 [u_z, u_theta, u_phi, u_psi],  PWM = thrust / Km, clipped.
     """
     x = np.asarray(s, dtype=float)
+    vx, vy = x[1], x[3]
     z, vz, phi, p, theta, q, r = x[4], x[5], x[6], x[7], x[8], x[9], x[11]
     g = gains
+    lim = g.max_tilt_rad
+    theta_r = min(max(-g.brake_1_s * vx / af.gravity_m_s2, -lim), lim)
+    phi_r = min(max(g.brake_1_s * vy / af.gravity_m_s2, -lim), lim)
     thrust_hold = N_MOTORS * af.km_n * max(float(collective_pwm), 0.0)
     m_hat = thrust_hold / af.gravity_m_s2
     tilt = max(math.cos(phi) * math.cos(theta), g.min_tilt_cos)
     acc_z = g.z_kp_1_s2 * (z_target_m - z) + g.z_kd_1_s * (-g.descent_m_s - vz)
     u_z = max(thrust_hold + m_hat * acc_z, 0.0) / tilt
-    u_theta = af.iy_kg_m2 * (-g.att_kp_1_s2 * theta - g.att_kd_1_s * q)
-    u_phi = af.ix_kg_m2 * (-g.att_kp_1_s2 * phi - g.att_kd_1_s * p)
+    u_theta = af.iy_kg_m2 * (g.att_kp_1_s2 * (theta_r - theta) - g.att_kd_1_s * q)
+    u_phi = af.ix_kg_m2 * (g.att_kp_1_s2 * (phi_r - phi) - g.att_kd_1_s * p)
     u_psi = af.iz_kg_m2 * (-g.yaw_rate_kd_1_s * r)
     thrusts = np.linalg.solve(mixer(af), np.array([u_z, u_theta, u_phi, u_psi]))
     return np.clip(thrusts / af.km_n, 0.0, af.pwm_max)

@@ -150,10 +150,36 @@ def test_fallback_levels_descends_and_lands_softly():
                           truth)
         assert not plant.impact(before, s)
         if t >= 2.0:
-            assert abs(s[6]) < 0.02 and abs(s[8]) < 0.02
+            # level, but for the braking tilt against the drift the upset left
+            assert max(abs(s[6]), abs(s[8])) < vehicle.FALLBACK.max_tilt_rad
             vz_seen.append(s[5])
+        if t >= 4.0:
+            assert abs(s[6]) < 0.02 and abs(s[8]) < 0.02
     assert touchdown is not None and touchdown < 12.0
     assert np.median(vz_seen) == pytest.approx(-0.3, abs=0.05)
+
+
+def test_fallback_brakes_a_drifting_vehicle():
+    """From 2 m/s north-ish and -1.5 m/s sideways, level: the horizontal speed decays at
+    about brake_1_s (e^-1 per second) within the tilt limit, while it descends."""
+    a, bat = AF.airframe, AF.battery
+    fb = vehicle.FALLBACK
+    truth = truth_at(SC2, 0.0)
+    s = plant.hover_state(a, bat, truth, pos_m=(0.0, 0.0, 5.0))
+    s[1], s[3] = 2.0, -1.5
+    collective = float(np.mean(plant.hover_pwm(a, bat, truth)))
+    dt, z0 = 0.01, s[4]
+    speed = []
+    for k in range(600):
+        z_target = z0 - fb.descent_m_s * k * dt
+        s = plant.advance(s, vehicle.fallback_pwm(s, collective, z_target, a), dt, 10, a, bat,
+                          truth)
+        assert max(abs(s[6]), abs(s[8])) < fb.max_tilt_rad + 0.05
+        speed.append(math.hypot(s[1], s[3]))
+    # v_dot = -brake v: e^-1 per second once the tilt follows (its loop, 4 rad/s, lags
+    # the reference by ~0.5 s and overshoots a little): under a tenth of the initial
+    # 2.5 m/s after 2.5 s, and stopped after 5 s.
+    assert speed[250] < 0.1 * 2.5 and max(speed[500:]) < 0.02
 
 
 # --------------------------------------------------------------------------- bad input
