@@ -1081,6 +1081,12 @@ def _table(head: list[str], rows: list[list]) -> list[str]:
     return lines + [""]
 
 
+def _ok(doc: dict, key: str):
+    """A stage's figures, or None when it did not run or failed."""
+    v = doc.get(key)
+    return None if not isinstance(v, dict) or "error" in v else v
+
+
 def format_report(doc: dict) -> str:
     """The tables of a bench document, in markdown."""
     mc = doc["machine"]
@@ -1089,7 +1095,7 @@ def format_report(doc: dict) -> str:
            f"{mc['numpy']}; commit {(mc['git_commit'] or '?')[:10]}"
            f"{' (dirty)' if mc['git_dirty'] else ''}; load average at start "
            f"{', '.join(f'{x:.2f}' for x in mc['load_avg_start'] or [])}", ""]
-    cs = doc.get("control_step_us")
+    cs = _ok(doc, "control_step_us")
     if cs:
         out += [f"## control_step_us (scenario {cs['scenario']}, closed loop, seeds "
                 f"{cs['seeds'][0]}-{cs['seeds'][-1]})", ""]
@@ -1123,7 +1129,7 @@ def format_report(doc: dict) -> str:
                     + f"; {len(sat)} of the {len(slow)} slowest saturated the allocation "
                     f"({parts['allocation'].get('saturated_inputs')} saturated steps in all).",
                     ""]
-    ll = doc.get("loop_latency_us")
+    ll = _ok(doc, "loop_latency_us")
     if ll:
         out += ["## loop_latency_us (loopback UDP, real companion process)", ""]
         rows = [[k, r["samples"], r["latency_us"]["p50"], r["latency_us"]["p99"],
@@ -1143,33 +1149,33 @@ def format_report(doc: dict) -> str:
         out += [f"Highest rate sustained: {_f(ll.get('max_sustained_hz'))} Hz (missed <= "
                 f"{ll['miss_tolerance']:.1%} of samples; with no miss at all: "
                 f"{_f(ll.get('max_hz_zero_misses'))} Hz).", ""]
-    sr = doc.get("sim_rtf")
+    sr = _ok(doc, "sim_rtf")
     if sr:
         out += [f"## sim_rtf (scenario {sr['scenario']} in process, plant at "
                 f"{sr['physics_hz']} Hz, median of {sr['repeats']})", ""]
         out += _table(["controller", "rtf"], [[c, v["median"]]
                                              for c, v in sr["controllers"].items()])
-    lr = doc.get("lockstep_rtf")
+    lr = _ok(doc, "lockstep_rtf")
     if lr:
         out += ["## lockstep_rtf (UDP lockstep, two processes)", ""]
         out += _table(["controller", "rtf", "rtf with process start", "lockstep timeouts"],
                       [[c, v["rtf"], v["rtf_with_process_start"], v["lockstep_timeouts"]]
                        for c, v in lr["controllers"].items()])
-    sy = doc.get("synth_s")
+    sy = _ok(doc, "synth_s")
     if sy:
         out += ["## synth_s (gains.synth.synthesize, wall)", ""]
         out += _table(["design", "mode", "wall s", "controller solve s", "observer solve s"],
                       [[d, m, r.get("wall_s"), r.get("controller_solve_s"),
                         r.get("observer_solve_s")] for d, row in sy.items()
                        for m, r in row.items()])
-    rp = doc.get("replay_rate")
+    rp = _ok(doc, "replay_rate")
     if rp:
         out += ["## replay_rate (lpvftc replay)", ""]
         out += _table(["log", "samples", "samples/s", "end to end samples/s"],
                       [[k, v.get("samples"), v.get("samples_per_s"),
                         v.get("end_to_end_samples_per_s")] if "skipped" not in v
                        else [k, v["skipped"], None, None] for k, v in rp.items()])
-    q = doc.get("quality")
+    q = _ok(doc, "quality")
     if q:
         out += [f"## quality (in process, seeds {q['seeds'][0]}-{q['seeds'][-1]}: mean ± "
                 "std [min, max])", ""]
@@ -1195,6 +1201,9 @@ def format_report(doc: dict) -> str:
                 rows.append(cells)
             out += ["Ratios seed by seed, median [min, max]:", ""]
             out += _table(["ratio"] + list(QUALITY_METRICS), rows)
+    for key, v in doc.items():
+        if isinstance(v, dict) and "error" in v:
+            out += [f"## {key}: FAILED", "", v["error"], ""]
     if doc.get("targets"):
         out += ["## targets (issue 6)", ""]
         out += _table(["target", "limit", "value", "result", "value / limit"],
@@ -1253,6 +1262,8 @@ def parse_options(argv: list[str]) -> Options:
                           f"{', '.join(STAGES)})")
     if a.quick:
         stages = tuple(s for s in stages if s != "synth")
+        if not stages:
+            raise ConfigError("--quick skips the synthesis: nothing left to run")
     seeds = a.seeds if a.seeds is not None else (3 if a.quick else 20)
     if not 1 <= seeds <= 1000:
         raise ConfigError(f"--seeds {seeds} is out of range [1, 1000]")
@@ -1308,7 +1319,51 @@ def write_json(path: Path, doc: dict) -> None:
                           f"the results are in {keep}") from None
 
 
+def _run_stages(opt: Options, doc: dict, workdir: Path) -> list[str]:
+    """Run the chosen stages into `doc`; a stage that fails (a process that does not
+    start, a run that fails) is recorded as {"error": ...} and the others still run.
+    Returns the names of the failed stages."""
+    steps = [1] if opt.quick else [1, 2, 3, 4]
+
+    def replay():
+        logs = {"tlog": opt.tlog}
+        comp = _dig(doc, ("lockstep_rtf", "controllers", "lpv", "companion_log"))
+        if comp:
+            logs["companion_mcap"] = Path(comp)
+        return bench_replay(logs, 1 if opt.quick else 3, workdir)
+
+    table = (
+        ("control_step", "control_step_us",
+         lambda: bench_control_step(steps, 6000 if opt.quick else 10000)),
+        ("loop_latency", "loop_latency_us",
+         lambda: bench_loop_latency(opt.quick, workdir, opt.miss_tolerance)),
+        ("sim_rtf", "sim_rtf", lambda: bench_sim_rtf(1 if opt.quick else 3)),
+        ("lockstep_rtf", "lockstep_rtf",
+         lambda: bench_lockstep_rtf(["lpv"] if opt.quick else ["lpv", "baseline"], workdir)),
+        ("synth", "synth_s", bench_synth),
+        ("replay", "replay_rate", replay),
+        ("quality", "quality", lambda: bench_quality(opt.seeds, opt.jobs)),
+    )
+    failed = []
+    for stage, key, run in table:
+        if stage not in opt.stages:
+            continue
+        try:
+            doc[key] = run()
+        except (RuntimeError, OSError, subprocess.SubprocessError, ConfigError) as exc:
+            text = " ".join(str(exc).split())[:300] or type(exc).__name__
+            doc[key] = {"error": text}
+            failed.append(stage)
+            say(f"stage {stage} failed: {text}")
+    for v in (_dig(doc, ("lockstep_rtf", "controllers")) or {}).values():
+        if isinstance(v, dict) and "companion_log" in v:
+            v["companion_log"] = Path(v["companion_log"]).name    # in the temporary folder
+    return failed
+
+
 def main(argv: list[str]) -> int:
+    """0: every stage ran (targets missed or not); 1: a stage failed (its error is in
+    the JSON, the other stages' figures too); 2: bad options."""
     opt = parse_options(argv)
     t0 = time.perf_counter()
     doc = {"format": "lpvftc-bench/1", "quick": opt.quick,
@@ -1316,38 +1371,23 @@ def main(argv: list[str]) -> int:
            "started_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
            "stages": list(opt.stages), "machine": machine()}
     say(f"stages {', '.join(opt.stages)}{' (quick)' if opt.quick else ''}")
-    with tempfile.TemporaryDirectory(prefix="lpvftc-bench-") as tmp:
-        workdir = Path(tmp)
-        if "control_step" in opt.stages:
-            doc["control_step_us"] = bench_control_step(
-                [1] if opt.quick else [1, 2, 3, 4], 6000 if opt.quick else 10000)
-        if "loop_latency" in opt.stages:
-            doc["loop_latency_us"] = bench_loop_latency(opt.quick, workdir, opt.miss_tolerance)
-        if "sim_rtf" in opt.stages:
-            doc["sim_rtf"] = bench_sim_rtf(1 if opt.quick else 3)
-        if "lockstep_rtf" in opt.stages:
-            doc["lockstep_rtf"] = bench_lockstep_rtf(["lpv"] if opt.quick
-                                                     else ["lpv", "baseline"], workdir)
-        if "synth" in opt.stages:
-            doc["synth_s"] = bench_synth()
-        if "replay" in opt.stages:
-            logs = {"tlog": opt.tlog}
-            comp = _dig(doc, ("lockstep_rtf", "controllers", "lpv", "companion_log"))
-            if comp:
-                logs["companion_mcap"] = Path(comp)
-            doc["replay_rate"] = bench_replay(logs, 1 if opt.quick else 3, workdir)
-            if "lockstep_rtf" in doc:
-                for v in doc["lockstep_rtf"]["controllers"].values():
-                    v["companion_log"] = Path(v["companion_log"]).name  # temporary: gone
-        if "quality" in opt.stages:
-            doc["quality"] = bench_quality(opt.seeds, opt.jobs)
+    try:
+        with tempfile.TemporaryDirectory(prefix="lpvftc-bench-") as tmp:
+            failed = _run_stages(opt, doc, Path(tmp))
+    except KeyboardInterrupt:
+        doc["interrupted"] = True
+        write_json(opt.json, doc)
+        say(f"interrupted: the stages done so far are in {opt.json}")
+        raise
+    doc["failed_stages"] = failed
     doc["targets"] = evaluate_targets(doc)
     doc["wall_s"] = time.perf_counter() - t0
     doc["machine"]["load_avg_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") \
         else None
     print(format_report(doc))
     write_json(opt.json, doc)
-    missed = [t["target"] for t in doc["targets"] if t["pass"] is False]
-    say(f"wrote {opt.json} in {doc['wall_s']:.0f} s; "
-        f"{len(doc['targets']) - len(missed)} targets met, {len(missed)} missed")
-    return 0
+    met = sum(1 for t in doc["targets"] if t["pass"] is True)
+    missed = sum(1 for t in doc["targets"] if t["pass"] is False)
+    say(f"wrote {opt.json} in {doc['wall_s']:.0f} s; {met} targets met, {missed} missed"
+        + (f"; failed stages: {', '.join(failed)}" if failed else ""))
+    return 1 if failed else 0

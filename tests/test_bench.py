@@ -254,6 +254,7 @@ def test_failed_write_keeps_the_results_and_the_earlier_file(tmp_path):
 
 @pytest.mark.parametrize("args, needle", [
     (["--only", "nope"], "unknown stage"),
+    (["--quick", "--only", "synth"], "nothing left"),
     (["--jobs", "0"], "--jobs"),
     (["--seeds", "0"], "--seeds"),
 ])
@@ -271,3 +272,24 @@ def test_missing_json_folder_refused_before_running(tmp_path):
     assert res.returncode == 2 and "Traceback" not in res.stderr
     assert "does not exist" in res.stderr and str(target) in res.stderr
     assert "bench control_step" not in res.stderr          # nothing ran
+
+
+def test_failed_stage_is_recorded_and_the_others_kept(tmp_path):
+    """A stage that fails (here replay of a file that is no log) is an error entry in
+    the JSON, one line on stderr and exit status 1; the stages before it keep their
+    figures."""
+    bad = tmp_path / "bad.tlog"
+    bad.write_bytes(b"not a log at all\n" * 10)
+    out = tmp_path / "b.json"
+    res = lpvftc("bench", "--only", "sim_rtf,replay", "--quick", "--tlog", str(bad),
+                 "--json", str(out), timeout=600)
+    assert res.returncode == 1, res.stderr[-2000:]
+    assert "Traceback" not in res.stderr
+    assert sum("stage replay failed" in ln for ln in res.stderr.splitlines()) == 1
+    doc = json.loads(out.read_text())
+    assert doc["failed_stages"] == ["replay"] and "error" in doc["replay_rate"]
+    assert str(bad.name) in doc["replay_rate"]["error"]
+    assert set(doc["sim_rtf"]["controllers"]) == set(bench.QUALITY_CONTROLLERS)
+    t = [t for t in doc["targets"] if t["target"] == "replay_rate tlog"]
+    assert t and t[0]["value"] is None and t[0]["pass"] is None
+    assert "## replay_rate: FAILED" in res.stdout
