@@ -324,8 +324,9 @@ def fallback_pwm(s, collective_pwm: float, z_target_m: float, af: Airframe,
     Nominal model only (no knowledge of faults or battery):
         T_hold = 4 Km collective,  m_hat = T_hold / g
         u_z     = (T_hold + m_hat (kp_z (z_t - z) + kd_z (-v_d - vz))) / (cos phi cos theta)
-        theta_r = clip(-brake vx / g, +-max_tilt), phi_r = clip(brake vy / g, +-max_tilt)
-                  (x_ddot = g theta, y_ddot = -g phi: both give v_dot = -brake v)
+        theta_r = clip(-brake (c vx + s vy) / g), phi_r = clip(-brake (s vx - c vy) / g)
+                  (c, s of psi; clipped to +-max_tilt; small angles in (1) give
+                  v_dot = -brake v in the world frame whatever the heading)
         u_phi   = Ix (kp (phi_r - phi) - kd p),   u_theta = Iy (kp (theta_r - theta) - kd q),
         u_psi   = Iz (-kd_r r)
         thrusts = Mix^-1 [u_z, u_theta, u_phi, u_psi],  PWM = thrust / Km, clipped.
@@ -335,8 +336,12 @@ def fallback_pwm(s, collective_pwm: float, z_target_m: float, af: Airframe,
     z, vz, phi, p, theta, q, r = x[4], x[5], x[6], x[7], x[8], x[9], x[11]
     g = gains
     lim = g.max_tilt_rad
-    theta_r = min(max(-g.brake_1_s * vx / af.gravity_m_s2, -lim), lim)
-    phi_r = min(max(g.brake_1_s * vy / af.gravity_m_s2, -lim), lim)
+    # Small angles in (1): [x'', y''] = g [[c, s], [s, -c]] [theta, phi] (c, s of psi);
+    # that matrix is its own inverse, so a = -brake v needs these tilts.
+    cpsi, spsi = math.cos(x[10]), math.sin(x[10])
+    k = g.brake_1_s / af.gravity_m_s2
+    theta_r = min(max(-k * (cpsi * vx + spsi * vy), -lim), lim)
+    phi_r = min(max(-k * (spsi * vx - cpsi * vy), -lim), lim)
     thrust_hold = N_MOTORS * af.km_n * max(float(collective_pwm), 0.0)
     m_hat = thrust_hold / af.gravity_m_s2
     tilt = max(math.cos(phi) * math.cos(theta), g.min_tilt_cos)

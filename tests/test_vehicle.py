@@ -159,14 +159,15 @@ def test_fallback_levels_descends_and_lands_softly():
     assert np.median(vz_seen) == pytest.approx(-0.3, abs=0.05)
 
 
-def test_fallback_brakes_a_drifting_vehicle():
-    """From 2 m/s north-ish and -1.5 m/s sideways, level: the horizontal speed decays at
-    about brake_1_s (e^-1 per second) within the tilt limit, while it descends."""
+@pytest.mark.parametrize("heading", [0.0, 1.2, -2.5])
+def test_fallback_brakes_a_drifting_vehicle(heading):
+    """From 2 m/s along x and -1.5 m/s along y, level, at any heading: the horizontal
+    speed decays at about brake_1_s (e^-1 per second) within the tilt limit."""
     a, bat = AF.airframe, AF.battery
     fb = vehicle.FALLBACK
     truth = truth_at(SC2, 0.0)
     s = plant.hover_state(a, bat, truth, pos_m=(0.0, 0.0, 5.0))
-    s[1], s[3] = 2.0, -1.5
+    s[1], s[3], s[10] = 2.0, -1.5, heading
     collective = float(np.mean(plant.hover_pwm(a, bat, truth)))
     dt, z0 = 0.01, s[4]
     speed = []
