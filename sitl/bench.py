@@ -18,7 +18,8 @@ Stages (`--only` picks some; all by default):
   ATTITUDE last); the companion steps on each ATTITUDE and answers with a
   SET_ACTUATOR_CONTROL_TARGET whose time_usec = 1000 * time_boot_ms. At 100 Hz, then
   searching up in rate for the highest rate sustained without missing deadlines (a
-  sample's answer arriving after the next sample is due, or none). The sample times on
+  sample's answer arriving after the next sample is due, or none; a sample the bench
+  itself sent late still gets one full period). The sample times on
   the wire advance 10 ms per sample as in the recorded flight whatever the wall rate,
   so the companion does the same work per sample as in flight, only faster.
 - sim_rtf: sim seconds per wall second of sitl.runner.run (plant at its physics rate
@@ -566,7 +567,10 @@ def latency_trial(veh: BenchVehicle, packets: list[list[bytes]], stamps_usec: li
 
     latency_k = arrival of the command with time_usec == stamps_usec[k] - end of the
     ATTITUDE's sendto; a deadline is missed when that answer arrives after sample k+1 is
-    due (t0 + (k+1) / rate_hz), or never (within ANSWER_DRAIN_S after the last)."""
+    due (t0 + (k+1) / rate_hz), or never (within ANSWER_DRAIN_S after the last). When the
+    bench itself sent sample k late (it shares the machine), the companion still gets one
+    full period from the moment the sample went out: the bench's lateness is counted
+    apart (sender_late: samples sent more than half a period after they were due)."""
     n = len(packets)
     period_ns = 1e9 / rate_hz
     index = {u: k for k, u in enumerate(stamps_usec)}
@@ -611,11 +615,12 @@ def latency_trial(veh: BenchVehicle, packets: list[list[bytes]], stamps_usec: li
             missing += 1
             continue
         lat_us.append((got[k] - sent[k]) / 1000.0)
-        if got[k] > t0 + (k + 1) * period_ns:
+        if got[k] > max(t0 + (k + 1) * period_ns, sent[k] + period_ns):
             late += 1
     lag_us = [(sent[k] - (t0 + k * period_ns)) / 1000.0 for k in range(n)]
+    sender_late = sum(1 for v in lag_us if v > 0.5e6 / rate_hz)
     return {"rate_hz": rate_hz, "samples": n, "answered": n - missing, "late": late,
-            "missing": missing, "missed": late + missing, **other,
+            "missing": missing, "missed": late + missing, "sender_late": sender_late, **other,
             "latency_us": percentiles(lat_us),
             "sender_lag_us": {k: v for k, v in percentiles(lag_us).items()
                               if k in ("p50", "p99", "max")}}
@@ -1142,10 +1147,10 @@ def format_report(doc: dict) -> str:
         out += _table(["companion at 100 Hz", "samples", "p50 us", "p99 us", "max us", "late",
                        "missing"], rows)
         rows = [[r["rate_hz"], r["samples"], r["latency_us"]["p50"], r["latency_us"]["p99"],
-                 r["late"], r["missing"], r["sender_lag_us"]["p99"],
+                 r["late"], r["missing"], r["sender_lag_us"]["p99"], r.get("sender_late"),
                  "yes" if r["sustained"] else "no"] for r in ll["search"]]
         out += _table(["rate Hz", "samples", "p50 us", "p99 us", "late", "missing",
-                       "sender lag p99 us", "sustained"], rows)
+                       "sender lag p99 us", "sent late", "sustained"], rows)
         out += [f"Highest rate sustained: {_f(ll.get('max_sustained_hz'))} Hz (missed <= "
                 f"{ll['miss_tolerance']:.1%} of samples; with no miss at all: "
                 f"{_f(ll.get('max_hz_zero_misses'))} Hz).", ""]

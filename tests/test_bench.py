@@ -125,6 +125,7 @@ def test_loop_latency_counts_and_rate_search(quick):
         assert r["answered"] + r["missing"] == r["samples"]
         assert r["missed"] == r["late"] + r["missing"] and r["late"] <= r["answered"]
         assert r["latency_us"]["n"] == r["answered"]
+        assert 0 <= r["sender_late"] <= r["samples"]
     assert ll["search"][0]["rate_hz"] == bench.RATE_START_HZ
     work = ll["companion_work_in_process_us"]
     assert work["n"] == ll["at_100hz"]["lpv"]["samples"]
