@@ -140,7 +140,6 @@ class TelemetryAssembler:
                 # shell re-initialises its state on the jump).
                 self._reject("attitude time line reset")
                 self.last_att_ms = -1
-                self.applied_stored = None
             self.other_run = 0
             usec = 1000 * int(m.time_boot_ms)
             self.last_att_ms = int(m.time_boot_ms)

@@ -59,10 +59,13 @@ the blackout itself falls on the same steps in every run (sitl.netem's blackouts
 in wall time since the proxy started, which in lockstep falls on arbitrary sim times).
 
 Offboard-loss failsafe (armed by the first valid command, as PX4 arms its offboard-loss
-check only once offboard has been engaged): with no valid command for
---offboard-timeout s of sim time the vehicle's own fallback (`fallback_pwm`) levels it,
-holds the collective of the last valid command and descends at 0.3 m/s, then disarms
-on the ground. A valid command while still armed leaves the failsafe.
+check only once offboard has been engaged): the last valid command is held as it was
+for --hold-timeout s (0.1) of sim time; then the vehicle stabilises itself with its own
+fallback law (`fallback_pwm` at the altitude it had: level, brake the horizontal
+velocity, the collective of the last command), since a raw motor command held open
+loop tilts it further every period; with no valid command for --offboard-timeout s
+(0.5) the failsafe proper: the same law descending at 0.3 m/s, then disarm on the
+ground. A valid command while still armed leaves either.
 
 Signing (--signing-key FILE, see companion.signing): every packet sent on both links is
 signed (one random link id per process, timestamps from the wall clock); every message
@@ -84,6 +87,7 @@ them at exit as "rejections" {group: {kind: n}}.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import os
 import re
@@ -139,7 +143,7 @@ STATUS_REGAINED = "offboard regained"
 STATUS_DISARMED = "failsafe: landed, disarmed"
 REJECT_REASONS = ("malformed", "wrong_target", "wrong_group", "non_finite", "out_of_range",
                   "wrong_source")
-APPLIED_SOURCES = ("companion", "hold", "failsafe")
+APPLIED_SOURCES = ("companion", "hold", "stabilise", "failsafe")
 STATUS_CHECK_S = 0.25             # wall s between checks of the status line
 _LINK_RE = re.compile(r"^(udpin|udpout):([^:\s]+):(\d{1,5})$")
 
@@ -312,6 +316,9 @@ class FallbackGains:
 
 
 FALLBACK = FallbackGains()
+# Holding on its own between the hold timeout and the failsafe: the same law at the
+# altitude it had, without descending.
+STABILISE = dataclasses.replace(FALLBACK, descent_m_s=0.0)
 
 
 def fallback_pwm(s, collective_pwm: float, z_target_m: float, af: Airframe,
@@ -377,6 +384,11 @@ def build_parser() -> argparse.ArgumentParser:
     mode.add_argument("--speed", type=float, default=1.0, help="real-time factor")
     ap.add_argument("--offboard-timeout", type=float, default=0.5,
                     help="sim seconds without a valid command before the failsafe")
+    ap.add_argument("--hold-timeout", type=float, default=0.1,
+                    help="sim seconds the last valid command is held as it was; after that, "
+                         "until commands return or the failsafe, the vehicle stabilises "
+                         "itself (level, brake, hold altitude, last collective); 0: hold "
+                         "the raw command until the failsafe")
     ap.add_argument("--lockstep-timeout", type=float, default=0.5,
                     help="wall seconds to wait for a step's command")
     ap.add_argument("--log", type=Path, default=None, help="MCAP log file")
@@ -445,6 +457,7 @@ class Options:
     signing_key: bytes | None = None       # 32 bytes: sign and verify on both links
     link_blackouts: tuple = ()             # ((t0, t1), ...) sim s: companion link dead
     companion_id: tuple = (1, 191)         # (system, component) whose commands are obeyed
+    hold_timeout_s: float = 0.1            # sim s holding the last command, then stabilise
 
 
 def parse_options(argv) -> Options:
@@ -467,7 +480,15 @@ def parse_options(argv) -> Options:
         lockstep_timeout_s=_positive("--lockstep-timeout", a.lockstep_timeout, 3600.0),
         log=a.log, duration_s=duration, wait_companion_s=a.wait_companion, signing_key=key,
         link_blackouts=tuple(parse_blackout(b) for b in a.link_blackout),
-        companion_id=_mavlink_id("--companion-id", a.companion_id))
+        companion_id=_mavlink_id("--companion-id", a.companion_id),
+        hold_timeout_s=_hold_timeout(a.hold_timeout))
+
+
+def _hold_timeout(hold: float) -> float:
+    """--hold-timeout; at or above --offboard-timeout there is no stabilising stage."""
+    if not (math.isfinite(hold) and 0.0 <= hold <= 3600.0):
+        raise ConfigError(f"--hold-timeout = {hold!r} is out of range [0, 3600] s")
+    return hold
 
 
 def _mavlink_id(name: str, ids) -> tuple[int, int]:
@@ -559,6 +580,7 @@ class Vehicle:
         self.failsafe = False
         self.disarmed = False
         self.fs_collective = 0.0
+        self.hold_z: float | None = None          # altitude kept while stabilising
         self.fs_z0 = 0.0
         self.fs_t0 = 0.0
         self.k = 0
@@ -798,6 +820,7 @@ class Vehicle:
         self.t_last_cmd = t_cmd
         self.applied = pwm
         self.applied_source = "companion"
+        self.hold_z = None
         if self.failsafe:
             self.failsafe = False
             self.statustext(mavutil.mavlink.MAV_SEVERITY_NOTICE, STATUS_REGAINED)
@@ -818,6 +841,19 @@ class Vehicle:
             self.statustext(mavutil.mavlink.MAV_SEVERITY_WARNING, STATUS_LOST)
             self._event(t, "failsafe", STATUS_LOST)
         if not self.failsafe:
+            hold = self.opt.hold_timeout_s
+            if (hold > 0.0 and self.t_last_cmd is not None
+                    and t - self.t_last_cmd >= hold - 1e-9):
+                # A raw motor command held open loop tilts the vehicle further every
+                # period (its differences are torques): stabilise on the autopilot's
+                # own law, at the last collective, until commands or the failsafe.
+                if self.hold_z is None:
+                    self.hold_z = float(self.s[4])
+                    self.count["stabilise_entries"] += 1
+                    self._event(t, "hold", "no command: stabilising")
+                self.applied = fallback_pwm(self.s, float(np.mean(self.cmd)), self.hold_z,
+                                            self.af, STABILISE)
+                self.applied_source = "stabilise"
             return
         if plant.on_ground(self.s):
             self.disarmed = True

@@ -726,9 +726,10 @@ def _reports_by_step(msgs):
 
 
 def test_vehicle_reports_the_command_it_applied_held_and_failsafe(sitl):
-    """Answer steps 0..19, stay silent for 25 steps (the command is held, then the
-    failsafe flies from t = 0.19 + 0.2 s), answer again: the report of each period is
-    the command that drove the motors over it, whoever made it."""
+    """Answer steps 0..19, stay silent for 25 steps (the command is held for 0.1 s, then
+    the vehicle stabilises itself, then the failsafe flies from t = 0.19 + 0.2 s),
+    answer again: the report of each period is the command that drove the motors over
+    it, whoever made it."""
     silent = range(20, 45)
     sent = {}
 
@@ -761,13 +762,20 @@ def test_vehicle_reports_the_command_it_applied_held_and_failsafe(sitl):
             np.testing.assert_array_equal(f32(rep[k]), f32(sent[k - 1]))
         elif truth[k - 1]["failsafe"]:
             assert applied[k]["source"] == "failsafe"
-        else:                        # lost: the previous one held
-            assert applied[k]["source"] == "hold" and rep[k] == rep[k - 1]
+        elif applied[k]["source"] == "hold":    # lost: the previous one held
+            assert rep[k] == rep[k - 1] and truth[k - 1]["t_s"] - 0.19 < 0.1 + 1e-9
+        else:                        # lost for the hold timeout: stabilising
+            assert applied[k]["source"] == "stabilise"
+            assert truth[k - 1]["t_s"] - 0.19 >= 0.1 - 1e-9
     sources = [a["source"] for a in applied]
     assert sources[0] == "hold" and "failsafe" in sources and sources.count("hold") >= 2
-    # The failsafe's commands are its own, not the held one.
-    fs = [k for k in range(1, 71) if applied[k]["source"] == "failsafe"]
-    assert any(rep[k] != rep[19 + 1] for k in fs)
+    # Held, then stabilising, then the failsafe, in that order over the silence.
+    quiet = [sources[k] for k in range(21, 46)]
+    assert quiet == sorted(quiet, key=["hold", "stabilise", "failsafe"].index)
+    assert {"hold", "stabilise", "failsafe"} <= set(quiet)
+    # The stabilising and failsafe commands are the vehicle's own, not the held one.
+    own = [k for k in range(1, 71) if applied[k]["source"] in ("stabilise", "failsafe")]
+    assert any(rep[k] != rep[19 + 1] for k in own)
 
 
 def test_link_blackout_silences_the_companion_link_only(sitl):
