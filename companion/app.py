@@ -61,6 +61,7 @@ from .udpframing import align_datagrams
 
 COMPONENT_ID = 191          # MAV_COMP_ID_ONBOARD_COMPUTER
 STATUS_CHECK_S = 0.25       # wall s between checks of the status line
+PENDING_MAX = 64            # vehicle messages kept for logging until the next command
 # Rejoining the mission after a re-initialisation: the setpoint starts where the vehicle
 # is, moving as it moves (the failsafe levels it but lets it drift), and joins the
 # mission's reference smoothly; the duration keeps the mean speed of the move near the
@@ -162,11 +163,15 @@ def certified_gains(path: Path, af):
 
 
 def _estimate_record(out, t: float) -> dict:
+    """The /estimate record of one step. The scheduled gain is not in it: it is
+    sum_i mu_i K_i of the gain file named in /config (the baseline kinds: the gain at
+    effectiveness 1 and the announced mass), and encoding its 64 numbers every step cost
+    about as much as the control step itself."""
     return {"t_s": t, "x_hat": out.x_hat, "voltage_v": out.voltage_v, "eff_v": out.eff_v,
             "eff_v_outside": out.eff_v_outside, "l_hat": out.l_hat, "eff_used": out.eff_used,
             "mass_kg": out.mass_kg, "mass_source": out.mass_source,
             "mass_est_kg": out.mass_est_kg, "mu": out.mu, "sched_outside": out.sched_outside,
-            "K": out.K.ravel(), "switch_factor": out.switch_factor, "detected": out.detected,
+            "switch_factor": out.switch_factor, "detected": out.detected,
             "t_detect_s": out.t_detect, "saturated": out.saturated,
             "estimator_reset": out.estimator_reset}
 
@@ -260,6 +265,15 @@ def main(argv: list[str]) -> int:
     reporter = StatusReporter(wall0)
     next_status_check = wall0
 
+    # The vehicle's messages are logged after the command they lead to has been sent
+    # (converting and writing them costs more than the step): same records, same order.
+    pending: list = []
+
+    def flush_pending() -> None:
+        for topic, t_rec, m in pending:
+            log.log(topic, t_rec, _msg_record(m))
+        pending.clear()
+
     def rejections() -> dict:
         groups = {"telemetry": dict(asm.rejected), "other sources": dict(other_sources)}
         if framing is not None:
@@ -326,7 +340,10 @@ def main(argv: list[str]) -> int:
                 seen_vehicle = True
                 say(f"vehicle {vehicle[0]}/{vehicle[1]} found", t_log)
             if log:
-                log.log(f"/mavlink/{mtype}", t_log, _msg_record(msg))
+                # Logged after the command of the step goes out (see below), in order.
+                pending.append((f"/mavlink/{mtype}", t_log, msg))
+                if len(pending) >= PENDING_MAX:
+                    flush_pending()
             if mtype == "STATUSTEXT":
                 text = msg.text.decode(errors="replace") if isinstance(msg.text, bytes) else msg.text
                 if args.exit_on_complete and "scenario complete" in text:
@@ -394,6 +411,7 @@ def main(argv: list[str]) -> int:
             mav.set_actuator_control_target_send(time_usec, 0, vehicle[0], vehicle[1], controls)
             steps += 1
             if log:
+                flush_pending()
                 log.log("/estimate", t, _estimate_record(out, t))
                 log.log("/command", t, {"t_s": t, "time_usec": time_usec, "u_pwm": out.u_pwm,
                                         "controls": controls[:4],
@@ -406,6 +424,7 @@ def main(argv: list[str]) -> int:
     finally:
         status(final=True)
         if log:
+            flush_pending()
             stats = {"steps": steps, "received": asm.counts, "rejected": asm.rejected,
                      "other_sources": sum(other_sources.values()),
                      "rejections": rejections(), "reinits": reinits,

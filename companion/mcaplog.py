@@ -23,19 +23,33 @@ from mcap.writer import CompressionType, Writer
 
 
 def _jsonable(v: Any) -> Any:
-    if isinstance(v, np.ndarray):
-        return [_jsonable(x) for x in v.tolist()]
-    if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, dict):
+    """v as JSON values: numpy to Python, tuples to lists, NaN and infinities to null
+    (JSON has none). Exact type checks first: this runs on every field of every record."""
+    t = type(v)
+    if t is float:
+        return v if math.isfinite(v) else None
+    if t is int or t is str or t is bool or v is None:
+        return v
+    if t is dict:
         return {str(k): _jsonable(x) for k, x in v.items()}
+    if t is list or t is tuple:
+        return [_jsonable(x) for x in v]
+    if t is np.ndarray:
+        kind = v.dtype.kind
+        if kind in "iub" or (kind == "f" and np.isfinite(v).all()):
+            return v.tolist()                    # already Python ints, floats, bools
+        return [_jsonable(x) for x in v.tolist()]
     if isinstance(v, (np.floating, float)):
         f = float(v)
-        return f if math.isfinite(f) else None      # JSON has no NaN: null
-    if isinstance(v, (np.integer,)):
-        return int(v)
+        return f if math.isfinite(f) else None
     if isinstance(v, (np.bool_,)):
         return bool(v)
+    if isinstance(v, (np.integer, int)):
+        return int(v)
+    if isinstance(v, dict):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
     return v
 
 

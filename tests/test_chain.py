@@ -182,7 +182,9 @@ def test_udp_run_logs_hold_the_channels(udp_and_inproc):
     sitl = {t for t, _, _ in read_messages(d / "sitl_lpv.mcap")}
     assert {"/truth", "/events", "/stats"} <= sitl
     est = [m for t, _, m in read_messages(d / "companion_lpv.mcap") if t == "/estimate"]
-    assert {"x_hat", "l_hat", "eff_v", "mu", "K", "mass_kg"} <= set(est[0])
+    assert {"x_hat", "l_hat", "eff_v", "mu", "mass_kg", "switch_factor"} <= set(est[0])
+    # The scheduling weights, from which the gain in use is rebuilt with the gain file.
+    assert all(abs(sum(e["mu"]) - 1.0) < 1e-9 and min(e["mu"]) >= 0.0 for e in est)
 
 
 def test_lockstep_is_deterministic(tmp_path):

@@ -104,3 +104,46 @@ def test_companion_flies_on_with_an_unwritable_log_path(tmp_path):
     assert "log disabled" in err and str(blocker) in err, err
     assert "Traceback" not in err
     _assert_flew_every_step(stats)
+
+
+def _plain_jsonable(v):
+    """The plain recursive form McapLog's converter must equal (its fast paths aside)."""
+    import math
+    import numpy as np
+    if isinstance(v, np.ndarray):
+        return [_plain_jsonable(x) for x in v.tolist()]
+    if isinstance(v, (list, tuple)):
+        return [_plain_jsonable(x) for x in v]
+    if isinstance(v, dict):
+        return {str(k): _plain_jsonable(x) for k, x in v.items()}
+    if isinstance(v, (np.floating, float)):
+        return float(v) if math.isfinite(float(v)) else None
+    if isinstance(v, np.bool_):
+        return bool(v)
+    if isinstance(v, np.integer):
+        return int(v)
+    return v
+
+
+def test_record_conversion_matches_the_plain_form():
+    import json
+    import numpy as np
+    from hypothesis import given, settings, strategies as st
+    from companion.mcaplog import _jsonable
+    floats = st.floats(allow_nan=True, allow_infinity=True)
+    leaf = st.one_of(floats, st.integers(-10**6, 10**6), st.booleans(), st.none(),
+                     st.text(max_size=5),
+                     st.lists(floats, max_size=6).map(np.array),
+                     st.lists(st.integers(-5, 5), max_size=6).map(lambda x: np.array(x, dtype=int)),
+                     floats.map(np.float64), st.booleans().map(np.bool_))
+    tree = st.recursive(leaf, lambda c: st.one_of(st.lists(c, max_size=4),
+                                                  st.tuples(c, c),
+                                                  st.dictionaries(st.text(max_size=3), c,
+                                                                  max_size=3)),
+                        max_leaves=12)
+
+    @settings(max_examples=300, deadline=None)
+    @given(tree)
+    def check(v):
+        assert json.dumps(_jsonable(v)) == json.dumps(_plain_jsonable(v))
+    check()
