@@ -49,8 +49,7 @@ import numpy as np
 from .config import (ConfigError, DEFAULT_AIRFRAME, DEFAULT_CONTROLLER, load_airframe,
                      load_controller)
 from .control import CONTROLLERS, Setpoint, control_step, initial_state, make_params
-from .certificate import airframe_from_doc, check_document
-from .gainfile import parse_document, read_gain_document
+from .certificate import flight_check
 from .link import TelemetryAssembler, command_controls, sample_interval
 from .mcaplog import McapLog
 from .mission import load_mission, reference_at
@@ -148,20 +147,6 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def certified_gains(path: Path, af):
-    """(GainSet, problems): the gain file parsed, and what stands against flying it: every
-    failed check of its certificate (companion.certificate, without the design-file hash,
-    as design files are not deployed) and an airframe other than the one flown."""
-    doc = read_gain_document(path)
-    gains = parse_document(doc, path)
-    problems = [f"{r.check} ({r.worst})" for r in check_document(doc, gains, str(path))
-                if not r.ok]
-    designed = airframe_from_doc(doc, path)
-    if designed != (af.airframe, af.battery):
-        problems.append(f"designed for another airframe than {af.source}")
-    return gains, problems
-
-
 def _estimate_record(out, t: float) -> dict:
     """The /estimate record of one step. The scheduled gain is not in it: it is
     sum_i mu_i K_i of the gain file named in /config (the baseline kinds: the gain at
@@ -194,7 +179,7 @@ def main(argv: list[str]) -> int:
     key = load_key(args.signing_key) if args.signing_key is not None else None
     af = load_airframe(args.airframe)
     ctrl = load_controller(args.config)
-    gains, problems = certified_gains(args.gains, af)
+    gains, problems = flight_check(args.gains, af)
     if problems and not args.force_gains:
         raise ConfigError(f"{args.gains}: refused: {'; '.join(problems)} "
                           f"(--force-gains flies it anyway)")

@@ -350,3 +350,20 @@ def certify_file(path, *, check_design: bool = True) -> Report:
     if check_design:
         rows.append(hash_row(path, doc["config"]["design_file"], gs.config_hash, name))
     return Report(path=name, rows=rows, gains=gs)
+
+
+def flight_check(path, af):
+    """(GainSet, problems): the gain file parsed, and what stands against flying it with
+    the airframe `af` (an AirframeConfig): every failed check of its certificate (checks
+    1-4; the design-file hash is left out, as design files are not deployed) and an
+    airframe other than the one flown. Raises GainFileError when the file is unreadable.
+    `lpvftc companion` and `lpvftc scenario` refuse a file with problems unless
+    --force-gains."""
+    path = Path(path)
+    doc = read_gain_document(path)
+    gains = parse_document(doc, path)
+    problems = [f"{r.check} ({r.worst})" for r in check_document(doc, gains, str(path))
+                if not r.ok]
+    if airframe_from_doc(doc, path) != (af.airframe, af.battery):
+        problems.append(f"designed for another airframe than {af.source}")
+    return gains, problems

@@ -19,7 +19,7 @@ import numpy as np
 from companion.config import (ConfigError, DEFAULT_AIRFRAME, DEFAULT_CONTROLLER,
                               load_airframe, load_controller)
 from companion.control import CONTROLLERS
-from companion.gainfile import load_gains
+from companion.certificate import flight_check
 from . import runner
 from .scenario_config import load_scenario
 
@@ -47,6 +47,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--out", type=Path, required=True, help="output folder")
     ap.add_argument("--gains", type=Path, default=None, help="gain file (default: the scenario's)")
+    ap.add_argument("--force-gains", action="store_true",
+                    help="fly a gain file whose certificate fails or that was designed for "
+                         "another airframe (refused otherwise, as by lpvftc companion)")
     ap.add_argument("--airframe", type=Path, default=DEFAULT_AIRFRAME)
     ap.add_argument("--config", type=Path, default=DEFAULT_CONTROLLER,
                     help="controller tuning TOML")
@@ -74,7 +77,10 @@ def _load(args):
     af = load_airframe(args.airframe)
     ctrl = load_controller(args.config)
     gains_path = args.gains or GAINS_DIR / sc.gains
-    gains = load_gains(gains_path)
+    gains, problems = flight_check(gains_path, af)
+    if problems and not args.force_gains:
+        raise ConfigError(f"{gains_path}: refused: {'; '.join(problems)} "
+                          f"(--force-gains flies it anyway)")
     return sc, af, ctrl, gains, gains_path
 
 
@@ -100,7 +106,8 @@ def _one(job):
         timeout = args.lockstep_timeout or (0.05 if link else 0.5)
         log, _ = run_udp(sc, args.number, name, args.seed, args.out, gains_path,
                          args.airframe, args.config, link=link or None, speed=args.speed,
-                         lockstep_timeout_s=timeout, blackouts=sim_blackouts)
+                         lockstep_timeout_s=timeout, blackouts=sim_blackouts,
+                         companion_args=["--force-gains"] if args.force_gains else None)
     else:
         log = runner.run(sc, name, args.seed, af, ctrl, gains)
     return name, log, time.perf_counter() - t0
@@ -136,18 +143,21 @@ def main(argv: list[str]) -> int:
     jobs = [(args, n) for n in names]
     print(f"scenario {sc.number}: {sc.title}; controllers {', '.join(names)}; seed {args.seed}",
           file=sys.stderr)
-    if args.jobs > 1 and len(jobs) > 1:
-        with multiprocessing.get_context("fork").Pool(min(args.jobs, len(jobs))) as pool:
-            results = []
-            for r in pool.imap(_one, jobs):
+    results = []
+    try:
+        if args.jobs > 1 and len(jobs) > 1:
+            with multiprocessing.get_context("fork").Pool(min(args.jobs, len(jobs))) as pool:
+                for r in pool.imap(_one, jobs):
+                    print(f"  {r[0]:13s} done in {r[2]:.1f} s", file=sys.stderr)
+                    results.append(r)
+        else:
+            for j in jobs:
+                r = _one(j)
                 print(f"  {r[0]:13s} done in {r[2]:.1f} s", file=sys.stderr)
                 results.append(r)
-    else:
-        results = []
-        for j in jobs:
-            r = _one(j)
-            print(f"  {r[0]:13s} done in {r[2]:.1f} s", file=sys.stderr)
-            results.append(r)
+    except RuntimeError as exc:            # a udp run's processes failed: say why, once
+        print(f"lpvftc scenario: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 1
     logs = {name: log for name, log, _ in results}
     doc = {
         "scenario": sc.number, "title": sc.title, "seed": args.seed, "transport": args.transport,

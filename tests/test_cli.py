@@ -113,3 +113,16 @@ def test_companion_refuses_gains_designed_for_another_airframe(tmp_path):
     # The shipped file with its own airframe is accepted (and waits for a vehicle).
     res = _companion(ROOT / "gains" / "scenario2.json")
     assert res.returncode == 1 and "no heartbeat" in res.stderr, res.stderr
+
+
+def test_scenario_refuses_uncertified_gains_unless_forced(tmp_path):
+    """In process and over UDP alike (the companion would refuse the file)."""
+    f, _ = _tampered_gains(tmp_path)
+    for transport in ("inproc", "udp"):
+        line = one_line_error(lpvftc("scenario", "2", "--transport", transport, "--controller",
+                                     "lpv", "--gains", str(f), "--no-plots", "--out",
+                                     str(tmp_path / "o")))
+        assert str(f) in line and "K = Y X^-1" in line and "--force-gains" in line
+    res = lpvftc("scenario", "1", "--controller", "baseline", "--gains", str(f), "--force-gains",
+                 "--no-plots", "--out", str(tmp_path / "o"), timeout=300)
+    assert res.returncode == 0, res.stderr
