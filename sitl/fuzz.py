@@ -807,16 +807,22 @@ def fuzz_companion(out_dir: Path, n_hostile: int, seed: int, kinds=COMPANION_KIN
         if not child.alive():
             res.crashed = True
     finally:
-        res.wall_s = time.monotonic() - t_start
-        res.exit_code = child.stop()
-        sock.close()
-        res.stderr_tail = child.stderr()[-2000:]
-        if res.crashed or "Traceback" in res.stderr_tail:
-            res.crashed = True
-            res.reproducer = list(sender.recent)
+        _end_session(res, child, sock, sender, t_start)
     res.stats, res.log_readable = _stats_from(log)
     res.counted = {key: counter_value(res.stats, path) for key, path in COMPANION_COUNTERS.items()}
     return res
+
+
+def _end_session(res, child, sock, sender, t_start: float) -> None:
+    """The end of a fuzz session, whatever happened: stop the process, keep the tail of
+    its stderr, and the last datagrams sent when it crashed or printed a traceback."""
+    res.wall_s = time.monotonic() - t_start
+    res.exit_code = child.stop()
+    sock.close()
+    res.stderr_tail = child.stderr()[-2000:]
+    if res.crashed or "Traceback" in res.stderr_tail:
+        res.crashed = True
+        res.reproducer = list(sender.recent)
 
 
 def _wait_first_datagram(sock, child: _Child, timeout_s: float):
@@ -1017,13 +1023,7 @@ def fuzz_sitl(out_dir: Path, n_hostile: int, seed: int, kinds=SITL_KINDS,
         if not child.alive():
             res.crashed = True
     finally:
-        res.wall_s = time.monotonic() - t_start
-        res.exit_code = child.stop()
-        sock.close()
-        res.stderr_tail = child.stderr()[-2000:]
-        if res.crashed or "Traceback" in res.stderr_tail:
-            res.crashed = True
-            res.reproducer = list(sender.recent)
+        _end_session(res, child, sock, sender, t_start)
     res.stats, res.log_readable = _stats_from(log)
     res.counted = {key: counter_value(res.stats, path) for key, path in SITL_COUNTERS.items()}
     res.answered = counter_value(res.stats, ("commands_accepted",))
