@@ -61,3 +61,53 @@ def reference_at(wps: tuple[Waypoint, ...], t: float):
     frac = (t - a.t_s) / span
     pa, pb = np.array(a.pos_m), np.array(b.pos_m)
     return pa + frac * (pb - pa), (pb - pa) / span, a.yaw_rad + frac * (b.yaw_rad - a.yaw_rad)
+
+
+# Rejoining the mission after a re-initialisation: the setpoint starts where the vehicle
+# is, moving as it moves (the failsafe levels it but lets it drift), and joins the
+# mission's reference smoothly; the duration keeps the mean speed of the move near the
+# mission's own pace (its moves are ~1.5 m in 4 s) and the deceleration from the drift
+# (4 |dv| / T at the start of a cubic) under REJOIN_ACC_M_S2.
+REJOIN_SPEED_M_S = 0.4
+REJOIN_ACC_M_S2 = 1.0
+REJOIN_MIN_S = 1.0
+
+
+def wrap_angle(a: float) -> float:
+    """a wrapped to [-pi, pi), rad."""
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def rejoin_duration(start_pos_m, start_vel_m_s, ref_pos_m, ref_vel_m_s) -> float:
+    """Seconds to rejoin the reference from (start_pos_m, start_vel_m_s) (paper frame)."""
+    d = float(np.linalg.norm(np.asarray(ref_pos_m, dtype=float) - np.asarray(start_pos_m)))
+    dv = float(np.linalg.norm(np.asarray(ref_vel_m_s, dtype=float) - np.asarray(start_vel_m_s)))
+    return max(REJOIN_MIN_S, d / REJOIN_SPEED_M_S, 4.0 * dv / REJOIN_ACC_M_S2)
+
+
+def rejoin_setpoint(ref, start, t_s: float):
+    """The setpoint while rejoining the mission: (pos_m (3,), vel_m_s (3,), yaw_rad).
+
+    ref = (pos, vel, yaw) of the mission at t_s; start = (t0_s, dur_s, e0 (3,), de0 (3,),
+    e_yaw0): the offsets from the mission's reference at t0, position e0 = p0 - ref_pos
+    (m), velocity de0 = v0 - ref_vel (m/s), yaw e_yaw0 (rad, wrapped). The offset decays
+    along the cubic Hermite curve with e(0) = e0, e'(0) = de0, e(T) = e'(T) = 0:
+        e(tau) = h00(tau) e0 + h10(tau) T de0,   tau = (t - t0) / T in [0, 1],
+        h00 = 2 tau^3 - 3 tau^2 + 1,   h10 = tau^3 - 2 tau^2 + tau,
+    pos = ref_pos + e, vel = ref_vel + e'; the yaw offset decays as h00 (the setpoint has
+    no yaw rate). From tau >= 1 on it is ref itself. Pure."""
+    pos, vel, yaw = ref
+    t0, dur, e0, de0, e_yaw0 = start
+    tau = (t_s - t0) / dur
+    if tau >= 1.0:
+        return pos, vel, yaw
+    tau = max(tau, 0.0)
+    h00 = (2.0 * tau - 3.0) * tau * tau + 1.0
+    h10 = ((tau - 2.0) * tau + 1.0) * tau
+    dh00 = (6.0 * tau - 6.0) * tau / dur
+    dh10 = (3.0 * tau - 4.0) * tau + 1.0
+    e0 = np.asarray(e0, dtype=float)
+    de0 = np.asarray(de0, dtype=float)
+    return (np.asarray(pos, dtype=float) + h00 * e0 + h10 * dur * de0,
+            np.asarray(vel, dtype=float) + dh00 * e0 + dh10 * de0,
+            yaw + h00 * e_yaw0)

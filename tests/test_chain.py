@@ -384,7 +384,7 @@ def test_long_blackout_trips_stale_and_failsafe_then_recovers(blackout_runs):
     assert m["fdd"]["t_conv_s"] is not None
     assert np.allclose(m["fdd"]["est_final"], m["fdd"]["true"], atol=0.03)
     # While rejoining: the setpoint leaves the vehicle's state at the resume along a
-    # cubic that overshoots by at most H10_MAX T |vz| (companion.app.rejoin_setpoint),
+    # cubic that overshoots by at most H10_MAX T |vz| (companion.mission.rejoin_setpoint),
     # so the altitude error stays below the error at the resume plus that, plus a
     # tracking margin of 0.05 m.
     rejoin = [x for _, x in ctexts if x.startswith("rejoining")]

@@ -198,3 +198,49 @@ def test_no_fault_means_healthy_and_events_sorted(tmp_path):
     kinds = [e[1] for e in events(sc)]
     assert "fault" not in kinds and "metrics" in kinds
     assert math.isclose(voltage_at(sc, 20.0), 12.5)
+
+
+# ------------------------------------------------------------ rejoining after a gap
+
+
+def test_rejoin_setpoint_starts_at_the_vehicle_and_ends_on_the_mission():
+    """The cubic Hermite offset: at the start the setpoint is where the vehicle is and
+    moves as it moves; at the end it is the mission's reference, at rest relative to it;
+    its velocity is the derivative of its position (checked by differences)."""
+    from companion.mission import rejoin_duration, rejoin_setpoint, wrap_angle
+    ref_p, ref_v, ref_yaw = np.array([1.0, 1.0, 1.5]), np.array([0.2, 0.0, 0.0]), 0.3
+    p0, v0 = np.array([-0.5, 3.2, 1.6]), np.array([-1.5, 2.3, -0.2])
+
+    def ref_at(t):     # a mission moving at ref_v
+        return ref_p + ref_v * t, ref_v, ref_yaw
+    t0 = 2.0
+    dur = rejoin_duration(p0, v0, *ref_at(t0)[:2])
+    assert dur >= 1.0
+    start = (t0, dur, p0 - ref_at(t0)[0], v0 - ref_v, wrap_angle(-3.0 - ref_yaw))
+    pos, vel, yaw = rejoin_setpoint(ref_at(t0), start, t0)
+    np.testing.assert_allclose(pos, p0, atol=1e-12)
+    np.testing.assert_allclose(vel, v0, atol=1e-12)
+    assert yaw == pytest.approx(ref_yaw + wrap_angle(-3.0 - ref_yaw))
+    pos, vel, yaw = rejoin_setpoint(ref_at(t0 + dur - 1e-9), start, t0 + dur - 1e-9)
+    np.testing.assert_allclose(pos, ref_at(t0 + dur)[0], atol=1e-6)
+    np.testing.assert_allclose(vel, ref_v, atol=1e-6)
+    after = rejoin_setpoint(ref_at(t0 + dur + 0.5), start, t0 + dur + 0.5)
+    np.testing.assert_array_equal(after[0], ref_at(t0 + dur + 0.5)[0])   # the mission itself
+    assert after[2] == ref_yaw
+    h = 1e-6
+    for tau in (0.1, 0.4, 0.8):
+        t = t0 + tau * dur
+        a = rejoin_setpoint(ref_at(t - h), start, t - h)[0]
+        b = rejoin_setpoint(ref_at(t + h), start, t + h)[0]
+        np.testing.assert_allclose((b - a) / (2 * h), rejoin_setpoint(ref_at(t), start, t)[1],
+                                   atol=1e-5)
+    # The start's deceleration is 4 |dv| / T (h10''(0) = -4 / T), within the bound.
+    from companion.mission import REJOIN_ACC_M_S2
+    assert 4.0 * np.linalg.norm(v0 - ref_v) / dur <= REJOIN_ACC_M_S2 + 1e-12
+
+
+def test_wrap_angle():
+    from companion.mission import wrap_angle
+    for a in (-7.0, -math.pi, -1.0, 0.0, 3.0, math.pi, 10.0):
+        w = wrap_angle(a)
+        assert -math.pi <= w < math.pi and math.isclose(math.cos(w), math.cos(a), abs_tol=1e-12)
