@@ -909,9 +909,10 @@ def _nan_list(v, n: int) -> list:
 
 def _sitl_measurement(t_s: float, vehicle, d: dict, stats: SourceStats) -> list[Record]:
     """A SITL /measurement record {t_s, x_paper_noisy (12, paper frame, null where not
-    measured), voltage_v} as the telemetry the vehicle sends for it: LOCAL_POSITION_NED
-    and ATTITUDE (NED / FRD, companion.frames), BATTERY_STATUS (mV), time_boot_ms from the
-    sim time as the vehicle stamps it (round(1000 t))."""
+    measured), voltage_v, payload_kg [announcements, kg]} as the telemetry the vehicle
+    sends for it: NAMED_VALUE_FLOAT payload_kg, LOCAL_POSITION_NED and ATTITUDE (NED /
+    FRD, companion.frames), BATTERY_STATUS (mV), time_boot_ms from the sim time as the
+    vehicle stamps it (round(1000 t))."""
     from .frames import ned_from_paper_state
     x = np.array(_nan_list(d["x_paper_noisy"], 12))
     t_sim = float(d["t_s"])
@@ -923,7 +924,12 @@ def _sitl_measurement(t_s: float, vehicle, d: dict, stats: SourceStats) -> list[
     pos, vel, att, rates = (a.tolist() for a in ned_from_paper_state(x))
     if _voltage_out_of_range(v):
         stats.voltage_out_of_range += 1
-    return [
+    # Payload announcements sent with this step (logs written before they were logged
+    # have none), ahead of the ATTITUDE that ends the step, as on the wire.
+    announced = [_record(t_s, vehicle, "NAMED_VALUE_FLOAT",
+                         SimpleNamespace(name="payload_kg", value=float(p)))
+                 for p in (d.get("payload_kg") or ()) if p is not None]
+    return announced + [
         _record(t_s, vehicle, "LOCAL_POSITION_NED", SimpleNamespace(
             time_boot_ms=tb, x=pos[0], y=pos[1], z=pos[2], vx=vel[0], vy=vel[1], vz=vel[2])),
         _record(t_s, vehicle, "BATTERY_STATUS", SimpleNamespace(
@@ -1035,8 +1041,8 @@ def _open_mcap(path: Path, vehicle, pwm_range_us, motor_map):
         if SITL_MEASUREMENT in sitl_notes:
             stats.notes.append(
                 "SITL log: telemetry from /measurement (what the vehicle sent the companion, "
-                "as LOCAL_POSITION_NED, ATTITUDE and BATTERY_STATUS at every step; payload "
-                "announcements are not in it), motor commands from /applied"
+                "as LOCAL_POSITION_NED, ATTITUDE and BATTERY_STATUS at every step, and the "
+                "payload announcements sent with it), motor commands from /applied"
                 + ("" if SITL_APPLIED in sitl_notes else " (none in this log)")
                 + "; /truth (the plant's ground truth) not read")
         handler.finish()

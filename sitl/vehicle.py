@@ -992,7 +992,8 @@ class Vehicle:
             self.blacked = in_blackout(self.t, self.opt.link_blackouts)
             if self.blacked:
                 self.count["blackout_steps"] += 1
-            self.send_telemetry(telemetry(y, v_meas, k, self.sc, self.af.mass_kg), controls)
+            tel = telemetry(y, v_meas, k, self.sc, self.af.mass_kg)
+            self.send_telemetry(tel, controls)
             self._log("/applied", self.t, {"t_s": self.t, "u_pwm": u_pwm,
                                            "controls": controls[:N_MOTORS], "source": source})
             self._begin_period()
@@ -1004,7 +1005,7 @@ class Vehicle:
             if plant.impact(s_before, self.s):
                 self.count["impacts"] += 1
                 self._event(self.t, "impact", "hard touchdown")
-            self._log_step(s_before, y, v_meas)
+            self._log_step(s_before, y, v_meas, tel.payloads)
             self.count["steps"] += 1
         self.blacked = False                      # the end is told on every link
         completed = self.count["steps"] == n
@@ -1016,7 +1017,7 @@ class Vehicle:
         wall = time.monotonic() - wall0
         return self._finish(wall, completed)
 
-    def _log_step(self, s_k, y, v_meas) -> None:
+    def _log_step(self, s_k, y, v_meas, payloads=()) -> None:
         if self.log is None:
             return
         pos_ref, _, yaw_ref = reference_at(self.sc, self.t)
@@ -1025,8 +1026,11 @@ class Vehicle:
             "mass_kg": self.truth.mass_kg, "voltage_v": self.truth.voltage_v,
             "pwm": self.applied, "failsafe": bool(self.failsafe),
             "armed": not self.disarmed, "ref_pos_m": pos_ref, "ref_yaw_rad": float(yaw_ref)})
+        # What went on the wire this step: the noisy state, the pack voltage and the
+        # payload announcements (NAMED_VALUE_FLOAT payload_kg values, kg).
         self._log("/measurement", self.t, {"t_s": self.t, "x_paper_noisy": y,
-                                           "voltage_v": float(v_meas)})
+                                           "voltage_v": float(v_meas),
+                                           "payload_kg": [float(v) for _, v in payloads]})
 
     def _finish(self, wall_s: float, completed: bool) -> dict:
         n_rej = sum(self.rejected.values())

@@ -2,6 +2,7 @@
 vehicle, over real loopback UDP with real pymavlink on both ends."""
 from __future__ import annotations
 
+import csv
 import json
 import math
 import os
@@ -312,7 +313,7 @@ def _scenario_run(out, *extra):
     sitl = list(read_messages(out / "sitl_lpv.mcap"))
     comp = list(read_messages(out / "companion_lpv.mcap"))
     return SimpleNamespace(
-        metrics=_metrics(out)["runs"]["lpv"],
+        dir=out, metrics=_metrics(out)["runs"]["lpv"],
         truth=[m for t, _, m in sitl if t == "/truth"],
         sitl_events=[m for t, _, m in sitl if t == "/events"],
         sitl_stats=[m for t, _, m in sitl if t == "/stats"][0],
@@ -327,6 +328,24 @@ def blackout_runs(tmp_path_factory):
     return {name: _scenario_run(d / name, *extra) for name, extra in (
         ("clean", ()), ("short", ("--blackout", f"{BLACKOUT_T0_S}:0.2")),
         ("long", ("--blackout", f"{BLACKOUT_T0_S}:1.5")))}
+
+
+def test_sitl_log_replay_sees_the_payload_drop_and_finds_the_fault(blackout_runs, tmp_path):
+    """The vehicle's own log replayed (its /measurement, with the payload announcements
+    it sent, and /applied; never /truth): the mass schedule follows the announced drop
+    and the fault estimate ends on the truth, as the live companion's did."""
+    clean = blackout_runs["clean"]
+    res = subprocess.run([PY, "-m", "companion.cli", "replay", str(clean.dir / "sitl_lpv.mcap"),
+                          "--out", str(tmp_path / "r"), "--no-plot"],
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr
+    rows = list(csv.DictReader((tmp_path / "r" / "estimates.csv").open()))
+    truth = clean.truth[-1]
+    final = rows[-1]
+    assert float(final["mass_kg"]) == pytest.approx(truth["mass_kg"])
+    l_hat = [float(final[f"l_hat_{i}"]) for i in range(1, 5)]
+    assert np.allclose(l_hat, truth["fault"], atol=0.03), (l_hat, truth["fault"])
+    assert np.allclose(l_hat, clean.estimates[-1]["l_hat"], atol=0.03)
 
 
 def _z_err(run, t_from, t_to=math.inf):
