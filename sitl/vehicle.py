@@ -978,6 +978,7 @@ class Vehicle:
         wall0 = time.monotonic()
         start_wall = wall0
         self.last_companion_rx = wall0
+        step_records: list = []
         for k in range(n):
             if self.stop.flag:
                 break
@@ -994,6 +995,10 @@ class Vehicle:
                 self.count["blackout_steps"] += 1
             tel = telemetry(y, v_meas, k, self.sc, self.af.mass_kg)
             self.send_telemetry(tel, controls)
+            # The last step's records are written now, while the companion computes
+            # (off the lockstep's critical path), in the same order as before.
+            for topic, rec in step_records:
+                self._log(topic, rec["t_s"], rec)
             self._log("/applied", self.t, {"t_s": self.t, "u_pwm": u_pwm,
                                            "controls": controls[:N_MOTORS], "source": source})
             self._begin_period()
@@ -1005,8 +1010,10 @@ class Vehicle:
             if plant.impact(s_before, self.s):
                 self.count["impacts"] += 1
                 self._event(self.t, "impact", "hard touchdown")
-            self._log_step(s_before, y, v_meas, tel.payloads)
+            step_records = self._step_records(s_before, y, v_meas, tel.payloads)
             self.count["steps"] += 1
+        for topic, rec in step_records:
+            self._log(topic, rec["t_s"], rec)
         self.blacked = False                      # the end is told on every link
         completed = self.count["steps"] == n
         if completed:
@@ -1017,20 +1024,23 @@ class Vehicle:
         wall = time.monotonic() - wall0
         return self._finish(wall, completed)
 
-    def _log_step(self, s_k, y, v_meas, payloads=()) -> None:
+    def _step_records(self, s_k, y, v_meas, payloads=()) -> list:
+        """The /truth and /measurement records of the step just flown, as (topic, record),
+        built now (every array in them is a fresh one: nothing changes them later)."""
         if self.log is None:
-            return
+            return []
         pos_ref, _, yaw_ref = reference_at(self.sc, self.t)
-        self._log("/truth", self.t, {
-            "t_s": self.t, "x_paper": s_k[:N_STATES], "fault": self.truth.fault,
-            "mass_kg": self.truth.mass_kg, "voltage_v": self.truth.voltage_v,
-            "pwm": self.applied, "failsafe": bool(self.failsafe),
-            "armed": not self.disarmed, "ref_pos_m": pos_ref, "ref_yaw_rad": float(yaw_ref)})
-        # What went on the wire this step: the noisy state, the pack voltage and the
-        # payload announcements (NAMED_VALUE_FLOAT payload_kg values, kg).
-        self._log("/measurement", self.t, {"t_s": self.t, "x_paper_noisy": y,
-                                           "voltage_v": float(v_meas),
-                                           "payload_kg": [float(v) for _, v in payloads]})
+        return [
+            ("/truth", {
+                "t_s": self.t, "x_paper": s_k[:N_STATES], "fault": self.truth.fault,
+                "mass_kg": self.truth.mass_kg, "voltage_v": self.truth.voltage_v,
+                "pwm": self.applied, "failsafe": bool(self.failsafe),
+                "armed": not self.disarmed, "ref_pos_m": pos_ref,
+                "ref_yaw_rad": float(yaw_ref)}),
+            # What went on the wire this step: the noisy state, the pack voltage and the
+            # payload announcements (NAMED_VALUE_FLOAT payload_kg values, kg).
+            ("/measurement", {"t_s": self.t, "x_paper_noisy": y, "voltage_v": float(v_meas),
+                              "payload_kg": [float(v) for _, v in payloads]})]
 
     def _finish(self, wall_s: float, completed: bool) -> dict:
         n_rej = sum(self.rejected.values())
