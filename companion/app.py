@@ -189,7 +189,7 @@ def main(argv: list[str]) -> int:
     last_rx_wall = time.monotonic()
     stale = False
     carry = None               # the state before a gap, for the re-initialisation
-    rejoin = None              # (start pos, start yaw, t0, duration) after a re-init
+    rejoin = None              # (t0, duration, e0, de0, e_yaw0) after a re-init (mission.py)
     t_log = 0.0
     steps = 0
     reinits = 0
@@ -256,11 +256,13 @@ def main(argv: list[str]) -> int:
             msg = conn.recv_match(blocking=True, timeout=0.02)
             if msg is not None and guard is not None and guard.screen(msg):
                 msg = None     # counted in guard.counts; as good as nothing received
+            # Stale is judged on samples, not on datagrams: a flood of junk or of other
+            # sources' messages must not hide that the vehicle's telemetry stopped.
+            if seen_vehicle and not stale and time.monotonic() - last_rx_wall > args.stale_timeout:
+                stale, healthy = True, False
+                say(f"telemetry stale (none for {args.stale_timeout:g} s): not commanding",
+                    t_log)
             if msg is None:
-                if seen_vehicle and not stale and time.monotonic() - last_rx_wall > args.stale_timeout:
-                    stale, healthy = True, False
-                    say(f"telemetry stale (none for {args.stale_timeout:g} s): not commanding",
-                        t_log)
                 continue
             mtype = msg.get_type()
             if msg.get_msgId() == SETUP_SIGNING_ID:
@@ -298,14 +300,17 @@ def main(argv: list[str]) -> int:
             u_applied = None if applied is None else [v * pwm_max for v in applied]
             if applied is not None:
                 applied_matched += 1
+            resumed = stale
             if stale:
                 stale, healthy = False, True
-                carry, state = state, None
                 say("telemetry resumed: controller state re-initialised", t)
             dt = sample_interval(t, last_t)
-            if state is not None and dt is None:
-                # A gap (or time going back): start again, keeping what still holds.
+            if state is not None and (dt is None or resumed):
+                # A gap or a stale link: start again, keeping what still holds; time
+                # going back (the vehicle restarted): from scratch.
                 carry, state = (state if t > last_t else None), None
+                if carry is None:
+                    rejoin = None
             if state is None:
                 if carry is not None:
                     reinits += 1

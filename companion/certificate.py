@@ -212,10 +212,29 @@ def _fmt(x: float) -> str:
     return f"{x:.3g}"
 
 
+# What numpy and the model raise on a document that parses but holds absurd numbers
+# (1e308 entries, a zero or negative mass or weight): a failed check, not a traceback.
+_NUMERIC_ERRORS = (np.linalg.LinAlgError, ValueError, ZeroDivisionError, FloatingPointError,
+                   OverflowError)
+
+
 def check_document(doc: dict, gs: GainSet, name: str) -> list[Row]:
     """Checks 1-4 on a parsed gain document (`gs = parse_document(doc, path)`), one Row
     each, named `name` in the file column. Pure: check 5 needs the file system
-    (hash_row). Raises GainFileError when the document cannot be rebuilt at all."""
+    (hash_row). Raises GainFileError when the document cannot be rebuilt at all; numbers
+    the checks cannot evaluate give one failed row "certificate evaluation"."""
+    try:
+        with np.errstate(all="ignore"):
+            return _check_document(doc, gs, name)
+    except GainFileError:
+        raise
+    except _NUMERIC_ERRORS as exc:
+        text = " ".join(f"{type(exc).__name__}: {exc}".split())[:120]
+        return [Row(name, "certificate evaluation", False, f"cannot be evaluated ({text})",
+                    "consistency")]
+
+
+def _check_document(doc: dict, gs: GainSet, name: str) -> list[Row]:
     path = gs.path
     af, bat = airframe_from_doc(doc, path)
     rows = []

@@ -148,10 +148,11 @@ KIND_FIELDS = {
 # MAVLink messages passed on unchanged (the fields of KIND_FIELDS copied).
 _PASS_THROUGH = ("ATTITUDE", "LOCAL_POSITION_NED", "BATTERY_STATUS", "SYS_STATUS",
                  "NAMED_VALUE_FLOAT", "HEARTBEAT", "STATUSTEXT")
-# ... and, besides: the vehicle's report of the command it applied (sitl/vehicle.py sends
-# it; companion/link.py matches it to its sample by time_usec == 1000 time_boot_ms, so
-# an autopilot's own group-0 controls, attitude and thrust in [-1, 1] on PX4, neither
-# match nor pass its checks in practice).
+# ... and, in this project's own MCAP logs only: the vehicle's report of the command it
+# applied (sitl/vehicle.py sends it; companion/link.py matches it to its sample by
+# time_usec == 1000 time_boot_ms). Not from a tlog: there an autopilot's own group-0
+# ACTUATOR_CONTROL_TARGET (PX4: roll, pitch, yaw, thrust) must never be taken for
+# motor outputs, and nothing tells a tlog of this SITL from one of PX4 for sure.
 _MAV_PASS_THROUGH = _PASS_THROUGH + ("ACTUATOR_CONTROL_TARGET",)
 
 
@@ -804,7 +805,7 @@ def _tlog_events(conn, path: Path, tail: dict[str, int], vehicle: tuple[int, int
 
 # The MAVLink types `_MavlinkHandler` converts (the others only count, and give their
 # time_boot_ms to the restart rule).
-_TLOG_DECODED = frozenset(_MAV_PASS_THROUGH) | {"GLOBAL_POSITION_INT", "SERVO_OUTPUT_RAW"}
+_TLOG_DECODED = frozenset(_PASS_THROUGH) | {"GLOBAL_POSITION_INT", "SERVO_OUTPUT_RAW"}
 
 
 def _open_tlog(path: Path, vehicle, pwm_range_us, motor_map):
@@ -823,7 +824,7 @@ def _open_tlog(path: Path, vehicle, pwm_range_us, motor_map):
     else:
         conn.close()
         raise LogError(f"{path}: no valid MAVLink message: not a MCAP, tlog or ULog file")
-    handler = _MavlinkHandler(stats, motor_map, pwm_range_us, _MAV_PASS_THROUGH)
+    handler = _MavlinkHandler(stats, motor_map, pwm_range_us, _PASS_THROUGH)
 
     def records() -> Iterator[Record]:
         clock = _Clock(relative=True)

@@ -33,22 +33,22 @@ class DatagramFraming:
 
     def __init__(self, conn):
         self.conn = conn
-        self.mav = conn.mav
-        self.expected0 = self.mav.expected_length      # the parser's state when empty
+        self.expected0 = conn.mav.expected_length      # the parser's state when empty
         self.frames = 0                                # frames taken from this datagram
         self.counts = {k: 0 for k in KINDS}
 
     def _drop_buffer(self, why: str) -> None:
         self.counts[why] += 1
-        mav = self.mav
+        mav = self.conn.mav
         mav.buf = bytearray()
         mav.buf_index = 0
         mav.expected_length = self.expected0
 
     def recv_msg(self):
-        conn, mav = self.conn, self.mav
+        conn = self.conn
         conn.pre_message()
         while True:
+            mav = conn.mav           # auto_mavlink_version may replace it (MAVLink 1 -> 2)
             if mav.buf_len() > 0:
                 if self.frames >= MAX_FRAMES_PER_DATAGRAM:
                     self._drop_buffer("frames beyond cap")
@@ -67,6 +67,7 @@ class DatagramFraming:
                 continue
             if conn.first_byte:
                 conn.auto_mavlink_version(data)
+                mav = conn.mav
             self.frames = 0
             m = mav.parse_char(data)
             if m is not None:

@@ -53,7 +53,8 @@ with equal effectiveness on all motors the design model splits, in the input bas
 wrench channels, into the x, y, z and psi channels, and the optimum over block-diagonal
 X, W and block-structured Y is the optimum of the full problem (a symmetry argument, not
 an approximation). For scenario 2 that is LMIs of size 12, 12, 9 and 8 instead of ten of
-size 41: well under a second instead of 15-20 s, with the same objective.
+size 41: about a second (0.97 s common, 1.03 s paper in BENCHMARKS.md) instead of
+17-35 s, with the same objective.
 
 Solver: cvxpy with CLARABEL. This module is never imported by `companion`.
 """

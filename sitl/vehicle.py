@@ -45,7 +45,9 @@ Applied command: what an autopilot's own actuator-output log holds, not ground t
     before it (the initial hover trim). The MCAP log holds the same as "/applied":
     {t_s = t_k, u_pwm (4), controls (4, in [0, 1]), source}, source "companion" (a
     command of the companion took effect in the period), "hold" (the previous command
-    held: none arrived, or before the first) or "failsafe" (the fallback, or disarmed);
+    held: none arrived, or before the first), "stabilise" (no command for the hold
+    timeout: the vehicle's own law at its altitude) or "failsafe" (the fallback
+    descending, or disarmed);
     with several in one period, the last one's.
 
 Link blackout (--link-blackout T0:DURATION, sim seconds, repeatable; fault injection for

@@ -132,3 +132,22 @@ def test_missing_file_raises_one_line_naming_it(tmp_path):
     with pytest.raises(GainFileError, match="no such file") as exc:
         certificate.certify_file(path)
     assert str(path) in str(exc.value)
+
+
+@pytest.mark.parametrize("change", [
+    lambda d: d["vertices"][1]["F_obs"][2].__setitem__(0, 1e308),
+    lambda d: d["vertices"][0]["X"][0].__setitem__(0, 1e308),
+    lambda d: d["vertices"][1]["eff"].__setitem__(0, 1e308),
+    lambda d: d["Q"].__setitem__(0, -1.0),
+    lambda d: d["vertices"][0].__setitem__("mass_kg", -0.0),
+])
+def test_absurd_numbers_fail_the_certificate_instead_of_raising(gain_copy, change):
+    """A file that parses but holds numbers numpy cannot work with (found by mutating a
+    shipped file): a failed report, which the companion refuses in one line."""
+    edit(gain_copy, change)
+    try:
+        report = certificate.certify_file(gain_copy)
+    except GainFileError as exc:                 # refused while parsing: also one line
+        assert str(gain_copy) in str(exc) and "\n" not in str(exc)
+        return
+    assert not report.ok and "\n" not in report.reason

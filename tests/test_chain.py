@@ -248,8 +248,11 @@ def test_kill_companion_triggers_failsafe_and_leaves_a_readable_log(tmp_path):
     assert killed_at > 0
 
 
-def test_companion_notices_stale_telemetry_and_recovers(tmp_path):
-    # A scripted vehicle: heartbeat and telemetry, a 0.8 s silence, telemetry again.
+@pytest.mark.parametrize("restart", [False, True])
+def test_companion_notices_stale_telemetry_and_recovers(tmp_path, restart):
+    """A scripted vehicle: heartbeat and telemetry, a 0.8 s silence, telemetry again: on
+    the same time line (a link gap: the controller state is re-initialised keeping what
+    still holds, and rejoins), or from time 0 (the vehicle restarted: from scratch)."""
     port = free_udp_port()
     veh = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=1,
                                      source_component=1, dialect="common")
@@ -268,6 +271,8 @@ def test_companion_notices_stale_telemetry_and_recovers(tmp_path):
         while time.monotonic() - start < 3.0:
             el = time.monotonic() - start
             phase = "before" if el < 1.0 else ("during" if el < 1.8 else "after")
+            if restart and phase == "after" and t_ms > 500:
+                t_ms = 0                 # rebooted: its clock starts again
             if phase != "during":
                 t_ms += 10
                 veh.mav.local_position_ned_send(t_ms, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0)
@@ -290,6 +295,13 @@ def test_companion_notices_stale_telemetry_and_recovers(tmp_path):
     assert "telemetry stale" in err and "telemetry resumed" in err
     assert got["before"] > 20 and got["after"] > 20
     assert got["during"] <= 2            # at most what was in flight when it stopped
+    events = [m for t, _, m in read_messages(tmp_path / "c.mcap") if t == "/events"]
+    reinits = [e for e in events if e["kind"] == "reinit"]
+    rejoins = [e for e in events if "rejoining" in e["text"]]
+    if restart:
+        assert reinits == [] and rejoins == []      # nothing carried over a reboot
+    else:
+        assert len(reinits) == 1 and len(rejoins) == 1
 
 
 # --------------------------------------------------------------------------- blackouts
