@@ -370,6 +370,7 @@ def main(argv: list[str]) -> int:
             stats = {"steps": steps, "received": asm.counts, "rejected": asm.rejected,
                      "other_sources": sum(other_sources.values()),
                      "rejections": rejections(), "reinits": reinits,
+                     "timeline_resets": asm.timeline_resets,
                      "applied_matched": applied_matched, "applied_late": asm.applied_late}
             if setup_signing_refused:
                 stats["setup_signing_refused"] = setup_signing_refused

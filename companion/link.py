@@ -23,7 +23,7 @@ Time: a sample is taken when it is later than the last accepted one by at most
 timestamp not increasing": duplicates, reordering, stalls; "attitude timestamp jumped
 ahead"). When TIMELINE_SWITCH refused samples in a row agree among themselves (each
 later than the one before, by at most MAX_SAMPLE_GAP_S), theirs becomes the time line
-("attitude time line reset"): an autopilot restart, or the link back after a gap longer
+(counted in `timeline_resets`; not a rejection): an autopilot restart, or the link back after a gap longer
 than MAX_SAMPLE_GAP_S, costs that many samples, and a stray sample stamped in the
 future (one ATTITUDE forged or corrupted, which used to lock every genuine sample after
 it out) is refused without disturbing the genuine ones.
@@ -83,6 +83,7 @@ class TelemetryAssembler:
     max_jump_s: float = MAX_SAMPLE_GAP_S   # a sample further ahead waits for confirmation
     other_t_s: float = math.nan     # last sample of a time line other than the accepted one
     other_run: int = 0              # how many consistent samples it has had in a row
+    timeline_resets: int = 0        # new time lines followed (see the module docstring)
     applied_usec: int = -1      # time_usec of the stored applied-command report
     applied_stored: tuple | None = None
     applied_norm: tuple | None = None   # the report matched to the last sample, or None
@@ -138,7 +139,7 @@ class TelemetryAssembler:
                 # A time line of its own: the vehicle restarted, the link came back after
                 # a long gap, or the accepted line was a stray sample. Follow it (the
                 # shell re-initialises its state on the jump).
-                self._reject("attitude time line reset")
+                self.timeline_resets += 1
                 self.last_att_ms = -1
             self.other_run = 0
             usec = 1000 * int(m.time_boot_ms)

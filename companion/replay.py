@@ -189,6 +189,7 @@ def replay(log_path: Path, args, estimate_only: bool = True) -> tuple[dict, list
     u_reported = False         # u_applied is the vehicle's report (MOTORS), not a command
     reports_matched = 0        # samples with the vehicle's applied-command report
     rejected_before: dict[str, int] = {}   # the assemblers' rejections before a restart
+    resets_before = 0                      # ... and their time-line resets
     for rec in records:
         kind = rec.kind
         if kind == "MOTORS":
@@ -205,6 +206,7 @@ def replay(log_path: Path, args, estimate_only: bool = True) -> tuple[dict, list
             restarts += 1
             for why, n in asm.rejected.items():      # kept over the new assembler
                 rejected_before[why] = rejected_before.get(why, 0) + n
+            resets_before += asm.timeline_resets
             asm = TelemetryAssembler()
             on_message = asm.on_message
             state = carry = None
@@ -295,6 +297,7 @@ def replay(log_path: Path, args, estimate_only: bool = True) -> tuple[dict, list
                        "voltage map only"),
         "rejected": {why: rejected_before.get(why, 0) + asm.rejected.get(why, 0)
                      for why in {**rejected_before, **asm.rejected}},
+        "timeline_resets": resets_before + asm.timeline_resets,
         "controller": controller, "gains": str(gains_path), "payload_kg": payload,
         "pwm_range_us": list(args.pwm_range_us), "motor_map": list(args.motor_map),
         "notes": list(stats.notes) + [

@@ -515,14 +515,14 @@ def test_time_line_rules_of_the_assembler():
     got = [a.on_message("ATTITUDE", _att(t0 + 10 * k)) for k in range(2 * TIMELINE_SWITCH)]
     assert [m is not None for m in got] == [False] * (TIMELINE_SWITCH - 1) + \
         [True] * (TIMELINE_SWITCH + 1)
-    assert a.rejected["attitude time line reset"] == 1
+    assert a.timeline_resets == 1
     assert a.rejected["attitude timestamp jumped ahead"] == 1 + TIMELINE_SWITCH - 1
     # An autopilot restart (time back to 0), likewise.
     got = [a.on_message("ATTITUDE", _att(10 * k)) for k in range(2 * TIMELINE_SWITCH)]
     assert sum(m is not None for m in got) == TIMELINE_SWITCH + 1
-    assert a.rejected["attitude time line reset"] == 2
+    assert a.timeline_resets == 2
     # A stalled clock (the same stamp again and again) never becomes a time line.
     b = TelemetryAssembler()
     b.on_message("ATTITUDE", _att(5000))
     assert all(b.on_message("ATTITUDE", _att(4000)) is None for _ in range(5 * TIMELINE_SWITCH))
-    assert "attitude time line reset" not in b.rejected
+    assert b.timeline_resets == 0

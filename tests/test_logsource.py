@@ -605,10 +605,9 @@ def test_records_feed_the_telemetry_assembler(which, dronekit, px4):
     asm, meas, rejected = TelemetryAssembler(), [], 0
 
     def refused(a) -> int:
-        # samples refused ("attitude ..." kinds); a sample that starts a new time line
-        # is counted as a "time line reset" only, and is taken
-        resets = a.rejected.get("attitude time line reset", 0)
-        return sum(v for k, v in a.rejected.items() if k.startswith("attitude")) - resets
+        # samples refused ("attitude ..." kinds); one that starts a new time line is
+        # taken (counted in timeline_resets)
+        return sum(v for k, v in a.rejected.items() if k.startswith("attitude"))
     for r in records:
         if r.kind == "RESTART":
             rejected += refused(asm)

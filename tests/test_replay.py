@@ -62,11 +62,10 @@ def test_real_ardupilot_tlog_replays(tmp_path, shared_data):
     assert s["messages_bad"] > 0 and s["restarts"] >= 1
     assert s["vehicle"] == [1, 1] and s["other_sources"]
     # Every sample is one accepted ATTITUDE of the vehicle: those the assembler refused
-    # are counted by kind; a sample that starts a new time line is counted as a "time
-    # line reset" only, and is taken.
+    # are counted by kind (a sample that starts a new time line is taken, and counted
+    # in timeline_resets, not as refused).
     rej = s["rejected"]
-    resets = rej.get("attitude time line reset", 0)
-    refused = sum(v for k, v in rej.items() if k.startswith("attitude")) - resets
+    refused = sum(v for k, v in rej.items() if k.startswith("attitude"))
     assert s["samples"] == s["messages_used"]["ATTITUDE"] - refused
     # A 3S pack sagging to ~8.4 V is far below the map's range: flagged, and clamped.
     assert s["time_out_of_range_s"] > 0 and s["effectiveness"]["min"] >= 0.4 - 1e-12
