@@ -353,14 +353,19 @@ def companion_hostile(kind: str, rng: np.random.Generator, ctx: VehicleStep) -> 
     if kind in ("mavlink1", "signed"):
         inner = ["wrong_source", "non_finite", "time_back", "time_stall", "battery"][
             int(rng.integers(0, 5))]
-        m, src, expect, sub = _companion_message(inner, rng, ctx)
-        if kind == "mavlink1":
-            data = pack(m, src, ctx.seq, mavlink1=True)
-        else:
-            data = pack(m, src, ctx.seq, **_sign_random(rng))
-        return [Hostile(kind, f"{inner} {sub}", data, expect)]
+        return [_repacked(kind, inner, *_companion_message(inner, rng, ctx), rng, ctx)]
     m, src, expect, sub = _companion_message(kind, rng, ctx)
     return [Hostile(kind, sub, pack(m, src, ctx.seq), expect)]
+
+
+def _repacked(kind: str, inner: str, m, src, expect, sub: str, rng, ctx) -> Hostile:
+    """The message of an `inner` kind sent as MAVLink 1 or signed (kind "mavlink1" or
+    "signed", when signing is off), with the rejection the inner kind expects."""
+    if kind == "mavlink1":
+        data = pack(m, src, ctx.seq, mavlink1=True)
+    else:
+        data = pack(m, src, ctx.seq, **_sign_random(rng))
+    return Hostile(kind, f"{inner} {sub}", data, expect)
 
 
 def _oversized(rng, frame: bytes) -> Hostile:
@@ -454,12 +459,7 @@ def sitl_hostile(kind: str, rng: np.random.Generator, ctx: CommandStep) -> list[
     if kind in ("mavlink1", "signed"):
         inner = ["non_finite", "bad_command", "time_back", "time_forward"][
             int(rng.integers(0, 4))]
-        m, src, expect, sub = _sitl_message(inner, rng, ctx)
-        if kind == "mavlink1":
-            data = pack(m, src, ctx.seq, mavlink1=True)
-        else:
-            data = pack(m, src, ctx.seq, **_sign_random(rng))
-        return [Hostile(kind, f"{inner} {sub}", data, expect)]
+        return [_repacked(kind, inner, *_sitl_message(inner, rng, ctx), rng, ctx)]
     m, src, expect, sub = _sitl_message(kind, rng, ctx)
     return [Hostile(kind, sub, pack(m, src, ctx.seq), expect)]
 
