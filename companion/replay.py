@@ -31,17 +31,23 @@ import argparse
 import csv
 import json
 import math
+import os
+import pickle
+import signal
+import struct
 import sys
 import time
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 
 from .config import (ConfigError, DEFAULT_AIRFRAME, DEFAULT_CONTROLLER, load_airframe,
                      load_controller)
-from .control import Setpoint, control_step, estimate_step, initial_state, make_params
+from .control import Measurement, Setpoint, control_step, estimate_step, initial_state, make_params
 from .gainfile import load_gains, shipped_gain_files
 from .link import TelemetryAssembler, sample_interval
+from .logsource import LogError
 from .mcaplog import McapLog
 
 DEFAULT_GAINS = "scenario2.json"
@@ -89,6 +95,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--vehicle", type=int, nargs=2, default=None, metavar=("SYS", "COMP"),
                     help="vehicle to follow in a log with several (default: most heartbeats)")
     ap.add_argument("--no-plot", action="store_true")
+    ap.add_argument("--reader", choices=("auto", "on", "off"), default="auto",
+                    help="read the log in a second process, overlapping the estimation: "
+                         "auto (on with two cores or more, for logs of 256 KB and over), on, "
+                         "off; the results are the same")
     return ap
 
 
@@ -119,31 +129,259 @@ def _resolve_gains(arg: Path | None, own: dict) -> Path:
 
 
 class Progress:
-    """A one-line progress bar on a terminal (stderr), silent otherwise."""
+    """A one-line progress bar on a terminal (stderr), silent otherwise, and silent for
+    replays that take under a second. `total_s`: the log's span (`log_span`), 0 when it
+    is not known: then the line counts the log time done instead."""
 
-    def __init__(self, total_s: float):
+    def __init__(self, total_s: float, enabled: bool | None = None):
         self.total = total_s
-        self.on = sys.stderr.isatty() and total_s > 0
-        self.last = 0.0
+        self.on = sys.stderr.isatty() if enabled is None else enabled
+        self.start = time.monotonic()
+        self.next = self.start + 1.0
+        self.t0: float | None = None
+        self.drawn = False
 
     def update(self, t_s: float) -> None:
-        now = time.monotonic()
-        if not self.on or now - self.last < 0.2:
+        if self.t0 is None:
+            self.t0 = t_s
+        if not self.on:
             return
-        self.last = now
-        frac = min(1.0, max(0.0, t_s / self.total))
-        bar = "#" * int(frac * 40)
-        print(f"\rreplay [{bar:<40s}] {100 * frac:5.1f} %", end="", file=sys.stderr)
+        now = time.monotonic()
+        if now < self.next:
+            return
+        self.next = now + 0.2
+        done = t_s - self.t0
+        if self.total > 0:
+            frac = min(1.0, max(0.0, done / self.total))
+            line = f"replay [{'#' * int(frac * 40):<40s}] {100 * frac:5.1f} %"
+        else:
+            line = f"replay: {done:9.1f} s of log"
+        print(f"\r{line}", end="", file=sys.stderr, flush=True)
+        self.drawn = True
 
     def done(self) -> None:
-        if self.on:
-            print(f"\rreplay [{'#' * 40}] 100.0 %", file=sys.stderr)
+        if self.drawn:
+            line = f"replay [{'#' * 40}] 100.0 %" if self.total > 0 else "replay: done"
+            print(f"\r{line}", file=sys.stderr, flush=True)
 
 
-def replay(log_path: Path, args, estimate_only: bool = True) -> tuple[dict, list[dict]]:
+def log_span(path: Path, fmt: str) -> float:
+    """The log's time span, s, from what can be read without reading the log: an MCAP's
+    summary statistics, a tlog's first and last record timestamps; 0 when not known
+    (a cut file, another format). Used only for the progress bar."""
+    try:
+        with path.open("rb") as fh:
+            if fmt == "mcap":
+                from mcap.reader import make_reader
+                st = make_reader(fh).get_summary().statistics
+                return max(0.0, (st.message_end_time - st.message_start_time) / 1e9)
+            if fmt == "tlog":
+                first = int.from_bytes(fh.read(8), "big")
+                size = fh.seek(0, os.SEEK_END)
+                tail_at = max(0, size - 4096)
+                fh.seek(tail_at)
+                tail = fh.read()
+                # the last record: [8-byte time][frame] ending exactly at the end
+                for p in range(len(tail) - 8 - 8, -1, -1):
+                    stx = tail[p + 8]
+                    if stx == 0xFE:
+                        n = 8 + tail[p + 9]
+                    elif stx == 0xFD and p + 10 < len(tail):
+                        n = 12 + tail[p + 9] + (13 if tail[p + 10] & 1 else 0)
+                    else:
+                        continue
+                    if p + 8 + n == len(tail):
+                        last = int.from_bytes(tail[p:p + 8], "big")
+                        if 0 <= last - first <= 10 * 86400 * 1_000_000:
+                            return (last - first) / 1e6
+                return 0.0
+    except Exception:           # noqa: BLE001 - no span, no bar: the replay goes on
+        return 0.0
+    return 0.0
+
+
+# --------------------------------------------------------------------------- the samples
+#
+# Replay is two stages: the records of the log through the telemetry assembler, giving
+# the samples with the command that drove the motors over the period each ends
+# (`_sample_stream`), then the estimator over the samples (`replay`). With two cores the
+# first stage runs in a child process (`_forked_stream`) and hands its samples over a
+# pipe as float64 (bit for bit the same numbers), so the reading and the estimation
+# overlap; the samples, and so every estimate, are the same either way.
+
+_SAMPLE = struct.Struct("<23d")     # t_log, t_s, x (12), voltage, payload, inputs (4), flags
+_BATCH = 512                        # samples per hand-over
+_FORK_MIN_BYTES = 256 * 1024        # smaller logs are read inline (a fork costs more)
+
+
+def _sample_stream(records, pwm_max: float, tally: dict) -> Iterator[tuple]:
+    """(t_log, meas, inputs (PWM, 4 floats), known, reported, restarted) per sample of
+    the records: `inputs` is the vehicle's applied-command report matched to the sample
+    (reported), else the last logged command or motor outputs; `known` whether all four
+    are finite; `restarted` whether the autopilot restarted since the previous sample.
+    Counts into `tally`: restarts, reports_matched, rejected, timeline_resets."""
+    asm = TelemetryAssembler()
+    on_message = asm.on_message
+    u_applied = [math.nan] * 4     # the command that drove the motors (PWM), as floats
+    u_known = False                # ... and whether all four are finite
+    u_reported = False             # u_applied is the vehicle's report (MOTORS), not a command
+    restarted = False
+    rejected = tally["rejected"]
+    for rec in records:
+        kind = rec.kind
+        if kind == "MOTORS":
+            u_applied = [float(v) * pwm_max for v in rec.data.norm]
+            u_known = all(map(math.isfinite, u_applied))
+            u_reported = True
+            continue
+        if kind == "COMMAND":
+            u_applied = [float(v) for v in rec.data.u_pwm]
+            u_known = all(map(math.isfinite, u_applied))
+            u_reported = False
+            continue
+        if kind == "RESTART":
+            tally["restarts"] += 1
+            for why, n in asm.rejected.items():      # kept over the new assembler
+                rejected[why] = rejected.get(why, 0) + n
+            tally["timeline_resets"] += asm.timeline_resets
+            asm = TelemetryAssembler()
+            on_message = asm.on_message
+            restarted = True
+            continue
+        meas = on_message(kind, rec.data)
+        if meas is None:
+            continue
+        # The vehicle's report of the command it applied over the period ending at this
+        # sample (ACTUATOR_CONTROL_TARGET, matched by the assembler, as live), else the
+        # log's: the autopilot's outputs (foreign logs) or the companion's command.
+        applied = asm.applied_norm
+        if applied is not None:
+            tally["reports_matched"] += 1
+            yield (float(rec.t_s), meas, [v * pwm_max for v in applied], True, True,
+                   restarted)
+        else:
+            yield float(rec.t_s), meas, u_applied, u_known, u_reported, restarted
+        restarted = False
+    for why, n in asm.rejected.items():
+        rejected[why] = rejected.get(why, 0) + n
+    tally["timeline_resets"] += asm.timeline_resets
+
+
+def _write_frame(fd: int, tag: bytes, payload: bytes) -> None:
+    data = tag + len(payload).to_bytes(8, "little") + payload
+    view = memoryview(data)
+    while view:
+        view = view[os.write(fd, view):]
+
+
+def _child(records, stats, pwm_max: float, fd: int) -> None:
+    """The first stage in the child: samples to the pipe in batches, then the counts."""
+    tally = _new_tally()
+    pack = _SAMPLE.pack
+    batch: list[bytes] = []
+    try:
+        for t_log, meas, inputs, known, reported, restarted in _sample_stream(
+                records, pwm_max, tally):
+            batch.append(pack(t_log, meas.t_s, *meas.x.tolist(), meas.voltage_v,
+                              meas.payload_kg, *inputs, known, reported, restarted))
+            if len(batch) == _BATCH:
+                _write_frame(fd, b"S", b"".join(batch))
+                batch = []
+        if batch:
+            _write_frame(fd, b"S", b"".join(batch))
+        _write_frame(fd, b"E", pickle.dumps((stats, tally)))
+    except Exception as exc:    # noqa: BLE001 - handed to the parent, which raises it
+        _write_frame(fd, b"X", pickle.dumps((isinstance(exc, ConfigError),
+                                             f"{type(exc).__name__}: {exc}"
+                                             if not isinstance(exc, ConfigError) else str(exc))))
+
+
+def _read_exact(fh, n: int) -> bytes:
+    data = fh.read(n)
+    if len(data) != n:
+        raise RuntimeError("the log reader process ended without finishing")
+    return data
+
+
+def _forked_stream(records, stats, pwm_max: float, tally: dict, done: dict
+                   ) -> Iterator[tuple]:
+    """`_sample_stream` run in a child process (fork), its samples read back here; at
+    the end `stats` and `tally` are updated with the child's counts and done["ok"] set."""
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:                                       # the child
+        code = 1
+        try:
+            os.close(r)
+            _child(records, stats, pwm_max, w)
+            os.close(w)
+            code = 0
+        finally:
+            os._exit(code)
+    os.close(w)
+    fh = os.fdopen(r, "rb", buffering=1 << 20)
+    new = object.__new__
+    x_slice = slice(2, 14)
+    try:
+        while True:
+            head = _read_exact(fh, 9)
+            payload = _read_exact(fh, int.from_bytes(head[1:], "little"))
+            tag = head[:1]
+            if tag == b"S":
+                arr = np.frombuffer(bytearray(payload), dtype="<f8").reshape(-1, 23)
+                xs = arr[:, x_slice]
+                for i, row in enumerate(arr.tolist()):
+                    meas = new(Measurement)
+                    meas.__dict__.update(t_s=row[1], x=xs[i], voltage_v=row[14],
+                                         payload_kg=row[15])
+                    yield (row[0], meas, row[16:20], row[20] != 0.0, row[21] != 0.0,
+                           row[22] != 0.0)
+            elif tag == b"E":
+                child_stats, child_tally = pickle.loads(payload)
+                stats.__dict__.update(child_stats.__dict__)
+                tally.update(child_tally)
+                done["ok"] = True
+                return
+            else:
+                is_config, message = pickle.loads(payload)
+                raise (LogError if is_config else RuntimeError)(message)
+    finally:
+        fh.close()
+        try:
+            if not done.get("ok"):
+                os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        os.waitpid(pid, 0)
+
+
+def _new_tally() -> dict:
+    return {"restarts": 0, "reports_matched": 0, "rejected": {}, "timeline_resets": 0}
+
+
+def _use_process(mode: str, log_path: Path) -> bool:
+    if mode == "off" or not hasattr(os, "fork"):
+        return False
+    if mode == "on":
+        return True
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cpus = os.cpu_count() or 1
+    try:
+        big = log_path.stat().st_size >= _FORK_MIN_BYTES
+    except OSError:
+        big = False
+    return cpus >= 2 and big
+
+
+def replay(log_path: Path, args, estimate_only: bool = True, reader: str = "auto"
+           ) -> tuple[dict, list[dict]]:
     """Run the estimator over the log; returns (summary, rows). `estimate_only=False`
     takes the whole control step at every sample (the same estimates, slower: the
-    reference the estimate-only path is tested against)."""
+    reference the estimate-only path is tested against). `reader`: "auto" reads the log
+    in a child process on a machine with two cores or more (logs of 256 KB and over),
+    "on" always, "off" never; the samples, and so the results, are the same."""
     from .logsource import open_log
     own = _own_config(log_path)
     controller = args.controller or own.get("controller") or "lpv"
@@ -162,20 +400,22 @@ def replay(log_path: Path, args, estimate_only: bool = True) -> tuple[dict, list
     records, stats = open_log(log_path, vehicle=tuple(args.vehicle) if args.vehicle else None,
                               pwm_range_us=tuple(args.pwm_range_us),
                               motor_map=tuple(args.motor_map))
-    progress = Progress(getattr(stats, "duration_s", 0.0) or 0.0)
-    asm = TelemetryAssembler()
-    on_message = asm.on_message
+    progress = Progress(log_span(log_path, stats.format) or float(stats.duration_s or 0.0))
+    tally = _new_tally()
+    forked = _use_process(reader, log_path)
+    if forked:
+        stream = _forked_stream(records, stats, pwm_max, tally, {})
+    else:
+        stream = _sample_stream(records, pwm_max, tally)
     band = ctrl.detection.band
     state = None
     last_t = math.nan          # vehicle time of the previous sample
     last_log_t = math.nan      # log time of the previous sample
-    u_applied = [math.nan] * 4     # the command that drove the motors (PWM), as floats
-    u_known = False                # ... and whether all four are finite
     no_input = [math.nan] * 4
-    rows: list[dict] = []
+    out_rows: list[tuple] = []
+    keep = out_rows.append
     gaps: list[list[float]] = []
     detections: list[dict] = []
-    restarts = 0
     skipped_no_input = 0
     out_of_range_s = 0.0
     was_detected = False
@@ -186,94 +426,64 @@ def replay(log_path: Path, args, estimate_only: bool = True) -> tuple[dict, list
     # the estimates and the state are those of control_step at every step.
     anchor = carry = None
     pending: list[tuple] = []
-    u_reported = False         # u_applied is the vehicle's report (MOTORS), not a command
-    reports_matched = 0        # samples with the vehicle's applied-command report
-    rejected_before: dict[str, int] = {}   # the assemblers' rejections before a restart
-    resets_before = 0                      # ... and their time-line resets
-    for rec in records:
-        kind = rec.kind
-        if kind == "MOTORS":
-            u_applied = [float(v) * pwm_max for v in rec.data.norm]
-            u_known = all(map(math.isfinite, u_applied))
-            u_reported = True
-            continue
-        if kind == "COMMAND":
-            u_applied = [float(v) for v in rec.data.u_pwm]
-            u_known = all(map(math.isfinite, u_applied))
-            u_reported = False
-            continue
-        if kind == "RESTART":
-            restarts += 1
-            for why, n in asm.rejected.items():      # kept over the new assembler
-                rejected_before[why] = rejected_before.get(why, 0) + n
-            resets_before += asm.timeline_resets
-            asm = TelemetryAssembler()
-            on_message = asm.on_message
-            state = carry = None
-            continue
-        meas = on_message(kind, rec.data)
-        if meas is None:
-            continue
-        t_log = float(rec.t_s)
-        progress.update(t_log)
-        # The vehicle's report of the command it applied over the period ending at this
-        # sample (ACTUATOR_CONTROL_TARGET, matched by the assembler, as live), else the
-        # log's: the autopilot's outputs (foreign logs) or the companion's command.
-        applied = getattr(asm, "applied_norm", None)
-        if applied is not None:
-            inputs = [v * pwm_max for v in applied]
-            known, reported = True, True
-            reports_matched += 1
-        else:
-            inputs, known, reported = u_applied, u_known, u_reported
-        dt = sample_interval(meas.t_s, last_t)
-        if state is not None and dt is None:
-            # A gap (or time going back): start again keeping what still holds, as the
-            # live companion does (control.initial_state's carry).
-            carry, state = (state if meas.t_s > last_t else None), None
-        if state is None:
-            state = anchor = initial_state(params, meas, carry=carry,
-                                           u_applied=inputs if reported and known else None)
-            carry = None
-            pending = []
-            dt = dt_nom
-            was_detected = False
-        last_t = meas.t_s
-        if t_log - last_log_t > GAP_S:             # False while last_log_t is NaN
-            gaps.append([last_log_t, t_log])
-        if not known:
-            inputs = no_input
-            skipped_no_input += 1
-        if estimate_only and (known or state.steps == 0):
-            out, state = estimate_step(state, meas, params, dt, inputs)
-            pending.append((meas, dt, inputs))
-        else:
-            if pending:
-                state = anchor
-                for args_k in pending:
-                    _, state = control_step(state, args_k[0], _hold(args_k[0]), params,
-                                            args_k[1], u_applied=args_k[2])
+    try:
+        for n, (t_log, meas, inputs, known, reported, restarted) in enumerate(stream):
+            if restarted:
+                state = carry = None
+            if not n & 255:
+                progress.update(t_log)
+            dt = sample_interval(meas.t_s, last_t)
+            if state is not None and dt is None:
+                # A gap (or time going back): start again keeping what still holds, as
+                # the live companion does (control.initial_state's carry).
+                carry, state = (state if meas.t_s > last_t else None), None
+            if state is None:
+                state = anchor = initial_state(params, meas, carry=carry,
+                                               u_applied=inputs if reported and known else None)
+                carry = None
                 pending = []
-            out, state = control_step(state, meas, _hold(meas), params, dt, u_applied=inputs)
-            anchor = state
-        if out.eff_v_outside:
-            out_of_range_s += dt
-        detected = out.detected
-        if detected and not was_detected:
-            l_hat = out.l_hat.tolist()
-            detections.append({"t_s": t_log, "l_hat": l_hat,
-                               "motors": [i + 1 for i, v in enumerate(l_hat)
-                                          if abs(v - 1.0) > band]})
-        was_detected = detected
-        rows.append({"t_s": t_log, "vehicle_t_s": meas.t_s, "voltage_v": out.voltage_v,
-                     "eff_v": out.eff_v, "eff_v_outside": out.eff_v_outside,
-                     "l_hat": out.l_hat.tolist(), "mass_kg": out.mass_kg,
-                     "mass_est_kg": out.mass_est_kg, "detected": detected,
-                     "inputs_known": known, "x_hat": out.x_hat.tolist()})
-        last_log_t = t_log
+                dt = dt_nom
+                was_detected = False
+            last_t = meas.t_s
+            if t_log - last_log_t > GAP_S:             # False while last_log_t is NaN
+                gaps.append([last_log_t, t_log])
+            if not known:
+                inputs = no_input
+                skipped_no_input += 1
+            if estimate_only and (known or state.steps == 0):
+                out, state = estimate_step(state, meas, params, dt, inputs)
+                pending.append((meas, dt, inputs))
+            else:
+                if pending:
+                    state = anchor
+                    for args_k in pending:
+                        _, state = control_step(state, args_k[0], _hold(args_k[0]), params,
+                                                args_k[1], u_applied=args_k[2])
+                    pending = []
+                out, state = control_step(state, meas, _hold(meas), params, dt,
+                                          u_applied=inputs)
+                anchor = state
+            outside = out.eff_v_outside
+            if outside:
+                out_of_range_s += dt
+            detected = out.detected
+            if detected and not was_detected:
+                l_hat = out.l_hat.tolist()
+                detections.append({"t_s": t_log, "l_hat": l_hat,
+                                   "motors": [i + 1 for i, v in enumerate(l_hat)
+                                              if abs(v - 1.0) > band]})
+            was_detected = detected
+            keep((t_log, meas.t_s, out.voltage_v, out.eff_v, outside, out.l_hat, out.mass_kg,
+                  out.mass_est_kg, detected, known, out.x_hat))
+            last_log_t = t_log
+    finally:
+        close = getattr(stream, "close", None)
+        if close is not None:
+            close()
     progress.done()
-
-    eff = np.array([r["eff_v"] for r in rows]) if rows else np.array([])
+    rows = _rows(out_rows)
+    reports_matched = tally["reports_matched"]
+    eff = np.array([r[3] for r in out_rows]) if out_rows else np.array([])
     has_outputs = bool(stats.has_motor_outputs) or reports_matched > 0
     summary = {
         "log": str(log_path), "format": stats.format,
@@ -282,7 +492,7 @@ def replay(log_path: Path, args, estimate_only: bool = True) -> tuple[dict, list
         "messages_used": dict(stats.messages_used), "messages_bad": stats.messages_bad,
         "messages_ignored": dict(stats.ignored), "other_sources": dict(stats.other_sources),
         "vehicle": list(stats.vehicle) if stats.vehicle else None,
-        "restarts": restarts, "gaps": gaps,
+        "restarts": tally["restarts"], "gaps": gaps,
         "time_out_of_range_s": round(out_of_range_s, 6),
         "effectiveness": ({"min": float(eff.min()), "max": float(eff.max()),
                            "final": float(eff[-1])} if eff.size else
@@ -295,9 +505,8 @@ def replay(log_path: Path, args, estimate_only: bool = True) -> tuple[dict, list
                        if has_outputs else
                        "no motor outputs in the log: fault and mass estimation skipped, "
                        "voltage map only"),
-        "rejected": {why: rejected_before.get(why, 0) + asm.rejected.get(why, 0)
-                     for why in {**rejected_before, **asm.rejected}},
-        "timeline_resets": resets_before + asm.timeline_resets,
+        "rejected": dict(tally["rejected"]),
+        "timeline_resets": tally["timeline_resets"],
         "controller": controller, "gains": str(gains_path), "payload_kg": payload,
         "pwm_range_us": list(args.pwm_range_us), "motor_map": list(args.motor_map),
         "notes": list(stats.notes) + [
@@ -309,6 +518,21 @@ def replay(log_path: Path, args, estimate_only: bool = True) -> tuple[dict, list
     if hasattr(stats, "voltage_out_of_range"):
         summary["voltage_readings_out_of_range"] = stats.voltage_out_of_range
     return summary, rows
+
+
+def _rows(out_rows: list[tuple]) -> list[dict]:
+    """The estimates as one dict per sample (the form written to the CSV and MCAP)."""
+    if not out_rows:
+        return []
+    cols = list(zip(*out_rows))
+    l_hat = np.array(cols[5]).tolist()
+    x_hat = np.array(cols[10]).tolist()
+    return [{"t_s": t, "vehicle_t_s": tv, "voltage_v": v, "eff_v": e, "eff_v_outside": o,
+             "l_hat": lh, "mass_kg": m, "mass_est_kg": me, "detected": d,
+             "inputs_known": k, "x_hat": xh}
+            for t, tv, v, e, o, lh, m, me, d, k, xh in zip(
+                cols[0], cols[1], cols[2], cols[3], cols[4], l_hat, cols[6], cols[7],
+                cols[8], cols[9], x_hat)]
 
 
 def write_outputs(out: Path, summary: dict, rows: list[dict], plot: bool) -> None:
@@ -373,7 +597,7 @@ def main(argv: list[str]) -> int:
     if sorted(args.motor_map) != [1, 2, 3, 4] and len(set(args.motor_map)) != 4:
         raise ConfigError("--motor-map: four distinct output channels")
     t0 = time.perf_counter()
-    summary, rows = replay(args.log, args)
+    summary, rows = replay(args.log, args, reader=args.reader)
     wall = time.perf_counter() - t0
     summary["replay_wall_s"] = round(wall, 3)
     summary["samples_per_s"] = round(len(rows) / wall, 1) if wall > 0 else None

@@ -309,3 +309,129 @@ def test_sitl_log_without_applied_commands_skips_estimation(sitl_log, tmp_path):
     assert not s["has_motor_outputs"] and "skipped" in s["estimation"]
     assert s["samples_without_input"] == s["samples"]
     assert s["effectiveness"]["final"] is not None        # the voltage map still runs
+
+
+# --------------------------------------------------------------------------- reader process
+
+
+def _logs_for_reader(kind, tmp_path, live_run):
+    if kind == "own_mcap":
+        return live_run / "companion_lpv.mcap"
+    if kind == "sitl_mcap":
+        return live_run / "sitl_lpv.mcap"
+    if kind == "stretches":
+        log = tmp_path / "stretches.mcap"
+        _own_mcap_with_input_stretches(log)
+        return log
+    if not TLOG.exists():
+        pytest.skip("shared fixture missing")
+    return TLOG
+
+
+@pytest.mark.parametrize("kind", ["own_mcap", "sitl_mcap", "stretches", "dronekit"])
+def test_reading_in_a_second_process_gives_the_same_results(kind, tmp_path, live_run):
+    # Given own logs, a log with unknown inputs at times and a messy real flight (bad
+    # frames, a restart, gaps), when the log is read in a child process and inline,
+    # then every row and the whole summary (counts, notes, rejections) are identical.
+    from companion.replay import replay
+    log = _logs_for_reader(kind, tmp_path, live_run)
+    s_on, rows_on = replay(log, _args(log, tmp_path / "a"), reader="on")
+    s_off, rows_off = replay(log, _args(log, tmp_path / "b"), reader="off")
+    assert len(rows_on) > 100
+    assert _dump(rows_on) == _dump(rows_off)
+    assert _dump(s_on) == _dump(s_off)
+
+
+def test_reader_process_error_is_raised_in_the_replay(tmp_path, monkeypatch):
+    # Given a log whose reading fails part way (a read error), when it is read in the
+    # child process, then replay raises the reader's error (one line at the CLI), and no
+    # child is left behind.
+    from companion import logsource, replay as rp
+    log = tmp_path / "stretches.mcap"
+    _own_mcap_with_input_stretches(log)
+    real_open = logsource.open_log
+
+    def failing_open(path, **kw):
+        records, stats = real_open(path, **kw)
+
+        def cut():
+            for k, rec in enumerate(records):
+                if k == 900:
+                    raise logsource.LogError(f"{path}: read error: Input/output error")
+                yield rec
+        return cut(), stats
+    monkeypatch.setattr(logsource, "open_log", failing_open)
+    with pytest.raises(logsource.LogError, match="Input/output error"):
+        rp.replay(log, _args(log, tmp_path / "a"), reader="on")
+    with pytest.raises(logsource.LogError, match="Input/output error"):
+        rp.replay(log, _args(log, tmp_path / "b"), reader="off")
+    with pytest.raises(ChildProcessError):
+        os.waitpid(-1, os.WNOHANG)          # no child of this process remains
+
+
+def test_log_span_reads_the_ends_of_mcap_and_tlog(tmp_path):
+    from companion.mcaplog import McapLog
+    from companion.replay import log_span
+    m = McapLog(tmp_path / "a.mcap")
+    for k in range(50):
+        m.log("/x", 2.0 + 0.1 * k, {"k": k})
+    m.close()
+    assert log_span(tmp_path / "a.mcap", "mcap") == pytest.approx(4.9, abs=1e-9)
+    msgs = [(T0 + 10_000 * k, mavlink2.MAVLink_attitude_message(10 * k, 0, 0, 0, 0, 0, 0))
+            for k in range(300) for T0 in [1_700_000_000_000_000]]
+    _tlog(tmp_path / "a.tlog", msgs)
+    assert log_span(tmp_path / "a.tlog", "tlog") == pytest.approx(2.99, abs=1e-9)
+    cut = tmp_path / "cut.tlog"
+    cut.write_bytes((tmp_path / "a.tlog").read_bytes()[:-5])
+    assert log_span(cut, "tlog") == 0.0                       # unknown: no bar, a count
+    assert log_span(tmp_path / "nothing.tlog", "tlog") == 0.0
+
+
+def test_progress_bar_draws_only_after_a_second(monkeypatch, capsys):
+    from companion import replay as rp
+    now = [100.0]
+    monkeypatch.setattr(rp.time, "monotonic", lambda: now[0])
+    p = rp.Progress(10.0, enabled=True)
+    p.update(5.0)                            # the first sample: sets the origin
+    now[0] += 0.5
+    p.update(7.0)
+    assert capsys.readouterr().err == ""     # short replays stay silent
+    now[0] += 0.6
+    p.update(10.0)
+    err = capsys.readouterr().err
+    assert "50.0 %" in err and "#" * 20 in err
+    p.done()
+    assert "100.0 %" in capsys.readouterr().err
+    q = rp.Progress(0.0, enabled=True)       # span unknown: log time done
+    q.update(0.0)
+    now[0] += 2.0
+    q.update(42.0)
+    assert "42.0 s of log" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- tlog export
+
+
+def test_exported_tlog_replays_like_the_sitl_log(live_run, tmp_path):
+    # Given the SITL's own log of a flight and the 100 Hz ground-station tlog made from
+    # it (sitl.tlog_export: SERVO_OUTPUT_RAW in us, MAVLink 2, a GCS heartbeat), when
+    # both replay, then the tlog has one sample per step, its counts are what was
+    # written, and the estimates agree to the tlog's quantisation (1 us of 1000).
+    from companion.replay import replay
+    from sitl.tlog_export import export_tlog
+    sitl = live_run / "sitl_lpv.mcap"
+    tl = tmp_path / "gcs.tlog"
+    info = export_tlog(sitl, tl)
+    s_t, rows_t = replay(tl, _args(tl, tmp_path / "a"))
+    s_m, rows_m = replay(sitl, _args(sitl, tmp_path / "b"))
+    n = info["steps"]
+    assert s_t["format"] == "tlog" and s_t["samples"] == n == s_m["samples"]
+    used = s_t["messages_used"]
+    assert used["ATTITUDE"] == used["LOCAL_POSITION_NED"] == used["SERVO_OUTPUT_RAW"] == n
+    assert s_t["messages_total"] == info["messages"] and s_t["messages_bad"] == 0
+    assert s_t["other_sources"] == {"255/190": used["HEARTBEAT"]}
+    assert s_t["samples_without_input"] == 0 and s_t["has_motor_outputs"]
+    lt = np.array([r["l_hat"] for r in rows_t])
+    lm = np.array([r["l_hat"] for r in rows_m])
+    assert np.max(np.abs(lt - lm)) < 0.02
+    assert bool(s_t["detections"]) == bool(s_m["detections"])
