@@ -28,7 +28,6 @@ Output in DIR: estimates.csv, estimates.mcap, replay.png, summary.json.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import math
 import os
@@ -36,6 +35,7 @@ import pickle
 import signal
 import struct
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Iterator
@@ -375,13 +375,15 @@ def _use_process(mode: str, log_path: Path) -> bool:
     return cpus >= 2 and big
 
 
-def replay(log_path: Path, args, estimate_only: bool = True, reader: str = "auto"
-           ) -> tuple[dict, list[dict]]:
+def replay(log_path: Path, args, estimate_only: bool = True, reader: str = "auto",
+           sink=None) -> tuple[dict, list[dict]]:
     """Run the estimator over the log; returns (summary, rows). `estimate_only=False`
     takes the whole control step at every sample (the same estimates, slower: the
     reference the estimate-only path is tested against). `reader`: "auto" reads the log
     in a child process on a machine with two cores or more (logs of 256 KB and over),
-    "on" always, "off" never; the samples, and so the results, are the same."""
+    "on" always, "off" never; the samples, and so the results, are the same. `sink`:
+    where the rows go, in float64 batches (`OutputWriter`); the rows returned are then
+    empty."""
     from .logsource import open_log
     own = _own_config(log_path)
     controller = args.controller or own.get("controller") or "lpv"
@@ -412,8 +414,13 @@ def replay(log_path: Path, args, estimate_only: bool = True, reader: str = "auto
     last_t = math.nan          # vehicle time of the previous sample
     last_log_t = math.nan      # log time of the previous sample
     no_input = [math.nan] * 4
-    out_rows: list[tuple] = []
-    keep = out_rows.append
+    collect = _Collect() if sink is None else None
+    sink = collect if sink is None else sink
+    batch: list[bytes] = []
+    keep = batch.append
+    pack_row = _ROW.pack
+    effs: list[float] = []
+    keep_eff = effs.append
     gaps: list[list[float]] = []
     detections: list[dict] = []
     skipped_no_input = 0
@@ -473,21 +480,28 @@ def replay(log_path: Path, args, estimate_only: bool = True, reader: str = "auto
                                    "motors": [i + 1 for i, v in enumerate(l_hat)
                                               if abs(v - 1.0) > band]})
             was_detected = detected
-            keep((t_log, meas.t_s, out.voltage_v, out.eff_v, outside, out.l_hat, out.mass_kg,
-                  out.mass_est_kg, detected, known, out.x_hat))
+            eff_v = out.eff_v
+            keep_eff(eff_v)
+            keep(pack_row(t_log, meas.t_s, out.voltage_v, eff_v, outside, *out.l_hat.tolist(),
+                          out.mass_kg, out.mass_est_kg, detected, known, *out.x_hat.tolist()))
+            if len(batch) == _BATCH:
+                sink.add(b"".join(batch))
+                batch.clear()
             last_log_t = t_log
     finally:
         close = getattr(stream, "close", None)
         if close is not None:
             close()
+    if batch:
+        sink.add(b"".join(batch))
     progress.done()
-    rows = _rows(out_rows)
+    rows = collect.rows() if collect is not None else []
     reports_matched = tally["reports_matched"]
-    eff = np.array([r[3] for r in out_rows]) if out_rows else np.array([])
+    eff = np.array(effs)
     has_outputs = bool(stats.has_motor_outputs) or reports_matched > 0
     summary = {
         "log": str(log_path), "format": stats.format,
-        "duration_s": float(stats.duration_s), "samples": len(rows),
+        "duration_s": float(stats.duration_s), "samples": len(effs),
         "messages_total": stats.messages_total,
         "messages_used": dict(stats.messages_used), "messages_bad": stats.messages_bad,
         "messages_ignored": dict(stats.ignored), "other_sources": dict(stats.other_sources),
@@ -520,74 +534,237 @@ def replay(log_path: Path, args, estimate_only: bool = True, reader: str = "auto
     return summary, rows
 
 
-def _rows(out_rows: list[tuple]) -> list[dict]:
-    """The estimates as one dict per sample (the form written to the CSV and MCAP)."""
-    if not out_rows:
-        return []
-    cols = list(zip(*out_rows))
-    l_hat = np.array(cols[5]).tolist()
-    x_hat = np.array(cols[10]).tolist()
-    return [{"t_s": t, "vehicle_t_s": tv, "voltage_v": v, "eff_v": e, "eff_v_outside": o,
-             "l_hat": lh, "mass_kg": m, "mass_est_kg": me, "detected": d,
-             "inputs_known": k, "x_hat": xh}
-            for t, tv, v, e, o, lh, m, me, d, k, xh in zip(
-                cols[0], cols[1], cols[2], cols[3], cols[4], l_hat, cols[6], cols[7],
-                cols[8], cols[9], x_hat)]
+# --------------------------------------------------------------------------- the outputs
+#
+# The estimates leave the loop as float64 rows (`_ROW`) in batches, to a sink: the
+# collecting sink of `replay` (the rows as dicts, for callers and tests), or the output
+# writer, in this process or in a child (`_ForkedWriter`) so that writing overlaps the
+# estimation; either writes the same bytes.
+
+_ROW = struct.Struct("<25d")
+_ROW_FIELDS = ("t_s", "vehicle_t_s", "voltage_v", "eff_v", "eff_v_outside", "l_hat",
+               "mass_kg", "mass_est_kg", "detected", "inputs_known", "x_hat")
+_CSV_HEADER = ("t_s,vehicle_t_s,voltage_v,eff_v,eff_v_outside,l_hat_1,l_hat_2,l_hat_3,"
+               "l_hat_4,mass_kg,mass_est_kg,detected,inputs_known\r\n")
+_CSV_ROW = "%.6f,%.3f,%.4f,%.6f,%d,%.6f,%.6f,%.6f,%.6f,%.4f,%.4f,%d,%d\r\n"
 
 
-def write_outputs(out: Path, summary: dict, rows: list[dict], plot: bool) -> None:
-    out.mkdir(parents=True, exist_ok=True)
-    with (out / "estimates.csv").open("w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["t_s", "vehicle_t_s", "voltage_v", "eff_v", "eff_v_outside", "l_hat_1",
-                    "l_hat_2", "l_hat_3", "l_hat_4", "mass_kg", "mass_est_kg", "detected",
-                    "inputs_known"])
-        for r in rows:
-            w.writerow([f"{r['t_s']:.6f}", f"{r['vehicle_t_s']:.3f}", f"{r['voltage_v']:.4f}",
-                        f"{r['eff_v']:.6f}", int(r["eff_v_outside"])]
-                       + [f"{v:.6f}" for v in r["l_hat"]]
-                       + [f"{r['mass_kg']:.4f}", f"{r['mass_est_kg']:.4f}",
-                          int(r["detected"]), int(r["inputs_known"])])
-    log = McapLog(out / "estimates.mcap")
-    for r in rows:
-        log.log("/replay/estimate", r["t_s"], r)
-    log.log("/replay/summary", rows[-1]["t_s"] if rows else 0.0, summary)
-    log.close()
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    if plot and rows:
+def _row_dicts(batch: np.ndarray) -> list[dict]:
+    """The rows of a (n, 25) batch as the dicts of the CSV and MCAP."""
+    return [{"t_s": r[0], "vehicle_t_s": r[1], "voltage_v": r[2], "eff_v": r[3],
+             "eff_v_outside": r[4] != 0.0, "l_hat": r[5:9], "mass_kg": r[9],
+             "mass_est_kg": r[10], "detected": r[11] != 0.0, "inputs_known": r[12] != 0.0,
+             "x_hat": r[13:25]} for r in batch.tolist()]
+
+
+def _batch_array(data: bytes) -> np.ndarray:
+    return np.frombuffer(data, dtype="<f8").reshape(-1, 25)
+
+
+class _Collect:
+    """The sink of `replay` when none is given: keeps the rows."""
+
+    def __init__(self):
+        self.batches: list[bytes] = []
+
+    def add(self, data: bytes) -> None:
+        self.batches.append(data)
+
+    def rows(self) -> list[dict]:
+        return _row_dicts(_batch_array(b"".join(self.batches))) if self.batches else []
+
+
+class OutputError(ConfigError):
+    """The outputs cannot be written (one line, exit status 2)."""
+
+
+class OutputWriter:
+    """Writes the outputs into `out` as the rows come: estimates.csv and estimates.mcap
+    row by row, then at `finish` the summary record, summary.json and replay.png. Each
+    file is written under a ".partial" name and renamed at `finish`, so a replay that
+    fails (or is interrupted) leaves the outputs of an earlier one as they were."""
+
+    NAMES = ("estimates.csv", "estimates.mcap", "summary.json", "replay.png")
+
+    def __init__(self, out: Path, plot: bool):
+        self.out = out
+        self.plot = plot
+        self.csv = self._part("estimates.csv").open("w", newline="")
+        self.csv.write(_CSV_HEADER)
+        self.mcap = McapLog(self._part("estimates.mcap"))
+        self.plot_cols: list[np.ndarray] = []
+        self.last_t = 0.0
+
+    def _part(self, name: str) -> Path:
+        return self.out / f"{name}.partial"
+
+    def add(self, data: bytes) -> None:
         try:
-            import matplotlib
-        except ImportError:
-            print("lpvftc replay: matplotlib not installed, no plot", file=sys.stderr)
+            self._add(data)
+        except OSError as exc:
+            raise OutputError(f"--out {self.out}: {exc.strerror or exc}") from None
+
+    def _add(self, data: bytes) -> None:
+        batch = _batch_array(data)
+        rows = _row_dicts(batch)
+        self.csv.write("".join(
+            _CSV_ROW % (r["t_s"], r["vehicle_t_s"], r["voltage_v"], r["eff_v"],
+                        r["eff_v_outside"], *r["l_hat"], r["mass_kg"], r["mass_est_kg"],
+                        r["detected"], r["inputs_known"]) for r in rows))
+        log = self.mcap.log
+        for r in rows:
+            log("/replay/estimate", r["t_s"], r)
+        if rows:
+            self.last_t = rows[-1]["t_s"]
+        if self.plot:
+            self.plot_cols.append(batch[:, :13].copy())
+
+    def finish(self, summary: dict) -> None:
+        try:
+            self.csv.close()
+            self.mcap.log("/replay/summary", self.last_t, summary)
+            self.mcap.close()
+            if self.mcap.error:
+                raise OSError(self.mcap.error)
+            self._part("summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+            if self.plot and self.plot_cols:
+                _plot(self._part("replay.png"), summary, np.concatenate(self.plot_cols))
+            for name in self.NAMES:
+                if self._part(name).exists():
+                    os.replace(self._part(name), self.out / name)
+        except OSError as exc:
+            self.abort()
+            raise OutputError(f"--out {self.out}: {exc.strerror or exc}") from None
+        except BaseException:
+            self.abort()
+            raise
+
+    def abort(self) -> None:
+        """Drop what was written (the .partial files); the folder is as it was."""
+        try:
+            self.csv.close()
+        except OSError:
+            pass
+        self.mcap.close()
+        for name in self.NAMES:
+            try:
+                self._part(name).unlink()
+            except OSError:
+                pass
+
+
+class _ForkedWriter:
+    """OutputWriter in a child process: `add` hands the batch over a pipe, `finish`
+    waits for the child to have written everything (its error, if any, raised here)."""
+
+    def __init__(self, out: Path, plot: bool):
+        r, self.w = os.pipe()
+        back_r, back_w = os.pipe()
+        self.pid = os.fork()
+        if self.pid == 0:                               # the child
+            code = 1
+            try:
+                os.close(self.w)
+                os.close(back_r)
+                _writer_child(out, plot, os.fdopen(r, "rb", buffering=1 << 20), back_w)
+                code = 0
+            finally:
+                os._exit(code)
+        os.close(r)
+        os.close(back_w)
+        self.back = back_r
+
+    def add(self, data: bytes) -> None:
+        try:
+            _write_frame(self.w, b"S", data)
+        except BrokenPipeError:
+            raise OutputError("the output writer process ended before the replay did") from None
+
+    def finish(self, summary: dict | None) -> None:
+        """Write the summary and wait; None: stop without finishing (replay failed)."""
+        try:
+            if summary is not None:
+                _write_frame(self.w, b"E", pickle.dumps(summary))
+            os.close(self.w)
+            with os.fdopen(self.back, "rb") as fh:
+                answer = fh.read()
+        finally:
+            os.waitpid(self.pid, 0)
+        if summary is not None and answer != b"ok":
+            raise OutputError(answer.decode(errors="replace")
+                              or "the output writer process ended without writing the outputs")
+
+
+def _writer_child(out: Path, plot: bool, fh, back: int) -> None:
+    writer = error = None
+    try:
+        writer = OutputWriter(out, plot)
+    except OSError as exc:
+        error = exc
+    while True:
+        head = fh.read(9)
+        if len(head) != 9:
+            if writer is not None:
+                writer.abort()                          # stopped without a summary
             return
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-        t = np.array([r["t_s"] for r in rows])
-        fig, ax = plt.subplots(4, 1, figsize=(9, 9), sharex=True)
-        ax[0].plot(t, [r["voltage_v"] for r in rows], lw=0.8)
-        ax[0].set_ylabel("pack [V]")
-        ax[1].plot(t, [r["eff_v"] for r in rows], lw=0.8)
-        out_t = [ti for ti, r in zip(t, rows) if r["eff_v_outside"]]
-        if out_t:
-            ax[1].plot(out_t, [0.4] * len(out_t), "|", color="tab:red", label="outside range")
-            ax[1].legend(fontsize=8)
-        ax[1].set_ylabel("eff from V")
-        lh = np.array([r["l_hat"] for r in rows])
-        for i in range(4):
-            ax[2].plot(t, lh[:, i], lw=0.8, label=f"motor {i + 1}")
-        ax[2].set_ylabel("l_hat")
-        ax[2].legend(fontsize=8, ncol=4)
-        ax[3].plot(t, [r["mass_est_kg"] for r in rows], lw=0.8, label="mass estimate")
-        ax[3].plot(t, [1.0 if r["detected"] else 0.0 for r in rows], lw=0.8, label="detected")
-        ax[3].set_ylabel("kg / flag")
-        ax[3].legend(fontsize=8)
-        ax[3].set_xlabel("log time [s]")
-        for a in ax:
-            a.grid(alpha=0.3)
-        fig.suptitle(f"replay of {Path(summary['log']).name} ({summary['format']})")
-        fig.tight_layout()
-        fig.savefig(out / "replay.png", dpi=100)
-        plt.close(fig)
+        payload = _read_exact(fh, int.from_bytes(head[1:], "little"))
+        if error is not None:
+            if head[:1] == b"E":
+                break
+            continue                                    # drain: the parent must not block
+        last = head[:1] == b"E"
+        try:
+            if last:
+                writer.finish(pickle.loads(payload))
+            else:
+                writer.add(payload)
+        except OutputError as exc:
+            error = exc
+            writer.abort()
+        if last:
+            break
+    if error is None:
+        os.write(back, b"ok")
+    elif isinstance(error, OutputError):
+        os.write(back, str(error).encode())
+    else:
+        os.write(back, f"--out {out}: {error.strerror or error}".encode())
+
+
+def _plot(path: Path, summary: dict, cols: np.ndarray) -> None:
+    try:
+        import matplotlib
+    except ImportError:
+        print("lpvftc replay: matplotlib not installed, no plot", file=sys.stderr)
+        return
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    t = cols[:, 0]
+    fig, ax = plt.subplots(4, 1, figsize=(9, 9), sharex=True)
+    ax[0].plot(t, cols[:, 2], lw=0.8)
+    ax[0].set_ylabel("pack [V]")
+    ax[1].plot(t, cols[:, 3], lw=0.8)
+    out_t = t[cols[:, 4] != 0.0]
+    if out_t.size:
+        ax[1].plot(out_t, np.full(out_t.size, 0.4), "|", color="tab:red",
+                   label="outside range")
+        ax[1].legend(fontsize=8)
+    ax[1].set_ylabel("eff from V")
+    for i in range(4):
+        ax[2].plot(t, cols[:, 5 + i], lw=0.8, label=f"motor {i + 1}")
+    ax[2].set_ylabel("l_hat")
+    ax[2].legend(fontsize=8, ncol=4)
+    ax[3].plot(t, cols[:, 10], lw=0.8, label="mass estimate")
+    ax[3].plot(t, (cols[:, 11] != 0.0).astype(float), lw=0.8, label="detected")
+    ax[3].set_ylabel("kg / flag")
+    ax[3].legend(fontsize=8)
+    ax[3].set_xlabel("log time [s]")
+    for a in ax:
+        a.grid(alpha=0.3)
+    fig.suptitle(f"replay of {Path(summary['log']).name} ({summary['format']})")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100, format="png")
+    plt.close(fig)
 
 
 def main(argv: list[str]) -> int:
@@ -596,18 +773,34 @@ def main(argv: list[str]) -> int:
         raise ConfigError("--pwm-range-us: MIN must be below MAX")
     if sorted(args.motor_map) != [1, 2, 3, 4] and len(set(args.motor_map)) != 4:
         raise ConfigError("--motor-map: four distinct output channels")
-    t0 = time.perf_counter()
-    summary, rows = replay(args.log, args, reader=args.reader)
-    wall = time.perf_counter() - t0
-    summary["replay_wall_s"] = round(wall, 3)
-    summary["samples_per_s"] = round(len(rows) / wall, 1) if wall > 0 else None
+    plot = not args.no_plot
     try:
-        write_outputs(args.out, summary, rows, plot=not args.no_plot)
+        args.out.mkdir(parents=True, exist_ok=True)
+        # a child writer would only tell at the end: find out now whether it can write
+        tempfile.TemporaryFile(dir=args.out).close()
+        writer = (_ForkedWriter(args.out, plot) if _use_process(args.reader, args.log)
+                  else OutputWriter(args.out, plot))
     except OSError as exc:
         raise ConfigError(f"--out {args.out}: {exc.strerror or exc}") from None
-    print(f"lpvftc replay: {summary['format']} log, {summary['samples']} samples over "
+    t0 = time.perf_counter()
+    try:
+        summary, _ = replay(args.log, args, reader=args.reader, sink=writer)
+    except BaseException:
+        if isinstance(writer, _ForkedWriter):
+            writer.finish(None)
+        else:
+            writer.abort()
+        raise
+    wall = time.perf_counter() - t0
+    n = summary["samples"]
+    summary["replay_wall_s"] = round(wall, 3)
+    summary["samples_per_s"] = round(n / wall, 1) if wall > 0 else None
+    writer.finish(summary)
+    total = time.perf_counter() - t0
+    print(f"lpvftc replay: {summary['format']} log, {n} samples over "
           f"{summary['duration_s']:.1f} s, {summary['messages_bad']} bad messages, "
           f"{len(summary['gaps'])} gaps, {summary['restarts']} restarts, "
-          f"{len(summary['detections'])} detections; {len(rows) / max(wall, 1e-9):.0f} "
-          f"samples/s; wrote {args.out}")
+          f"{len(summary['detections'])} detections; {n / max(wall, 1e-9):.0f} "
+          f"samples/s ({summary['duration_s'] / max(total, 1e-9):.0f}x real time with the "
+          f"outputs); wrote {args.out}")
     return 0

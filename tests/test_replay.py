@@ -435,3 +435,75 @@ def test_exported_tlog_replays_like_the_sitl_log(live_run, tmp_path):
     lm = np.array([r["l_hat"] for r in rows_m])
     assert np.max(np.abs(lt - lm)) < 0.02
     assert bool(s_t["detections"]) == bool(s_m["detections"])
+
+
+@pytest.mark.parametrize("log_name", ["companion_lpv.mcap", "sitl_lpv.mcap"])
+def test_outputs_written_in_a_second_process_are_the_same(live_run, tmp_path, log_name):
+    # Given a log, when `lpvftc replay` writes its outputs from a child process while it
+    # estimates (--reader on) and all in one process (--reader off), then the CSV is the
+    # same byte for byte, the MCAP holds the same messages and the summaries agree
+    # (but for the wall times).
+    log = live_run / log_name
+    out = {}
+    for mode in ("on", "off"):
+        res = lpvftc("replay", str(log), "--out", str(tmp_path / mode), "--reader", mode)
+        assert res.returncode == 0, res.stderr
+        out[mode] = tmp_path / mode
+    assert (out["on"] / "estimates.csv").read_bytes() == (out["off"] / "estimates.csv").read_bytes()
+    wall = ("replay_wall_s", "samples_per_s")
+
+    def messages(d):
+        return [(t, ts, {k: v for k, v in m.items() if k not in wall})
+                for t, ts, m in read_messages(d / "estimates.mcap")]
+    a, b = messages(out["on"]), messages(out["off"])
+    assert a == b and len(a) > 1000
+    sa, sb = (json.loads((out[m] / "summary.json").read_text()) for m in ("on", "off"))
+    assert {k: v for k, v in sa.items() if k not in wall} == \
+        {k: v for k, v in sb.items() if k not in wall}
+    assert (out["on"] / "replay.png").stat().st_size > 10_000
+
+
+def _file_size_limit(n_bytes):
+    """preexec_fn: files of the child may not grow over n_bytes (EFBIG, as a full disk
+    would refuse a write; SIGXFSZ ignored so that the write fails instead)."""
+    import resource
+    import signal
+
+    def limit():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (n_bytes, n_bytes))
+    return limit
+
+
+@pytest.mark.parametrize("mode", ["on", "off"])
+def test_output_that_cannot_be_written_is_one_error(live_run, tmp_path, mode):
+    # Given an output folder holding an earlier replay's outputs and files that cannot
+    # grow past 100 kB (as on a full disk), when replay runs, then it ends with exit
+    # status 2 and the error on its last line, no traceback, whether the outputs are
+    # written from a child process or not; the earlier outputs are left as they were
+    # and nothing half-written stays behind.
+    out = tmp_path / "r"
+    out.mkdir()
+    (out / "estimates.csv").write_text("an earlier replay\n")
+    res = subprocess.run([PY, "-m", "companion.cli", "replay",
+                          str(live_run / "companion_lpv.mcap"), "--out", str(out),
+                          "--no-plot", "--reader", mode], capture_output=True, text=True,
+                         timeout=600, preexec_fn=_file_size_limit(100_000))
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    last = res.stderr.strip().splitlines()[-1]
+    assert "--out" in last and "File too large" in last
+    assert sorted(p.name for p in out.iterdir()) == ["estimates.csv"]
+    assert (out / "estimates.csv").read_text() == "an earlier replay\n"
+
+
+def test_replay_of_a_file_that_is_not_a_log_keeps_earlier_outputs(tmp_path):
+    out = tmp_path / "r"
+    out.mkdir()
+    (out / "summary.json").write_text("{}\n")
+    bad = tmp_path / "big.tlog"
+    bad.write_bytes(b"not a log at all " * 40_000)         # over the size read in a child
+    for mode in ("on", "off"):
+        res = lpvftc("replay", str(bad), "--out", str(out), "--reader", mode)
+        assert res.returncode == 2 and "Traceback" not in res.stderr
+        assert len(res.stderr.strip().splitlines()) == 1
+        assert sorted(p.name for p in out.iterdir()) == ["summary.json"]
