@@ -13,26 +13,34 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import osqp
-import scipy.sparse as sp
 
 from .config import N_MOTORS
 from .model import solve_list
 
-# The box 0 <= v <= 1 of `box_least_squares`, the same for every call (OSQP copies what
-# it is given, so these are never modified).
-_BOX_A = sp.identity(N_MOTORS, format="csc")
-_BOX_L = np.zeros(N_MOTORS)
-_BOX_U = np.ones(N_MOTORS)
-for _a in (_BOX_L, _BOX_U):
-    _a.flags.writeable = False
-try:
-    # osqp >= 1 looks for its linear-algebra backends (importing each) on every
-    # OSQP(); the default one, named once, is the one it would find.
-    from osqp.interface import default_algebra as _default_algebra
-    _OSQP_OPTIONS = {"algebra": _default_algebra()}
-except (ImportError, AttributeError):        # pragma: no cover - osqp 0.6
-    _OSQP_OPTIONS = {}
+_SOLVER: dict = {}
+
+
+def _osqp() -> dict:
+    """OSQP, scipy.sparse and the box 0 <= v <= 1 of `box_least_squares`, imported on
+    the first saturated step (they take a third of a second to import, and most runs
+    and every estimate-only replay never need them). The box is the same for every
+    call (OSQP copies what it is given, so it is never modified)."""
+    if not _SOLVER:
+        import osqp
+        import scipy.sparse as sp
+        box_l, box_u = np.zeros(N_MOTORS), np.ones(N_MOTORS)
+        for a in (box_l, box_u):
+            a.flags.writeable = False
+        try:
+            # osqp >= 1 looks for its linear-algebra backends (importing each) on every
+            # OSQP(); the default one, named once, is the one it would find.
+            from osqp.interface import default_algebra
+            options = {"algebra": default_algebra()}
+        except (ImportError, AttributeError):        # pragma: no cover - osqp 0.6
+            options = {}
+        _SOLVER.update(osqp=osqp, sp=sp, A=sp.identity(N_MOTORS, format="csc"), l=box_l,
+                       u=box_u, options=options)
+    return _SOLVER
 
 
 @dataclass(frozen=True)
@@ -72,8 +80,9 @@ def box_least_squares(E: np.ndarray, w: np.ndarray, pwm_max: float,
     ws = weight * w
     P = _upper_csc(Es.T @ Es)
     q = -Es.T @ ws
-    solver = osqp.OSQP(**_OSQP_OPTIONS)
-    solver.setup(P=P, q=q, A=_BOX_A, l=_BOX_L, u=_BOX_U, verbose=False, eps_abs=1e-9,
+    s = _osqp()
+    solver = s["osqp"].OSQP(**s["options"])
+    solver.setup(P=P, q=q, A=s["A"], l=s["l"], u=s["u"], verbose=False, eps_abs=1e-9,
                  eps_rel=1e-9, polishing=True, max_iter=4000)
     res = solver.solve(raise_error=False)
     v = res.x
@@ -83,7 +92,7 @@ def box_least_squares(E: np.ndarray, w: np.ndarray, pwm_max: float,
     return np.clip(v, 0.0, 1.0) * pwm_max
 
 
-def _upper_csc(H: np.ndarray) -> sp.csc_matrix:
+def _upper_csc(H: np.ndarray):
     """The upper triangle of the symmetric H as the CSC matrix OSQP works on: the same
     non-zeros, in the same order, as OSQP's own sp.triu(sp.csc_matrix(H)), formed
     directly (the conversions cost more than the solve)."""
@@ -97,5 +106,6 @@ def _upper_csc(H: np.ndarray) -> sp.csc_matrix:
                 data.append(col[i])
                 indices.append(i)
         indptr.append(len(data))
-    return sp.csc_matrix((np.array(data, dtype=float), np.array(indices, dtype=np.int32),
-                          np.array(indptr, dtype=np.int32)), shape=(n, n))
+    return _osqp()["sp"].csc_matrix((np.array(data, dtype=float),
+                                     np.array(indices, dtype=np.int32),
+                                     np.array(indptr, dtype=np.int32)), shape=(n, n))
