@@ -53,6 +53,9 @@ def _jsonable(v: Any) -> Any:
     return v
 
 
+_dumps = json.JSONEncoder(separators=(",", ":"), check_circular=False).encode   # json.dumps
+
+
 def _schema_of(v: Any) -> dict:
     if isinstance(v, bool):
         return {"type": "boolean"}
@@ -111,16 +114,36 @@ class McapLog:
                 ch = self._w.register_channel(topic=topic, message_encoding="json",
                                               schema_id=sid)
                 self._channels[topic] = ch
-            t_ns = int(max(0.0, t_s) * 1e9)
-            self._w.add_message(channel_id=ch, log_time=t_ns, publish_time=t_ns,
-                                data=json.dumps(data, separators=(",", ":")).encode(),
-                                sequence=self._seq)
-            self._seq += 1
-            self.messages += 1
-            now = time.monotonic()
-            if now - self._last_flush >= self.flush_s:
-                self._w.flush()
-                self._last_flush = now
+            self._add(ch, t_s, _dumps(data).encode())
+        except OSError as exc:
+            self._fail(exc)
+
+    def _add(self, ch: int, t_s: float, data: bytes) -> None:
+        t_ns = int(max(0.0, t_s) * 1e9)
+        self._w.add_message(channel_id=ch, log_time=t_ns, publish_time=t_ns, data=data,
+                            sequence=self._seq)
+        self._seq += 1
+        self.messages += 1
+        now = time.monotonic()
+        if now - self._last_flush >= self.flush_s:
+            self._w.flush()
+            self._last_flush = now
+
+    def log_plain(self, topic: str, t_s: float, msg: dict) -> None:
+        """`log` for a message of plain Python values only: float, int, bool, None and
+        lists of them, under keys without "NaN" or "Infinity" in them, no other strings
+        (a replay's estimate rows). The same bytes as `log`: JSON's encoder writes a
+        non-finite float as NaN, Infinity or -Infinity, tokens that can then only be
+        those floats, and they become the null that `log` writes for them."""
+        if topic not in self._channels or self._w is None:
+            self.log(topic, t_s, msg)
+            return
+        data = _dumps(msg)
+        if "N" in data or "I" in data:
+            data = data.replace("-Infinity", "null").replace("Infinity", "null") \
+                .replace("NaN", "null")
+        try:
+            self._add(self._channels[topic], t_s, data.encode())
         except OSError as exc:
             self._fail(exc)
 

@@ -611,7 +611,7 @@ class OutputWriter:
             _CSV_ROW % (r["t_s"], r["vehicle_t_s"], r["voltage_v"], r["eff_v"],
                         r["eff_v_outside"], *r["l_hat"], r["mass_kg"], r["mass_est_kg"],
                         r["detected"], r["inputs_known"]) for r in rows))
-        log = self.mcap.log
+        log = self.mcap.log_plain
         for r in rows:
             log("/replay/estimate", r["t_s"], r)
         if rows:

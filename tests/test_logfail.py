@@ -147,3 +147,35 @@ def test_record_conversion_matches_the_plain_form():
     def check(v):
         assert json.dumps(_jsonable(v)) == json.dumps(_plain_jsonable(v))
     check()
+
+
+def test_plain_messages_are_written_as_log_writes_them(tmp_path):
+    # Given messages of floats (NaN and infinities among them), ints, bools, None and
+    # lists of them, when one log writes them with `log` and another with `log_plain`
+    # (the replay's fast path), then both files hold the same payload bytes.
+    from hypothesis import given, settings, strategies as st
+    from companion.mcaplog import MESSAGE, scan
+    floats = st.floats(allow_nan=True, allow_infinity=True)
+    leaf = st.one_of(floats, st.integers(-10**6, 10**6), st.booleans(), st.none())
+    value = st.one_of(leaf, st.lists(leaf, max_size=5))
+    keys = st.sampled_from(["t_s", "l_hat", "x_hat", "mass_kg", "detected", "eff_v"])
+    msgs = st.lists(st.dictionaries(keys, value, min_size=1, max_size=6), min_size=1,
+                    max_size=20)
+    n = [0]
+
+    def payloads(path):
+        with path.open("rb") as fh:
+            return [ev[3] for ev in scan(fh, lambda t, e: True) if ev[0] == MESSAGE]
+
+    @settings(max_examples=150, deadline=None)
+    @given(msgs)
+    def check(batch):
+        n[0] += 1
+        a, b = McapLog(tmp_path / f"a{n[0]}.mcap"), McapLog(tmp_path / f"b{n[0]}.mcap")
+        for k, m in enumerate(batch):
+            a.log("/x", 0.01 * k, m)
+            b.log_plain("/x", 0.01 * k, m)
+        a.close()
+        b.close()
+        assert payloads(tmp_path / f"a{n[0]}.mcap") == payloads(tmp_path / f"b{n[0]}.mcap")
+    check()
