@@ -26,8 +26,10 @@ Stages (`--only` picks some; all by default):
   plus the controller), per controller; lockstep_rtf: the vehicle's steps per wall
   second over UDP in lockstep (sitl.udp_run), divided by the control rate.
 - synth: wall time of gains.synth.synthesize per design config and mode (not --quick).
-- replay: samples per second of `lpvftc replay` (its summary.json samples_per_s) on the
-  real tlog in ../shared/data and on the companion MCAP of the lockstep run.
+- replay: samples per second of `lpvftc replay` (its summary.json samples_per_s) and
+  the log time replayed per wall second, on the real tlog in ../shared/data, on the
+  companion MCAP of the lockstep run and on a 100 Hz ground-station tlog of that flight
+  (sitl.tlog_export, repeated to 300 s); also end to end (the whole command).
 - quality: scenarios 1-3, seeds 1..N, baseline, voltage-comp, lpv and oracle in process
   (sitl.runner.metrics, as `lpvftc scenario`), over all cores: mean, std (ddof 1), min,
   max per metric, and the ratio of lpv to each peer seed by seed.
@@ -120,8 +122,10 @@ TARGETS = (
      "s"),
     ("synth_s scenario 2 common", ("synth_s", "scenario2", "common", "wall_s"), "<=", 10.0,
      "s"),
-    ("replay_rate tlog", ("replay_rate", "tlog", "samples_per_s"), ">=", 20000.0,
-     "samples/s"),
+    ("replay_rate 100 Hz tlog", ("replay_rate", "tlog_100hz", "samples_per_s"), ">=",
+     20000.0, "samples/s"),
+    ("replay_rate 100 Hz companion MCAP", ("replay_rate", "companion_mcap", "samples_per_s"),
+     ">=", 20000.0, "samples/s"),
 )
 ORACLE_RATIO_MAX = 1.25          # lpv within 25 % of the oracle on ise_pos_m2s
 
@@ -888,7 +892,8 @@ def bench_lockstep_rtf(controllers: list[str], workdir: Path) -> dict:
             "lockstep_timeouts": stats.get("lockstep_timeouts"),
             "rtf_with_process_start": info["sim_s"] / info["wall_s"],
             "ise_pos_m2s": runner.metrics(sc, log)["ise_pos_m2s"],
-            "companion_log": str(lockdir / info["companion_log"])}
+            "companion_log": str(lockdir / info["companion_log"]),
+            "sitl_log": str(lockdir / info["sitl_log"])}
         prog.step(c)
     return out
 
@@ -932,7 +937,27 @@ def _replay_once(log: Path, out: Path) -> dict:
         raise RuntimeError(f"lpvftc replay {log.name} failed: {res.stderr.strip()[-300:]}")
     summary = json.loads((out / "summary.json").read_text())
     return {"samples": summary["samples"], "samples_per_s": summary["samples_per_s"],
+            "duration_s": summary["duration_s"], "replay_wall_s": summary["replay_wall_s"],
             "command_wall_s": wall}
+
+
+def replay_logs(opt_tlog: Path, comp_log: Path | None, sitl_log: Path | None, quick: bool,
+                workdir: Path) -> dict:
+    """The logs replay_rate times: the real tlog, the companion's MCAP of the lockstep
+    flight and a 100 Hz ground-station tlog of it (sitl.tlog_export, the flight repeated
+    to 300 s, 60 s with --quick); flown here when the lockstep stage did not run."""
+    from .tlog_export import export_tlog
+    if comp_log is None or sitl_log is None:
+        from .udp_run import run_udp
+        sc, _, _, _ = scenario_setup(STEP_SCENARIO)
+        d = workdir / "replay_flight"
+        d.mkdir(exist_ok=True)
+        _, info = run_udp(sc, str(STEP_SCENARIO), "lpv", 1, d, GAINS_DIR / sc.gains,
+                          DEFAULT_AIRFRAME, DEFAULT_CONTROLLER)
+        comp_log, sitl_log = d / info["companion_log"], d / info["sitl_log"]
+    tlog100 = workdir / "gcs_100hz.tlog"
+    export_tlog(Path(sitl_log), tlog100, repeat=2 if quick else 10)
+    return {"tlog": opt_tlog, "companion_mcap": Path(comp_log), "tlog_100hz": tlog100}
 
 
 def bench_replay(logs: dict, repeats: int, workdir: Path) -> dict:
@@ -947,12 +972,18 @@ def bench_replay(logs: dict, repeats: int, workdir: Path) -> dict:
             runs.append(_replay_once(Path(path), workdir / f"replay_{name}_{r}"))
             prog.step(name)
         rates = [x["samples_per_s"] for x in runs]
-        out[name] = {"log": Path(path).name, "samples": runs[0]["samples"],
+        dur = runs[0]["duration_s"]
+        out[name] = {"log": Path(path).name, "samples": runs[0]["samples"], "duration_s": dur,
                      "samples_per_s": float(np.median(rates)), "runs": rates,
+                     "realtime_x": float(np.median([dur / x["replay_wall_s"] for x in runs])),
                      "end_to_end_samples_per_s": float(np.median(
                          [x["samples"] / x["command_wall_s"] for x in runs])),
-                     "how": "summary.json samples_per_s of lpvftc replay --no-plot "
-                            "(median of runs); end to end includes start-up and writing"}
+                     "end_to_end_realtime_x": float(np.median(
+                         [dur / x["command_wall_s"] for x in runs])),
+                     "how": "summary.json samples_per_s of lpvftc replay --no-plot (samples / "
+                            "wall of reading and estimating; median of runs); realtime_x = "
+                            "log duration / that wall; end to end: the whole command, "
+                            "start-up and writing the outputs included"}
     return out
 
 
@@ -1176,10 +1207,13 @@ def format_report(doc: dict) -> str:
     rp = _ok(doc, "replay_rate")
     if rp:
         out += ["## replay_rate (lpvftc replay)", ""]
-        out += _table(["log", "samples", "samples/s", "end to end samples/s"],
-                      [[k, v.get("samples"), v.get("samples_per_s"),
-                        v.get("end_to_end_samples_per_s")] if "skipped" not in v
-                       else [k, v["skipped"], None, None] for k, v in rp.items()])
+        out += _table(["log", "samples", "log s", "samples/s", "x real time",
+                       "end to end samples/s", "end to end x real time"],
+                      [[k, v.get("samples"), v.get("duration_s"), v.get("samples_per_s"),
+                        v.get("realtime_x"), v.get("end_to_end_samples_per_s"),
+                        v.get("end_to_end_realtime_x")] if "skipped" not in v
+                       else [k, v["skipped"], None, None, None, None, None]
+                       for k, v in rp.items()])
     q = _ok(doc, "quality")
     if q:
         out += [f"## quality (in process, seeds {q['seeds'][0]}-{q['seeds'][-1]}: mean ± "
@@ -1331,10 +1365,10 @@ def _run_stages(opt: Options, doc: dict, workdir: Path) -> list[str]:
     steps = [1] if opt.quick else [1, 2, 3, 4]
 
     def replay():
-        logs = {"tlog": opt.tlog}
         comp = _dig(doc, ("lockstep_rtf", "controllers", "lpv", "companion_log"))
-        if comp:
-            logs["companion_mcap"] = Path(comp)
+        sitl = _dig(doc, ("lockstep_rtf", "controllers", "lpv", "sitl_log"))
+        logs = replay_logs(opt.tlog, comp and Path(comp), sitl and Path(sitl), opt.quick,
+                           workdir)
         return bench_replay(logs, 1 if opt.quick else 3, workdir)
 
     table = (
@@ -1361,8 +1395,9 @@ def _run_stages(opt: Options, doc: dict, workdir: Path) -> list[str]:
             failed.append(stage)
             say(f"stage {stage} failed: {text}")
     for v in (_dig(doc, ("lockstep_rtf", "controllers")) or {}).values():
-        if isinstance(v, dict) and "companion_log" in v:
-            v["companion_log"] = Path(v["companion_log"]).name    # in the temporary folder
+        for key in ("companion_log", "sitl_log"):
+            if isinstance(v, dict) and key in v:
+                v[key] = Path(v[key]).name                        # in the temporary folder
     return failed
 
 

@@ -157,7 +157,12 @@ def test_rtf_and_replay(quick):
     assert lpv["steps"] == 3001 and lpv["rtf"] > 0
     rp = doc["replay_rate"]
     assert rp["companion_mcap"]["samples"] == lpv["steps"]      # one sample per step
+    assert rp["tlog_100hz"]["samples"] == 2 * lpv["steps"]      # the flight twice over
     assert "skipped" in rp["tlog"] or rp["tlog"]["samples"] > 0
+    for v in rp.values():
+        if "skipped" not in v:
+            assert close(v["samples_per_s"], float(np.median(v["runs"])))
+            assert v["end_to_end_samples_per_s"] < v["samples_per_s"]
 
 
 def test_quality_statistics_recomputed_from_per_seed_values(quick):
@@ -291,6 +296,6 @@ def test_failed_stage_is_recorded_and_the_others_kept(tmp_path):
     assert doc["failed_stages"] == ["replay"] and "error" in doc["replay_rate"]
     assert str(bad.name) in doc["replay_rate"]["error"]
     assert set(doc["sim_rtf"]["controllers"]) == set(bench.QUALITY_CONTROLLERS)
-    t = [t for t in doc["targets"] if t["target"] == "replay_rate tlog"]
+    t = [t for t in doc["targets"] if t["target"] == "replay_rate 100 Hz tlog"]
     assert t and t[0]["value"] is None and t[0]["pass"] is None
     assert "## replay_rate: FAILED" in res.stdout
