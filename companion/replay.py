@@ -102,18 +102,31 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+_CONFIG_WITHIN = 64      # the companion writes /config among its first messages
+
+
 def _own_config(path: Path) -> dict:
-    """The /config record of this project's companion log, or {}."""
-    from .mcaplog import read_messages
+    """The /config record of this project's companion log, or {}: looked for among the
+    first messages only, decoding nothing else; a damaged file gives {} (the reader
+    then reports the damage)."""
+    from .mcaplog import CHANNEL, json_loads, scan
     try:
         with path.open("rb") as fh:
             if fh.read(8) != b"\x89MCAP0\r\n":
                 return {}
-    except OSError:
+            fh.seek(0)
+            seen = 0
+            for ev in scan(fh, lambda topic, encoding: topic == "/config"):
+                if ev[0] == CHANNEL:
+                    continue
+                if ev[3] is not None:
+                    msg = json_loads(ev[3])
+                    return msg if type(msg) is dict else {}
+                seen += 1
+                if seen >= _CONFIG_WITHIN:
+                    break
+    except Exception:           # noqa: BLE001 - any damage: not read here
         return {}
-    for topic, _, msg in read_messages(path):
-        if topic == "/config":
-            return msg
     return {}
 
 

@@ -507,3 +507,53 @@ def test_replay_of_a_file_that_is_not_a_log_keeps_earlier_outputs(tmp_path):
         assert res.returncode == 2 and "Traceback" not in res.stderr
         assert len(res.stderr.strip().splitlines()) == 1
         assert sorted(p.name for p in out.iterdir()) == ["summary.json"]
+
+
+# --------------------------------------------------------------------------- damaged logs
+
+
+def _mutations(data: bytes, seed: int):
+    """Seeded damage of a log: cut short, bits flipped, a block overwritten with noise,
+    a block zeroed, a block repeated."""
+    import random
+    rng = random.Random(seed)
+    n = len(data)
+    d = bytearray(data)
+    for _ in range(max(1, n // 2000)):
+        d[rng.randrange(n)] ^= 1 << rng.randrange(8)
+    i = rng.randrange(n)
+    block = bytes(rng.randrange(256) for _ in range(4096))
+    noise = data[:i] + block + data[i + 4096:]
+    j = rng.randrange(n)
+    return {"cut": data[:rng.randrange(n)], "flipped": bytes(d), "noise": noise,
+            "zeroed": data[:j] + bytes(min(20000, n - j)) + data[j + 20000:],
+            "repeated": data[:i] + data[i:i + 50000] + data[i:]}
+
+
+@pytest.mark.parametrize("which", ["dronekit", "ulog", "own_mcap", "sitl_mcap"])
+def test_damaged_logs_replay_or_are_refused_in_one_line(which, live_run, tmp_path):
+    # Given a real or own log damaged five ways, when replay reads it (in a child
+    # process and inline, alternately), then it either replays, counting what it could
+    # not read, or refuses the file with a ConfigError (one line, exit status 2 at the
+    # CLI); nothing else escapes.
+    from companion.config import ConfigError
+    from companion.replay import replay
+    src = {"dronekit": TLOG, "ulog": ULOG, "own_mcap": live_run / "companion_lpv.mcap",
+           "sitl_mcap": live_run / "sitl_lpv.mcap"}[which]
+    if not src.exists():
+        pytest.skip("shared fixture missing")
+    data = src.read_bytes()
+    replayed = 0
+    for k, (how, damaged) in enumerate(_mutations(data, seed=len(data)).items()):
+        f = tmp_path / f"{how}{src.suffix}"
+        f.write_bytes(damaged)
+        try:
+            s, rows = replay(f, _args(f, tmp_path / how), reader=("on", "off")[k % 2])
+        except ConfigError as exc:
+            assert "\n" not in str(exc)
+            continue
+        replayed += 1
+        assert s["samples"] == len(rows)
+        if how in ("flipped", "noise") and which != "ulog":
+            assert s["messages_bad"] > 0, how          # what was damaged is counted
+    assert replayed >= 2
