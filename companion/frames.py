@@ -195,8 +195,9 @@ def paper_state_from_ned_floats(n_m: float, e_m: float, d_m: float, vn_m_s: floa
     attitude and rates), bit for bit: the signs are exact negations and the yaw wrap is
     `_wrap_pi_float`. For a caller that holds the wire values as floats (the telemetry
     assembler), without building four arrays first."""
-    return np.array([n_m, vn_m_s, -e_m, -ve_m_s, -d_m, -vd_m_s, roll_rad, roll_rate_rad_s,
-                     -pitch_rad, -pitch_rate_rad_s, _wrap_pi_float(-yaw_rad), -yaw_rate_rad_s])
+    return np.fromiter((n_m, vn_m_s, -e_m, -ve_m_s, -d_m, -vd_m_s, roll_rad, roll_rate_rad_s,
+                        -pitch_rad, -pitch_rate_rad_s, _wrap_pi_float(-yaw_rad),
+                        -yaw_rate_rad_s), _F64, N_STATES)
 
 
 def ned_from_paper_state(x12):
@@ -210,3 +211,14 @@ def ned_from_paper_state(x12):
     att = np.array(paper_to_frd_att(x[6], x[8], x[10]))
     rates = np.array(paper_to_frd_rates(x[7], x[9], x[11]))
     return pos, vel, att, rates
+
+
+def ned_from_paper_state_floats(x12) -> tuple:
+    """`ned_from_paper_state` of 12 Python floats, as its four arrays' `tolist()` (tuples
+    here), bit for bit, on floats: the same products by the signs of D for position and
+    velocity (x * 1.0, x * -1.0: a NaN keeps its sign, as in numpy's multiply), the same
+    negations for attitude and rates, the yaw wrap by `_wrap_pi_float`
+    (tests/test_frames.py)."""
+    x0, x1, x2, x3, x4, x5, x6, x7, x8, x9, x10, x11 = x12
+    return ((x0 * 1.0, x2 * -1.0, x4 * -1.0), (x1 * 1.0, x3 * -1.0, x5 * -1.0),
+            (x6, -x8, _wrap_pi_float(-x10)), (x7, -x9, -x11))

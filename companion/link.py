@@ -47,6 +47,7 @@ import numpy as np
 
 from . import frames
 from .control import Measurement
+from .model import frozen_new
 
 UINT16_MAX = 65535
 POSITION_MAX_AGE_S = 0.1    # a LOCAL_POSITION_NED older than this is not used
@@ -71,8 +72,8 @@ def sample_interval(t_s: float, last_t_s: float) -> float | None:
 class TelemetryAssembler:
     """Keeps the latest value of each input; `on_message` returns a Measurement when a
     new ATTITUDE completes a sample. Pure apart from its own fields (no I/O, no clock)."""
-    pos_ned: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
-    vel_ned: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    pos_ned: tuple = (math.nan, math.nan, math.nan)     # last position (3 floats), m
+    vel_ned: tuple = (math.nan, math.nan, math.nan)     # ... and velocity, m/s
     pos_t_s: float = -math.inf
     voltage_v: float = math.nan
     voltage_fresh: bool = False
@@ -95,11 +96,24 @@ class TelemetryAssembler:
         self.rejected[why] = self.rejected.get(why, 0) + 1
 
     def on_message(self, mtype: str, m) -> Measurement | None:
-        self.counts[mtype] = self.counts.get(mtype, 0) + 1
+        counts = self.counts
+        counts[mtype] = counts.get(mtype, 0) + 1
+        # The hot types first. Values are taken as float64 (numpy's conversion; Python
+        # floats, what every source gives, as they are, without building arrays).
+        if mtype == "ATTITUDE":
+            return self._attitude(m)
         if mtype == "LOCAL_POSITION_NED":
-            self.pos_ned = np.array([m.x, m.y, m.z], dtype=float)
-            self.vel_ned = np.array([m.vx, m.vy, m.vz], dtype=float)
+            x, y, z = m.x, m.y, m.z
+            if type(x) is not float or type(y) is not float or type(z) is not float:
+                x, y, z = np.array([x, y, z], dtype=float).tolist()
+            self.pos_ned = (x, y, z)
+            x, y, z = m.vx, m.vy, m.vz
+            if type(x) is not float or type(y) is not float or type(z) is not float:
+                x, y, z = np.array([x, y, z], dtype=float).tolist()
+            self.vel_ned = (x, y, z)
             self.pos_t_s = m.time_boot_ms / 1000.0
+        elif mtype == "ACTUATOR_CONTROL_TARGET":
+            self._applied(m)
         elif mtype == "BATTERY_STATUS":
             mv = m.voltages[0]
             if mv == UINT16_MAX:
@@ -117,58 +131,65 @@ class TelemetryAssembler:
             name = m.name.decode() if isinstance(m.name, bytes) else str(m.name)
             if name.rstrip("\x00") == "payload_kg":
                 self.payload_kg = float(m.value)
-        elif mtype == "ACTUATOR_CONTROL_TARGET":
-            self._applied(m)
-        elif mtype == "ATTITUDE":
-            self.applied_norm = None
-            t = m.time_boot_ms / 1000.0
-            if not math.isfinite(t):
-                self._reject("attitude timestamp not finite")
-                return None
-            if self.last_att_t_s != -math.inf and \
-                    not (self.last_att_t_s < t <= self.last_att_t_s + self.max_jump_s):
-                if self.other_run and self.other_t_s < t <= self.other_t_s + MAX_SAMPLE_GAP_S:
-                    self.other_run += 1
-                else:
-                    self.other_run = 1
-                self.other_t_s = t
-                if self.other_run < TIMELINE_SWITCH:
-                    self._reject("attitude timestamp not increasing" if t <= self.last_att_t_s
-                                 else "attitude timestamp jumped ahead")
-                    return None
-                # A time line of its own: the vehicle restarted, the link came back after
-                # a long gap, or the accepted line was a stray sample. Follow it (the
-                # shell re-initialises its state on the jump).
-                self.timeline_resets += 1
-                self.last_att_ms = -1
-            self.other_run = 0
-            usec = 1000 * int(m.time_boot_ms)
-            self.last_att_ms = int(m.time_boot_ms)
-            if self.applied_stored is not None and self.applied_usec <= usec:
-                if self.applied_usec == usec:
-                    self.applied_norm = self.applied_stored
-                self.applied_stored = None      # a report serves one sample at most
-            self.last_att_t_s = t
-            pos, vel = self.pos_ned, self.vel_ned
-            if not (0.0 <= t - self.pos_t_s <= POSITION_MAX_AGE_S):
-                pos, vel = np.full(3, np.nan), np.full(3, np.nan)
-            x = frames.paper_state_from_ned(
-                pos, vel, np.array([m.roll, m.pitch, m.yaw], dtype=float),
-                np.array([m.rollspeed, m.pitchspeed, m.yawspeed], dtype=float))
-            meas = Measurement(t_s=t, x=np.asarray(x, dtype=float),
-                               voltage_v=self.voltage_v if self.voltage_fresh else math.nan,
-                               payload_kg=self.payload_kg)
-            self.voltage_fresh = False
-            self.payload_kg = math.nan
-            return meas
         return None
+
+    def _attitude(self, m) -> Measurement | None:
+        self.applied_norm = None
+        t = m.time_boot_ms / 1000.0
+        if not math.isfinite(t):
+            self._reject("attitude timestamp not finite")
+            return None
+        last = self.last_att_t_s
+        if last != -math.inf and not (last < t <= last + self.max_jump_s):
+            if self.other_run and self.other_t_s < t <= self.other_t_s + MAX_SAMPLE_GAP_S:
+                self.other_run += 1
+            else:
+                self.other_run = 1
+            self.other_t_s = t
+            if self.other_run < TIMELINE_SWITCH:
+                self._reject("attitude timestamp not increasing" if t <= last
+                             else "attitude timestamp jumped ahead")
+                return None
+            # A time line of its own: the vehicle restarted, the link came back after
+            # a long gap, or the accepted line was a stray sample. Follow it (the
+            # shell re-initialises its state on the jump).
+            self.timeline_resets += 1
+            self.last_att_ms = -1
+        self.other_run = 0
+        usec = 1000 * int(m.time_boot_ms)
+        self.last_att_ms = int(m.time_boot_ms)
+        if self.applied_stored is not None and self.applied_usec <= usec:
+            if self.applied_usec == usec:
+                self.applied_norm = self.applied_stored
+            self.applied_stored = None      # a report serves one sample at most
+        self.last_att_t_s = t
+        if 0.0 <= t - self.pos_t_s <= POSITION_MAX_AGE_S:
+            n, e, d = self.pos_ned
+            vn, ve, vd = self.vel_ned
+        else:
+            n = e = d = vn = ve = vd = math.nan
+        r, p, y = m.roll, m.pitch, m.yaw
+        if type(r) is not float or type(p) is not float or type(y) is not float:
+            r, p, y = np.array([r, p, y], dtype=float).tolist()
+        wr, wp, wy = m.rollspeed, m.pitchspeed, m.yawspeed
+        if type(wr) is not float or type(wp) is not float or type(wy) is not float:
+            wr, wp, wy = np.array([wr, wp, wy], dtype=float).tolist()
+        # frames.paper_state_from_ned of these values (its float path, bit for bit)
+        x = frames.paper_state_from_ned_floats(n, e, d, vn, ve, vd, r, p, y, wr, wp, wy)
+        meas = frozen_new(Measurement, {
+            "t_s": t, "x": x,
+            "voltage_v": self.voltage_v if self.voltage_fresh else math.nan,
+            "payload_kg": self.payload_kg})
+        self.voltage_fresh = False
+        self.payload_kg = math.nan
+        return meas
 
     def _applied(self, m) -> None:
         """Validate and store an ACTUATOR_CONTROL_TARGET (see the module docstring)."""
         try:
             group = int(m.group_mlx)
             usec = int(m.time_usec)
-            c = [float(v) for v in m.controls[:N_MOTOR_CONTROLS]]
+            c = list(map(float, m.controls[:N_MOTOR_CONTROLS]))
         except (AttributeError, TypeError, ValueError, OverflowError):
             self._reject("actuator_control_target malformed")
             return
@@ -181,14 +202,18 @@ class TelemetryAssembler:
         if not all(map(math.isfinite, c)):
             self._reject("actuator_control_target non-finite")
             return
-        if any(v < -CONTROL_TOL or v > 1.0 + CONTROL_TOL for v in c):
+        if min(c) < -CONTROL_TOL or max(c) > 1.0 + CONTROL_TOL:     # all finite here
             self._reject("actuator_control_target out of range")
             return
         if usec <= 1000 * self.last_att_ms:
             self.applied_late += 1              # its sample has been stepped already
             return
         self.applied_usec = usec
-        self.applied_stored = tuple(1.0 if v > 1.0 else (0.0 if v < 0.0 else v) for v in c)
+        c0, c1, c2, c3 = c                      # N_MOTOR_CONTROLS, clipped to [0, 1]
+        self.applied_stored = (1.0 if c0 > 1.0 else (0.0 if c0 < 0.0 else c0),
+                               1.0 if c1 > 1.0 else (0.0 if c1 < 0.0 else c1),
+                               1.0 if c2 > 1.0 else (0.0 if c2 < 0.0 else c2),
+                               1.0 if c3 > 1.0 else (0.0 if c3 < 0.0 else c3))
 
 
 def command_controls(u_pwm: np.ndarray, pwm_max: float) -> list[float]:

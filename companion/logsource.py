@@ -16,9 +16,12 @@ their content, not by the file name:
   ``/truth``, ``/events``, ``/stats``, ``/config``) are counted as ignored.
   t_s = the MCAP log_time (s), as written (not made relative).
 - tlog (a sequence of [8-byte big-endian timestamp, us][MAVLink 1 or 2 frame]): the
-  records are framed here and only the vehicle's messages replay converts are decoded,
-  by pymavlink (`_tlog_events`); damage goes to pymavlink's own reader, so that every
-  count is pymavlink's. t_s = tlog timestamp (s) relative to the first valid message.
+  records are framed here and only the vehicle's messages replay converts are decoded
+  (`_tlog_events`): those whose fields are all numbers to the values pymavlink's decode
+  gives, by its own definitions (struct format, field order, zero-extension of a
+  truncated payload: `_value_decoders`), the others by pymavlink; damage goes to
+  pymavlink's own reader, so that every count is pymavlink's. t_s = tlog timestamp (s)
+  relative to the first valid message.
 - ULog (magic ``ULog\\x01\\x12\\x35``), read with pyulog (imported only for a ULog).
   t_s = ULog timestamp (us) relative to the header's start timestamp, in s.
 
@@ -98,9 +101,12 @@ from __future__ import annotations
 
 import math
 import mmap
+import re
+import struct
 from collections import Counter
 from dataclasses import dataclass, field
 from itertools import chain
+from operator import itemgetter
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any, Iterator
@@ -108,6 +114,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from .config import ConfigError
+from .frames import ned_from_paper_state_floats
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 ULOG_MAGIC = b"ULog\x01\x12\x35"
@@ -242,6 +249,27 @@ def normalise_pwm(raw_us, pwm_range_us: tuple[float, float]) -> np.ndarray:
     return np.clip((np.asarray(raw_us, dtype=float) - lo) / (hi - lo), 0.0, 1.0)
 
 
+def _normalise_pwm_ints(raw: tuple, pwm_range_us: tuple[float, float]) -> tuple:
+    """tuple(float(v) for v in normalise_pwm(raw, pwm_range_us)) for PWM values that are
+    ints (a decoded SERVO_OUTPUT_RAW), on floats: the same subtraction and division in
+    float64, and numpy's clip (below 0 -> 0, above 1 -> 1, NaN kept), bit for bit
+    (tests/test_logsource.py)."""
+    lo, hi = pwm_range_us
+    span = hi - lo
+    if len(raw) == 4:                           # the motors: unrolled
+        a, b, c, d = ((float(raw[0]) - lo) / span, (float(raw[1]) - lo) / span,
+                      (float(raw[2]) - lo) / span, (float(raw[3]) - lo) / span)
+        return (0.0 if a < 0.0 else (1.0 if a > 1.0 else a),
+                0.0 if b < 0.0 else (1.0 if b > 1.0 else b),
+                0.0 if c < 0.0 else (1.0 if c > 1.0 else c),
+                0.0 if d < 0.0 else (1.0 if d > 1.0 else d))
+    out = []
+    for r in raw:
+        v = (float(r) - lo) / span
+        out.append(0.0 if v < 0.0 else (1.0 if v > 1.0 else v))
+    return tuple(out)
+
+
 def battery_voltages_mv(voltage_v: float) -> list:
     """BATTERY_STATUS.voltages for a pack voltage: [mV, 65535 x 9]; above 65534 mV,
     voltages[0] = 65534 and the excess goes into voltages[1] (MAVLink rule). A NaN or
@@ -273,7 +301,8 @@ def _none_to_nan(v: Any) -> Any:
     if v is None:
         return math.nan
     if isinstance(v, list):
-        return [_none_to_nan(x) for x in v]
+        return [math.nan if x is None else _none_to_nan(x) if isinstance(x, list) else x
+                for x in v]
     return v
 
 
@@ -389,22 +418,83 @@ class _MavlinkHandler:
         fields = self.pass_fields.get(mtype)
         if fields is None:
             return self.handle(t_s, self.vehicle, mtype, SimpleNamespace(**d))
-        st = self.stats
+        restart = None
         try:
-            out: list[Record] = []
             tb = d.get("time_boot_ms")
             if isinstance(tb, (int, float)) and math.isfinite(tb):
-                r = self._restart(t_s, mtype, tb)
-                if r is not None:
-                    out.append(r)
-            rec = self._pass(t_s, mtype, {f: d[f] for f in fields})
+                # _restart's no-jump case inline
+                prev = self._boot.get(mtype)
+                if prev is None or tb >= prev[0] - RESTART_MIN_JUMP_MS or prev[1] < self._epoch:
+                    self._boot[mtype] = (tb, self._epoch)
+                else:
+                    restart = self._restart(t_s, mtype, tb)
+            # the dict itself when it holds just the fields, in their order (this
+            # project's logs): the same dict as the one built from it
+            rec = self._pass(t_s, mtype, d if len(d) == len(fields) and tuple(d) == fields
+                             else {f: d[f] for f in fields})
         except (KeyError, AttributeError, TypeError, ValueError, IndexError):
+            self.stats.messages_bad += 1
+            self._bad_fields += 1
+            return []
+        used = self.stats.messages_used
+        used[mtype] = used.get(mtype, 0) + 1
+        return [rec] if restart is None else [restart, rec]
+
+    def value_spec(self, mtype: str, fieldnames) -> tuple:
+        """How `handle_values` converts a message of type mtype given as the tuple of its
+        values in pymavlink's `fieldnames` order: (time_boot_ms index or None, "pass" |
+        "servo" | "other", and what that needs)."""
+        names = list(fieldnames)
+        tb = names.index("time_boot_ms") if "time_boot_ms" in names else None
+        if mtype in self.pass_through:
+            fields = self.pass_fields[mtype]
+            idx = [names.index(f) for f in fields]
+            pick = None if idx == list(range(len(names))) else \
+                (lambda v, i=idx: tuple(v[k] for k in i)) if len(idx) == 1 else itemgetter(*idx)
+            return tb, "pass", fields, pick
+        if mtype == "SERVO_OUTPUT_RAW":
+            return tb, "servo", names.index("port"), \
+                itemgetter(*[names.index(f"servo{ch}_raw") for ch in self.motor_map])
+        return tb, "other", tuple(names), None
+
+    def handle_values(self, t_s: float, mtype: str, vals: tuple, spec: tuple) -> list[Record]:
+        """`handle` for a message of the vehicle given as the tuple of its values in
+        pymavlink's fieldnames order (`_tlog_events`' own decode), `spec` = its
+        `value_spec`: the same records and counts, without a message object."""
+        st = self.stats
+        tb_i, how, a, b = spec
+        try:
+            out: list[Record] = []
+            if tb_i is not None:
+                tb = vals[tb_i]
+                # _restart's no-jump case inline
+                prev = self._boot.get(mtype)
+                if prev is None or tb >= prev[0] - RESTART_MIN_JUMP_MS or prev[1] < self._epoch:
+                    self._boot[mtype] = (tb, self._epoch)
+                else:
+                    out.append(self._restart(t_s, mtype, tb))
+            if how == "pass":
+                rec = self._pass(t_s, mtype, dict(zip(a, vals if b is None else b(vals))))
+            elif how == "servo":
+                if vals[a] != 0:
+                    rec = None            # servos 9..16 of a second port: not motors
+                else:
+                    raw = b(vals)
+                    self.stats.has_motor_outputs = True
+                    rec = _record(t_s, self.vehicle, "MOTORS", SimpleNamespace(
+                        norm=_normalise_pwm_ints(raw, self.pwm_range_us), raw=raw))
+            else:
+                rec = self._convert(t_s, mtype, SimpleNamespace(**dict(zip(a, vals))))
+        except (AttributeError, TypeError, ValueError, IndexError):
             st.messages_bad += 1
             self._bad_fields += 1
             return []
-        used = st.messages_used
-        used[mtype] = used.get(mtype, 0) + 1
-        out.append(rec)
+        if rec is None:
+            _bump(st.ignored, mtype)
+        else:
+            used = st.messages_used
+            used[mtype] = used.get(mtype, 0) + 1
+            out.append(rec)
         return out
 
     def _pass(self, t_s: float, mtype: str, d: dict) -> Record:
@@ -412,7 +502,10 @@ class _MavlinkHandler:
         if mtype == "ATTITUDE":
             pass
         elif mtype == "LOCAL_POSITION_NED":
-            self._on_real_lpn(t_s, d)
+            if self._gps_last is None and self._first_real_lpn_t is not None:
+                self._last_real_lpn_t = t_s     # all _on_real_lpn does then
+            else:
+                self._on_real_lpn(t_s, d)
         elif mtype == "BATTERY_STATUS":
             d["voltages"] = list(d["voltages"])
             v = d["voltages"]
@@ -429,7 +522,10 @@ class _MavlinkHandler:
             d[key] = _text(d[key])
         elif mtype == "ACTUATOR_CONTROL_TARGET":
             d["controls"] = list(d["controls"])
-        return _record(t_s, self.vehicle, mtype, SimpleNamespace(**d))
+        r = _new_object(Record)                 # _record, inline
+        _set_attribute(r, "__dict__", {"t_s": t_s, "src": self.vehicle, "kind": mtype,
+                                       "data": SimpleNamespace(**d)})
+        return r
 
     def _convert(self, t_s: float, mtype: str, m: Any) -> Record | None:
         if mtype in self.pass_through:
@@ -559,23 +655,31 @@ def _scan_frames(buf, msgid: int, payload_len: int, crc_extra: int) -> Iterator[
         c.accumulate(bytes([crc_extra]))
         return end + 2 <= len(buf) and c.crc == buf[end] | (buf[end + 1] << 8)
 
-    pat = bytes([MAVLINK1_STX, payload_len])
-    i = buf.find(pat)
-    while i >= 0:
-        if i + 8 + payload_len <= len(buf) and buf[i + 5] == msgid \
-                and crc_ok(i + 1, i + 6 + payload_len):
-            yield buf[i + 3], buf[i + 4], bytes(buf[i + 6:i + 6 + payload_len])
-        i = buf.find(pat, i + 1)
-    for n in range(1, payload_len + 1):    # MAVLink 2 trims trailing zero bytes
-        pat = bytes([MAVLINK2_STX, n])
-        i = buf.find(pat)
-        while i >= 0:
-            if i + 12 + n <= len(buf) and buf[i + 2] & 0xFE == 0 \
+    # One pass over buf for every candidate head (MAVLink 1: STX, payload_len; MAVLink 2
+    # trims trailing zero bytes: STX, 1..payload_len; a length byte is never a STX, so
+    # the matches do not overlap), then the frames in the order of a search per head:
+    # MAVLink 1 first, then MAVLink 2 by length, each in file order.
+    heads = re.compile(b"\\x%02x\\x%02x|\\x%02x[\\x01-\\x%02x]"
+                       % (MAVLINK1_STX, payload_len, MAVLINK2_STX, payload_len))
+    found = []
+    size = len(buf)
+    for match in heads.finditer(buf):
+        i = match.start()
+        if buf[i] == MAVLINK1_STX:
+            if i + 8 + payload_len <= size and buf[i + 5] == msgid \
+                    and crc_ok(i + 1, i + 6 + payload_len):
+                found.append(((0, i), buf[i + 3], buf[i + 4],
+                              bytes(buf[i + 6:i + 6 + payload_len])))
+        else:
+            n = buf[i + 1]
+            if i + 12 + n <= size and buf[i + 2] & 0xFE == 0 \
                     and buf[i + 7] | (buf[i + 8] << 8) | (buf[i + 9] << 16) == msgid \
                     and crc_ok(i + 1, i + 10 + n):
                 payload = bytes(buf[i + 10:i + 10 + n]).ljust(payload_len, b"\x00")
-                yield buf[i + 5], buf[i + 6], payload
-            i = buf.find(pat, i + 1)
+                found.append(((n, i), buf[i + 5], buf[i + 6], payload))
+    found.sort(key=lambda f: f[0])
+    for _, sysid, comp, payload in found:
+        yield sysid, comp, payload
 
 
 def _select_vehicle(path: Path, notes: list[str]) -> tuple[int, int]:
@@ -659,8 +763,6 @@ class _Stamp:
 def _time_boot_offsets(mavlink_map: dict) -> dict[int, int]:
     """msgid -> byte offset of the uint32 time_boot_ms in the payload (wire order), for
     every message that has one."""
-    import re
-    import struct
     out = {}
     for msgid, cls in mavlink_map.items():
         names = list(getattr(cls, "ordered_fieldnames", ()))
@@ -674,8 +776,80 @@ def _time_boot_offsets(mavlink_map: dict) -> dict[int, int]:
     return out
 
 
+_VALUE_DECODERS: dict = {}
+
+
+def _value_decoders(mod, wanted: frozenset) -> dict:
+    """msgid -> (struct, reorder) for the `wanted` types whose fields are all numbers (no
+    char or byte arrays: those pymavlink's message constructors convert): the values of
+    a payload as pymavlink's decode gives them, in its `fieldnames` order, by its own
+    definitions: the class's struct (`unpacker`, wire order, the payload zero-extended to
+    its size), then its `orders` and `lengths` (an array field as a list). reorder is
+    None when the wire order is the fieldnames order."""
+    key = (mod.__name__, wanted)
+    if key in _VALUE_DECODERS:
+        return _VALUE_DECODERS[key]
+    out = {}
+    for msgid, cls in mod.mavlink_map.items():
+        if cls.msgname not in wanted or "s" in cls.unpacker.format or "char" in cls.fieldtypes:
+            continue
+        orders, lengths = list(cls.orders), list(cls.lengths)
+        if len(orders) != len(cls.fieldnames):
+            continue
+        if all(n == 1 for n in lengths):
+            reorder = None if orders == list(range(len(orders))) else \
+                (lambda t, o=orders: tuple(t[k] for k in o)) if len(orders) == 1 \
+                else itemgetter(*orders)
+        else:
+            spans = [(sum(lengths[:o]), lengths[o]) for o in orders]
+
+            def reorder(t, spans=spans):
+                return tuple(t[a] if n == 1 else list(t[a:a + n]) for a, n in spans)
+        out[msgid] = (cls.unpacker, reorder)
+    _VALUE_DECODERS[key] = out
+    return out
+
+
+# How `_tlog_events` passes on a framed message of the vehicle, by message id.
+_DECODE_VALUES, _DECODE_PYMAVLINK, _DECODE_STAMP, _DECODE_NOTHING = range(4)
+# A tlog record's head: its time (big-endian us), then MAVLink 1: STX, len, seq, sys,
+# comp, id; MAVLink 2: STX, len, incompat, compat, seq, sys, comp, id (3 bytes, LE).
+_TLOG_HEAD_V1 = struct.Struct(">QBBBBBB")
+_TLOG_HEAD_V2 = struct.Struct(">QBBBBBBBBBB")
+_U32_LE = struct.Struct("<I")
+_TLOG_TABLES: dict = {}
+
+
+def _tlog_table(mod, wanted: frozenset, decode_values: bool) -> dict:
+    """msgid -> (type name, CRC extra byte, how it is passed on, what that needs) for
+    `_tlog_events`: _DECODE_VALUES (the values decoder of `_value_decoders`),
+    _DECODE_PYMAVLINK (a wanted type, or time_boot_ms not at a plain offset),
+    _DECODE_STAMP (the byte offset of time_boot_ms in the payload), _DECODE_NOTHING."""
+    key = (mod.__name__, wanted, decode_values)
+    table = _TLOG_TABLES.get(key)
+    if table is not None:
+        return table
+    mmap_ = mod.mavlink_map
+    tb_off = _time_boot_offsets(mmap_)
+    values = _value_decoders(mod, wanted) if decode_values else {}
+    table = {}
+    for k, c in mmap_.items():
+        if k in values:
+            how, arg = _DECODE_VALUES, values[k]
+        elif c.msgname in wanted or ("time_boot_ms" in getattr(c, "ordered_fieldnames", ())
+                                     and k not in tb_off):
+            how, arg = _DECODE_PYMAVLINK, None
+        elif k in tb_off:
+            how, arg = _DECODE_STAMP, tb_off[k]
+        else:
+            how, arg = _DECODE_NOTHING, None
+        table[k] = (c.msgname, bytes([c.crc_extra]), how, arg)
+    _TLOG_TABLES[key] = table
+    return table
+
+
 def _tlog_events(conn, path: Path, tail: dict[str, int], vehicle: tuple[int, int],
-                 wanted: frozenset) -> Iterator[tuple]:
+                 wanted: frozenset, decode_values: bool = False) -> Iterator[tuple]:
     """What `_tlog_messages` yields, as (type, t_s, src, message, skipped, bad_bytes),
     without letting pymavlink parse every record.
 
@@ -685,8 +859,10 @@ def _tlog_events(conn, path: Path, tail: dict[str, int], vehicle: tuple[int, int
     a known message id, a frame no shorter than pymavlink's first read (`expected_length`,
     else it reads into the next record), no incompat flag (signed frames go to pymavlink)
     and a valid CRC. Of those, only the vehicle's messages of the `wanted` types are
-    decoded, by pymavlink's own decode; the vehicle's other messages pass as their
-    time_boot_ms only (`_Stamp`), everything else as its type name (message None).
+    decoded, by pymavlink's own decode, or with decode_values, for the types whose fields
+    are all numbers, as the tuple of the values that decode gives, in its fieldnames
+    order (`_value_decoders`: no message object); the vehicle's other messages pass as
+    their time_boot_ms only (`_Stamp`), everything else as its type name (message None).
     Anything else (damage, a cut, an unknown id, a signature) is handed to pymavlink at
     that record, in the state it would be in there, until it is in step again: the
     messages, BAD_DATA and skipped bytes are exactly pymavlink's. bad_bytes is the size
@@ -700,15 +876,13 @@ def _tlog_events(conn, path: Path, tail: dict[str, int], vehicle: tuple[int, int
             c.accumulate(buf)
             return c.crc
     mod = _mavlink2_module()
-    mmap_ = mod.mavlink_map
     mav = conn.mav
     decode = mav.decode
-    tb_off = _time_boot_offsets(mmap_)
-    tb_decode = {k for k, c in mmap_.items()           # time_boot_ms, not at a plain offset
-                 if "time_boot_ms" in getattr(c, "ordered_fieldnames", ()) and k not in tb_off}
-    extra = {k: bytes([c.crc_extra]) for k, c in mmap_.items()}
-    names = {k: c.msgname for k, c in mmap_.items()}
+    info = _tlog_table(mod, wanted, decode_values)
+    unpack_v1, unpack_v2 = _TLOG_HEAD_V1.unpack_from, _TLOG_HEAD_V2.unpack_from
+    unpack_u32 = _U32_LE.unpack_from
     vsys, vcomp = vehicle
+    vehicle = (vsys, vcomp)
     try:
         fh = path.open("rb")
         data = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
@@ -725,44 +899,62 @@ def _tlog_events(conn, path: Path, tail: dict[str, int], vehicle: tuple[int, int
             while pos + 11 <= n:
                 f0 = pos + 8
                 stx = data[f0]
-                if stx == MAVLINK1_STX:
-                    end, hlen = f0 + 8 + data[f0 + 1], 6
-                elif stx == MAVLINK2_STX and data[f0 + 2] == 0:
-                    end, hlen = f0 + 12 + data[f0 + 1], 10
+                if stx == MAVLINK2_STX:
+                    if pos + 18 > n:        # then the frame would end beyond n too
+                        break
+                    ts, _, ln, incompat, _, _, sysid, comp, m0, m1, m2 = unpack_v2(data, pos)
+                    if incompat:
+                        break
+                    end, p0 = f0 + 12 + ln, f0 + 10
+                    msgid = m0 | (m1 << 8) | (m2 << 16)
+                elif stx == MAVLINK1_STX:
+                    if pos + 14 > n:
+                        break
+                    ts, _, ln, _, sysid, comp, msgid = unpack_v1(data, pos)
+                    end, p0 = f0 + 8 + ln, f0 + 6
                 else:
                     break
                 if end - f0 < expected or end > n:
                     break
-                if hlen == 6:
-                    sysid, comp, msgid = data[f0 + 3], data[f0 + 4], data[f0 + 5]
-                else:
-                    sysid, comp = data[f0 + 5], data[f0 + 6]
-                    msgid = data[f0 + 7] | (data[f0 + 8] << 8) | (data[f0 + 9] << 16)
-                if msgid not in mmap_:
+                inf = info.get(msgid)
+                if inf is None:
                     break
-                body = data[f0 + 1:end - 2]
-                if crc(extra[msgid], crc(body, 0xFFFF)) != data[end - 2] | (data[end - 1] << 8):
+                if crc(inf[1], crc(data[f0 + 1:end - 2], 0xFFFF)) != \
+                        data[end - 2] | (data[end - 1] << 8):
                     break
-                t = int.from_bytes(data[pos:f0], "big") * 1.0e-6
+                t = ts * 1.0e-6
                 if sysid == vsys and comp == vcomp:
-                    name = names[msgid]
-                    if name in wanted or msgid in tb_decode:
+                    name, _, how, arg = inf
+                    if how == _DECODE_VALUES:
+                        # pymavlink's decode of the payload, as values (_value_decoders)
+                        unpacker, reorder = arg
+                        if end - 2 - p0 >= unpacker.size:
+                            msg = unpacker.unpack_from(data, p0)
+                        else:
+                            msg = unpacker.unpack(
+                                bytes(data[p0:end - 2]).ljust(unpacker.size, b"\x00"))
+                        if reorder is not None:
+                            msg = reorder(msg)
+                    elif how == _DECODE_PYMAVLINK:
                         try:
                             msg = decode(bytearray(data[f0:end]))
                         except Exception:       # noqa: BLE001 - pymavlink's to judge
                             break
                         msg._timestamp = t
-                    elif msgid in tb_off:
-                        o = hlen - 1 + tb_off[msgid]
-                        stamp = bytes(body[o:o + 4]).ljust(4, b"\x00")
-                        msg = _Stamp(int.from_bytes(stamp, "little"))
+                    elif how == _DECODE_STAMP:
+                        o = p0 + arg            # the uint32, zero-extended
+                        if o + 4 <= end - 2:
+                            msg = _Stamp(unpack_u32(data, o)[0])
+                        else:
+                            msg = _Stamp(int.from_bytes(
+                                bytes(data[o:end - 2]).ljust(4, b"\x00"), "little"))
                     else:
                         msg = _NO_STAMP
-                    yield name, t, (sysid, comp), msg, 0, 0
+                    yield name, t, vehicle, msg, 0, 0
                 else:
-                    yield names[msgid], t, (sysid, comp), None, 0, 0
+                    yield inf[0], t, (sysid, comp), None, 0, 0
                 last_t, last_msg = t, True
-                expected = hlen + 2
+                expected = p0 - f0 + 2
                 pos = end
             # ---- pymavlink from this record on, in the state it would have here
             conn.f.seek(pos)
@@ -815,7 +1007,7 @@ def _open_tlog(path: Path, vehicle, pwm_range_us, motor_map):
     stats = SourceStats(format="tlog", vehicle=vehicle, notes=notes)
     conn = _tlog_connection(path)
     tail: dict[str, int] = {"bytes": 0}
-    events = _tlog_events(conn, path, tail, vehicle, _TLOG_DECODED)
+    events = _tlog_events(conn, path, tail, vehicle, _TLOG_DECODED, decode_values=True)
     head = []
     for ev in events:                   # read up to the first valid message now
         head.append(ev)
@@ -828,8 +1020,15 @@ def _open_tlog(path: Path, vehicle, pwm_range_us, motor_map):
 
     def records() -> Iterator[Record]:
         clock = _Clock(relative=True)
+        # _Clock's state, kept in locals while reading
+        t0, first, last, steps_back, largest_back = None, None, -math.inf, 0, 0.0
         handle = handler.handle
+        handle_values = handler.handle_values
         restart = handler._restart
+        boot = handler._boot
+        specs: dict[str, tuple] = {}          # type -> handler.value_spec
+        classes = {c.msgname: c for c in _mavlink2_module().mavlink_map.values()}
+        src_keys: dict[tuple, str] = {}       # (sys, comp) -> "sys/comp"
         other, ignored = stats.other_sources, stats.ignored
         bad_frames = bad_bytes = skips = skipped_bytes = 0
         try:
@@ -845,18 +1044,41 @@ def _open_tlog(path: Path, vehicle, pwm_range_us, motor_map):
                     bad_frames += 1
                     bad_bytes += nbad
                     continue
-                t = clock(t_raw)
+                if t0 is None:          # _Clock, inline
+                    t0 = t_raw
+                t = t_raw - t0
+                if t < last:
+                    steps_back += 1
+                    if last - t > largest_back:
+                        largest_back = last - t
+                    t = last
+                if first is None:
+                    first = t
+                last = t
                 if msg is None:         # not the vehicle's: what handle does with it
-                    key = f"{src[0]}/{src[1]}"
+                    key = src_keys.get(src)
+                    if key is None:
+                        key = src_keys[src] = f"{src[0]}/{src[1]}"
                     other[key] = other.get(key, 0) + 1
                     ignored[mtype] = ignored.get(mtype, 0) + 1
+                    continue
+                if type(msg) is tuple:  # the vehicle's, decoded to values
+                    spec = specs.get(mtype)
+                    if spec is None:
+                        spec = specs[mtype] = handler.value_spec(mtype,
+                                                                 classes[mtype].fieldnames)
+                    yield from handle_values(t, mtype, msg, spec)
                     continue
                 if msg is _NO_STAMP or type(msg) is _Stamp:
                     # the vehicle's, not converted: what handle does with it
                     if msg is not _NO_STAMP:
-                        r = restart(t, mtype, msg.time_boot_ms)
-                        if r is not None:
-                            yield r
+                        tb = msg.time_boot_ms   # _restart, its no-jump case inline
+                        prev = boot.get(mtype)
+                        if prev is None or tb >= prev[0] - RESTART_MIN_JUMP_MS or \
+                                prev[1] < handler._epoch:
+                            boot[mtype] = (tb, handler._epoch)
+                        else:
+                            yield restart(t, mtype, tb)
                     ignored[mtype] = ignored.get(mtype, 0) + 1
                     continue
                 yield from handle(t, src, mtype, msg)
@@ -868,6 +1090,8 @@ def _open_tlog(path: Path, vehicle, pwm_range_us, motor_map):
         finally:
             events.close()
             conn.close()
+            clock.t0, clock.first, clock.last = t0, first, last
+            clock.steps_back, clock.largest_step_back_s = steps_back, largest_back
         stats.duration_s = clock.duration_s
         if bad_frames:
             notes.append(f"{bad_frames} corrupt frames (BAD_DATA) skipped, {bad_bytes} bytes")
@@ -914,23 +1138,23 @@ def _sitl_measurement(t_s: float, vehicle, d: dict, stats: SourceStats) -> list[
     sends for it: NAMED_VALUE_FLOAT payload_kg, LOCAL_POSITION_NED and ATTITUDE (NED /
     FRD, companion.frames), BATTERY_STATUS (mV), time_boot_ms from the sim time as the
     vehicle stamps it (round(1000 t))."""
-    from .frames import ned_from_paper_state
-    x = np.array(_nan_list(d["x_paper_noisy"], 12))
+    x = _nan_list(d["x_paper_noisy"], 12)
     t_sim = float(d["t_s"])
     v = d.get("voltage_v")
     v = math.nan if v is None else float(v)
     if not math.isfinite(t_sim):
         raise ValueError("t_s not finite")
     tb = int(round(t_sim * 1000.0))
-    pos, vel, att, rates = (a.tolist() for a in ned_from_paper_state(x))
+    pos, vel, att, rates = ned_from_paper_state_floats(x)     # ned_from_paper_state's
     if _voltage_out_of_range(v):
         stats.voltage_out_of_range += 1
     # Payload announcements sent with this step (logs written before they were logged
     # have none), ahead of the ATTITUDE that ends the step, as on the wire.
+    payload = d.get("payload_kg")
     announced = [_record(t_s, vehicle, "NAMED_VALUE_FLOAT",
                          SimpleNamespace(name="payload_kg", value=float(p)))
-                 for p in (d.get("payload_kg") or ()) if p is not None]
-    return announced + [
+                 for p in payload if p is not None] if payload else None
+    step = [
         _record(t_s, vehicle, "LOCAL_POSITION_NED", SimpleNamespace(
             time_boot_ms=tb, x=pos[0], y=pos[1], z=pos[2], vx=vel[0], vy=vel[1], vz=vel[2])),
         _record(t_s, vehicle, "BATTERY_STATUS", SimpleNamespace(
@@ -938,10 +1162,11 @@ def _sitl_measurement(t_s: float, vehicle, d: dict, stats: SourceStats) -> list[
         _record(t_s, vehicle, "ATTITUDE", SimpleNamespace(
             time_boot_ms=tb, roll=att[0], pitch=att[1], yaw=att[2], rollspeed=rates[0],
             pitchspeed=rates[1], yawspeed=rates[2]))]
+    return announced + step if announced else step
 
 
 def _open_mcap(path: Path, vehicle, pwm_range_us, motor_map):
-    from .mcaplog import CHANNEL, json_loads, scan
+    from .mcaplog import CHANNEL, json_loads, scan_blocks
     vehicle = (1, 1) if vehicle is None else vehicle
     stats = SourceStats(format="mcap", vehicle=vehicle)
     handler = _MavlinkHandler(stats, motor_map, pwm_range_us, _MAV_PASS_THROUGH)
@@ -952,79 +1177,103 @@ def _open_mcap(path: Path, vehicle, pwm_range_us, motor_map):
 
     def records() -> Iterator[Record]:
         clock = _Clock(relative=False)
+        # _Clock's state, kept in locals while reading (t0 = 0: the log time as it is)
+        first, last, steps_back, largest_back = None, -math.inf, 0, 0.0
         # channel id -> (topic, what it is: MAVLink type for /mavlink/<TYPE>, "" for
         # /command, the topic for the SITL's, None for a topic not read)
         channels: dict[int, tuple[str, str | None]] = {}
+        unknown = ("?", None)
         ignored, used = stats.ignored, stats.messages_used
         handle_dict = handler.handle_dict
         nan = math.nan
         sitl_notes = set()
         try:
             try:
-                # mcaplog.scan reads the file as mcap's StreamReader does, without
+                # mcaplog.scan_blocks reads the file as mcap's StreamReader does, without
                 # copying the payload of the messages of other topics (counted only)
-                for ev in scan(fh, _mcap_used):
-                    if ev[0] == CHANNEL:
-                        topic = ev[2]
-                        what = None
-                        if _mcap_used(topic, ev[3]):
-                            what = (topic[9:] if topic.startswith("/mavlink/")
-                                    else "" if topic == "/command" else topic)
-                        channels[ev[1]] = (topic, what)
-                        continue
-                    stats.messages_total += 1
-                    topic, what = channels.get(ev[1], ("?", None))
-                    t = clock(ev[2] / 1e9)
-                    if what is None:
-                        ignored[topic] = ignored.get(topic, 0) + 1
-                        continue
-                    try:
-                        d = json_loads(ev[3])
-                        if type(d) is not dict:
-                            raise ValueError("not a JSON object")
-                    except (ValueError, UnicodeDecodeError):
-                        stats.messages_bad += 1
-                        continue
-                    if what:
-                        if what[0] != "/":
-                            # JSON null back to NaN (_none_to_nan), common values directly
-                            for k, v in d.items():
-                                if v is None:
-                                    d[k] = nan
-                                elif type(v) is list:
-                                    d[k] = _none_to_nan(v)
-                            yield from handle_dict(t, what, d)
+                for block in scan_blocks(fh, _mcap_used):
+                    for ev in block:
+                        if ev[0] == CHANNEL:
+                            topic = ev[2]
+                            what = None
+                            if _mcap_used(topic, ev[3]):
+                                what = (topic[9:] if topic.startswith("/mavlink/")
+                                        else "" if topic == "/command" else topic)
+                            channels[ev[1]] = (topic, what)
                             continue
+                        stats.messages_total += 1
+                        topic, what = channels.get(ev[1], unknown)
+                        t = ev[2] / 1e9             # _Clock, inline
+                        if t < last:
+                            steps_back += 1
+                            if last - t > largest_back:
+                                largest_back = last - t
+                            t = last
+                        if first is None:
+                            first = t
+                        last = t
+                        if what is None:
+                            ignored[topic] = ignored.get(topic, 0) + 1
+                            continue
+                        pl = ev[3]
                         try:
-                            if what == SITL_MEASUREMENT:
-                                recs = _sitl_measurement(t, vehicle, d, stats)
-                            else:                # SITL_APPLIED: the vehicle's outputs
-                                norm = tuple(_nan_list(d["controls"], 4))
-                                raw = tuple(_nan_list(d["u_pwm"], 4))
-                                recs = [_record(t, vehicle, "MOTORS", SimpleNamespace(
-                                    norm=norm, raw=raw))]
-                                stats.has_motor_outputs = True
-                        except (KeyError, AttributeError, TypeError, ValueError,
-                                OverflowError):
+                            d = json_loads(pl)
+                            if type(d) is not dict:
+                                raise ValueError("not a JSON object")
+                        except (ValueError, UnicodeDecodeError):
                             stats.messages_bad += 1
                             continue
-                        if what not in sitl_notes:
-                            sitl_notes.add(what)
+                        if what:
+                            if what[0] != "/":
+                                # JSON null back to NaN (_none_to_nan), common values
+                                # directly; nothing to do without a null, but copying
+                                # lists (one list, not nested: just a copy)
+                                if b"null" in pl or pl.count(b"[") > 1:
+                                    for k, v in d.items():
+                                        if v is None:
+                                            d[k] = nan
+                                        elif type(v) is list:
+                                            d[k] = _none_to_nan(v)
+                                yield from handle_dict(t, what, d)
+                                continue
+                            try:
+                                if what == SITL_MEASUREMENT:
+                                    recs = _sitl_measurement(t, vehicle, d, stats)
+                                else:                # SITL_APPLIED: the vehicle's outputs
+                                    norm = tuple(_nan_list(d["controls"], 4))
+                                    raw = tuple(_nan_list(d["u_pwm"], 4))
+                                    recs = [_record(t, vehicle, "MOTORS", SimpleNamespace(
+                                        norm=norm, raw=raw))]
+                                    stats.has_motor_outputs = True
+                            except (KeyError, AttributeError, TypeError, ValueError,
+                                    OverflowError):
+                                stats.messages_bad += 1
+                                continue
+                            if what not in sitl_notes:
+                                sitl_notes.add(what)
+                            used[topic] = used.get(topic, 0) + 1
+                            yield from recs
+                            continue
+                        try:
+                            u = d["u_pwm"]
+                            if type(u) is list and len(u) == 4:
+                                u0, u1, u2, u3 = u      # the general case's conversions
+                                u = (float(nan if u0 is None else u0),
+                                     float(nan if u1 is None else u1),
+                                     float(nan if u2 is None else u2),
+                                     float(nan if u3 is None else u3))
+                            else:
+                                u = tuple(float(nan if x is None else x) for x in u)
+                                if len(u) != 4:
+                                    raise ValueError("u_pwm: expected 4 values")
+                            tu = d["time_usec"]
+                            cmd = SimpleNamespace(u_pwm=u, time_usec=nan if tu is None else tu)
+                        except (KeyError, AttributeError, TypeError, ValueError):
+                            stats.messages_bad += 1
+                            continue
                         used[topic] = used.get(topic, 0) + 1
-                        yield from recs
-                        continue
-                    try:
-                        u = tuple(float(nan if x is None else x) for x in d["u_pwm"])
-                        if len(u) != 4:
-                            raise ValueError("u_pwm: expected 4 values")
-                        tu = d["time_usec"]
-                        cmd = SimpleNamespace(u_pwm=u, time_usec=nan if tu is None else tu)
-                    except (KeyError, AttributeError, TypeError, ValueError):
-                        stats.messages_bad += 1
-                        continue
-                    used[topic] = used.get(topic, 0) + 1
-                    stats.has_motor_outputs = True
-                    yield _record(t, vehicle, "COMMAND", cmd)
+                        stats.has_motor_outputs = True
+                        yield _record(t, vehicle, "COMMAND", cmd)
             except OSError as exc:
                 raise LogError(f"{path}: read error: {exc.strerror or exc}") from None
             except Exception as exc:    # noqa: BLE001
@@ -1036,6 +1285,8 @@ def _open_mcap(path: Path, vehicle, pwm_range_us, motor_map):
                                    f"messages ({type(exc).__name__}): rest skipped")
         finally:
             fh.close()
+            clock.t0, clock.first, clock.last = 0.0, first, last
+            clock.steps_back, clock.largest_step_back_s = steps_back, largest_back
         stats.duration_s = clock.duration_s
         if clock.note():
             stats.notes.append(clock.note())

@@ -219,7 +219,8 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"
 _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_MESSAGE_INDEX = 2, 3, 4, 5, 6, 7
 _RECORD_SIZE_LIMIT = 4 * 2**30        # StreamReader's default record_size_limit
 _HEAD = struct.Struct("<BQ")          # opcode, record length
-_MSG = struct.Struct("<HIQ")          # channel id, sequence, log time (publish time follows)
+# _HEAD, then a Message's channel id, sequence, log time (publish time follows)
+_HEAD_MSG = struct.Struct("<BQHIQ")
 _CHUNK = struct.Struct("<QQQII")      # start, end, uncompressed size, crc, compression length
 _U16_U16_U32 = struct.Struct("<HHI")
 _U16_U32 = struct.Struct("<HI")
@@ -249,6 +250,13 @@ def scan(fh, want):
     StreamReader(fh, skip_magic=False).records reads them, and raising what it raises.
     `data` is the payload (bytes) when want(topic, message_encoding) of the message's
     channel (as registered before the message) is true, else None."""
+    for block in scan_blocks(fh, want):
+        yield from block
+
+
+def scan_blocks(fh, want):
+    """`scan`'s events, in sequences (a chunk's events at a time, one at a time where
+    mcap's reader reads): for a reader that loops over them itself."""
     emitted = 0
     blocks = _fast_blocks(fh, want)
     try:
@@ -259,12 +267,12 @@ def scan(fh, want):
                 return
             except Exception:      # noqa: BLE001 - _Unsure, a read error, a damaged chunk
                 break
-            for ev in block:
-                emitted += 1
-                yield ev
+            emitted += len(block)
+            yield block
     finally:
         blocks.close()
-    yield from _reader_records(fh, want, emitted)
+    for ev in _reader_records(fh, want, emitted):
+        yield (ev,)
 
 
 def _reader_records(fh, want, skip: int):
@@ -371,18 +379,21 @@ def _records_events(buf: bytes, want, wanted: dict) -> list:
     n = len(buf)
     p = 0
     unpack_head = _HEAD.unpack_from
-    unpack_msg = _MSG.unpack_from
+    unpack_head_msg = _HEAD_MSG.unpack_from
+    append = out.append
     while p < n:
-        if p + 9 > n:
+        if p + 23 <= n:             # a Message's head and fields, whatever the record is
+            op, length, cid, _, log_time = unpack_head_msg(buf, p)
+        elif p + 9 > n:
             raise _Unsure("cut record head")
-        op, length = unpack_head(buf, p)
+        else:
+            op, length = unpack_head(buf, p)
         p += 9
         if op == _OP_MESSAGE:
             end = p + length
-            if length < 22 or end > n:
+            if length < 22 or end > n:      # (so the 23 bytes above were there)
                 raise _Unsure("message length")
-            cid, _, log_time = unpack_msg(buf, p)
-            out.append((MESSAGE, cid, log_time, buf[p + 22:end] if wanted.get(cid) else None))
+            append((MESSAGE, cid, log_time, buf[p + 22:end] if wanted.get(cid) else None))
             p = end
         elif op == _OP_CHANNEL:
             if p + 8 > n:

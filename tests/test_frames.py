@@ -189,3 +189,18 @@ def test_wrap_pi_float_is_wrap_pi(a):
         ref = frames.wrap_pi(a)
     got = frames._wrap_pi_float(a)
     assert (got != got and ref != ref) or np.float64(got).tobytes() == np.float64(ref).tobytes()
+
+
+@settings(max_examples=400)
+@given(st.lists(any_float, min_size=12, max_size=12))
+def test_fast_inverse_is_ned_from_paper_state_bit_for_bit(x):
+    # Given any 12 floats, when the SITL log's reader takes the float path, then each
+    # value has the bits of ned_from_paper_state's arrays (NaN signs included: the
+    # products by D's signs, the negations and the yaw wrap are the same operations).
+    with np.errstate(invalid="ignore"):
+        ref = [a.tolist() for a in frames.ned_from_paper_state(np.array(x))]
+    got = frames.ned_from_paper_state_floats(x)
+    assert [len(v) for v in got] == [3, 3, 3, 3]
+    for g, r in zip(got, ref):
+        assert all(type(a) is float for a in g)
+        assert np.array(g).tobytes() == np.array(r).tobytes()

@@ -3,6 +3,7 @@
 made in tmp_path (damage, truncation, non-logs, several vehicles, clock steps)."""
 from __future__ import annotations
 
+import json
 import math
 import os
 import struct
@@ -650,22 +651,42 @@ def _pymavlink_events(path: Path):
     return out, tail["bytes"]
 
 
-def _fast_events(path: Path, vehicle):
+def _fast_events(path: Path, vehicle, decode_values=False):
     conn = logsource._tlog_connection(path)
     tail = {"bytes": 0}
     try:
-        out = list(logsource._tlog_events(conn, path, tail, vehicle, logsource._TLOG_DECODED))
+        out = list(logsource._tlog_events(conn, path, tail, vehicle, logsource._TLOG_DECODED,
+                                          decode_values=decode_values))
     finally:
         conn.close()
     return out, tail["bytes"]
 
 
-def assert_fast_framing_is_pymavlink(path: Path, vehicle=(1, 1)) -> Counter:
+def same(a, b) -> bool:
+    """Equal values of the same types; floats bit for bit (NaN, -0.0 included)."""
+    if type(a) is not type(b):
+        return False
+    if type(a) is float:
+        return struct.pack("<d", a) == struct.pack("<d", b)
+    if type(a) in (list, tuple):
+        return len(a) == len(b) and all(same(x, y) for x, y in zip(a, b))
+    if type(a) is dict:
+        return list(a) == list(b) and all(same(a[k], b[k]) for k in a)
+    return a == b
+
+
+def fields_of(msg) -> tuple:
+    """A pymavlink message's values in its fieldnames order."""
+    return tuple(getattr(msg, f) for f in msg.get_fieldnames())
+
+
+def assert_fast_framing_is_pymavlink(path: Path, vehicle=(1, 1), decode_values=False) -> Counter:
     """Every event of the fast framer against pymavlink's own pass: the same messages,
-    BAD_DATA, skipped bytes, times and sources; the decoded messages equal field by field,
+    BAD_DATA, skipped bytes, times and sources; the decoded messages equal field by field
+    (decode_values: the numeric types as the tuple of pymavlink's values, bit for bit),
     the others reduced to their time_boot_ms (the vehicle's) or to nothing (others)."""
     ref, ref_tail = _pymavlink_events(path)
-    got, got_tail = _fast_events(path, vehicle)
+    got, got_tail = _fast_events(path, vehicle, decode_values)
     assert got_tail == ref_tail
     assert len(got) == len(ref)
     how = Counter()
@@ -686,17 +707,24 @@ def assert_fast_framing_is_pymavlink(path: Path, vehicle=(1, 1)) -> Counter:
             assert g[0] not in logsource._TLOG_DECODED
             assert msg.time_boot_ms == rmsg.time_boot_ms
             how["stamp"] += 1
+        elif type(msg) is tuple:
+            assert decode_values and g[2] == vehicle and g[0] in logsource._TLOG_DECODED
+            assert same(msg, fields_of(rmsg)), (i, g[0], msg, fields_of(rmsg))
+            how["values"] += 1
         else:
-            assert msg.to_dict() == rmsg.to_dict() and msg.get_msgbuf() == rmsg.get_msgbuf()
+            assert same(msg.to_dict(), rmsg.to_dict()) and msg.get_msgbuf() == rmsg.get_msgbuf()
             how["decoded"] += 1
     return how
 
 
 @needs_tlog
-def test_fast_framing_of_the_dronekit_log_is_pymavlinks():
-    how = assert_fast_framing_is_pymavlink(TLOG)
+@pytest.mark.parametrize("decode_values", [False, True])
+def test_fast_framing_of_the_dronekit_log_is_pymavlinks(decode_values):
+    how = assert_fast_framing_is_pymavlink(TLOG, decode_values=decode_values)
     assert how["bad"] > 1000 and how["other source"] > 1000
-    assert how["stamp"] > 10_000 and how["no stamp"] > 10_000 and how["decoded"] > 10_000
+    assert how["stamp"] > 10_000 and how["no stamp"] > 10_000
+    assert how["decoded"] + how["values"] > 10_000
+    assert (how["values"] > 10_000) == decode_values       # the numeric types, as values
 
 
 def _mixed_frames(rng):
@@ -741,7 +769,8 @@ def _mixed_frames(rng):
     return out
 
 
-def test_fast_framing_of_messy_tlogs_is_pymavlinks(tmp_path):
+@pytest.mark.parametrize("decode_values", [False, True])
+def test_fast_framing_of_messy_tlogs_is_pymavlinks(tmp_path, decode_values):
     # Given a clean mixed log and the same cut, with flipped bytes, garbage inserted and
     # records lost, when the fast framer and pymavlink alone read it, then they yield the
     # same messages, BAD_DATA, skipped bytes and tails.
@@ -764,8 +793,485 @@ def test_fast_framing_of_messy_tlogs_is_pymavlinks(tmp_path):
         f = tmp_path / f"{name}.tlog"
         f.write_bytes(content)
         try:
-            total += assert_fast_framing_is_pymavlink(f)
+            total += assert_fast_framing_is_pymavlink(f, decode_values=decode_values)
         except AssertionError as exc:
             raise AssertionError(f"{name}: {exc}") from None
-    assert total["bad"] > 20 and total["decoded"] > 1000 and total["stamp"] > 1000
+    assert total["bad"] > 20 and total["stamp"] > 1000
+    assert total["decoded"] + total["values"] > 1000 and total["decoded"] > 20
     assert total["no stamp"] > 1000 and total["other source"] > 100
+
+
+# --------------------------------------------------------------------------- values decode
+#
+# The vehicle's messages of the numeric types replay converts are decoded by
+# logsource itself (_value_decoders: pymavlink's struct, field order and zero-extension,
+# no message object). Held against plain pymavlink: mavutil's own tlog reader, message
+# by message and field by field, on logs of every such type with MAVLink 1 and 2
+# frames, zero-truncated MAVLink 2 payloads, float32 specials, signed frames and other
+# sources, whole and damaged; and the records against those of pymavlink's messages.
+
+NUMERIC_TYPES = {"ATTITUDE", "LOCAL_POSITION_NED", "BATTERY_STATUS", "SYS_STATUS", "HEARTBEAT",
+                 "GLOBAL_POSITION_INT", "SERVO_OUTPUT_RAW"}
+FLOAT32_SPECIALS = [0.0, -0.0, math.nan, math.inf, -math.inf, 1e-40, -3.4e38, 1.0 / 3.0]
+INT_RANGES = {"uint8_t": (0, 2**8), "int8_t": (-2**7, 2**7), "uint16_t": (0, 2**16),
+              "int16_t": (-2**15, 2**15), "uint32_t": (0, 2**32), "int32_t": (-2**31, 2**31),
+              "uint64_t": (0, 2**64), "int64_t": (-2**63, 2**63)}
+
+
+def plain_pymavlink_messages(path: Path) -> list:
+    """The messages of a tlog (BAD_DATA included) as plain pymavlink reads them:
+    mavutil.mavlink_connection and recv_match, MAVLink 2 dialect (it reads MAVLink 1
+    frames too); pymavlink's global state is restored after."""
+    from pymavlink import mavutil
+    saved, env = mavutil.current_dialect, os.environ.get("MAVLINK20")
+    os.environ["MAVLINK20"] = "1"
+    try:
+        mavutil.set_dialect("ardupilotmega")
+        conn = mavutil.mavlink_connection(str(path), robust_parsing=True)
+        msgs = []
+        while True:
+            m = conn.recv_match()
+            if m is None:
+                break
+            msgs.append(m)
+        conn.close()
+    finally:
+        if env is None:
+            del os.environ["MAVLINK20"]
+        else:
+            os.environ["MAVLINK20"] = env
+        mavutil.set_dialect(saved)
+    return msgs
+
+
+def _random_value(ftype: str, rng, zero_p: float):
+    if rng.random() < zero_p:
+        return 0.0 if ftype in ("float", "double") else 0
+    if ftype in ("float", "double"):
+        if rng.random() < 0.2:
+            return FLOAT32_SPECIALS[int(rng.integers(len(FLOAT32_SPECIALS)))]
+        return float(rng.normal() * 10.0 ** int(rng.integers(-6, 7)))
+    lo, hi = INT_RANGES[ftype]
+    return int(rng.integers(lo, hi, dtype=np.uint64 if hi > 2**63 else np.int64))
+
+
+def random_message(cls, rng, zero_p: float = 0.3):
+    """A message of cls with random values (zeros often: trailing zero bytes that MAVLink
+    2 truncates), arrays as lists."""
+    values = []
+    for f, ftype in zip(cls.fieldnames, cls.fieldtypes):
+        n = cls.array_lengths[cls.ordered_fieldnames.index(f)]
+        values.append([_random_value(ftype, rng, zero_p) for _ in range(n)] if n
+                      else _random_value(ftype, rng, zero_p))
+    return cls(*values)
+
+
+def numeric_frames(rng, n_steps: int = 120) -> list:
+    """(t_us, frame): every numeric decoded type from the vehicle (1/1), MAVLink 1 and 2
+    (payloads zero-truncated), some signed, some from a GCS (255/190); time_boot_ms
+    increasing so that no restart is seen."""
+    mod = mav2()
+    veh = mod.MAVLink(None, srcSystem=1, srcComponent=1)
+    gcs = mod.MAVLink(None, srcSystem=255, srcComponent=190)
+    signer = mod.MAVLink(None, srcSystem=1, srcComponent=1)
+    signer.signing.secret_key = bytes(range(1, 33))
+    signer.signing.sign_outgoing = True
+    signer.signing.timestamp = 1
+    classes = [c for c in mod.mavlink_map.values() if c.msgname in NUMERIC_TYPES]
+    out, t = [], T0_US
+    for k in range(n_steps):
+        for cls in classes:
+            t += 1000
+            m = random_message(cls, rng)
+            if "time_boot_ms" in cls.fieldnames:
+                m.time_boot_ms = 1000 + 10 * k
+            if cls.msgname == "SERVO_OUTPUT_RAW" and k % 3:
+                m.port = 0                          # motors, mostly
+            r = rng.random()
+            if r < 0.1:
+                out.append((t, m.pack(signer)))
+            elif r < 0.2:
+                out.append((t, m.pack(gcs, force_mavlink1=bool(k % 2))))
+            else:
+                out.append((t, m.pack(veh, force_mavlink1=r < 0.45)))
+    return out
+
+
+def damaged_cases(data: bytes, rng, n: int = 6) -> dict:
+    cases = {"whole": data}
+    for k in range(n):
+        b = bytearray(data)
+        for pos in rng.integers(0, len(b), 1 + 2 * k):
+            b[pos] ^= int(rng.integers(1, 256))
+        cases[f"flip{k}"] = bytes(b)
+        i = int(rng.integers(0, len(data)))
+        cases[f"garbage{k}"] = data[:i] + rng.integers(0, 256, 30 * k + 1,
+                                                       dtype=np.uint8).tobytes() + data[i:]
+        cases[f"cut{k}"] = data[:int(rng.integers(20, len(data)))]
+    return cases
+
+
+def test_values_decoders_cover_the_numeric_types():
+    mod = mav2()
+    dec = logsource._value_decoders(mod, logsource._TLOG_DECODED)
+    assert {mod.mavlink_map[k].msgname for k in dec} == NUMERIC_TYPES
+    t = numeric_frames(np.random.default_rng(1), 3)
+    truncated = [f for _, f in t if f[0] == 0xFD and f[7] in dec and
+                 f[1] < mod.mavlink_map[f[7]].unpacker.size]
+    assert truncated                                # zero-truncated payloads are made
+
+
+def test_values_decode_is_plain_pymavlinks_message_by_message(tmp_path):
+    # Given logs of every numeric type (MAVLink 1 and 2, zero-truncated payloads, float32
+    # specials, signed frames, a GCS), whole and damaged, when the framer decodes the
+    # vehicle's messages to values, then each equals, bit for bit, the fields of the
+    # message plain pymavlink (mavutil, recv_match) reads at that place, and every other
+    # event is pymavlink's too.
+    rng = np.random.default_rng(41)
+    data = tlog(numeric_frames(rng))
+    total = Counter()
+    for name, content in damaged_cases(data, rng).items():
+        f = tmp_path / f"{name}.tlog"
+        f.write_bytes(content)
+        total += assert_fast_framing_is_pymavlink(f, decode_values=True)
+        plain = [m for m in plain_pymavlink_messages(f) if m.get_type() != "BAD_DATA"]
+        got = [e for e in _fast_events(f, (1, 1), decode_values=True)[0]
+               if e[0] != "BAD_DATA"]
+        assert len(got) == len(plain), name
+        for e, m in zip(got, plain):
+            assert (e[0], e[2]) == (m.get_type(), (m.get_srcSystem(), m.get_srcComponent()))
+            assert e[1] == m._timestamp
+            if type(e[3]) is tuple:
+                assert same(e[3], fields_of(m)), (name, e[0], e[3], fields_of(m))
+                total["plain values"] += 1
+    assert total["values"] > 2000 and total["plain values"] == total["values"]
+    assert total["bad"] > 10 and total["decoded"] > 50 and total["other source"] > 100
+
+
+def _canon_records(records) -> list:
+    return [(r.t_s, r.src, r.kind, type(r.data), vars(r.data)) for r in records]
+
+
+def assert_same_records(a, b):
+    ca, cb = _canon_records(a), _canon_records(b)
+    assert len(ca) == len(cb)
+    for i, (x, y) in enumerate(zip(ca, cb)):
+        assert x[1:4] == y[1:4] and same(x[0], y[0]) and same(x[4], y[4]), (i, x, y)
+
+
+def _read_through_pymavlink_messages(path: Path, monkeypatch, **kwargs):
+    """read_all with the values decode off: the vehicle's messages decoded by pymavlink
+    and converted from its message objects (the handler's general path)."""
+    with monkeypatch.context() as mp:
+        mp.setattr(logsource, "_value_decoders", lambda mod, wanted: {})
+        mp.setattr(logsource, "_TLOG_TABLES", {})
+        return read_all(path, **kwargs)
+
+
+@pytest.mark.parametrize("source", ["numeric", "dronekit"])
+def test_tlog_records_are_those_of_pymavlinks_messages(tmp_path, monkeypatch, source):
+    # Given tlogs (made-up and damaged, the dronekit log), when read with the values
+    # decode and with pymavlink's message objects, then the records (values bit for bit,
+    # types, order) and every count and note are the same.
+    rng = np.random.default_rng(43)
+    if source == "dronekit":
+        if not TLOG.exists():
+            pytest.skip("shared fixture missing")
+        cases = {"dronekit": TLOG.read_bytes()}
+        cases["cut"] = cases["dronekit"][:400_000]
+    else:
+        cases = damaged_cases(tlog(numeric_frames(rng)), rng, 4)
+    for name, content in cases.items():
+        f = tmp_path / f"{name}.tlog"
+        f.write_bytes(content)
+        for kwargs in ({}, {"motor_map": (3, 1, 4, 2), "pwm_range_us": (1100.0, 1900.0)}):
+            got, st = read_all(f, **kwargs)
+            ref, rst = _read_through_pymavlink_messages(f, monkeypatch, **kwargs)
+            assert_same_records(got, ref)
+            assert vars(st) == vars(rst), name
+
+
+def test_tlog_records_hold_plain_pymavlinks_fields(tmp_path):
+    # Given a made-up tlog (no GPS position: every LOCAL_POSITION_NED is a real one),
+    # when read, then each record holds the fields of the vehicle's message of that type
+    # plain pymavlink reads, in order: the pass-through fields bit for bit, MOTORS the
+    # mapped servo outputs and their normalised values (logsource.normalise_pwm).
+    rng = np.random.default_rng(47)
+    frames = [(t, f) for t, f in numeric_frames(rng) if f[7 if f[0] == 0xFD else 5] != 33]
+    path = tmp_path / "fields.tlog"
+    path.write_bytes(tlog(frames))
+    motor_map, pwm = (2, 4, 1, 3), (1000.0, 2000.0)
+    records, stats = read_all(path, motor_map=motor_map, pwm_range_us=pwm)
+    plain = [m for m in plain_pymavlink_messages(path) if m.get_type() != "BAD_DATA"
+             and (m.get_srcSystem(), m.get_srcComponent()) == (1, 1)]
+    expected = []
+    for m in plain:
+        kind = m.get_type()
+        if kind == "SERVO_OUTPUT_RAW":
+            if m.port == 0:
+                raw = tuple(getattr(m, f"servo{c}_raw") for c in motor_map)
+                expected.append(("MOTORS", {"norm": tuple(float(v) for v in
+                                                          logsource.normalise_pwm(raw, pwm)),
+                                            "raw": raw}))
+        elif kind in logsource.KIND_FIELDS:
+            d = {f: getattr(m, f) for f in logsource.KIND_FIELDS[kind]}
+            expected.append((kind, d))
+    got = [(r.kind, vars(r.data)) for r in records]
+    assert len(got) == len(expected) > 500
+    for g, e in zip(got, expected):
+        assert g[0] == e[0] and same(g[1], e[1]), (g, e)
+    assert stats.messages_bad == 0 and stats.restarts == 0
+    assert stats.messages_used["SERVO_OUTPUT_RAW"] == sum(k == "MOTORS" for k, _ in expected)
+
+
+def test_normalised_pwm_of_ints_is_normalise_pwm():
+    rng = np.random.default_rng(53)
+    for lo, hi in [(1000.0, 2000.0), (1100.0, 1900.0), (0.0, 1.0), (900.5, 2100.25)]:
+        for _ in range(200):
+            n = 4 if rng.random() < 0.8 else int(rng.integers(1, 9))
+            raw = tuple(int(v) for v in rng.integers(0, 65536, n))
+            if rng.random() < 0.5:
+                raw = tuple(int(v) for v in rng.integers(int(lo) - 5, int(hi) + 5, n))
+            ref = tuple(float(v) for v in logsource.normalise_pwm(raw, (lo, hi)))
+            assert same(logsource._normalise_pwm_ints(raw, (lo, hi)), ref), (raw, lo, hi)
+
+
+# --------------------------------------------------------------------------- MCAP records
+
+
+def _mcap_reference(path: Path, vehicle=(1, 1)) -> tuple[list, int, Counter]:
+    """(records as (t_s, kind, fields), bad messages, used by type/topic) of an MCAP log
+    without restarts, GPS positions or clock steps, by mcap's own reader, json.loads
+    and the conversions written out plainly (JSON null = NaN; /measurement through
+    frames.ned_from_paper_state, numpy)."""
+    from mcap.reader import make_reader
+    from companion import frames
+
+    def nan(v):
+        if v is None:
+            return math.nan
+        return [nan(x) for x in v] if isinstance(v, list) else v
+
+    out, bad, used = [], 0, Counter()
+    with path.open("rb") as fh:
+        for _, ch, msg in make_reader(fh).iter_messages(log_time_order=False):
+            t, topic = msg.log_time / 1e9, ch.topic
+            if not (topic.startswith("/mavlink/") or topic in ("/command", "/measurement",
+                                                               "/applied")):
+                continue
+            try:
+                d = json.loads(msg.data)
+                assert type(d) is dict
+            except (ValueError, AssertionError):
+                bad += 1
+                continue
+            kind = topic[9:]
+            try:
+                if kind in logsource.KIND_FIELDS and kind not in ("MOTORS", "COMMAND",
+                                                                  "RESTART"):
+                    fields = {f: nan(d[f]) for f in logsource.KIND_FIELDS[kind]}
+                    for f in ("voltages", "controls"):
+                        if f in fields:
+                            fields[f] = list(fields[f])
+                    for f in ("name", "text"):
+                        if f in fields:
+                            fields[f] = str(fields[f]).rstrip("\x00")
+                    out.append((t, kind, fields))
+                elif topic == "/command":
+                    u = tuple(float(math.nan if x is None else x) for x in d["u_pwm"])
+                    assert len(u) == 4
+                    tu = d["time_usec"]
+                    out.append((t, "COMMAND", {"u_pwm": u,
+                                               "time_usec": math.nan if tu is None else tu}))
+                elif topic == "/measurement":
+                    x = np.array([math.nan if v is None else float(v)
+                                  for v in d["x_paper_noisy"]])
+                    assert x.shape == (12,)
+                    pos, vel, att, rates = (a.tolist() for a in frames.ned_from_paper_state(x))
+                    tb = int(round(float(d["t_s"]) * 1000.0))
+                    v = math.nan if d.get("voltage_v") is None else float(d["voltage_v"])
+                    for p in d.get("payload_kg") or ():
+                        if p is not None:
+                            out.append((t, "NAMED_VALUE_FLOAT", {"name": "payload_kg",
+                                                                 "value": float(p)}))
+                    out.append((t, "LOCAL_POSITION_NED", dict(
+                        time_boot_ms=tb, x=pos[0], y=pos[1], z=pos[2], vx=vel[0], vy=vel[1],
+                        vz=vel[2])))
+                    out.append((t, "BATTERY_STATUS", {
+                        "voltages": logsource.battery_voltages_mv(v)}))
+                    out.append((t, "ATTITUDE", dict(
+                        time_boot_ms=tb, roll=att[0], pitch=att[1], yaw=att[2],
+                        rollspeed=rates[0], pitchspeed=rates[1], yawspeed=rates[2])))
+                elif topic == "/applied":
+                    norm = tuple(math.nan if x is None else float(x) for x in d["controls"])
+                    raw = tuple(math.nan if x is None else float(x) for x in d["u_pwm"])
+                    assert len(norm) == len(raw) == 4
+                    out.append((t, "MOTORS", {"norm": norm, "raw": raw}))
+                else:
+                    continue                # a MAVLink type replay does not convert
+            except (KeyError, TypeError, ValueError, AssertionError):
+                bad += 1
+                continue
+            used[kind if topic.startswith("/mavlink/") else topic] += 1
+    return out, bad, used
+
+
+def _odd_mcap(path: Path, rng) -> None:
+    """This project's topics with what other writers might put in them: keys reordered,
+    extra keys (nested lists, nulls), nulls and ints in the fields, missing fields, odd
+    types, plus the SITL's topics."""
+    log = McapLog(path, flush_s=0.0 if rng.random() < 0.5 else 0.5)
+    att_f = logsource.KIND_FIELDS["ATTITUDE"]
+    lpn_f = logsource.KIND_FIELDS["LOCAL_POSITION_NED"]
+    for k in range(300):
+        t, tb = 0.01 * k, 1000 + 10 * k
+        att = {f: float(rng.normal()) for f in att_f}
+        lpn = {f: float(rng.normal()) for f in lpn_f}
+        att["time_boot_ms"] = lpn["time_boot_ms"] = tb
+        r = k % 17
+        if r == 1:
+            att["roll"] = math.nan                  # written as null
+        elif r == 2:
+            att = dict(reversed(list(att.items())))
+        elif r == 3:
+            att["extra"] = [1, [None, [2.5]], None]
+        elif r == 4:
+            del att["yaw"]                          # bad
+        elif r == 5:
+            lpn["x"], lpn["vy"], lpn["z"] = None, math.inf, 3
+        elif r == 6:
+            att["pitch"] = "0.5"
+        elif r == 7:
+            att["note"] = "null [["
+        log.log("/mavlink/LOCAL_POSITION_NED", t, lpn)
+        log.log("/mavlink/ATTITUDE", t, att)
+        ctl = [0.5, 0.25, math.nan if r == 8 else 0.75, 1.0, 0.0, 0.0, 0.0, 0.0]
+        act = {"time_usec": 1000 * tb, "group_mlx": 0, "controls": ctl}
+        if r == 9:
+            act = {"group_mlx": 0, "controls": ctl}  # bad
+        log.log("/mavlink/ACTUATOR_CONTROL_TARGET", t, act)
+        cmd = {"t_s": t, "time_usec": 1000 * tb, "u_pwm": [0.02, 0.021, 0.022, 0.023],
+               "controls": [0.4] * 4, "ref_pos_m": [0.0, 0.0, 1.0]}
+        if r == 10:
+            cmd["u_pwm"] = [None, None, None, None] if k % 2 else [0.02, None, 1, 0.02]
+        elif r == 11:
+            cmd["u_pwm"] = [0.02] * 3               # bad
+        elif r == 12:
+            cmd["time_usec"] = None
+        log.log("/command", t, cmd)
+        log.log("/estimate", t, {"t_s": t, "x_hat": [0.0] * 12})
+        x = rng.normal(size=12)
+        x[rng.integers(0, 12)] = math.nan if r in (13, 14) else x[0]
+        meas = {"t_s": t, "x_paper_noisy": x, "voltage_v": math.nan if r == 15 else 12.1}
+        if r == 16:
+            meas["payload_kg"] = [0.2, None]
+        log.log("/measurement", t, meas)
+        log.log("/applied", t, {"t_s": t, "u_pwm": [0.03] * 4,
+                                "controls": [0.6, 0.6, math.nan, 0.6], "source": "companion"})
+        if k % 10 == 0:
+            log.log("/mavlink/BATTERY_STATUS", t, {"id": 0, "time_boot_ms": tb, "voltages":
+                                                   [12000 + k, 65535, None] + [65535] * 7,
+                                                   "voltages_ext": [0, 0, 0, 0]})
+            log.log("/mavlink/SYS_STATUS", t, {"voltage_battery": 11000 if k else None,
+                                               "load": 0})
+            log.log("/mavlink/SYSTEM_TIME", t, {"time_unix_usec": 0, "time_boot_ms": tb})
+            log.log("/mavlink/NAMED_VALUE_FLOAT", t, {"time_boot_ms": tb, "name": "payload_kg",
+                                                      "value": 0.1})
+            log.log("/mavlink/STATUSTEXT", t, {"severity": 1, "text": "hi\x00", "id": 0,
+                                               "chunk_seq": 0})
+            log.log("/mavlink/HEARTBEAT", t, {"type": 2, "autopilot": 3, "base_mode": 0})
+    log.close()
+
+
+def _raw_mcap(path: Path) -> None:
+    """Payloads no McapLog writes: JSON that is not an object, cut, with extra data,
+    NaN / Infinity literals, non-ASCII and invalid UTF-8, duplicate keys."""
+    from mcap.writer import Writer
+    att = b'"roll":0.1,"pitch":0,"yaw":0,"rollspeed":0,"pitchspeed":0,"yawspeed":0'
+    payloads = [b'{"time_boot_ms":1,' + att + b'}', b'{"time_boot_ms":2,' + att + b'} ',
+                b'{"time_boot_ms":3,"roll":0.1', b'[1,2]', b'', b'\xef\xbb\xbf{"a":1}',
+                b'{"time_boot_ms":4,' + att.replace(b"0.1", b"NaN") + b'}',
+                b'{"time_boot_ms":5,' + att.replace(b"0.1", b"1e999") + b'}',
+                b'{"time_boot_ms":6,' + att + b'}{}',
+                b'{"time_boot_ms":7,' + att.replace(b"0.1", b'"\xc3\xa9"') + b'}',
+                b'{"time_boot_ms":8,' + att.replace(b"0.1", b'"\xc3"') + b'}',
+                b'{"time_boot_ms":9,"time_boot_ms":10,' + att + b'}',
+                b'{"time_boot_ms":11,' + att + b',"x":[[[[1]]]]}']
+    with path.open("wb") as fh:
+        w = Writer(fh)
+        w.start()
+        sid = w.register_schema(name="x", encoding="jsonschema", data=b"{}")
+        chans = [w.register_channel(topic=t, message_encoding="json", schema_id=sid)
+                 for t in ("/mavlink/ATTITUDE", "/command", "/measurement")]
+        for i, p in enumerate(payloads):
+            w.add_message(channel_id=chans[0], log_time=i * 1000, publish_time=0, data=p)
+            w.add_message(channel_id=chans[1], log_time=i * 1000, publish_time=0,
+                          data=b'{"u_pwm":[0.02,0.02,null,0.02],"time_usec":5}' if i % 2
+                          else b'{"u_pwm":[0.02,"a",0.02,0.02],"time_usec":5}')
+            w.add_message(channel_id=chans[2], log_time=i * 1000, publish_time=0,
+                          data=b'{"t_s":0.01,"x_paper_noisy":[0.1,null,0.2,0,0,0,0,0,0,0,0,3.5],'
+                          b'"voltage_v":12.1,"payload_kg":[0.2]}' if i % 3 else
+                          b'{"t_s":0.01,"x_paper_noisy":[0.1,0.2],"voltage_v":null}')
+        w.finish()
+
+
+@pytest.mark.parametrize("which", ["odd", "raw"])
+def test_mcap_records_are_what_mcaps_reader_holds(tmp_path, which):
+    # Given MCAP logs with the project's topics written as other writers might (keys
+    # reordered, extra keys, nulls, ints, strings, missing fields, bad JSON), when read,
+    # then the records are the ones made plainly from what mcap's own reader and
+    # json.loads give, values bit for bit and fields in KIND_FIELDS order, and the bad
+    # and used counts agree.
+    path = tmp_path / f"{which}.mcap"
+    if which == "odd":
+        _odd_mcap(path, np.random.default_rng(59))
+    else:
+        _raw_mcap(path)
+    records, stats = read_all(path)
+    ref, bad, used = _mcap_reference(path)
+    got = [(r.t_s, r.kind, vars(r.data)) for r in records]
+    assert len(got) == len(ref) > 10
+    for g, e in zip(got, ref):
+        assert g[:2] == e[:2] and same(g[2], e[2]), (g, e)
+        assert list(g[2]) == list(logsource.KIND_FIELDS[g[1]])
+    assert stats.messages_bad == bad > 3
+    assert stats.messages_used == dict(used)
+    assert stats.restarts == 0 and not any("damaged" in n for n in stats.notes)
+
+
+def test_heartbeat_scan_finds_the_heartbeats_plain_pymavlink_reads(tmp_path):
+    # Given heartbeats of several sources, MAVLink 1 and 2 (zero-truncated payloads:
+    # type and autopilot 0), signed, among other frames, when the vehicle selection
+    # scans the raw bytes, then it finds each heartbeat plain pymavlink reads, in the
+    # order of a search per frame head (MAVLink 1, then MAVLink 2 by length).
+    mod = mav2()
+    rng = np.random.default_rng(67)
+    entries, t = [], T0_US
+    senders = [mod.MAVLink(None, srcSystem=s, srcComponent=c)
+               for s, c in ((1, 1), (2, 1), (255, 190), (1, 191))]
+    senders[1].signing.secret_key = bytes(range(32))
+    senders[1].signing.sign_outgoing = True
+    for k in range(200):
+        t += 5000
+        snd = senders[int(rng.integers(len(senders)))]
+        hb = mod.MAVLink_heartbeat_message(int(rng.choice([0, 2, 6, 18])),
+                                           int(rng.choice([0, 3])), 0, 0,
+                                           int(rng.integers(0, 2)), 3 * int(rng.integers(0, 2)))
+        entries.append((t, hb.pack(snd, force_mavlink1=bool(rng.random() < 0.3)
+                                   and snd is not senders[1])))
+        entries.append((t, random_message(mod.MAVLink_attitude_message, rng).pack(senders[0])))
+    path = tmp_path / "hb.tlog"
+    path.write_bytes(tlog(entries))
+    hb_cls = mod.MAVLink_heartbeat_message
+    with path.open("rb") as fh:
+        data = fh.read()
+    found = [(s, c, p[4]) for s, c, p in logsource._scan_frames(data, hb_cls.id, 9,
+                                                                 hb_cls.crc_extra)]
+    plain = [m for m in plain_pymavlink_messages(path) if m.get_type() == "HEARTBEAT"]
+    heads = {}
+    for m in plain:
+        buf = m.get_msgbuf()
+        heads.setdefault((0,) if buf[0] == 0xFE else (1, buf[1]), []).append(
+            (m.get_srcSystem(), m.get_srcComponent(), m.type))
+    assert found == [h for key in sorted(heads) for h in heads[key]]
+    assert len(found) == 200 and len(heads) > 2
