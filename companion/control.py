@@ -48,13 +48,17 @@ import numpy as np
 
 from . import allocation, estimator, scheduling, state_estimator, voltage
 from .config import AirframeConfig, ControllerConfig, N_MOTORS, N_STATES
-from .model import IPSI, N_INTEGRALS, frozen_new, input_matrix, mixer, state_matrix
+from .model import IPSI, N_INTEGRALS, frozen_new, mixer, state_matrix
 from .scheduling import var_eff_range
 
 CONTROLLERS = ("baseline", "voltage-comp", "lpv", "lpv-nosm", "oracle")
 # Plausibility bounds of a measurement, per state (m, m/s, rad, rad/s): a value beyond
 # them, or not finite, is treated as not measured in this sample.
 MEAS_LIMIT = np.array([1e4, 100.0, 1e4, 100.0, 1e4, 100.0, 4.0, 50.0, 4.0, 50.0, 4.0, 50.0])
+# sum_i |y_i| / MEAS_LIMIT_i below _PLAUSIBLE_SCREEN (NaN and inf are not) keeps every
+# |y_i| below its limit, rounding included: the element-wise test is then skipped.
+_INV_LIMIT = 1.0 / MEAS_LIMIT
+_PLAUSIBLE_SCREEN = 0.99
 
 
 @dataclass(frozen=True)
@@ -109,13 +113,13 @@ class Derived:
                                   # hi - lo, motor indices) for effectiveness (eff, voltage)
     K_rows: np.ndarray            # (nv, 64) the vertex gains gains.K, one row per vertex
     K_shape: tuple                # (4, 16), the shape of one vertex gain
-    mix: np.ndarray               # (4,4) Mix
-    inv_inertia: tuple            # (1/Iy, 1/Ix, 1/Iz), kg^-1 m^-2
-    GdB_healthy: np.ndarray       # (12,4) Gd B at the announced mass and effectiveness 1
-    gd_rows: dict                 # memo mass_kg -> (12,4) rows p.kf.gd_src of
-                                  # input_rows(mass, 1) (see _gd_input); pure memoisation
+    km_rows: tuple                # (16,) Km Mix[0], then diag(1/Iy, 1/Ix, 1/Iz) Km Mix[1:],
+                                  # row-major floats: B u on the rows vz, q, p, r is
+                                  # diag(1/m, 1, 1, 1) km_rows (eff u) (`_input_accel`)
     kf_mats: dict                 # memo dt_s -> state_estimator.matrices(kf, dt_s) of the
                                   # irregular intervals met (see _kf_matrices)
+    eff_v_last: list              # memo [(v_filt, voltage.effectiveness(...) of it)], the
+                                  # last filtered voltage mapped; pure memoisation
 
 
 @dataclass(frozen=True)
@@ -181,6 +185,7 @@ def make_params(kind: str, af: AirframeConfig, cfg: ControllerConfig, gains, dt_
     eff_lo = min(float(vertex_eff.min()), cfg.estimator.eff_min)
     mu_b, _ = _weights(gains, af, np.ones(N_MOTORS), announced_mass_kg)
     K_b = scheduling.interpolate(mu_b, gains.K)
+    km_mix = a.km_n * mixer(a)
     km_mix_v = a.km_n * a.pwm_max * mixer(a)
     l_b = scheduling.interpolate(mu_b, vertex_eff)
     kf = state_estimator.make_params(A, a.gravity_m_s2, cfg.state_estimator, dt_s)
@@ -194,9 +199,10 @@ def make_params(kind: str, af: AirframeConfig, cfg: ControllerConfig, gains, dt_
     derived = Derived(
         sched=tuple(sched), K_rows=np.ascontiguousarray(gains.K.reshape(gains.K.shape[0], -1)),
         K_shape=tuple(gains.K.shape[1:]),
-        mix=mixer(a), inv_inertia=(1.0 / a.iy_kg_m2, 1.0 / a.ix_kg_m2, 1.0 / a.iz_kg_m2),
-        GdB_healthy=kf.Gd @ input_matrix(a, announced_mass_kg, np.ones(N_MOTORS)),
-        gd_rows={}, kf_mats={})
+        km_rows=tuple(km_mix[0].tolist() + (np.array([[1.0 / a.iy_kg_m2], [1.0 / a.ix_kg_m2],
+                                                      [1.0 / a.iz_kg_m2]])
+                                            * km_mix[1:]).ravel().tolist()),
+        kf_mats={}, eff_v_last=[(math.nan, None)])
     return ControllerParams(
         kind=kind, af=af, cfg=cfg, gains=gains, dt_s=dt_s,
         announced_mass_kg=announced_mass_kg,
@@ -277,31 +283,15 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
-_HEALTHY = [1.0] * N_MOTORS
-_GD_ROWS_MAX = 16           # masses kept in Derived.gd_rows (an estimated mass varies)
-
-
-def _gd_input(p: ControllerParams, mass_kg: float, eff: np.ndarray) -> np.ndarray:
-    """p.kf.Gd @ input_matrix(airframe, mass_kg, eff), bit for bit: with Gd structured
-    (state_estimator.input_gain) it is sel_i B_dyn[src_i, j], and the rows B_dyn[src_i]
-    = input_rows(mass) [src_i] * eff are kept per mass."""
-    kf = p.kf
-    d = p.derived
-    if mass_kg == p.announced_mass_kg and eff.tolist() == _HEALTHY:
-        return d.GdB_healthy                     # the first steps, and the fixed-gain kinds
-    i_y, i_x, i_z = d.inv_inertia
-    if not kf.gd_structured:
-        return state_estimator.input_gain(kf, np.array([[1.0 / mass_kg], [i_y], [i_x], [i_z]])
-                                          * d.mix * p.af.airframe.km_n * eff)
-    rows = d.gd_rows.get(mass_kg)
-    if rows is None:
-        # model.input_rows at effectiveness 1, gathered: diag(1/m, 1/I) Mix Km
-        rows = (np.array([[1.0 / mass_kg], [i_y], [i_x], [i_z]]) * d.mix
-                * p.af.airframe.km_n)[kf.gd_src]
-        rows.flags.writeable = False
-        if len(d.gd_rows) < _GD_ROWS_MAX:
-            d.gd_rows[mass_kg] = rows
-    return kf.gd_sel * (rows * eff)
+def _input_accel(d: Derived, mass_kg: float, eff: list, u: list) -> tuple:
+    """B(m, eff) u on the rows vz, q, p, r (model.input_rows(m, eff) @ u, the rows of
+    B that are not zero): diag(1/m, 1/Iy, 1/Ix, 1/Iz) Km Mix (eff u), on floats."""
+    r = d.km_rows
+    e0, e1, e2, e3 = eff[0] * u[0], eff[1] * u[1], eff[2] * u[2], eff[3] * u[3]
+    return ((r[0] * e0 + r[1] * e1 + r[2] * e2 + r[3] * e3) / mass_kg,
+            r[4] * e0 + r[5] * e1 + r[6] * e2 + r[7] * e3,
+            r[8] * e0 + r[9] * e1 + r[10] * e2 + r[11] * e3,
+            r[12] * e0 + r[13] * e1 + r[14] * e2 + r[15] * e3)
 
 
 class Estimate(NamedTuple):
@@ -335,6 +325,11 @@ class Estimate(NamedTuple):
     v_valid: bool                 # this sample carried a valid voltage
 
 
+_new_tuple = tuple.__new__     # Estimate(*fields) without its __new__'s argument handling
+_NOT_SUSPECT = np.full(N_MOTORS, math.nan)      # suspect_since while no motor is suspect
+_NOT_SUSPECT.flags.writeable = False
+
+
 def _estimate(s: ControllerState, meas: Measurement, p: ControllerParams, dt_s: float,
               oracle: OracleTruth | None, u_applied) -> Estimate:
     """Steps 1-6 and the scheduling point of step 7 of `control_step`: everything that
@@ -343,13 +338,15 @@ def _estimate(s: ControllerState, meas: Measurement, p: ControllerParams, dt_s: 
     cfg = p.cfg
     kind = p.kind
     y = np.asarray(meas.x, dtype=float)
-    plausible = np.abs(y) <= MEAS_LIMIT
-    complete = np.count_nonzero(plausible) == y.size     # every state measured, plausible
     rejected = 0
+    complete = np.abs(y).dot(_INV_LIMIT) < _PLAUSIBLE_SCREEN     # every state plausible
     if not complete:
-        rejected = int(np.count_nonzero(~np.isnan(y) & ~plausible))
-        if rejected:
-            y = np.where(plausible, y, np.nan)
+        plausible = np.abs(y) <= MEAS_LIMIT
+        complete = np.count_nonzero(plausible) == y.size     # every state measured, plausible
+        if not complete:
+            rejected = int(np.count_nonzero(~np.isnan(y) & ~plausible))
+            if rejected:
+                y = np.where(plausible, y, np.nan)
     first = s.steps == 0
 
     # 1. Motor-lag model of what the rotors did over the last period (command u_prev).
@@ -359,25 +356,30 @@ def _estimate(s: ControllerState, meas: Measurement, p: ControllerParams, dt_s: 
     if not inputs_known:
         u_last = s.u_prev.tolist()
     dt_model = None if abs(dt_s - p.dt_s) < 1e-12 else dt_s
+    #    lag = u + (lag - u) e, its mean over the period u + (lag - u) (1 - e)/(w dt)
     if first:
-        lag_mean, lag = s.lag, s.lag
+        lag, lag_mean = s.lag, s.lag.tolist()
     else:
-        e = math.exp(-a.omega_m_rad_s * dt_s)
-        f = (1.0 - e) / (a.omega_m_rad_s * dt_s)
-        lag0 = s.lag.tolist()
-        lag = np.array([u + (lg - u) * e for u, lg in zip(u_last, lag0)])
-        lag_mean = np.array([u + (lg - u) * f for u, lg in zip(u_last, lag0)])
+        w = a.omega_m_rad_s
+        e = math.exp(-w * dt_s)
+        f = (1.0 - e) / (w * dt_s)
+        u0, u1, u2, u3 = u_last
+        g0, g1, g2, g3 = s.lag.tolist()
+        lag = np.array((u0 + (g0 - u0) * e, u1 + (g1 - u1) * e, u2 + (g2 - u2) * e,
+                        u3 + (g3 - u3) * e))
+        lag_mean = [u0 + (g0 - u0) * f, u1 + (g1 - u1) * f, u2 + (g2 - u2) * f,
+                    u3 + (g3 - u3) * f]
 
     # 2. State estimate (Kalman filter on the design model with the believed B).
     if first:
         x_hat, P = (y.copy() if complete else np.where(np.isnan(y), s.x_hat, y)), s.P
-    elif dt_model is None and complete:
-        GdB = _gd_input(p, s.mass_model, s.eff_model)
-        x_hat, P = state_estimator.step_steady(p.kf, s.x_hat, GdB, lag_mean, y), p.kf.P_ss
     else:
-        B = input_matrix(a, s.mass_model, s.eff_model)
-        x_hat, P = state_estimator.step(p.kf, s.x_hat, s.P, B, lag_mean, y, dt_model,
-                                        _kf_matrices(p, dt_model))
+        bu = _input_accel(p.derived, s.mass_model, s.eff_model.tolist(), lag_mean)
+        if dt_model is None and complete:
+            x_hat, P = state_estimator.step_steady(p.kf, s.x_hat, bu, y), p.kf.P_ss
+        else:
+            x_hat, P = state_estimator.step_bu(p.kf, s.x_hat, s.P, bu, y, dt_model,
+                                               _kf_matrices(p, dt_model))
 
     # 3. Voltage: validated, filtered, mapped to effectiveness.
     v_filt = s.v_filt
@@ -385,7 +387,15 @@ def _estimate(s: ControllerState, meas: Measurement, p: ControllerParams, dt_s: 
     if v_valid:
         v_filt = voltage.lowpass(s.v_filt, meas.voltage_v, cfg.voltage.lpf_tau_s, dt_s)
     if math.isfinite(v_filt):
-        eff_v, eff_v_out = voltage.effectiveness(p.af.battery, v_filt, *p.eff_range)
+        # voltage.effectiveness(p.af.battery, v_filt, *p.eff_range), kept for the last
+        # v_filt (a sample without a voltage leaves it as it was)
+        memo = p.derived.eff_v_last
+        last = memo[0]
+        if last[0] == v_filt:
+            eff_v, eff_v_out = last[1]
+        else:
+            eff_v, eff_v_out = voltage.effectiveness(p.af.battery, v_filt, *p.eff_range)
+            memo[0] = (v_filt, (eff_v, eff_v_out))
     else:
         eff_v, eff_v_out = 1.0, False
 
@@ -406,8 +416,9 @@ def _estimate(s: ControllerState, meas: Measurement, p: ControllerParams, dt_s: 
         # filter's model of B), the state estimate elsewhere.
         x_est = y.copy() if complete else np.where(np.isnan(y), x_hat, y)
         if not first and inputs_known:
-            est = estimator.update_fast(p.est, est, x_est, y, lag_mean, s.x_est, eff_v, m_reg,
-                                        use_vertical, kind != "lpv-nosm", dt_model, complete)
+            est = estimator.update_fast(p.est, est, x_est, y, lag_mean, s.x_est.tolist(),
+                                        eff_v, m_reg, use_vertical, kind != "lpv-nosm",
+                                        dt_model, complete)
             if est.resets != s.est.resets:
                 reset = est.last_reset
         mass_est = estimator.mass_estimate(est, *p.mass_range)
@@ -415,6 +426,7 @@ def _estimate(s: ControllerState, meas: Measurement, p: ControllerParams, dt_s: 
     else:
         l_hat = np.ones(N_MOTORS)
         x_est = x_hat
+    l0, l1, l2, l3 = l_hat.tolist()
 
     # 6. Fault detection: an estimate outside the band for the dwell time (latched).
     t = meas.t_s
@@ -428,16 +440,20 @@ def _estimate(s: ControllerState, meas: Measurement, p: ControllerParams, dt_s: 
             t_detect = t
     elif est is not None and not math.isfinite(t_detect):
         band = cfg.detection.band
-        dwell = cfg.detection.dwell_s - 1e-9
-        since = []
-        for li, si in zip(l_hat.tolist(), s.suspect_since.tolist()):
-            if abs(li - 1.0) > band:
-                since.append(t if si != si else si)          # NaN: suspect from now
-                if t - since[-1] >= dwell:
-                    t_detect = t
-            else:
-                since.append(math.nan)
-        suspect_since = np.array(since, dtype=float)
+        if not (abs(l0 - 1.0) > band or abs(l1 - 1.0) > band or abs(l2 - 1.0) > band
+                or abs(l3 - 1.0) > band):
+            suspect_since = _NOT_SUSPECT                     # every motor inside the band
+        else:
+            dwell = cfg.detection.dwell_s - 1e-9
+            since = []
+            for li, si in zip((l0, l1, l2, l3), s.suspect_since.tolist()):
+                if abs(li - 1.0) > band:
+                    since.append(t if si != si else si)      # NaN: suspect from now
+                    if t - since[-1] >= dwell:
+                        t_detect = t
+                else:
+                    since.append(math.nan)
+            suspect_since = np.array(since, dtype=float)
     detected = math.isfinite(t_detect)
 
     # 7. Scheduling point: what this controller believes.
@@ -453,7 +469,7 @@ def _estimate(s: ControllerState, meas: Measurement, p: ControllerParams, dt_s: 
     else:
         # The allocation, the trim and the state estimator use the estimate at every
         # step; the gain schedule takes it once a fault is detected (below).
-        eff_list = [eff_v * v for v in l_hat.tolist()]
+        eff_list = [eff_v * l0, eff_v * l1, eff_v * l2, eff_v * l3]
         eff_used = np.array(eff_list)
         eff_sched = eff_list if detected else [eff_v] * N_MOTORS     # eff_v * 1
         if use_vertical:
@@ -464,9 +480,10 @@ def _estimate(s: ControllerState, meas: Measurement, p: ControllerParams, dt_s: 
             mass_used, mass_source = p.gains.nominal_mass_kg, "nominal"
     # the effectiveness the command is allocated with, and the next step's model B
     eff_model = eff_used if kind not in ("baseline", "voltage-comp") else np.ones(N_MOTORS)
-    return Estimate(x_hat, v_filt, eff_v, eff_v_out, l_hat, eff_used, mass_used, mass_source,
-                    mass_est, detected, t_detect, reset, rejected, t, P, x_est, lag, u_last,
-                    est, mass_announced, suspect_since, eff_sched, eff_model, v_valid)
+    return _new_tuple(Estimate, (x_hat, v_filt, eff_v, eff_v_out, l_hat, eff_used, mass_used,
+                                 mass_source, mass_est, detected, t_detect, reset, rejected, t,
+                                 P, x_est, lag, u_last, est, mass_announced, suspect_since,
+                                 eff_sched, eff_model, v_valid))
 
 
 def _command(s: ControllerState, e: Estimate, meas: Measurement, sp: Setpoint,
@@ -594,9 +611,10 @@ def control_step(s: ControllerState, meas: Measurement, sp: Setpoint, p: Control
     the autopilot's motor outputs); None means the one this controller sent; NaN values
     mean unknown, and then the estimator, which needs the input, is not updated.
 
-    The arithmetic on 4-vectors runs on Python floats and the products of matrices on
-    numpy, in the order of the equations, so the results are those of the plain numpy
-    form bit for bit (tests/test_speed_equivalence.py)."""
+    The 4x4 and 4-vector algebra runs on Python floats and the 12-state products on
+    numpy, in the order of the equations but for the order of some sums, so the results
+    are those of the plain numpy form up to rounding (tests/test_speed_equivalence.py
+    holds them to 1e-10); live and replay run this same code, so they agree bit for bit."""
     return _command(s, _estimate(s, meas, p, dt_s, oracle, u_applied), meas, sp, p, dt_s)
 
 

@@ -34,12 +34,9 @@ class KFParams:
     dt_s: float        # nominal period
     K_ss: np.ndarray   # (12,12) steady-state gain, every state measured, nominal period
     P_ss: np.ndarray   # (12,12) steady-state posterior covariance
-    # Gd restricted to the columns DYNAMIC_ROWS (the only rows of B that are not zero) has
-    # at most one non-zero per row (the chains of A are disjoint): Gd[i, DYNAMIC_ROWS[src_i]]
-    # = sel_i, and then (Gd B)_ij = sel_i B_dyn[src_i, j] exactly (`input_gain`).
-    gd_structured: bool        # that structure holds for this Gd
-    gd_sel: np.ndarray         # (12, 1) the non-zero of each row (0 where none)
-    gd_src: np.ndarray         # (12,) int, its column, as an index into DYNAMIC_ROWS
+    # The steady-state step as one product (`step_steady`), I - K_ss = L:
+    steady_W: np.ndarray       # (12, 28) [L F, L Gd[:, DYNAMIC_ROWS], K_ss], read only
+    steady_c: np.ndarray       # (12,) L Gd G g, read only
 
 
 def matrices(p: KFParams, dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -79,56 +76,56 @@ def make_params(A: np.ndarray, gravity_m_s2: float, tuning: StateEstimatorTuning
     P_prior = scipy.linalg.solve_discrete_are(F.T, np.eye(n), Q, R)
     K_ss = P_prior @ np.linalg.inv(P_prior + R)
     P_ss = (np.eye(n) - K_ss) @ P_prior
-    gd_dyn = Gd[:, list(DYNAMIC_ROWS)]
-    nonzero = gd_dyn != 0.0
-    src = np.argmax(nonzero, axis=1)
-    sel = np.where(nonzero.any(axis=1), gd_dyn[np.arange(n), src], 0.0)
+    L = np.eye(n) - K_ss
+    steady_W = np.hstack([L @ F, L @ Gd[:, list(DYNAMIC_ROWS)], K_ss])
+    steady_W.flags.writeable = False
+    steady_c = L @ (Gd @ G_g)
+    steady_c.flags.writeable = False
     return KFParams(F=F, Gd=Gd, Q=Q, R_diag=R_diag, g_d=Gd @ G_g, A=A, q_cont=q, G_g=G_g,
-                    dt_s=dt_s, K_ss=K_ss, P_ss=P_ss,
-                    gd_structured=bool(np.all(nonzero.sum(axis=1) <= 1)
-                                       and np.all(np.isfinite(Gd))),
-                    gd_sel=sel[:, None].copy(), gd_src=src)
+                    dt_s=dt_s, K_ss=K_ss, P_ss=P_ss, steady_W=steady_W, steady_c=steady_c)
 
 
 def initial_covariance(p: KFParams) -> np.ndarray:
     return np.diag(p.R_diag * 100.0)
 
 
-def input_gain(p: KFParams, B_dyn: np.ndarray) -> np.ndarray:
-    """Gd B (12x4) at the nominal period for a B that is zero outside DYNAMIC_ROWS, from
-    its rows B_dyn (4x4) there. Equal to p.Gd @ B bit for bit when p.gd_structured: each
-    entry of the product has a single non-zero term, sel_i B_dyn[src_i, j]."""
-    if not p.gd_structured:
-        B = np.zeros((N_STATES, B_dyn.shape[1]))
-        B[list(DYNAMIC_ROWS), :] = B_dyn
-        return p.Gd @ B
-    return p.gd_sel * B_dyn[p.gd_src]
-
-
-def step_steady(p: KFParams, x: np.ndarray, GdB: np.ndarray, u_pwm: np.ndarray,
-                y: np.ndarray) -> np.ndarray:
+def step_steady(p: KFParams, x: np.ndarray, bu_dyn, y: np.ndarray) -> np.ndarray:
     """The steady-state step of `step` (nominal period, every state measured), given
-    GdB = Gd B. filterpy's predict_steadystate and update_steadystate with H = I:
-        x- = F x + (Gd B) u + Gd G g,   x+ = x- + K_ss (y - x-).
-    (H x- is x- itself, also in its rounding; for a non-finite x- both forms give NaN.)"""
-    x = np.dot(p.F, x) + np.dot(GdB, u_pwm)
-    x = x + p.g_d
-    return x + np.dot(p.K_ss, y - x)
+    bu_dyn (4) = B u on the rows vz, q, p, r (DYNAMIC_ROWS; B is zero elsewhere).
+    filterpy's predict_steadystate and update_steadystate with H = I,
+        x- = F x + Gd B u + Gd G g,   x+ = x- + K_ss (y - x-),
+    written as the one product it is, with L = I - K_ss:
+        x+ = L F x + L Gd[:, DYNAMIC_ROWS] bu_dyn + K_ss y + L Gd G g
+    (the same sums in another order: the rounding differs in the last bits)."""
+    return p.steady_W.dot(np.concatenate((x, bu_dyn, y))) + p.steady_c
 
 
 def step(p: KFParams, x: np.ndarray, P: np.ndarray, B: np.ndarray, u_pwm: np.ndarray,
          y: np.ndarray, dt_s: float | None = None, mats: tuple | None = None
          ) -> tuple[np.ndarray, np.ndarray]:
-    """Predict over the last period (dt_s, default nominal) with input u_pwm, then
-    update with y. With every state measured at the nominal period the filter runs on
-    its steady-state gain (the covariance has converged there; filterpy's steady-state
-    form, `step_steady`), otherwise on the full covariance recursion. `mats`: what
+    """Predict over the last period (dt_s, default nominal) with input u_pwm through the
+    design model's B (12x4, zero outside DYNAMIC_ROWS: model.input_matrix), then update
+    with y: `step_bu` with B u on those rows."""
+    return step_bu(p, x, P, B[list(DYNAMIC_ROWS)] @ np.asarray(u_pwm, dtype=float), y,
+                   dt_s, mats)
+
+
+def step_bu(p: KFParams, x: np.ndarray, P: np.ndarray, bu_dyn, y: np.ndarray,
+            dt_s: float | None = None, mats: tuple | None = None
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """Predict over the last period (dt_s, default nominal) with the input's
+    acceleration bu_dyn (4) = B u on the rows vz, q, p, r (the rows of the design
+    model's B that are not zero: Gd B u = Gd[:, DYNAMIC_ROWS] bu_dyn), then update
+    with y. With every state measured at the nominal period the filter runs on its
+    steady-state gain (the covariance has converged there; filterpy's steady-state form,
+    `step_steady`), otherwise on the full covariance recursion. `mats`: what
     matrices(p, dt_s) returns, when the caller keeps it (log replay meets the same
     irregular intervals again and again)."""
     if dt_s is None and not np.isnan(y).any():
-        return step_steady(p, x, p.Gd @ B, u_pwm, y), p.P_ss
+        return step_steady(p, x, bu_dyn, y), p.P_ss
     F, Gd, Q, g_d = mats if mats is not None else matrices(p, p.dt_s if dt_s is None else dt_s)
-    x, P = kf_predict(x, P, F=F, Q=Q, u=u_pwm, B=Gd @ B)
+    x, P = kf_predict(x, P, F=F, Q=Q, u=np.asarray(bu_dyn, dtype=float),
+                      B=Gd[:, list(DYNAMIC_ROWS)])
     x = x + g_d
     ok = ~np.isnan(y)
     if not ok.any():

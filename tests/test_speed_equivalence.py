@@ -49,12 +49,46 @@ def assert_same(a, b, what=""):
             assert math.isnan(a) and math.isnan(b), what
         else:
             assert abs(a - b) <= TOL, (what, a, b)
+    elif isinstance(a, estimator.EstimatorState):
+        # the fast state holds its matrices as flat tuples, the reference as arrays
+        assert type(b) is type(a), what
+        va, vb = ref_est_view(a), ref_est_view(b)
+        for name in va:
+            assert_same(va[name], vb[name], f"{what}.{name}")
     elif dataclasses.is_dataclass(a):
         assert type(a) is type(b), what
         for f in dataclasses.fields(a):
             assert_same(getattr(a, f.name), getattr(b, f.name), f"{what}.{f.name}")
     else:
         assert a == b, (what, a, b)
+
+
+# The estimator state's numerical fields in the shapes the equations give them.
+EST_SHAPES = {"l_hat": (4,), "x_f": (4,), "k_f": (4,), "phi_f": (4, 4), "M": (4, 4),
+              "N": (4,), "x_obs": (12,)}
+
+
+def ref_est_view(s) -> dict:
+    """Every field of an EstimatorState, the numerical ones as float arrays of EST_SHAPES
+    (whatever container the state keeps them in)."""
+    out = {}
+    for f in dataclasses.fields(s):
+        v = getattr(s, f.name)
+        if f.name in EST_SHAPES:
+            v = np.asarray(v, dtype=float)
+            assert v.size == math.prod(EST_SHAPES[f.name]), f.name
+            v = v.reshape(EST_SHAPES[f.name])
+        out[f.name] = v
+    return out
+
+
+def ref_initial_state(x0):
+    """The estimator at rest on x0, in the reference's arrays."""
+    x0 = np.asarray(x0, dtype=float)
+    return estimator.EstimatorState(
+        l_hat=np.ones(4), x_f=x0[list(model.DYNAMIC_ROWS)].copy(), k_f=np.zeros(4),
+        phi_f=np.zeros((4, 4)), M=np.zeros((4, 4)), N=np.zeros(4), x_obs=x0.copy(),
+        inv_mass_num=0.0, inv_mass_den=0.0, resets=0, last_reset="")
 
 
 # --------------------------------------------------------------------------- references
@@ -85,7 +119,9 @@ def ref_divergence(p, s, residual):
 
 def ref_estimator_update(p, s, x_hat, y, u, x_prev, eff_v, mass_kg, use_vertical,
                          sliding=True, dt_s=None):
-    """The estimator step of companion/estimator.py in plain numpy, 12-row B included."""
+    """The estimator step of companion/estimator.py in plain numpy, 12-row B included.
+    `s` may be the fast form's state (the chains start from the same initial state)."""
+    s = estimator.EstimatorState(**ref_est_view(s))
     t = p.tuning
     rows = list(model.DYNAMIC_ROWS)
     dt = p.dt_s if dt_s is None else dt_s
@@ -132,7 +168,7 @@ def ref_estimator_update(p, s, x_hat, y, u, x_prev, eff_v, mass_kg, use_vertical
                                    resets=s.resets, last_reset=s.last_reset)
     reason = ref_divergence(p, new, nrm)
     if reason:
-        return dataclasses.replace(estimator.initial_state(x_hat), resets=s.resets + 1,
+        return dataclasses.replace(ref_initial_state(x_hat), resets=s.resets + 1,
                                    last_reset=reason)
     return new
 
@@ -367,20 +403,24 @@ def ref_control_step(s, meas, sp_, p, dt_s, oracle=None, u_applied=None):
 # --------------------------------------------------------------------------- the pieces
 
 
-def test_input_rows_and_input_gain_are_the_full_products(airframe_cfg, controller_cfg):
-    # Given random masses and effectiveness, the 4-row B and the structured Gd B equal
-    # input_matrix and Gd @ input_matrix.
+def test_input_rows_and_input_accel_are_the_full_products(airframe_cfg, controller_cfg,
+                                                          lqr_gains):
+    # Given random masses, effectiveness and commands, the 4-row B equals the rows
+    # DYNAMIC_ROWS of input_matrix, and the step's B u on floats equals input_matrix @ u
+    # there (and input_matrix @ u is zero on the other rows).
+    from companion.control import _input_accel
     af = airframe_cfg.airframe
-    kf = state_estimator.make_params(model.state_matrix(af), af.gravity_m_s2,
-                                     controller_cfg.state_estimator, DT)
-    assert kf.gd_structured          # one non-zero per row of Gd[:, DYNAMIC_ROWS]
+    d = make_params("lpv", airframe_cfg, controller_cfg, lqr_gains(2), DT, 1.6).derived
+    rows = list(model.DYNAMIC_ROWS)
     rng = np.random.default_rng(SEED)
     for _ in range(300):
         m, eff = rng.uniform(0.5, 4.0), rng.uniform(0.2, 1.2, 4)
+        u = rng.uniform(0.0, af.pwm_max, 4)
         B = model.input_matrix(af, m, eff)
-        rows = model.input_rows(af, m, eff)
-        assert_same(rows, B[list(model.DYNAMIC_ROWS)])
-        assert_same(state_estimator.input_gain(kf, rows), kf.Gd @ B)
+        assert_same(model.input_rows(af, m, eff), B[rows])
+        bu = B @ u
+        assert_same(np.array(_input_accel(d, m, eff.tolist(), u.tolist())), bu[rows])
+        assert not np.delete(bu, rows).any()
 
 
 def test_kalman_steady_step_is_filterpy(airframe_cfg, controller_cfg):
@@ -388,20 +428,23 @@ def test_kalman_steady_step_is_filterpy(airframe_cfg, controller_cfg):
     kf = state_estimator.make_params(model.state_matrix(af), af.gravity_m_s2,
                                      controller_cfg.state_estimator, DT)
     rng = np.random.default_rng(SEED + 1)
-    for _ in range(200):
-        x, y = rng.normal(0, 1, 12), rng.normal(0, 1, 12)
+    for k in range(200):
+        scale = 100.0 if k % 4 == 0 else 1.0          # and far from the origin
+        x, y = rng.normal(0, scale, 12), rng.normal(0, scale, 12)
         B = model.input_matrix(af, rng.uniform(1, 2), rng.uniform(0.4, 1, 4))
         u = rng.uniform(0, af.pwm_max, 4)
         P = np.diag(rng.uniform(1e-4, 1e-2, 12))
-        assert_same(state_estimator.step_steady(kf, x, kf.Gd @ B, u, y),
+        bu = tuple((B @ u)[list(model.DYNAMIC_ROWS)].tolist())
+        assert_same(state_estimator.step_steady(kf, x, bu, y),
                     ref_kf_step(kf, x, P, B, u, y)[0])
         # and the full recursion (a state unmeasured, an irregular interval)
         y[rng.integers(0, 12, 2)] = np.nan
         dt = None if rng.random() < 0.5 else 0.013
-        xa, Pa = state_estimator.step(kf, x, P, B, u, y, dt)
         xb, Pb = ref_kf_step(kf, x, P, B, u, y, dt)
-        assert_same(xa, xb)
-        assert_same(Pa, Pb)
+        for xa, Pa in (state_estimator.step(kf, x, P, B, u, y, dt),
+                       state_estimator.step_bu(kf, x, P, bu, y, dt)):
+            assert_same(xa, xb)
+            assert_same(Pa, Pb)
 
 
 def test_weights_and_interpolation_are_explicit_products_and_sums(airframe_cfg, controller_cfg,
@@ -478,6 +521,7 @@ def _lpv_params(airframe_cfg, controller_cfg, gains, observer_weight=0.0):
 
 
 @pytest.mark.filterwarnings("ignore:invalid value:RuntimeWarning")   # the inf inputs
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")
 @pytest.mark.parametrize("observer_weight", [0.0, 0.3])
 def test_estimator_update_is_the_plain_numpy_one(airframe_cfg, controller_cfg, lqr_gains,
                                                  observer_weight):
@@ -505,12 +549,63 @@ def test_estimator_update_is_the_plain_numpy_one(airframe_cfg, controller_cfg, l
             args = (x * 1e4,) + args[1:]
         if k % 131 == 70:                      # a non-finite one
             args = (x, y, u * np.inf) + args[3:]
+        if k % 113 == 44:                      # a wild measurement: the observer diverges
+            args = (x, y + 2e6 * (np.arange(12) % 2)) + args[2:]
+        if k % 89 == 30:                       # infinite measurements (np.nan_to_num's part)
+            y = y.copy()
+            y[[1, 4, 7]] = [np.inf, -np.inf, np.nan]
+            args = (x, y) + args[2:]
         s_fast = estimator.update(p, s_fast, *args[:7], sliding=args[7], dt_s=args[8])
         s_ref = ref_estimator_update(p, s_ref, *args[:7], sliding=args[7], dt_s=args[8])
         assert_same(s_fast, s_ref, f"step {k}")
         reasons.add(s_fast.last_reset.split(" ")[0])
         assert_same(estimator.mass_estimate(s_fast, 1.0, 3.0), ref_mass_estimate(s_ref, 1.0, 3.0))
-    assert {"residual", "non-finite"} <= reasons        # the exact tests did run
+    assert {"residual", "non-finite", "observer"} <= reasons     # the exact tests did run
+
+
+def test_estimator_initial_state_is_the_reference_one():
+    x0 = np.random.default_rng(SEED + 6).normal(size=12)
+    s = estimator.initial_state(x0)
+    assert_same(s, ref_initial_state(x0))
+    assert s.x_obs is not x0 and s.l_hat.tolist() == [1.0] * 4
+
+
+def test_solve_spd_is_numpys_solve():
+    # Given symmetric positive definite systems of the adaptive law's form I + c M^2
+    # (M = Phi^T Phi) and others, the elimination without pivoting gives np.linalg.solve's
+    # solution; what it cannot solve goes to np.linalg.solve, which raises or returns NaN
+    # as it does.
+    rng = np.random.default_rng(SEED + 7)
+    for k in range(400):
+        X = rng.normal(size=(4, 4)) * rng.uniform(0.1, 3.0)
+        M = X.T @ X
+        A = np.eye(4) + rng.uniform(0.0, 5.0) * (M @ M) if k % 2 else M + 1e-3 * np.eye(4)
+        A = (A + A.T) / 2.0
+        b = rng.normal(size=4)
+        want = np.linalg.solve(A, b)
+        got = np.array(estimator.solve_spd(tuple(A.ravel().tolist()), tuple(b.tolist())))
+        assert_same(got / max(1.0, np.abs(want).max()), want / max(1.0, np.abs(want).max()))
+
+    def outcome(f, a):
+        try:
+            with np.errstate(all="ignore"):
+                return "ok", np.asarray(f(a), dtype=float)
+        except np.linalg.LinAlgError as exc:
+            return "raises", str(exc)
+    swap = np.eye(4)[[1, 0, 2, 3]]             # regular, but a zero first pivot
+    cases = [np.zeros((4, 4)), np.full((4, 4), np.nan), np.diag([np.nan, 1.0, 1.0, 1.0]),
+             np.diag([np.inf, 1.0, 1.0, 1.0]), np.diag([1.0, -2.0, 3.0, 1.0]), swap,
+             np.ones((4, 4))]
+    b = np.array([1.0, -2.0, 0.5, 3.0])
+    for a in cases:
+        want = outcome(lambda a: np.linalg.solve(a, b), a)
+        got = outcome(lambda a: estimator.solve_spd(tuple(a.ravel().tolist()),
+                                                    tuple(b.tolist())), a)
+        assert got[0] == want[0], a
+        if got[0] == "ok":
+            assert_same(got[1], want[1])
+        else:
+            assert got[1] == want[1]
 
 
 # --------------------------------------------------------------------------- the step
@@ -581,6 +676,41 @@ def test_control_step_is_the_plain_numpy_step(airframe_cfg, controller_cfg, lqr_
     assert ("saturated", True) in events and ("rejected", True) in events
     if kind in ("lpv", "lpv-nosm", "oracle"):
         assert ("detected", True) in events
+
+
+@pytest.mark.filterwarnings("ignore:invalid value:RuntimeWarning")   # the inf inputs
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")
+def test_plausibility_screen_is_the_elementwise_test(airframe_cfg, controller_cfg, lqr_gains):
+    # Given measurements at and around the plausibility limits (every state near its
+    # limit, all well inside, one on a limit, one just beyond, NaN, +-inf), when a step
+    # runs, then the fields refused and everything else are those of the plain step.
+    from companion.control import MEAS_LIMIT
+    p = make_params("lpv", airframe_cfg, controller_cfg, lqr_gains(2), DT, 1.4)
+    hover = np.zeros(12)
+    hover[4] = 1.0
+    sp_ = Setpoint(np.array([0.0, 0.0, 1.0]), np.zeros(3), 0.0)
+    _, s1 = control_step(initial_state(p, Measurement(0.0, hover, 12.4)),
+                         Measurement(DT, hover, 12.4), sp_, p, DT)
+    signs = np.where(np.arange(12) % 3, 1.0, -1.0)
+
+    def at(i, v):
+        x = hover.copy()
+        x[i] = v
+        return x
+    cases = {"near": 0.999 * MEAS_LIMIT * signs, "inside": 0.08 * MEAS_LIMIT * signs,
+             "on": at(6, -MEAS_LIMIT[6]), "beyond": at(6, np.nextafter(MEAS_LIMIT[6], 9.0)),
+             "nan": at(3, np.nan), "inf": at(7, np.inf), "-inf": at(9, -np.inf),
+             "huge": at(0, 1e300)}
+    for name, x in cases.items():
+        meas = Measurement(2 * DT, x, 12.4)
+        out_f, s_f = control_step(s1, meas, sp_, p, DT)
+        out_r, s_r = ref_control_step(s1, meas, sp_, p, DT)
+        assert_same(out_f, out_r, name)
+        assert_same(s_f, s_r, name)
+        assert out_f.rejected_fields == sum(
+            1 for v, lim in zip(x.tolist(), MEAS_LIMIT.tolist()) if v == v and not abs(v) <= lim)
+    assert [control_step(s1, Measurement(2 * DT, cases[c], 12.4), sp_, p, DT)[0]
+            .rejected_fields for c in ("near", "on", "beyond", "inf")] == [0, 0, 1, 1]
 
 
 # --------------------------------------------------------------------------- MCAP reading
@@ -744,6 +874,8 @@ def bits(v):
         return (v.dtype.str, v.shape, v.tobytes())
     if isinstance(v, float):
         return struct.pack("<d", v)
+    if isinstance(v, tuple):
+        return tuple(bits(e) for e in v)
     if dataclasses.is_dataclass(v):
         return tuple((f.name, bits(getattr(v, f.name))) for f in dataclasses.fields(v))
     return v
@@ -789,6 +921,7 @@ def test_estimate_step_is_the_estimation_part_of_control_step(airframe_cfg, cont
             s_full = s_est = initial_state(p, meas)
         out, s_full = control_step(s_full, meas, sp_, p, dt, oracle, u_applied)
         est, s_est = estimate_step(s_est, meas, p, dt, u_applied, oracle)
+        assert len(est) == len(type(est)._fields)
         for f in ESTIMATE_FIELDS:
             assert bits(getattr(est, f)) == bits(getattr(out, f)), (k, f)
         for f in dataclasses.fields(ControllerState):
