@@ -23,7 +23,8 @@ _SOLVER: dict = {}
 def _osqp() -> dict:
     """OSQP, scipy.sparse and the box 0 <= v <= 1 of `box_least_squares`, imported on
     the first saturated step (they take a third of a second to import, and most runs
-    and every estimate-only replay never need them). The box is the same for every
+    and every estimate-only replay never need them; the live companion imports them at
+    start, `preload`, so that no control step waits). The box is the same for every
     call (OSQP copies what it is given, so it is never modified)."""
     if not _SOLVER:
         import osqp
@@ -41,6 +42,11 @@ def _osqp() -> dict:
         _SOLVER.update(osqp=osqp, sp=sp, A=sp.identity(N_MOTORS, format="csc"), l=box_l,
                        u=box_u, options=options)
     return _SOLVER
+
+
+def preload() -> None:
+    """Import what the saturated case needs now rather than at its first step."""
+    _osqp()
 
 
 @dataclass(frozen=True)

@@ -48,7 +48,8 @@ import numpy as np
 
 from .config import (ConfigError, DEFAULT_AIRFRAME, DEFAULT_CONTROLLER, load_airframe,
                      load_controller)
-from .control import CONTROLLERS, Setpoint, control_step, initial_state, make_params
+from .control import (CONTROLLERS, Setpoint, control_step, initial_state, make_params,
+                      preload)
 from .certificate import flight_check
 from .link import TelemetryAssembler, command_controls, sample_interval
 from .mcaplog import McapLog
@@ -139,6 +140,7 @@ def main(argv: list[str]) -> int:
     dt_nom = 1.0 / args.control_hz
     params = make_params(args.controller, af, ctrl, gains, dt_nom,
                          af.airframe.mass_kg + args.payload_kg)
+    preload()      # the solvers some steps need, imported now rather than mid-flight
 
     os.environ.setdefault("MAVLINK20", "1")
     from pymavlink import mavutil

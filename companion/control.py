@@ -601,6 +601,14 @@ def _kf_matrices(p: ControllerParams, dt_model: float | None) -> tuple | None:
     return mats
 
 
+def preload() -> None:
+    """Import now what some steps import on first use (OSQP for a saturated allocation,
+    filterpy for the full Kalman recursion): a process that must not pause mid-run (the
+    live companion) calls this at start."""
+    allocation.preload()
+    state_estimator.preload()
+
+
 def control_step(s: ControllerState, meas: Measurement, sp: Setpoint, p: ControllerParams,
                  dt_s: float, oracle: OracleTruth | None = None,
                  u_applied: np.ndarray | None = None

@@ -15,7 +15,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
-from filterpy.kalman import predict as kf_predict, update as kf_update
 
 from .config import StateEstimatorTuning, N_STATES
 from .model import DYNAMIC_ROWS, IP, IQ, IR, IVX, IVY, IVZ, gravity_vector
@@ -110,6 +109,21 @@ def step(p: KFParams, x: np.ndarray, P: np.ndarray, B: np.ndarray, u_pwm: np.nda
                    dt_s, mats)
 
 
+_KF: tuple = ()
+
+
+def preload() -> tuple:
+    """filterpy's predict and update, imported on the first step that needs the full
+    recursion (filterpy imports scipy.stats: half a second of every start-up, which a
+    replay of a regular log never needs). The live companion calls this at start so
+    that no control step waits for the import."""
+    global _KF
+    if not _KF:
+        from filterpy.kalman import predict, update
+        _KF = (predict, update)
+    return _KF
+
+
 def step_bu(p: KFParams, x: np.ndarray, P: np.ndarray, bu_dyn, y: np.ndarray,
             dt_s: float | None = None, mats: tuple | None = None
             ) -> tuple[np.ndarray, np.ndarray]:
@@ -124,6 +138,7 @@ def step_bu(p: KFParams, x: np.ndarray, P: np.ndarray, bu_dyn, y: np.ndarray,
     if dt_s is None and not np.isnan(y).any():
         return step_steady(p, x, bu_dyn, y), p.P_ss
     F, Gd, Q, g_d = mats if mats is not None else matrices(p, p.dt_s if dt_s is None else dt_s)
+    kf_predict, kf_update = _KF or preload()
     x, P = kf_predict(x, P, F=F, Q=Q, u=np.asarray(bu_dyn, dtype=float),
                       B=Gd[:, list(DYNAMIC_ROWS)])
     x = x + g_d

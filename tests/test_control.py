@@ -315,3 +315,19 @@ def test_reinit_keeps_what_is_still_true_and_starts_from_the_applied_command(air
     # A non-finite report is ignored.
     s4 = initial_state(p, meas, u_applied=np.array([np.nan, 0.0, 0.0, 0.0]))
     np.testing.assert_allclose(s4.lag, af.airframe.hover_pwm(p.announced_mass_kg))
+
+
+def test_solvers_load_on_first_use_or_at_preload():
+    # Given a fresh interpreter, importing the replay path loads neither OSQP nor
+    # filterpy (start-up cost); control.preload, which the live companion calls at
+    # start, loads both, so no control step waits for an import mid-flight.
+    import subprocess
+    import sys
+    code = ("import sys, companion.replay, companion.app; "
+            "a = [m in sys.modules for m in ('osqp', 'filterpy')]; "
+            "from companion.control import preload; preload(); "
+            "b = [m in sys.modules for m in ('osqp', 'filterpy')]; print(a, b)")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == "[False, False] [True, True]"
