@@ -829,7 +829,11 @@ def test_json_loads_is_json_loads():
              b'{"x":"\xff"}', b'{\x00"a":1}', b' {"a":1}', b'{"a":1} x',
              b'\xef\xbb\xbf{"a":1}', '{"a":1}'.encode("utf-16-le"), b'{"a":"\\ud800"}',
              b'{"a":1}  ', b'{"a":1}\n', b'{"a":1}{"b":2}', b'{"a":[1,null,2.5e-300,-0.0]}',
-             b'{"a":1e400}', b'{"a":NaN,"b":-Infinity}', b'{"a":1', b'{ }', b'{"a":"x"} \x00']
+             b'{"a":1e400}', b'{"a":NaN,"b":-Infinity}', b'{"a":1', b'{ }', b'{"a":"x"} \x00',
+             b'{"a":18446744073709551616}', b'{"a":-9223372036854775809}',
+             b'{"a":123456789012345678901234567890}', b'{"a":1,"a":2}', b'{"b":1,"a":2,"b":3}',
+             b'{"a":12345678901234567.0}', b'{"a":1e-400}', b'{"a":-0}', b'{"\\u00e9":"\\n"}',
+             b'{"a":[[[[[[[[[[1]]]]]]]]]]}', b'{"a":1}\r\n\t', b'{"a":tru}', b'{"a":01}']
 
     def run(f, c):
         try:
@@ -838,6 +842,35 @@ def test_json_loads_is_json_loads():
             return type(exc), str(exc)
     for c in cases:
         assert run(json_loads, c) == run(json.loads, c), c
+
+
+def test_json_loads_is_json_loads_on_random_payloads():
+    # Given JSON texts of random values (big integers, floats at their extremes,
+    # unicode, nesting) and damaged copies of them, json_loads (orjson first) gives what
+    # json.loads gives, or raises what it raises.
+    from hypothesis import given, settings, strategies as st
+    leaf = st.one_of(st.integers(-2**80, 2**80), st.floats(allow_nan=True),
+                     st.booleans(), st.none(), st.text(max_size=6))
+    tree = st.recursive(leaf, lambda c: st.one_of(
+        st.lists(c, max_size=4), st.dictionaries(st.text(max_size=4), c, max_size=4)),
+        max_leaves=10)
+
+    def run(f, c):
+        try:
+            return "ok", json.dumps(f(c))
+        except Exception as exc:   # noqa: BLE001 - compared
+            return type(exc), str(exc)
+
+    @settings(max_examples=400, deadline=None)
+    @given(st.dictionaries(st.text(max_size=4), tree, max_size=5), st.integers(0, 10**6),
+           st.integers(0, 255), st.booleans())
+    def check(value, at, byte, damage):
+        c = json.dumps(value, separators=(",", ":")).encode()
+        if damage and c:
+            i = at % len(c)
+            c = c[:i] + bytes([byte]) + c[i + 1:]
+        assert run(json_loads, c) == run(json.loads, c), c
+    check()
 
 
 def test_mcap_scan_vouches_only_for_exact_lengths(tmp_path):
