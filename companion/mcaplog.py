@@ -12,7 +12,6 @@ from __future__ import annotations
 import io
 import json
 import math
-import re
 import struct
 import sys
 import time
@@ -195,21 +194,39 @@ _SCAN_ONCE = _JSON_DECODER.scan_once           # what its raw_decode calls
 
 _orjson_loads = orjson.loads
 _ORJSON_ERROR = orjson.JSONDecodeError
-_LONG_DIGITS = re.compile(rb"[0-9]{19}").search   # an integer orjson would make a float
+_DIGITS_AS_ZERO = bytes.maketrans(b"123456789", b"000000000")
+_RUN19 = b"0" * 19
+
+
+def _long_integer(data: bytes) -> bool:
+    """Whether the JSON text holds an integer of 19 digits or more (one that orjson may
+    read as a float): a run of 19 digits that is not a float's (a float's integer part
+    has at most 16 digits in any writer's shortest form, and its run then meets a ".",
+    an "e" or an "E"; a run after "." is a fraction)."""
+    t = data.translate(_DIGITS_AS_ZERO)
+    i = t.find(_RUN19)
+    while i >= 0:
+        j = i + 19
+        n = len(t)
+        while j < n and t[j] == 48:          # "0": the end of the run
+            j += 1
+        if (i == 0 or t[i - 1] != 46) and (j == n or t[j] not in b".eE"):
+            return True
+        i = t.find(_RUN19, j)
+    return False
 
 
 def json_loads(data: bytes):
     """json.loads(data) for a payload (bytes). orjson decodes it (five times faster) when
-    it accepts it and no run of 19 digits is in it: what orjson accepts it reads as
-    json does, but for integers beyond 64 bits (below -2**63 or above 2**64 - 1),
-    which it turns into floats and which only such a run can write (a float with a run
-    that long, 0.000123... to 17 digits, takes the slower path). Anything else: a
+    it accepts it and holds no integer of 19 digits or more (`_long_integer`): what
+    orjson accepts it reads as json does, but for integers beyond 64 bits (below -2**63
+    or above 2**64 - 1), which it turns into floats. Anything else: a
     payload that opens like a JSON object, "{" and a non-zero byte (for which
     json.detect_encoding answers UTF-8), is decoded without that sniffing, and when the
     object ends the text (this project's payloads) without decode's whitespace and end
     checks (decode would return that same object); the rest goes to the decoder or
     json.loads itself, which raise as they do."""
-    if type(data) is bytes and not _LONG_DIGITS(data):
+    if type(data) is bytes and not _long_integer(data):
         try:
             return _orjson_loads(data)
         except _ORJSON_ERROR:
