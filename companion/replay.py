@@ -223,7 +223,8 @@ def log_span(path: Path, fmt: str) -> float:
 # overlap; the samples, and so every estimate, are the same either way.
 
 _SAMPLE = struct.Struct("<23d")     # t_log, t_s, x (12), voltage, payload, inputs (4), flags
-_BATCH = 512                        # samples per hand-over
+_BATCH = 512                        # samples per hand-over, once under way
+_FIRST_BATCH = 16                   # the first ones, doubling: the estimation starts early
 _FORK_MIN_BYTES = 256 * 1024        # smaller logs are read inline (a fork costs more)
 
 
@@ -292,14 +293,16 @@ def _child(records, stats, pwm_max: float, fd: int) -> None:
     tally = _new_tally()
     pack = _SAMPLE.pack
     batch: list[bytes] = []
+    size = _FIRST_BATCH
     try:
         for t_log, meas, inputs, known, reported, restarted in _sample_stream(
                 records, pwm_max, tally):
             batch.append(pack(t_log, meas.t_s, *meas.x.tolist(), meas.voltage_v,
                               meas.payload_kg, *inputs, known, reported, restarted))
-            if len(batch) == _BATCH:
+            if len(batch) == size:
                 _write_frame(fd, b"S", b"".join(batch))
                 batch = []
+                size = min(2 * size, _BATCH)
         if batch:
             _write_frame(fd, b"S", b"".join(batch))
         _write_frame(fd, b"E", pickle.dumps((stats, tally)))
@@ -619,16 +622,18 @@ class OutputWriter:
 
     def _add(self, data: bytes) -> None:
         batch = _batch_array(data)
-        rows = _row_dicts(batch)
-        self.csv.write("".join(
-            _CSV_ROW % (r["t_s"], r["vehicle_t_s"], r["voltage_v"], r["eff_v"],
-                        r["eff_v_outside"], *r["l_hat"], r["mass_kg"], r["mass_est_kg"],
-                        r["detected"], r["inputs_known"]) for r in rows))
+        rows = batch.tolist()
+        csv_row = _CSV_ROW
+        self.csv.write("".join([csv_row % tuple(r[:13]) for r in rows]))
         log = self.mcap.log_plain
         for r in rows:
-            log("/replay/estimate", r["t_s"], r)
+            log("/replay/estimate", r[0], {
+                "t_s": r[0], "vehicle_t_s": r[1], "voltage_v": r[2], "eff_v": r[3],
+                "eff_v_outside": r[4] != 0.0, "l_hat": r[5:9], "mass_kg": r[9],
+                "mass_est_kg": r[10], "detected": r[11] != 0.0, "inputs_known": r[12] != 0.0,
+                "x_hat": r[13:25]})                           # the keys of _row_dicts
         if rows:
-            self.last_t = rows[-1]["t_s"]
+            self.last_t = rows[-1][0]
         if self.plot:
             self.plot_cols.append(batch[:, :13].copy())
 
