@@ -46,6 +46,9 @@ HEARTBEAT           HEARTBEAT                                --
 MOTORS              SERVO_OUTPUT_RAW (port 0)                actuator_outputs
 COMMAND             /command (MCAP only)                     --
 RESTART             time_boot_ms went back (autopilot restarted)
+REINIT              /events "reinit" (own MCAP only: the      --
+                    companion re-initialised its state at
+                    the sample of time ``t_s``)
 STATUSTEXT          STATUSTEXT                               logged messages
 ACTUATOR_CONTROL_   ACTUATOR_CONTROL_TARGET (the SITL vehicle's  --
 TARGET              report of its applied command)
@@ -1116,13 +1119,19 @@ def _open_tlog(path: Path, vehicle, pwm_range_us, motor_map):
 # sent to the companion (/measurement) and what drove its motors (/applied). /truth (the
 # plant's ground truth) is never read: it is counted as ignored like /events and /stats.
 SITL_MEASUREMENT, SITL_APPLIED = "/measurement", "/applied"
+# The companion's /events: its "reinit" records (the controller state re-initialised
+# after stale telemetry, at the sample of time t_s) become REINIT records, so that
+# replay re-initialises where the live companion did; its other events are counted as
+# ignored.
+COMPANION_EVENTS = "/events"
 
 
 def _mcap_used(topic: str, encoding: str) -> bool:
-    """The MCAP channels whose messages are decoded: JSON MAVLink, /command, and the
-    SITL log's /measurement and /applied."""
+    """The MCAP channels whose messages are decoded: JSON MAVLink, /command, /events
+    (the companion's re-initialisations), and the SITL log's /measurement and
+    /applied."""
     return encoding == "json" and (topic.startswith("/mavlink/") or topic in (
-        "/command", SITL_MEASUREMENT, SITL_APPLIED))
+        "/command", COMPANION_EVENTS, SITL_MEASUREMENT, SITL_APPLIED))
 
 
 def _nan_list(v, n: int) -> list:
@@ -1235,6 +1244,16 @@ def _open_mcap(path: Path, vehicle, pwm_range_us, motor_map):
                                         elif type(v) is list:
                                             d[k] = _none_to_nan(v)
                                 yield from handle_dict(t, what, d)
+                                continue
+                            if what == COMPANION_EVENTS:
+                                tr = d.get("t_s")
+                                if (d.get("kind") != "reinit" or type(tr) not in (int, float)
+                                        or not math.isfinite(tr)):
+                                    ignored[topic] = ignored.get(topic, 0) + 1
+                                    continue
+                                used[topic] = used.get(topic, 0) + 1
+                                yield _record(t, vehicle, "REINIT",
+                                              SimpleNamespace(t_s=float(tr)))
                                 continue
                             try:
                                 if what == SITL_MEASUREMENT:

@@ -222,17 +222,19 @@ def log_span(path: Path, fmt: str) -> float:
 # pipe as float64 (bit for bit the same numbers), so the reading and the estimation
 # overlap; the samples, and so every estimate, are the same either way.
 
-_SAMPLE = struct.Struct("<23d")     # t_log, t_s, x (12), voltage, payload, inputs (4), flags
+_SAMPLE = struct.Struct("<24d")     # t_log, t_s, x (12), voltage, payload, inputs (4), flags
 _BATCH = 512                        # samples per hand-over, once under way
 _FIRST_BATCH = 16                   # the first ones, doubling: the estimation starts early
 _FORK_MIN_BYTES = 256 * 1024        # smaller logs are read inline (a fork costs more)
 
 
 def _sample_stream(records, pwm_max: float, tally: dict) -> Iterator[tuple]:
-    """(t_log, meas, inputs (PWM, 4 floats), known, reported, restarted) per sample of
-    the records: `inputs` is the vehicle's applied-command report matched to the sample
-    (reported), else the last logged command or motor outputs; `known` whether all four
-    are finite; `restarted` whether the autopilot restarted since the previous sample.
+    """(t_log, meas, inputs (PWM, 4 floats), known, reported, restarted, reinit) per
+    sample of the records: `inputs` is the vehicle's applied-command report matched to
+    the sample (reported), else the last logged command or motor outputs; `known`
+    whether all four are finite; `restarted` whether the autopilot restarted since the
+    previous sample; `reinit` whether the live companion re-initialised its state at
+    this sample (its /events "reinit", logged just before the sample's messages).
     Counts into `tally`: restarts, reports_matched, rejected, timeline_resets."""
     asm = TelemetryAssembler()
     on_message = asm.on_message
@@ -240,6 +242,7 @@ def _sample_stream(records, pwm_max: float, tally: dict) -> Iterator[tuple]:
     u_known = False                # ... and whether all four are finite
     u_reported = False             # u_applied is the vehicle's report (MOTORS), not a command
     restarted = False
+    reinit_at = None            # the sample at which the live companion re-initialised
     rejected = tally["rejected"]
     for rec in records:
         kind = rec.kind
@@ -252,6 +255,9 @@ def _sample_stream(records, pwm_max: float, tally: dict) -> Iterator[tuple]:
             u_applied = [float(v) for v in rec.data.u_pwm]
             u_known = all(map(math.isfinite, u_applied))
             u_reported = False
+            continue
+        if kind == "REINIT":
+            reinit_at = rec.data.t_s
             continue
         if kind == "RESTART":
             tally["restarts"] += 1
@@ -269,13 +275,15 @@ def _sample_stream(records, pwm_max: float, tally: dict) -> Iterator[tuple]:
         # sample (ACTUATOR_CONTROL_TARGET, matched by the assembler, as live), else the
         # log's: the autopilot's outputs (foreign logs) or the companion's command.
         applied = asm.applied_norm
+        reinit = reinit_at is not None and meas.t_s == reinit_at
         if applied is not None:
             tally["reports_matched"] += 1
             yield (float(rec.t_s), meas, [v * pwm_max for v in applied], True, True,
-                   restarted)
+                   restarted, reinit)
         else:
-            yield float(rec.t_s), meas, u_applied, u_known, u_reported, restarted
+            yield float(rec.t_s), meas, u_applied, u_known, u_reported, restarted, reinit
         restarted = False
+        reinit_at = None
     for why, n in asm.rejected.items():
         rejected[why] = rejected.get(why, 0) + n
     tally["timeline_resets"] += asm.timeline_resets
@@ -295,10 +303,10 @@ def _child(records, stats, pwm_max: float, fd: int) -> None:
     batch: list[bytes] = []
     size = _FIRST_BATCH
     try:
-        for t_log, meas, inputs, known, reported, restarted in _sample_stream(
+        for t_log, meas, inputs, known, reported, restarted, reinit in _sample_stream(
                 records, pwm_max, tally):
             batch.append(pack(t_log, meas.t_s, *meas.x.tolist(), meas.voltage_v,
-                              meas.payload_kg, *inputs, known, reported, restarted))
+                              meas.payload_kg, *inputs, known, reported, restarted, reinit))
             if len(batch) == size:
                 _write_frame(fd, b"S", b"".join(batch))
                 batch = []
@@ -344,14 +352,14 @@ def _forked_stream(records, stats, pwm_max: float, tally: dict, done: dict
             payload = _read_exact(fh, int.from_bytes(head[1:], "little"))
             tag = head[:1]
             if tag == b"S":
-                arr = np.frombuffer(bytearray(payload), dtype="<f8").reshape(-1, 23)
+                arr = np.frombuffer(bytearray(payload), dtype="<f8").reshape(-1, 24)
                 xs = arr[:, x_slice]
                 for i, row in enumerate(arr.tolist()):
                     meas = new(Measurement)
                     meas.__dict__.update(t_s=row[1], x=xs[i], voltage_v=row[14],
                                          payload_kg=row[15])
                     yield (row[0], meas, row[16:20], row[20] != 0.0, row[21] != 0.0,
-                           row[22] != 0.0)
+                           row[22] != 0.0, row[23] != 0.0)
             elif tag == b"E":
                 child_stats, child_tally = pickle.loads(payload)
                 stats.__dict__.update(child_stats.__dict__)
@@ -440,6 +448,7 @@ def replay(log_path: Path, args, estimate_only: bool = True, reader: str = "auto
     gaps: list[list[float]] = []
     detections: list[dict] = []
     skipped_no_input = 0
+    reinits = 0                # the live companion's re-initialisations followed
     out_of_range_s = 0.0
     was_detected = False
     # Estimate-only steps (control.estimate_step) where the log gives the input. The
@@ -450,15 +459,19 @@ def replay(log_path: Path, args, estimate_only: bool = True, reader: str = "auto
     anchor = carry = None
     pending: list[tuple] = []
     try:
-        for n, (t_log, meas, inputs, known, reported, restarted) in enumerate(stream):
+        for n, (t_log, meas, inputs, known, reported, restarted, reinit) in enumerate(stream):
             if restarted:
                 state = carry = None
             if not n & 255:
                 progress.update(t_log)
             dt = sample_interval(meas.t_s, last_t)
-            if state is not None and dt is None:
-                # A gap (or time going back): start again keeping what still holds, as
-                # the live companion does (control.initial_state's carry).
+            if reinit and state is not None:
+                reinits += 1
+            if state is not None and (dt is None or reinit):
+                # A gap (or time going back), or where the live companion re-initialised
+                # (stale telemetry, a wall-clock judgement the log shows only by its
+                # event): start again keeping what still holds, as the live companion
+                # does (control.initial_state's carry).
                 carry, state = (state if meas.t_s > last_t else None), None
             if state is None:
                 state = anchor = initial_state(params, meas, carry=carry,
@@ -537,6 +550,7 @@ def replay(log_path: Path, args, estimate_only: bool = True, reader: str = "auto
                        "voltage map only"),
         "rejected": dict(tally["rejected"]),
         "timeline_resets": tally["timeline_resets"],
+        "companion_reinits": reinits,
         "controller": controller, "gains": str(gains_path), "payload_kg": payload,
         "pwm_range_us": list(args.pwm_range_us), "motor_map": list(args.motor_map),
         "notes": list(stats.notes) + [

@@ -554,6 +554,59 @@ def test_damaged_logs_replay_or_are_refused_in_one_line(which, live_run, tmp_pat
             continue
         replayed += 1
         assert s["samples"] == len(rows)
-        if how in ("flipped", "noise") and which != "ulog":
-            assert s["messages_bad"] > 0, how          # what was damaged is counted
+        if how == "flipped" and which != "ulog":
+            # bits flipped all through the file: damage is met and counted (a noise
+            # block may fall where the reader does not look: the summary, an index)
+            assert s["messages_bad"] > 0, how
     assert replayed >= 2
+
+
+# --------------------------------------------------------------------------- stale link
+
+
+def test_replay_follows_the_live_companions_reinitialisation_after_stale_telemetry(tmp_path):
+    # Given a real-time flight whose companion link is dead for 0.6 s of sim time (the
+    # companion, with no sample for 0.3 s of wall time, stops and re-initialises when
+    # the telemetry resumes: a wall-clock judgement, the sample interval itself is
+    # under the 1 s gap rule), when its companion log is replayed, then replay
+    # re-initialises at the same sample (the companion's /events "reinit") and every
+    # estimate after it is the live one, as before it.
+    from conftest import ROOT
+    from sitl.udp_run import free_udp_port
+    port = free_udp_port()
+    sitl_cmd = [PY, "-m", "companion.cli", "sitl", "--scenario", "2", "--seed", "4",
+                "--listen", f"udpin:127.0.0.1:{port}", "--gcs", "none", "--speed", "1",
+                "--duration", "4", "--link-blackout", "2:0.6"]
+    comp_log = tmp_path / "companion.mcap"
+    comp_cmd = [PY, "-m", "companion.cli", "companion", "--connect",
+                f"udpout:127.0.0.1:{port}", "--gains", str(ROOT / "gains" / "scenario2.json"),
+                "--mission", str(ROOT / "sitl" / "scenarios" / "scenario2.toml"),
+                "--payload-kg", "0.2", "--exit-on-complete", "--log", str(comp_log)]
+    sitl = subprocess.Popen(sitl_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    comp = subprocess.Popen(comp_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        _, err = sitl.communicate(timeout=120)
+        _, cerr = comp.communicate(timeout=60)
+    finally:
+        for p in (sitl, comp):
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    assert sitl.returncode == 0, err.decode()[-2000:]
+    events = [m for t, _, m in read_messages(comp_log) if t == "/events"]
+    reinit_t = [e["t_s"] for e in events if e["kind"] == "reinit"]
+    assert len(reinit_t) == 1, events
+    live = [m for t, _, m in read_messages(comp_log) if t == "/estimate"]
+    times = [m["t_s"] for m in live]
+    k = times.index(reinit_t[0])
+    assert 0.3 < times[k] - times[k - 1] < 1.0          # stale, not a gap
+    res = lpvftc("replay", str(comp_log), "--out", str(tmp_path / "r"), "--no-plot")
+    assert res.returncode == 0, res.stderr
+    rep = [m for t, _, m in read_messages(tmp_path / "r" / "estimates.mcap")
+           if t == "/replay/estimate"]
+    assert [r["vehicle_t_s"] for r in rep] == times
+    for a, b in zip(live, rep):
+        assert (a["l_hat"], a["x_hat"], a["eff_v"]) == (b["l_hat"], b["x_hat"], b["eff_v"]), \
+            a["t_s"]
+    s = json.loads((tmp_path / "r" / "summary.json").read_text())
+    assert s["companion_reinits"] == 1 and s["messages_used"]["/events"] == 1
