@@ -21,9 +21,16 @@ the estimates except through the command a step assumes when its input is unknow
 such a step the steps since the last whole one are re-run with control_step, so the
 estimates are those of the whole step everywhere. Gaps re-initialise the state as the
 live companion does (control.initial_state keeps the announced mass, the fault
-estimate and the detection, and starts the lag model from a reported applied command);
-a restart (time going back) starts from scratch.
-Output in DIR: estimates.csv, estimates.mcap, replay.png, summary.json.
+estimate and the detection, and starts the lag model from a reported applied command),
+and so do the live companion's own re-initialisations after stale telemetry (its
+/events "reinit" in a companion log); a restart (time going back) starts from scratch.
+Output in DIR: estimates.csv, estimates.mcap, replay.png, summary.json, written under
+.partial names and renamed when all is written.
+
+Processes (the shell around the same functions): on Linux with two cores or more, the
+log is read and assembled in a child process and the outputs written by another, the
+estimation in this one, overlapping (`--reader`); the samples and rows cross the pipes
+as float64, so the results are the same bytes as inline.
 """
 from __future__ import annotations
 
@@ -384,7 +391,9 @@ def _new_tally() -> dict:
 
 
 def _use_process(mode: str, log_path: Path) -> bool:
-    if mode == "off" or not hasattr(os, "fork"):
+    """Whether the reading and the writing run in child processes (fork: Linux only;
+    elsewhere forking a process that holds numpy and its BLAS is not safe)."""
+    if mode == "off" or not hasattr(os, "fork") or not sys.platform.startswith("linux"):
         return False
     if mode == "on":
         return True
