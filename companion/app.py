@@ -281,10 +281,13 @@ def main(argv: list[str]) -> int:
                 seen_vehicle = True
                 say(f"vehicle {vehicle[0]}/{vehicle[1]} found", t_log)
             if log:
-                # Logged after the command of the step goes out (see below), in order.
-                pending.append((f"/mavlink/{mtype}", t_log, msg))
+                # Logged after the command of the step goes out (see below), in order;
+                # a full queue is written before this message joins it, so that an
+                # ATTITUDE is always still queued when its step's events (a "reinit")
+                # are logged: they precede it in the log, where replay looks for them.
                 if len(pending) >= PENDING_MAX:
                     flush_pending()
+                pending.append((f"/mavlink/{mtype}", t_log, msg))
             if mtype == "STATUSTEXT":
                 text = msg.text.decode(errors="replace") if isinstance(msg.text, bytes) else msg.text
                 if args.exit_on_complete and "scenario complete" in text:

@@ -86,8 +86,13 @@ def _schema_of(v: Any) -> dict:
 
 
 class McapLog:
-    def __init__(self, path: Path, profile: str = "lpvftc", flush_s: float = 0.5):
+    def __init__(self, path: Path, profile: str = "lpvftc", flush_s: float = 0.5,
+                 quiet: bool = False):
+        """`quiet`: a failure is only kept in `error` (the caller reports it), not
+        printed as "log disabled" (what a flight's log does: the flight goes on)."""
         self.path = Path(path)
+        self.quiet = quiet
+        self._fh = None
         self.flush_s = flush_s
         self._channels: dict[str, int] = {}
         self._last_flush = time.monotonic()
@@ -104,8 +109,14 @@ class McapLog:
 
     def _fail(self, exc: OSError) -> None:
         self.error = f"{self.path}: {exc.strerror or exc}"
-        print(f"log disabled: {self.error}", file=sys.stderr)
+        if not self.quiet:
+            print(f"log disabled: {self.error}", file=sys.stderr)
         self._w = None
+        if self._fh is not None:
+            try:
+                self._fh.close()
+            except OSError:
+                pass
 
     @property
     def ok(self) -> bool:

@@ -44,6 +44,7 @@ import struct
 import sys
 import tempfile
 import time
+import traceback
 from pathlib import Path
 from typing import Iterator
 
@@ -51,7 +52,8 @@ import numpy as np
 
 from .config import (ConfigError, DEFAULT_AIRFRAME, DEFAULT_CONTROLLER, load_airframe,
                      load_controller)
-from .control import Measurement, Setpoint, control_step, estimate_step, initial_state, make_params
+from .control import (CONTROLLERS, Measurement, Setpoint, control_step, estimate_step,
+                      initial_state, make_params)
 from .gainfile import load_gains, shipped_gain_files
 from .link import TelemetryAssembler, sample_interval
 from .logsource import LogError
@@ -137,11 +139,39 @@ def _own_config(path: Path) -> dict:
     return {}
 
 
+def _own_settings(own: dict) -> tuple[dict, list[str]]:
+    """The settings of an own log's /config that replay takes over (controller,
+    payload_kg, control_hz, gains), each kept only when it is of a usable type and
+    value; with a note for each that is not (a damaged or hand-edited record: the
+    command-line default is used instead)."""
+    good: dict = {}
+    notes: list[str] = []
+    for key, ok in (("controller", lambda v: v in CONTROLLERS and v != "oracle"),
+                    ("payload_kg", lambda v: _finite(v) and 0.0 <= v < 100.0),
+                    ("control_hz", lambda v: _finite(v) and 1.0 <= v <= 10_000.0),
+                    ("gains", lambda v: isinstance(v, str) and v != "" and "\0" not in v)):
+        if key not in own:
+            continue
+        v = own[key]
+        if ok(v):
+            good[key] = v
+        else:
+            notes.append(f"the log's /config {key} {v!r} is not usable: ignored")
+    return good, notes
+
+
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
 def _resolve_gains(arg: Path | None, own: dict) -> Path:
     if arg is not None:
         return arg
-    if own.get("gains") and Path(own["gains"]).exists():
-        return Path(own["gains"])
+    try:
+        if own.get("gains") and Path(own["gains"]).exists():
+            return Path(own["gains"])
+    except (OSError, ValueError):       # a name the system refuses: not that file
+        pass
     for p in shipped_gain_files():
         if p.name == DEFAULT_GAINS:
             return p
@@ -183,6 +213,14 @@ class Progress:
         if self.drawn:
             line = f"replay [{'#' * 40}] 100.0 %" if self.total > 0 else "replay: done"
             print(f"\r{line}", file=sys.stderr, flush=True)
+            self.drawn = False
+
+    def abandon(self) -> None:
+        """Clear a drawn line (the replay failed or was interrupted: its message goes on
+        a clean line)."""
+        if self.drawn:
+            print("\r\x1b[K", end="", file=sys.stderr, flush=True)
+            self.drawn = False
 
 
 def log_span(path: Path, fmt: str) -> float:
@@ -296,6 +334,19 @@ def _sample_stream(records, pwm_max: float, tally: dict) -> Iterator[tuple]:
     tally["timeline_resets"] += asm.timeline_resets
 
 
+# Pipe ends of the forked output writer, closed in the reader's child (which is forked
+# after it) so that the writer sees the end of its input when the parent closes it.
+_WRITER_FDS: set[int] = set()
+
+
+def _in_child() -> None:
+    """What a forked child does first: leave Ctrl-C and SIGTERM to the parent, which
+    stops the children through their pipes (a terminal's Ctrl-C reaches the whole
+    process group)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
 def _write_frame(fd: int, tag: bytes, payload: bytes) -> None:
     data = tag + len(payload).to_bytes(8, "little") + payload
     view = memoryview(data)
@@ -322,15 +373,21 @@ def _child(records, stats, pwm_max: float, fd: int) -> None:
             _write_frame(fd, b"S", b"".join(batch))
         _write_frame(fd, b"E", pickle.dumps((stats, tally)))
     except Exception as exc:    # noqa: BLE001 - handed to the parent, which raises it
-        _write_frame(fd, b"X", pickle.dumps((isinstance(exc, ConfigError),
-                                             f"{type(exc).__name__}: {exc}"
-                                             if not isinstance(exc, ConfigError) else str(exc))))
+        if isinstance(exc, ConfigError):
+            message = str(exc)
+        else:                   # a bug: the parent raises it with this traceback
+            message = f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"
+        _write_frame(fd, b"X", pickle.dumps((isinstance(exc, ConfigError), message)))
+
+
+class _Truncated(Exception):
+    """A pipe ended inside a frame: the process at its other end is gone."""
 
 
 def _read_exact(fh, n: int) -> bytes:
     data = fh.read(n)
     if len(data) != n:
-        raise RuntimeError("the log reader process ended without finishing")
+        raise _Truncated
     return data
 
 
@@ -343,20 +400,30 @@ def _forked_stream(records, stats, pwm_max: float, tally: dict, done: dict
     if pid == 0:                                       # the child
         code = 1
         try:
+            _in_child()
             os.close(r)
+            for fd in _WRITER_FDS:
+                os.close(fd)
             _child(records, stats, pwm_max, w)
             os.close(w)
             code = 0
         finally:
             os._exit(code)
-    os.close(w)
-    fh = os.fdopen(r, "rb", buffering=1 << 20)
-    new = object.__new__
-    x_slice = slice(2, 14)
+    fh = None
     try:
+        os.close(w)
+        fh = os.fdopen(r, "rb", buffering=1 << 20)
+        new = object.__new__
+        x_slice = slice(2, 14)
         while True:
-            head = _read_exact(fh, 9)
-            payload = _read_exact(fh, int.from_bytes(head[1:], "little"))
+            try:
+                head = _read_exact(fh, 9)
+                payload = _read_exact(fh, int.from_bytes(head[1:], "little"))
+            except _Truncated:
+                _, status = os.waitpid(pid, 0)
+                pid = None
+                raise LogError("the log reader process ended without finishing "
+                               f"({_status_text(status)})") from None
             tag = head[:1]
             if tag == b"S":
                 arr = np.frombuffer(bytearray(payload), dtype="<f8").reshape(-1, 24)
@@ -375,15 +442,32 @@ def _forked_stream(records, stats, pwm_max: float, tally: dict, done: dict
                 return
             else:
                 is_config, message = pickle.loads(payload)
-                raise (LogError if is_config else RuntimeError)(message)
+                if is_config:
+                    raise LogError(message)
+                raise RuntimeError(f"the log reader process failed: {message}")
     finally:
-        fh.close()
+        if fh is not None:
+            fh.close()
+        else:
+            os.close(r)
+        if pid is not None:
+            try:
+                if not done.get("ok"):
+                    os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            os.waitpid(pid, 0)
+
+
+def _status_text(status: int) -> str:
+    if os.WIFSIGNALED(status):
+        sig = os.WTERMSIG(status)
         try:
-            if not done.get("ok"):
-                os.kill(pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-        os.waitpid(pid, 0)
+            name = signal.Signals(sig).name
+        except ValueError:
+            name = str(sig)
+        return f"killed by {name}"
+    return f"exit status {os.WEXITSTATUS(status)}"
 
 
 def _new_tally() -> dict:
@@ -418,10 +502,17 @@ def replay(log_path: Path, args, estimate_only: bool = True, reader: str = "auto
     where the rows go, in float64 batches (`OutputWriter`); the rows returned are then
     empty."""
     from .logsource import open_log
-    own = _own_config(log_path)
+    own, own_notes = _own_settings(_own_config(log_path))
     controller = args.controller or own.get("controller") or "lpv"
     if controller == "oracle":
         raise ConfigError("--controller oracle needs the plant's truth, which a log does not hold")
+    if controller not in CONTROLLERS:
+        raise ConfigError(f"--controller {controller!r}: choose from "
+                          + ", ".join(c for c in CONTROLLERS if c != "oracle"))
+    if args.payload_kg is not None and not 0.0 <= args.payload_kg < 100.0:
+        raise ConfigError(f"--payload-kg {args.payload_kg:g}: expected 0 <= kg < 100")
+    if not 1.0 <= args.control_hz <= 10_000.0:      # NaN fails too
+        raise ConfigError(f"--control-hz {args.control_hz:g}: expected 1 to 10000 Hz")
     payload = args.payload_kg if args.payload_kg is not None else float(own.get("payload_kg", 0.0))
     control_hz = float(own.get("control_hz", args.control_hz))
     af = load_airframe(args.airframe)
@@ -485,10 +576,12 @@ def replay(log_path: Path, args, estimate_only: bool = True, reader: str = "auto
             if state is None:
                 state = anchor = initial_state(params, meas, carry=carry,
                                                u_applied=inputs if reported and known else None)
+                # a carried state keeps its detection (initial_state keeps t_detect): not
+                # a new one; from scratch, a detection is new again
+                was_detected = was_detected and carry is not None
                 carry = None
                 pending = []
                 dt = dt_nom
-                was_detected = False
             last_t = meas.t_s
             if t_log - last_log_t > GAP_S:             # False while last_log_t is NaN
                 gaps.append([last_log_t, t_log])
@@ -526,6 +619,9 @@ def replay(log_path: Path, args, estimate_only: bool = True, reader: str = "auto
                 sink.add(b"".join(batch))
                 batch.clear()
             last_log_t = t_log
+    except BaseException:
+        progress.abandon()
+        raise
     finally:
         close = getattr(stream, "close", None)
         if close is not None:
@@ -562,7 +658,7 @@ def replay(log_path: Path, args, estimate_only: bool = True, reader: str = "auto
         "companion_reinits": reinits,
         "controller": controller, "gains": str(gains_path), "payload_kg": payload,
         "pwm_range_us": list(args.pwm_range_us), "motor_map": list(args.motor_map),
-        "notes": list(stats.notes) + [
+        "notes": list(stats.notes) + own_notes + [
             f"estimates use the airframe {args.airframe} (Km, mass, inertias, arm): on a "
             "vehicle of another airframe the per-motor estimates are indicative only, and "
             "the motor map must match its geometry"],
@@ -621,16 +717,26 @@ class OutputWriter:
     """Writes the outputs into `out` as the rows come: estimates.csv and estimates.mcap
     row by row, then at `finish` the summary record, summary.json and replay.png. Each
     file is written under a ".partial" name and renamed at `finish`, so a replay that
-    fails (or is interrupted) leaves the outputs of an earlier one as they were."""
+    fails (or is interrupted) leaves the outputs of an earlier one as they were; one
+    that succeeds leaves only its own (an earlier run's plot goes when this one makes
+    none)."""
 
     NAMES = ("estimates.csv", "estimates.mcap", "summary.json", "replay.png")
 
     def __init__(self, out: Path, plot: bool):
         self.out = out
         self.plot = plot
+        self.written: set[str] = set()
+        self.csv = None
+        self.mcap = None
         self.csv = self._part("estimates.csv").open("w", newline="")
+        self.written.add("estimates.csv")
         self.csv.write(_CSV_HEADER)
-        self.mcap = McapLog(self._part("estimates.mcap"))
+        self.mcap = McapLog(self._part("estimates.mcap"), quiet=True)
+        self.written.add("estimates.mcap")
+        if self.mcap.error:
+            self.abort()
+            raise OutputError(f"--out {self.out}: {self.mcap.error}")
         self.plot_cols: list[np.ndarray] = []
         self.last_t = 0.0
 
@@ -655,6 +761,8 @@ class OutputWriter:
                 "eff_v_outside": r[4] != 0.0, "l_hat": r[5:9], "mass_kg": r[9],
                 "mass_est_kg": r[10], "detected": r[11] != 0.0, "inputs_known": r[12] != 0.0,
                 "x_hat": r[13:25]})                           # the keys of _row_dicts
+        if self.mcap.error:                           # the disk is full, say
+            raise OSError(self.mcap.error)
         if rows:
             self.last_t = rows[-1][0]
         if self.plot:
@@ -667,12 +775,22 @@ class OutputWriter:
             self.mcap.close()
             if self.mcap.error:
                 raise OSError(self.mcap.error)
+            self.written.add("summary.json")
             self._part("summary.json").write_text(json.dumps(summary, indent=2) + "\n")
             if self.plot and self.plot_cols:
-                _plot(self._part("replay.png"), summary, np.concatenate(self.plot_cols))
+                self.written.add("replay.png")
+                if not _plot(self._part("replay.png"), summary,
+                             np.concatenate(self.plot_cols)):
+                    self.written.discard("replay.png")
             for name in self.NAMES:
-                if self._part(name).exists():
+                if name in self.written:
                     os.replace(self._part(name), self.out / name)
+                else:                     # an earlier run's, which would not match
+                    for stale in (self.out / name, self._part(name)):
+                        try:
+                            stale.unlink()
+                        except FileNotFoundError:
+                            pass
         except OSError as exc:
             self.abort()
             raise OutputError(f"--out {self.out}: {exc.strerror or exc}") from None
@@ -683,11 +801,13 @@ class OutputWriter:
     def abort(self) -> None:
         """Drop what was written (the .partial files); the folder is as it was."""
         try:
-            self.csv.close()
+            if self.csv is not None:
+                self.csv.close()
         except OSError:
             pass
-        self.mcap.close()
-        for name in self.NAMES:
+        if self.mcap is not None:
+            self.mcap.close()
+        for name in self.written:
             try:
                 self._part(name).unlink()
             except OSError:
@@ -705,6 +825,7 @@ class _ForkedWriter:
         if self.pid == 0:                               # the child
             code = 1
             try:
+                _in_child()
                 os.close(self.w)
                 os.close(back_r)
                 _writer_child(out, plot, os.fdopen(r, "rb", buffering=1 << 20), back_w)
@@ -714,70 +835,87 @@ class _ForkedWriter:
         os.close(r)
         os.close(back_w)
         self.back = back_r
+        _WRITER_FDS.update((self.w, self.back))
+
+    _GONE = "the output writer process ended before the replay did"
 
     def add(self, data: bytes) -> None:
         try:
             _write_frame(self.w, b"S", data)
         except BrokenPipeError:
-            raise OutputError("the output writer process ended before the replay did") from None
+            raise OutputError(self._GONE) from None
 
     def finish(self, summary: dict | None) -> None:
         """Write the summary and wait; None: stop without finishing (replay failed)."""
+        answer = b""
         try:
             if summary is not None:
-                _write_frame(self.w, b"E", pickle.dumps(summary))
+                try:
+                    _write_frame(self.w, b"E", pickle.dumps(summary))
+                except BrokenPipeError:
+                    summary = {}            # the error below, once the child is waited for
             os.close(self.w)
             with os.fdopen(self.back, "rb") as fh:
                 answer = fh.read()
         finally:
+            _WRITER_FDS.difference_update((self.w, self.back))
             os.waitpid(self.pid, 0)
         if summary is not None and answer != b"ok":
-            raise OutputError(answer.decode(errors="replace")
-                              or "the output writer process ended without writing the outputs")
+            raise OutputError(answer.decode(errors="replace") or self._GONE)
 
 
 def _writer_child(out: Path, plot: bool, fh, back: int) -> None:
+    """The output writer's loop in its child: batches until the summary ("E"), then
+    "ok" or the one-line error back to the parent. The end of the input without a
+    summary (the replay failed, or its process is gone), inside a frame or between
+    frames, drops the .partial files, as does any failure here."""
     writer = error = None
     try:
         writer = OutputWriter(out, plot)
     except OSError as exc:
+        error = OutputError(f"--out {out}: {exc.strerror or exc}")
+    except OutputError as exc:
         error = exc
-    while True:
-        head = fh.read(9)
-        if len(head) != 9:
-            if writer is not None:
-                writer.abort()                          # stopped without a summary
-            return
-        payload = _read_exact(fh, int.from_bytes(head[1:], "little"))
-        if error is not None:
-            if head[:1] == b"E":
-                break
-            continue                                    # drain: the parent must not block
-        last = head[:1] == b"E"
-        try:
+    try:
+        while True:
+            try:
+                head = _read_exact(fh, 9)
+                payload = _read_exact(fh, int.from_bytes(head[1:], "little"))
+            except _Truncated:
+                if writer is not None and error is None:
+                    writer.abort()                      # stopped without a summary
+                return
+            last = head[:1] == b"E"
+            if error is None:
+                try:
+                    if last:
+                        writer.finish(pickle.loads(payload))
+                    else:
+                        writer.add(payload)
+                except OutputError as exc:
+                    error = exc
+                except Exception as exc:    # noqa: BLE001 - a bug: one line, and no traces
+                    error = OutputError(f"--out {out}: writing failed: "
+                                        f"{type(exc).__name__}: {exc}")
+                if error is not None:
+                    writer.abort()
+            # after an error: drained to the end, so that the parent never blocks
             if last:
-                writer.finish(pickle.loads(payload))
-            else:
-                writer.add(payload)
-        except OutputError as exc:
-            error = exc
+                break
+    except BaseException:
+        if writer is not None:
             writer.abort()
-        if last:
-            break
-    if error is None:
-        os.write(back, b"ok")
-    elif isinstance(error, OutputError):
-        os.write(back, str(error).encode())
-    else:
-        os.write(back, f"--out {out}: {error.strerror or error}".encode())
+        raise
+    os.write(back, b"ok" if error is None else str(error).encode())
 
 
-def _plot(path: Path, summary: dict, cols: np.ndarray) -> None:
+def _plot(path: Path, summary: dict, cols: np.ndarray) -> bool:
+    """The PNG of the estimates; False when matplotlib is not installed."""
     try:
         import matplotlib
     except ImportError:
         print("lpvftc replay: matplotlib not installed, no plot", file=sys.stderr)
-        return
+        return False
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     t = cols[:, 0]
@@ -806,6 +944,27 @@ def _plot(path: Path, summary: dict, cols: np.ndarray) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=100, format="png")
     plt.close(fig)
+    return True
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return a.exists() and b.exists() and os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def _on_sigterm_interrupt():
+    """SIGTERM raises KeyboardInterrupt from here on (in the main thread only); returns
+    the handler to put back, or None."""
+    try:
+        return signal.signal(signal.SIGTERM, _raise_interrupt)
+    except ValueError:          # not the main thread: left as it is
+        return None
 
 
 def main(argv: list[str]) -> int:
@@ -815,6 +974,11 @@ def main(argv: list[str]) -> int:
     if sorted(args.motor_map) != [1, 2, 3, 4] and len(set(args.motor_map)) != 4:
         raise ConfigError("--motor-map: four distinct output channels")
     plot = not args.no_plot
+    for name in OutputWriter.NAMES:
+        for target in (args.out / name, args.out / f"{name}.partial"):
+            if _same_file(args.log, target):
+                raise ConfigError(f"{args.log}: is one of the outputs of --out {args.out}; "
+                                  "replay it into another folder")
     try:
         args.out.mkdir(parents=True, exist_ok=True)
         # a child writer would only tell at the end: find out now whether it can write
@@ -824,19 +988,26 @@ def main(argv: list[str]) -> int:
     except OSError as exc:
         raise ConfigError(f"--out {args.out}: {exc.strerror or exc}") from None
     t0 = time.perf_counter()
+    # SIGTERM (a service manager, `timeout`) stops a replay as Ctrl-C does: the outputs
+    # of an earlier run stay as they were
+    old_term = _on_sigterm_interrupt()
     try:
-        summary, _ = replay(args.log, args, reader=args.reader, sink=writer)
-    except BaseException:
-        if isinstance(writer, _ForkedWriter):
-            writer.finish(None)
-        else:
-            writer.abort()
-        raise
-    wall = time.perf_counter() - t0
-    n = summary["samples"]
-    summary["replay_wall_s"] = round(wall, 3)
-    summary["samples_per_s"] = round(n / wall, 1) if wall > 0 else None
-    writer.finish(summary)
+        try:
+            summary, _ = replay(args.log, args, reader=args.reader, sink=writer)
+            wall = time.perf_counter() - t0
+            n = summary["samples"]
+            summary["replay_wall_s"] = round(wall, 3)
+            summary["samples_per_s"] = round(n / wall, 1) if wall > 0 else None
+        except BaseException:
+            if isinstance(writer, _ForkedWriter):
+                writer.finish(None)
+            else:
+                writer.abort()
+            raise
+        writer.finish(summary)
+    finally:
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
     total = time.perf_counter() - t0
     print(f"lpvftc replay: {summary['format']} log, {n} samples over "
           f"{summary['duration_s']:.1f} s, {summary['messages_bad']} bad messages, "

@@ -8,7 +8,8 @@ built and packed by pymavlink. Per step of the SITL log (its /measurement, what 
 vehicle sent the companion, and /applied, what drove the motors over the period that
 ended there), in the vehicle's wire order:
 - SERVO_OUTPUT_RAW, port 0, the four motor outputs in us (1000 + 1000 x the normalised
-  command, rounded to 1 us; the paper's motors on channels 1-4), servos 5-8 at 0;
+  command, rounded to 1 us; the paper's motors on channels 1-4), servos 5-8 at 0 (none
+  for a step whose applied command is not known: not finite);
 - LOCAL_POSITION_NED, then every 10th step BATTERY_STATUS and SYS_STATUS (the pack
   voltage in mV), every 100th SYSTEM_TIME and the vehicle's HEARTBEAT (1/1) and the
   ground station's own HEARTBEAT (255/190, as a GCS's tlog holds it), the payload
@@ -23,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import struct
 import sys
 from pathlib import Path
 
@@ -83,11 +85,15 @@ def export_tlog(sitl_mcap: Path, out: Path, repeat: int = 1) -> dict:
         for r in range(repeat):
             for k, st in enumerate(steps):
                 t = st["t_s"] + r * span
-                ms = int(round(t * 1000.0))
-                if st["controls"] is not None:
+                # time_boot_ms and SERVO_OUTPUT_RAW's time_usec are uint32: they wrap
+                # (after 49.7 days and 71.6 minutes), as an autopilot's do
+                t_ms = int(round(t * 1000.0))
+                ms = t_ms % 2**32
+                if st["controls"] is not None and all(map(math.isfinite, st["controls"])):
                     us = [int(round(1000.0 + 1000.0 * min(max(c, 0.0), 1.0)))
-                          if math.isfinite(c) else 0 for c in st["controls"]]
-                    put(t, m.MAVLink_servo_output_raw_message(ms * 1000, 0, *us, 0, 0, 0, 0))
+                          for c in st["controls"]]
+                    put(t, m.MAVLink_servo_output_raw_message(
+                        t_ms * 1000 % 2**32, 0, *us, 0, 0, 0, 0))
                 pos, vel, att, rates = (a.tolist() for a in ned_from_paper_state(st["x"]))
                 put(t, m.MAVLink_local_position_ned_message(ms, *pos, *vel))
                 if k % 10 == 0:
@@ -125,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         info = export_tlog(a.sitl_mcap, a.out, a.repeat)
-    except (ConfigError, OSError, KeyError, ValueError, TypeError) as exc:
+    except (ConfigError, OSError, KeyError, ValueError, TypeError, struct.error) as exc:
         print(f"tlog_export: {exc}", file=sys.stderr)
         return 2
     print(f"wrote {a.out}: {info['steps']} steps, {info['messages']} messages, "

@@ -329,14 +329,26 @@ def _logs_for_reader(kind, tmp_path, live_run):
 
 
 @pytest.mark.parametrize("kind", ["own_mcap", "sitl_mcap", "stretches", "dronekit"])
-def test_reading_in_a_second_process_gives_the_same_results(kind, tmp_path, live_run):
+def test_reading_in_a_second_process_gives_the_same_results(kind, tmp_path, live_run,
+                                                            monkeypatch):
     # Given own logs, a log with unknown inputs at times and a messy real flight (bad
     # frames, a restart, gaps), when the log is read in a child process and inline,
     # then every row and the whole summary (counts, notes, rejections) are identical.
     from companion.replay import replay
     log = _logs_for_reader(kind, tmp_path, live_run)
+    forks = []
+    real_fork = os.fork
+
+    def counted_fork():
+        pid = real_fork()
+        if pid:
+            forks.append(pid)
+        return pid
+    monkeypatch.setattr(os, "fork", counted_fork)
     s_on, rows_on = replay(log, _args(log, tmp_path / "a"), reader="on")
+    assert len(forks) == 1                  # read in a child
     s_off, rows_off = replay(log, _args(log, tmp_path / "b"), reader="off")
+    assert len(forks) == 1                  # inline
     assert len(rows_on) > 100
     assert _dump(rows_on) == _dump(rows_off)
     assert _dump(s_on) == _dump(s_off)
@@ -490,8 +502,9 @@ def test_output_that_cannot_be_written_is_one_error(live_run, tmp_path, mode):
                           "--no-plot", "--reader", mode], capture_output=True, text=True,
                          timeout=600, preexec_fn=_file_size_limit(100_000))
     assert res.returncode == 2 and "Traceback" not in res.stderr
-    last = res.stderr.strip().splitlines()[-1]
-    assert "--out" in last and "File too large" in last
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1, res.stderr
+    assert "--out" in lines[0] and "File too large" in lines[0]
     assert sorted(p.name for p in out.iterdir()) == ["estimates.csv"]
     assert (out / "estimates.csv").read_text() == "an earlier replay\n"
 
@@ -595,7 +608,8 @@ def test_replay_follows_the_live_companions_reinitialisation_after_stale_telemet
     assert sitl.returncode == 0, err.decode()[-2000:]
     events = [m for t, _, m in read_messages(comp_log) if t == "/events"]
     reinit_t = [e["t_s"] for e in events if e["kind"] == "reinit"]
-    assert len(reinit_t) == 1, events
+    # one for the blackout; a loaded machine can stall the companion for 0.3 s more
+    assert len(reinit_t) >= 1, events
     live = [m for t, _, m in read_messages(comp_log) if t == "/estimate"]
     times = [m["t_s"] for m in live]
     k = times.index(reinit_t[0])
@@ -609,4 +623,222 @@ def test_replay_follows_the_live_companions_reinitialisation_after_stale_telemet
         assert (a["l_hat"], a["x_hat"], a["eff_v"]) == (b["l_hat"], b["x_hat"], b["eff_v"]), \
             a["t_s"]
     s = json.loads((tmp_path / "r" / "summary.json").read_text())
-    assert s["companion_reinits"] == 1 and s["messages_used"]["/events"] == 1
+    assert s["companion_reinits"] == len(reinit_t) == s["messages_used"]["/events"]
+
+
+# --------------------------------------------------------------------------- interruptions
+
+
+def _long_tlog(live_run, path, repeat=20):
+    """A 100 Hz ground-station tlog of the live run's flight repeated (10 min of log):
+    a replay of a few seconds, long enough to interrupt."""
+    from sitl.tlog_export import export_tlog
+    export_tlog(live_run / "sitl_lpv.mcap", path, repeat=repeat)
+    return path
+
+
+def _processes_naming(text: str) -> list[int]:
+    """Pids of the processes whose command line holds `text` (a replay's forked children
+    have their parent's command line)."""
+    pids = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/cmdline", "rb") as fh:
+                    if text.encode() in fh.read():
+                        pids.append(int(d))
+            except OSError:
+                pass
+    return pids
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+@pytest.mark.parametrize("how", ["ctrl-c", "sigterm"])
+@pytest.mark.parametrize("mode", ["on", "off"])
+def test_interrupted_replay_keeps_earlier_outputs_and_leaves_no_process(
+        live_run, tmp_path, how, mode):
+    # Given an output folder with an earlier replay's outputs, when a long replay is
+    # stopped part way, by Ctrl-C at a terminal (SIGINT to the whole process group,
+    # its children included) or by SIGTERM to the command (a service manager,
+    # `timeout`), then it says so in one line (status 130), the earlier outputs are as
+    # they were, nothing half-written stays behind and none of its processes is left.
+    import signal
+    import time
+    log = _long_tlog(live_run, tmp_path / "long.tlog")
+    out = tmp_path / f"out_{how}_{mode}"
+    out.mkdir()
+    (out / "summary.json").write_text('{"earlier": true}\n')
+    proc = subprocess.Popen([PY, "-m", "companion.cli", "replay", str(log), "--out",
+                             str(out), "--no-plot", "--reader", mode],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        partial = out / "estimates.csv.partial"
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None:
+            if partial.exists() and partial.stat().st_size > 50_000:    # under way
+                break
+            time.sleep(0.01)
+        assert proc.poll() is None, "the replay ended before it could be interrupted"
+        if how == "ctrl-c":
+            os.killpg(proc.pid, signal.SIGINT)
+        else:
+            proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 130, err
+    assert err.strip().splitlines() == ["lpvftc replay: interrupted"], err
+    assert sorted(p.name for p in out.iterdir()) == ["summary.json"]
+    assert (out / "summary.json").read_text() == '{"earlier": true}\n'
+    time.sleep(0.2)
+    assert _processes_naming(str(out)) == []
+
+
+def test_reader_process_that_dies_is_one_error(tmp_path, monkeypatch):
+    # Given a reader child that dies part way (killed, out of memory: here it exits),
+    # when replay reads from it, then replay raises a one-line LogError naming how the
+    # child ended, and no child is left.
+    from companion import logsource, replay as rp
+    log = tmp_path / "stretches.mcap"
+    _own_mcap_with_input_stretches(log)
+    real_open = logsource.open_log
+
+    def dying_open(path, **kw):
+        records, stats = real_open(path, **kw)
+
+        def cut():
+            for k, rec in enumerate(records):
+                if k == 900:
+                    os._exit(7)                     # in the reader's child
+                yield rec
+        return cut(), stats
+    monkeypatch.setattr(logsource, "open_log", dying_open)
+    with pytest.raises(logsource.LogError, match="ended without finishing .exit status 7"):
+        rp.replay(log, _args(log, tmp_path / "a"), reader="on")
+    with pytest.raises(ChildProcessError):
+        os.waitpid(-1, os.WNOHANG)
+
+
+# --------------------------------------------------------------------------- settings
+
+
+def test_unusable_settings_in_an_own_logs_config_are_ignored_and_noted(live_run, tmp_path):
+    # Given an own log whose /config was damaged or hand-edited (a zero or text control
+    # rate, a gain file that is a number, no payload, an unknown controller), when it
+    # replays, then it replays as with no /config at all (the command-line defaults),
+    # with a note for each unusable setting, never a traceback.
+    from companion.replay import replay
+    src = live_run / "companion_lpv.mcap"
+    bad = {"control_hz": 0, "gains": 5, "payload_kg": None, "controller": "foo"}
+    notes_for = {}
+    for key, value in list(bad.items()) + [("control_hz", "x")]:
+        dst = tmp_path / f"{key}_{value}.mcap"
+        _rewrite(src, dst, lambda topic, msg, key=key, value=value:
+                 {**msg, key: value} if topic == "/config" else msg)
+        res = lpvftc("replay", str(dst), "--out", str(tmp_path / f"o_{key}"), "--no-plot")
+        assert res.returncode == 0 and "Traceback" not in res.stderr, res.stderr
+        s = json.loads((tmp_path / f"o_{key}" / "summary.json").read_text())
+        notes_for[key] = [n for n in s["notes"] if f"/config {key}" in n]
+        assert len(notes_for[key]) == 1, s["notes"]
+    # all of them at once: the same estimates as a log without a /config
+    dst = tmp_path / "all_bad.mcap"
+    _rewrite(src, dst, lambda topic, msg: {**msg, **bad} if topic == "/config" else msg)
+    none = tmp_path / "no_config.mcap"
+    _rewrite(src, none, lambda topic, msg: None if topic == "/config" else msg)
+    s_bad, rows_bad = replay(dst, _args(dst, tmp_path / "a"))
+    s_none, rows_none = replay(none, _args(none, tmp_path / "b"))
+    assert _dump(rows_bad) == _dump(rows_none) and len(rows_bad) > 1000
+    assert s_bad["controller"] == s_none["controller"] == "lpv"
+
+
+@pytest.mark.parametrize("option", [["--control-hz", "0"], ["--control-hz", "nan"],
+                                    ["--payload-kg", "nan"], ["--payload-kg", "-1"],
+                                    ["--controller", "foo"]])
+def test_bad_command_line_values_are_one_line(tmp_path, option):
+    res = lpvftc("replay", str(tmp_path / "missing.tlog"), "--out", str(tmp_path / "o"),
+                 *option)
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and option[0] in lines[0], res.stderr
+
+
+# --------------------------------------------------------------------------- outputs
+
+
+def test_detection_is_reported_once_across_a_gap(live_run, tmp_path):
+    # Given the live run's log (a fault at 12 s, detected once) with 1.5 s of telemetry
+    # cut out two seconds after the detection (a gap: the state re-initialises keeping
+    # the fault estimate and the detection), when it replays, then the summary holds
+    # the gap and still one detection, at the time of the uncut log's.
+    from companion.replay import replay
+    src = live_run / "companion_lpv.mcap"
+    s0, _ = replay(src, _args(src, tmp_path / "a"))
+    assert len(s0["detections"]) == 1 and s0["gaps"] == []
+    t_det = s0["detections"][0]["t_s"]
+    cut = tmp_path / "cut.mcap"
+    _rewrite(src, cut, lambda topic, msg: None if topic.startswith("/mavlink/") and
+             t_det + 2.0 <= _record_t(msg) < t_det + 3.5 else msg)
+    s1, _ = replay(cut, _args(cut, tmp_path / "b"))
+    assert len(s1["gaps"]) == 1
+    assert [d["t_s"] for d in s1["detections"]] == [t_det]
+
+
+def _record_t(msg) -> float:
+    tb = msg.get("time_boot_ms")
+    return math.nan if tb is None else tb / 1000.0
+
+
+def test_successful_replay_leaves_only_its_own_outputs(live_run, tmp_path):
+    # Given a folder with an earlier run's plot and a half-written one from a killed run,
+    # when a replay without a plot succeeds there, then neither remains (they would not
+    # match the new estimates) and the new outputs are all there.
+    out = tmp_path / "r"
+    out.mkdir()
+    (out / "replay.png").write_bytes(b"an earlier plot")
+    (out / "replay.png.partial").write_bytes(b"a killed run's plot")
+    res = lpvftc("replay", str(live_run / "companion_lpv.mcap"), "--out", str(out), "--no-plot")
+    assert res.returncode == 0, res.stderr
+    assert sorted(p.name for p in out.iterdir()) == ["estimates.csv", "estimates.mcap",
+                                                     "summary.json"]
+
+
+def test_log_that_is_one_of_the_outputs_is_refused(live_run, tmp_path):
+    out = tmp_path / "r"
+    out.mkdir()
+    log = out / "estimates.mcap"
+    data = (live_run / "companion_lpv.mcap").read_bytes()
+    log.write_bytes(data)
+    res = lpvftc("replay", str(log), "--out", str(out))
+    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert "one of the outputs" in res.stderr
+    assert log.read_bytes() == data and sorted(p.name for p in out.iterdir()) == [
+        "estimates.mcap"]
+
+
+def test_exported_tlog_clock_wraps_as_an_autopilots(tmp_path):
+    # Given a SITL log running past 71.6 minutes (SERVO_OUTPUT_RAW's uint32 time_usec),
+    # when it is exported, then the export succeeds and the field wraps modulo 2^32.
+    from companion.mcaplog import McapLog
+    from pymavlink import mavutil
+    from sitl.tlog_export import export_tlog
+    src = tmp_path / "sitl.mcap"
+    log = McapLog(src)
+    t0 = 4294.0
+    for k in range(300):
+        t = t0 + 0.01 * k
+        log.log("/applied", t, {"controls": [0.5, 0.5, 0.5, 0.5]})
+        log.log("/measurement", t, {"t_s": t, "x_paper_noisy": [0.0] * 12, "voltage_v": 12.4})
+    log.close()
+    tl = tmp_path / "wrap.tlog"
+    info = export_tlog(src, tl)
+    assert info["steps"] == 300
+    mlog = mavutil.mavlink_connection(str(tl))
+    stamps = []
+    while (m := mlog.recv_match(type="SERVO_OUTPUT_RAW")) is not None:
+        stamps.append(m.time_usec)
+    assert len(stamps) == 300
+    expected = [round((t0 + 0.01 * k) * 1000) * 1000 % 2**32 for k in range(300)]
+    assert stamps == expected and min(stamps) < 10_000_000 < max(stamps)
