@@ -28,7 +28,8 @@ Stages (`--only` picks some; all by default):
 - synth: wall time of gains.synth.synthesize per design config and mode (not --quick).
 - replay: samples per second of `lpvftc replay` (its summary.json samples_per_s) and
   the log time replayed per wall second, on the real tlog in ../shared/data, on the
-  companion MCAP of the lockstep run and on a 100 Hz ground-station tlog of that flight
+  companion MCAP of the lockstep run (30 s) and of a 300 s lockstep flight flown for it
+  (60 s with --quick), and on a 100 Hz ground-station tlog of the 30 s flight
   (sitl.tlog_export, repeated to 300 s); also end to end (the whole command).
 - quality: scenarios 1-3, seeds 1..N, baseline, voltage-comp, lpv and oracle in process
   (sitl.runner.metrics, as `lpvftc scenario`), over all cores: mean, std (ddof 1), min,
@@ -124,8 +125,8 @@ TARGETS = (
      "s"),
     ("replay_rate 100 Hz tlog", ("replay_rate", "tlog_100hz", "samples_per_s"), ">=",
      20000.0, "samples/s"),
-    ("replay_rate 100 Hz companion MCAP", ("replay_rate", "companion_mcap", "samples_per_s"),
-     ">=", 20000.0, "samples/s"),
+    ("replay_rate 100 Hz companion MCAP", ("replay_rate", "companion_mcap_long",
+                                           "samples_per_s"), ">=", 20000.0, "samples/s"),
 )
 ORACLE_RATIO_MAX = 1.25          # lpv within 25 % of the oracle on ise_pos_m2s
 
@@ -941,23 +942,47 @@ def _replay_once(log: Path, out: Path) -> dict:
             "command_wall_s": wall}
 
 
+LONG_FLIGHT_S = 300.0           # the long companion flight of replay_rate (60 s --quick)
+
+
+def _fly_lpv(workdir: Path, name: str, duration_s: float | None) -> tuple[Path, Path]:
+    """(companion MCAP, SITL MCAP) of an lpv lockstep flight of scenario STEP_SCENARIO,
+    its duration changed to duration_s (a copy of its TOML) unless None."""
+    import re
+    from .scenario_config import SCENARIO_DIR
+    from .udp_run import run_udp
+    d = workdir / name
+    d.mkdir(exist_ok=True)
+    arg = str(STEP_SCENARIO)
+    if duration_s is not None:
+        text = (SCENARIO_DIR / f"scenario{STEP_SCENARIO}.toml").read_text()
+        text, n = re.subn(r"(?m)^duration_s\s*=.*$", f"duration_s = {duration_s!r}", text)
+        if n != 1:
+            raise RuntimeError("the scenario file has no single duration_s line")
+        arg = str(d / f"scenario{STEP_SCENARIO}_{duration_s:g}s.toml")
+        Path(arg).write_text(text)
+    sc = load_scenario(Path(arg) if duration_s is not None else STEP_SCENARIO)
+    _, info = run_udp(sc, arg, "lpv", 1, d, GAINS_DIR / sc.gains, DEFAULT_AIRFRAME,
+                      DEFAULT_CONTROLLER)
+    return d / info["companion_log"], d / info["sitl_log"]
+
+
 def replay_logs(opt_tlog: Path, comp_log: Path | None, sitl_log: Path | None, quick: bool,
                 workdir: Path) -> dict:
-    """The logs replay_rate times: the real tlog, the companion's MCAP of the lockstep
-    flight and a 100 Hz ground-station tlog of it (sitl.tlog_export, the flight repeated
-    to 300 s, 60 s with --quick); flown here when the lockstep stage did not run."""
+    """The logs replay_rate times: the real tlog; the companion's MCAP of the lockstep
+    flight (30 s, flown here when the lockstep stage did not run) and of a long one
+    flown here (scenario 2 lengthened to 300 s, 60 s with --quick: the rate once under
+    way, where the 30 s log shows the fixed costs too); a 100 Hz ground-station tlog of
+    the 30 s flight (sitl.tlog_export, the flight repeated to 300 s, 60 s with --quick)."""
     from .tlog_export import export_tlog
     if comp_log is None or sitl_log is None:
-        from .udp_run import run_udp
-        sc, _, _, _ = scenario_setup(STEP_SCENARIO)
-        d = workdir / "replay_flight"
-        d.mkdir(exist_ok=True)
-        _, info = run_udp(sc, str(STEP_SCENARIO), "lpv", 1, d, GAINS_DIR / sc.gains,
-                          DEFAULT_AIRFRAME, DEFAULT_CONTROLLER)
-        comp_log, sitl_log = d / info["companion_log"], d / info["sitl_log"]
+        comp_log, sitl_log = _fly_lpv(workdir, "replay_flight", None)
+    long_comp, _ = _fly_lpv(workdir, "replay_long_flight",
+                            60.0 if quick else LONG_FLIGHT_S)
     tlog100 = workdir / "gcs_100hz.tlog"
     export_tlog(Path(sitl_log), tlog100, repeat=2 if quick else 10)
-    return {"tlog": opt_tlog, "companion_mcap": Path(comp_log), "tlog_100hz": tlog100}
+    return {"tlog": opt_tlog, "companion_mcap": Path(comp_log),
+            "companion_mcap_long": long_comp, "tlog_100hz": tlog100}
 
 
 def bench_replay(logs: dict, repeats: int, workdir: Path) -> dict:

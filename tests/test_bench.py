@@ -158,6 +158,8 @@ def test_rtf_and_replay(quick):
     rp = doc["replay_rate"]
     assert rp["companion_mcap"]["samples"] == lpv["steps"]      # one sample per step
     assert rp["tlog_100hz"]["samples"] == 2 * lpv["steps"]      # the flight twice over
+    assert rp["companion_mcap_long"]["samples"] == 6001         # 60 s at 100 Hz, t = 0 too
+    assert rp["companion_mcap_long"]["duration_s"] == pytest.approx(60.0, abs=0.05)
     assert "skipped" in rp["tlog"] or rp["tlog"]["samples"] > 0
     for v in rp.values():
         if "skipped" not in v:
