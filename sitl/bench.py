@@ -967,6 +967,45 @@ def _fly_lpv(workdir: Path, name: str, duration_s: float | None) -> tuple[Path, 
     return d / info["companion_log"], d / info["sitl_log"]
 
 
+def _replay_cpu(log: Path, workdir: Path) -> dict:
+    """CPU time per sample of each replay process, us: the estimation (this process),
+    the reader child (reading and assembling the samples) and the output writer (on the
+    same rows, alone, in this process), from resource.getrusage around companion.replay."""
+    import resource
+    from companion import replay as rp
+    args = rp.build_parser().parse_args([str(log), "--out", str(workdir), "--no-plot"])
+
+    class Keep:
+        def __init__(self):
+            self.batches = []
+
+        def add(self, data):
+            self.batches.append(data)
+
+    def cpu(who):
+        r = resource.getrusage(who)
+        return r.ru_utime + r.ru_stime
+    keep = Keep()
+    self0, child0 = cpu(resource.RUSAGE_SELF), cpu(resource.RUSAGE_CHILDREN)
+    summary, _ = rp.replay(log, args, reader="on", sink=keep)
+    self1, child1 = cpu(resource.RUSAGE_SELF), cpu(resource.RUSAGE_CHILDREN)
+    out = workdir / f"replay_cpu_{log.stem}"
+    out.mkdir(exist_ok=True)
+    writer = rp.OutputWriter(out, False)
+    w0 = cpu(resource.RUSAGE_SELF)
+    for b in keep.batches:
+        writer.add(b)
+    writer.finish(summary)
+    w1 = cpu(resource.RUSAGE_SELF)
+    n = max(1, summary["samples"])
+    return {"estimation": (self1 - self0) / n * 1e6, "reader": (child1 - child0) / n * 1e6,
+            "writer": (w1 - w0) / n * 1e6,
+            "how": "CPU us per sample (resource.getrusage): this process running "
+                   "companion.replay.replay with the reader in a child (estimation, and "
+                   "opening the log and the gains), the child (reading, assembling), then "
+                   "OutputWriter alone on the same rows (writing CSV and MCAP)"}
+
+
 def replay_logs(opt_tlog: Path, comp_log: Path | None, sitl_log: Path | None, quick: bool,
                 workdir: Path) -> dict:
     """The logs replay_rate times: the real tlog; the companion's MCAP of the lockstep
@@ -998,7 +1037,9 @@ def bench_replay(logs: dict, repeats: int, workdir: Path) -> dict:
             prog.step(name)
         rates = [x["samples_per_s"] for x in runs]
         dur = runs[0]["duration_s"]
+        cpu = _replay_cpu(Path(path), workdir) if runs[0]["samples"] >= 5_000 else None
         out[name] = {"log": Path(path).name, "samples": runs[0]["samples"], "duration_s": dur,
+                     "cpu_us_per_sample": cpu,
                      "samples_per_s": float(np.median(rates)), "runs": rates,
                      "realtime_x": float(np.median([dur / x["replay_wall_s"] for x in runs])),
                      "end_to_end_samples_per_s": float(np.median(
@@ -1239,6 +1280,14 @@ def format_report(doc: dict) -> str:
                         v.get("end_to_end_realtime_x")] if "skipped" not in v
                        else [k, v["skipped"], None, None, None, None, None]
                        for k, v in rp.items()])
+        cpu_rows = [[k, c["estimation"], c["reader"], c["writer"],
+                     c["estimation"] + c["reader"] + c["writer"]]
+                    for k, v in rp.items() if (c := v.get("cpu_us_per_sample"))]
+        if cpu_rows:
+            out += ["CPU time per sample of each process (the logs of 5,000 samples and "
+                    "more; resource.getrusage around companion.replay):", ""]
+            out += _table(["log", "estimation us", "reader child us", "writer us",
+                           "sum us"], cpu_rows)
     q = _ok(doc, "quality")
     if q:
         out += [f"## quality (in process, seeds {q['seeds'][0]}-{q['seeds'][-1]}: mean ± "

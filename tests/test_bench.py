@@ -160,6 +160,10 @@ def test_rtf_and_replay(quick):
     assert rp["tlog_100hz"]["samples"] == 2 * lpv["steps"]      # the flight twice over
     assert rp["companion_mcap_long"]["samples"] == 6001         # 60 s at 100 Hz, t = 0 too
     assert rp["companion_mcap_long"]["duration_s"] == pytest.approx(60.0, abs=0.05)
+    for name in ("companion_mcap_long", "tlog_100hz"):      # 5,000 samples and more
+        c = rp[name]["cpu_us_per_sample"]
+        assert c["estimation"] > 0 and c["reader"] > 0 and c["writer"] > 0, c
+    assert rp["companion_mcap"]["cpu_us_per_sample"] is None
     assert "skipped" in rp["tlog"] or rp["tlog"]["samples"] > 0
     for v in rp.values():
         if "skipped" not in v:
