@@ -103,6 +103,7 @@ raises LogError from the iterator. Corrupt frames inside a file are counted
 from __future__ import annotations
 
 import math
+from math import hypot
 import mmap
 import re
 import struct
@@ -1175,7 +1176,8 @@ def _sitl_measurement(t_s: float, vehicle, d: dict, stats: SourceStats) -> list[
 
 
 def _open_mcap(path: Path, vehicle, pwm_range_us, motor_map):
-    from .mcaplog import CHANNEL, json_loads, scan_blocks
+    from .mcaplog import CHANNEL, PLAIN_MAX, json_loads, plain_reader, scan_blocks
+    from orjson import JSONDecodeError as orjson_error, loads as orjson_loads
     vehicle = (1, 1) if vehicle is None else vehicle
     stats = SourceStats(format="mcap", vehicle=vehicle)
     handler = _MavlinkHandler(stats, motor_map, pwm_range_us, _MAV_PASS_THROUGH)
@@ -1189,9 +1191,13 @@ def _open_mcap(path: Path, vehicle, pwm_range_us, motor_map):
         # _Clock's state, kept in locals while reading (t0 = 0: the log time as it is)
         first, last, steps_back, largest_back = None, -math.inf, 0, 0.0
         # channel id -> (topic, what it is: MAVLink type for /mavlink/<TYPE>, "" for
-        # /command, the topic for the SITL's, None for a topic not read)
-        channels: dict[int, tuple[str, str | None]] = {}
-        unknown = ("?", None)
+        # /command, the topic for the SITL's, None for a topic not read), and for the
+        # hot MAVLink types a `plain_reader` of their payloads)
+        channels: dict[int, tuple] = {}
+        unknown = ("?", None, None)
+        plain_readers = {k: plain_reader(KIND_FIELDS[k], lists) for k, lists in (
+            ("ATTITUDE", ()), ("LOCAL_POSITION_NED", ()),
+            ("ACTUATOR_CONTROL_TARGET", ("controls",)))}
         ignored, used = stats.ignored, stats.messages_used
         handle_dict = handler.handle_dict
         nan = math.nan
@@ -1208,10 +1214,10 @@ def _open_mcap(path: Path, vehicle, pwm_range_us, motor_map):
                             if _mcap_used(topic, ev[3]):
                                 what = (topic[9:] if topic.startswith("/mavlink/")
                                         else "" if topic == "/command" else topic)
-                            channels[ev[1]] = (topic, what)
+                            channels[ev[1]] = (topic, what, plain_readers.get(what))
                             continue
                         stats.messages_total += 1
-                        topic, what = channels.get(ev[1], unknown)
+                        topic, what, plain = channels.get(ev[1], unknown)
                         t = ev[2] / 1e9             # _Clock, inline
                         if t < last:
                             steps_back += 1
@@ -1225,13 +1231,33 @@ def _open_mcap(path: Path, vehicle, pwm_range_us, motor_map):
                             ignored[topic] = ignored.get(topic, 0) + 1
                             continue
                         pl = ev[3]
-                        try:
-                            d = json_loads(pl)
-                            if type(d) is not dict:
-                                raise ValueError("not a JSON object")
-                        except (ValueError, UnicodeDecodeError):
-                            stats.messages_bad += 1
-                            continue
+                        if plain is not None:
+                            # numbers only (the usual payload): json.loads' dict, without
+                            # nulls to turn back into NaN
+                            d = plain(pl)
+                            if d is not None:
+                                yield from handle_dict(t, what, d)
+                                continue
+                        d = None
+                        if not what:
+                            # /command: orjson's reading when the two fields used are
+                            # numbers below 2**63 (then json's; see mcaplog.plain_reader)
+                            try:
+                                d = orjson_loads(pl)
+                                if type(d) is not dict or \
+                                        not hypot(d["time_usec"], *d["u_pwm"]) < PLAIN_MAX:
+                                    d = None
+                            except (orjson_error, KeyError, TypeError, ValueError,
+                                    OverflowError):
+                                d = None
+                        if d is None:
+                            try:
+                                d = json_loads(pl)
+                                if type(d) is not dict:
+                                    raise ValueError("not a JSON object")
+                            except (ValueError, UnicodeDecodeError):
+                                stats.messages_bad += 1
+                                continue
                         if what:
                             if what[0] != "/":
                                 # JSON null back to NaN (_none_to_nan), common values

@@ -12,9 +12,11 @@ from __future__ import annotations
 import io
 import json
 import math
+from math import hypot
 import struct
 import sys
 import time
+from operator import itemgetter
 from pathlib import Path
 from typing import Any
 
@@ -252,6 +254,65 @@ def json_loads(data: bytes):
             return obj
         return _JSON_DECODER.decode(s)
     return json.loads(data)
+
+
+# Below this magnitude no float of orjson's comes from an integer token (orjson reads
+# the integers of 64 bits, -2**63 .. 2**64 - 1, as ints, only those beyond as floats, all
+# of magnitude 2**63 or more).
+PLAIN_MAX = 9.2e18
+
+
+def plain_reader(fields, list_fields=()):
+    """A function of a payload (bytes) that returns json.loads(data) when that is a
+    JSON object whose values are all numbers (bools included) of magnitude below
+    9.2e18, but those of `list_fields`, which are lists of such numbers (with
+    list_fields, the object's keys must be `fields`, in any order), and None for
+    anything else (the caller decodes it the general way). Such a payload is orjson's
+    without `json_loads`' scan of the text for long integers (orjson reads it as json
+    does: an integer beyond 64 bits, the only difference, would have become a float of
+    magnitude 2**63 or more in it), and it holds no null. One math.hypot of the values
+    checks them all (it raises on anything but a number, or an int too large for a
+    float); a third of the cost of `json_loads` and of looking for "null" in the text,
+    on the hot MAVLink records."""
+    fields = tuple(fields)
+    list_fields = tuple(list_fields)
+    loads, error, limit = _orjson_loads, _ORJSON_ERROR, PLAIN_MAX
+    failed = (error, TypeError, ValueError, OverflowError, KeyError)
+    if not list_fields:
+        def read(data):
+            try:
+                d = loads(data)
+                if type(d) is dict and hypot(*d.values()) < limit:
+                    return d
+            except failed:
+                pass
+            return None
+        return read
+    scalars = tuple(f for f in fields if f not in list_fields)
+    n = len(scalars) + len(list_fields)
+    if not scalars:
+        pick = (lambda d: ())
+    elif len(scalars) == 1:
+        pick = (lambda d, f=scalars[0]: (d[f],))
+    else:
+        pick = itemgetter(*scalars)
+
+    def read_lists(data):
+        try:
+            d = loads(data)
+            if type(d) is dict and len(d) == n:
+                values = list(pick(d))
+                for f in list_fields:
+                    v = d[f]
+                    if type(v) is not list:
+                        return None
+                    values += v
+                if hypot(*values) < limit:
+                    return d
+        except failed:
+            pass
+        return None
+    return read_lists
 
 
 # --------------------------------------------------------------------------- reading

@@ -1275,3 +1275,99 @@ def test_heartbeat_scan_finds_the_heartbeats_plain_pymavlink_reads(tmp_path):
             (m.get_srcSystem(), m.get_srcComponent(), m.type))
     assert found == [h for key in sorted(heads) for h in heads[key]]
     assert len(found) == 200 and len(heads) > 2
+
+
+def _numbers_mcap(path: Path) -> None:
+    """The hot topics (ATTITUDE, LOCAL_POSITION_NED, ACTUATOR_CONTROL_TARGET, /command)
+    with numbers at the edges of what orjson reads as json does: integers of 19 digits
+    and more (inside and beyond 64 bits, as fields, list items and extra keys), floats
+    of 19-digit integer parts, exponents, -0, bools, big floats, nulls."""
+    from mcap.writer import Writer
+    edge = [b"0", b"-0", b"-0.0", b"1", b"true", b"false", b"9223372036854775807",
+            b"9223372036854775808", b"-9223372036854775808", b"-9223372036854775809",
+            b"18446744073709551615", b"18446744073709551616", b"123456789012345678901234",
+            b"-123456789012345678901234", b"1234567890123456789.0", b"1e19", b"9.2e18",
+            b"-9.3E18", b"1.5e308", b"0.0000000000000000000012345", b"12345678901234567890e-5",
+            b"null", b"0.1", b"-2.5e-300", b"4503599627370497", b"1" * 400]
+    att_f = logsource.KIND_FIELDS["ATTITUDE"]
+    lpn_f = logsource.KIND_FIELDS["LOCAL_POSITION_NED"]
+
+    def obj(fields, values, extra=b""):
+        return b"{" + b",".join(b'"%s":%s' % (f.encode(), v) for f, v in
+                                zip(fields, values)) + extra + b"}"
+    with path.open("wb") as fh:
+        w = Writer(fh)
+        w.start()
+        sid = w.register_schema(name="x", encoding="jsonschema", data=b"{}")
+        chans = {t: w.register_channel(topic=t, message_encoding="json", schema_id=sid)
+                 for t in ("/mavlink/ATTITUDE", "/mavlink/LOCAL_POSITION_NED",
+                           "/mavlink/ACTUATOR_CONTROL_TARGET", "/command")}
+        k = 0
+        for i, e in enumerate(edge):
+            for j in range(8):
+                tb = b"%d" % (1000 + 10 * k)
+                vals = [b"0.125"] * 7
+                vals[0] = tb
+                if j < 7 and (j or len(e) < 400):   # the time too (restarts, bad ones;
+                    vals[j] = e                 # math.isfinite of 400 digits raises)
+                extra = b',"x":%s' % e if j == 7 else b""
+                k += 1
+                t = k * 10_000_000
+                w.add_message(channel_id=chans["/mavlink/ATTITUDE"], log_time=t,
+                              publish_time=0, data=obj(att_f, vals, extra))
+                w.add_message(channel_id=chans["/mavlink/LOCAL_POSITION_NED"], log_time=t,
+                              publish_time=0, data=obj(lpn_f, vals[::-1] if j == 3 else vals,
+                                                       extra))
+                ctl = [b"0.5"] * 8
+                ctl[j] = e
+                act = [b"%d" % (1000 * (1000 + 10 * k)), b"0", b"[" + b",".join(ctl) + b"]"]
+                if j == 5:
+                    act[0] = e
+                elif j == 6:
+                    act[1] = e
+                elif j == 7:
+                    act[2] = b"[]" if i % 2 else b"[[0.5],0.5]"
+                w.add_message(channel_id=chans["/mavlink/ACTUATOR_CONTROL_TARGET"],
+                              log_time=t, publish_time=0,
+                              data=obj(("time_usec", "group_mlx", "controls"), act, extra))
+                u = [b"0.02"] * 4
+                u[j % 4] = e if len(e) < 400 else b"1e300"     # (float() of it raises)
+                cmd = [b"%d" % (1000 * (1000 + 10 * k)), b"[" + b",".join(u) + b"]"]
+                if j >= 4:
+                    cmd = [e, b"[0.02,0.02,0.02,0.02]"] if j < 7 else cmd[::-1]
+                w.add_message(channel_id=chans["/command"], log_time=t, publish_time=0,
+                              data=obj(("time_usec", "u_pwm"), cmd,
+                                       b',"x":[%s]' % e if j % 2 else b""))
+        w.finish()
+
+
+def test_mcap_hot_records_hold_json_loads_numbers(tmp_path):
+    # Given the hot topics holding numbers at the edges of what orjson reads as json
+    # does (long integers, 19-digit floats, nulls, bools...), when read (the fast path
+    # for payloads of numbers only), then the records are the plain json.loads ones,
+    # of the same types bit for bit, and the counts agree; and the same as with the
+    # fast paths disabled.
+    from companion import mcaplog
+    path = tmp_path / "numbers.mcap"
+    _numbers_mcap(path)
+    records, stats = read_all(path)
+    if stats.restarts:          # the reference has none: compare without the RESTARTs
+        records = [r for r in records if r.kind != "RESTART"]
+    ref, bad, used = _mcap_reference(path)
+    got = [(r.t_s, r.kind, vars(r.data)) for r in records]
+    assert len(got) == len(ref) > 500
+    for g, e in zip(got, ref):
+        assert g[:2] == e[:2] and same(g[2], e[2]), (g, e)
+    assert stats.messages_bad == bad > 10
+    assert stats.messages_used == dict(used)
+
+    import unittest.mock as um
+    with um.patch.object(mcaplog, "plain_reader", lambda *a: (lambda data: None)), \
+            um.patch.object(mcaplog, "PLAIN_MAX", -1.0):
+        slow, slow_stats = read_all(path)
+    if slow_stats.restarts:
+        slow = [r for r in slow if r.kind != "RESTART"]
+    assert len(slow) == len(records)
+    for a, b in zip(records, slow):
+        assert a.t_s == b.t_s and a.kind == b.kind and same(vars(a.data), vars(b.data))
+    assert repr(slow_stats) == repr(stats)

@@ -83,3 +83,69 @@ def test_scan_blocks_reads_what_the_stream_reader_reads(tmp_path, flush_s):
         assert flat == got, name
         many += max(sizes, default=0) > 1
     assert many > 0
+
+
+def _typed(v):
+    """v with the type of every value spelled out (1 and 1.0, 0.0 and -0.0 differ)."""
+    if type(v) is dict:
+        return ("dict", [(k, _typed(x)) for k, x in v.items()])
+    if type(v) is list:
+        return ("list", [_typed(x) for x in v])
+    if type(v) is float:
+        return ("float", v.hex() if v == v else "nan")
+    return (type(v).__name__, v)
+
+
+def test_plain_reader_is_json_loads_or_none():
+    # Given payloads of numbers (and of other values, damaged ones), when read by a
+    # plain_reader, then it gives json.loads' object, of the same types, holding no
+    # null, or None; and it gives it for the usual payloads.
+    import json
+    from hypothesis import given, settings, strategies as st
+    from companion.mcaplog import plain_reader
+    fields = ("a", "b", "c")
+    flat, lists = plain_reader(fields), plain_reader(fields, ("c",))
+    number = st.one_of(st.integers(-2**70, 2**70), st.floats(), st.booleans(),
+                       st.sampled_from([2**63 - 1, 2**63, -2**63, -2**63 - 1, 2**64 - 1,
+                                        2**64, 10**19, 9.2e18, -9.3e18, 1e19, 1e300]))
+    value = st.one_of(number, st.none(), st.text(max_size=3),
+                      st.lists(st.one_of(number, st.none(), st.lists(number, max_size=2)),
+                               max_size=4))
+
+    def check(data):
+        try:
+            ref = ("ok", _typed(json.loads(data)))
+        except Exception as exc:   # noqa: BLE001
+            ref = ("raises", type(exc))
+        for read in (flat, lists):
+            got = read(data)
+            if got is not None:
+                assert ref == ("ok", _typed(got)), data
+                assert b"null" not in json.dumps(got).encode()
+                assert read is lists or all(type(v) in (int, float, bool) for v in got.values())
+
+    usual = [b'{"a":1,"b":0.25,"c":-3.5e-7}', b'{"a":0,"b":-0.0,"c":[0.5,1,0.0]}',
+             b'{"c":[1.5],"a":true,"b":12345678901234567}']
+    assert flat(usual[0]) == {"a": 1, "b": 0.25, "c": -3.5e-7}
+    assert lists(usual[1]) is not None and lists(usual[2]) is not None
+    for c in usual + [b'{"a":123456789012345678901,"b":0,"c":0}', b'{"a":1e400,"b":0,"c":0}',
+                      b'{"a":1}', b'{}', b'{"a":null,"b":0,"c":[]}', b'{"a":0,"b":0,"c":[]}',
+                      b'{"a":0,"b":0,"c":[18446744073709551616]}', b'[1,2]', b'{"a":1',
+                      b'{"a":0,"b":0,"c":{}}', b'{"a":0,"b":0,"c":"12"}', b'{"a":NaN}',
+                      b'{"a":0,"a":99999999999999999999,"b":0,"c":[1]}',
+                      b'{"a":0,"b":0,"c":[1],"d":99999999999999999999}', b'\xef\xbb\xbf{}',
+                      b'{"a":0,"b":0,"c":[[1]]}', b'{"a":0,"b":"1","c":[1]}']:
+        check(c)
+
+    @settings(max_examples=400, deadline=None)
+    @given(st.dictionaries(st.sampled_from(["a", "b", "c", "d"]), value, max_size=4),
+           st.permutations(["a", "b", "c"]), st.integers(0, 10**6), st.integers(0, 255),
+           st.booleans())
+    def random_payloads(d, order, at, byte, damage):
+        d = {k: d[k] for k in order if k in d} | d
+        c = json.dumps(d, separators=(",", ":")).encode()
+        if damage:
+            i = at % len(c)
+            c = c[:i] + bytes([byte]) + c[i + 1:]
+        check(c)
+    random_payloads()
