@@ -354,11 +354,10 @@ def test_reading_in_a_second_process_gives_the_same_results(kind, tmp_path, live
     assert _dump(s_on) == _dump(s_off)
 
 
-def test_reader_process_error_is_raised_in_the_replay(tmp_path, monkeypatch):
-    # Given a log whose reading fails part way (a read error), when it is read in the
-    # child process, then replay raises the reader's error (one line at the CLI), and no
-    # child is left behind.
-    from companion import logsource, replay as rp
+def _log_failing_part_way(tmp_path, monkeypatch, fail):
+    """An own MCAP whose reading calls fail(path) at its 900th record (open_log
+    patched); returns the log's path."""
+    from companion import logsource
     log = tmp_path / "stretches.mcap"
     _own_mcap_with_input_stretches(log)
     real_open = logsource.open_log
@@ -369,10 +368,22 @@ def test_reader_process_error_is_raised_in_the_replay(tmp_path, monkeypatch):
         def cut():
             for k, rec in enumerate(records):
                 if k == 900:
-                    raise logsource.LogError(f"{path}: read error: Input/output error")
+                    fail(path)
                 yield rec
         return cut(), stats
     monkeypatch.setattr(logsource, "open_log", failing_open)
+    return log
+
+
+def test_reader_process_error_is_raised_in_the_replay(tmp_path, monkeypatch):
+    # Given a log whose reading fails part way (a read error), when it is read in the
+    # child process, then replay raises the reader's error (one line at the CLI), and no
+    # child is left behind.
+    from companion import logsource, replay as rp
+
+    def read_error(path):
+        raise logsource.LogError(f"{path}: read error: Input/output error")
+    log = _log_failing_part_way(tmp_path, monkeypatch, read_error)
     with pytest.raises(logsource.LogError, match="Input/output error"):
         rp.replay(log, _args(log, tmp_path / "a"), reader="on")
     with pytest.raises(logsource.LogError, match="Input/output error"):
@@ -702,20 +713,8 @@ def test_reader_process_that_dies_is_one_error(tmp_path, monkeypatch):
     # when replay reads from it, then replay raises a one-line LogError naming how the
     # child ended, and no child is left.
     from companion import logsource, replay as rp
-    log = tmp_path / "stretches.mcap"
-    _own_mcap_with_input_stretches(log)
-    real_open = logsource.open_log
-
-    def dying_open(path, **kw):
-        records, stats = real_open(path, **kw)
-
-        def cut():
-            for k, rec in enumerate(records):
-                if k == 900:
-                    os._exit(7)                     # in the reader's child
-                yield rec
-        return cut(), stats
-    monkeypatch.setattr(logsource, "open_log", dying_open)
+    log = _log_failing_part_way(tmp_path, monkeypatch,
+                                lambda path: os._exit(7))   # in the reader's child
     with pytest.raises(logsource.LogError, match="ended without finishing .exit status 7"):
         rp.replay(log, _args(log, tmp_path / "a"), reader="on")
     with pytest.raises(ChildProcessError):
