@@ -14,7 +14,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
 from .config import StateEstimatorTuning, N_STATES
 from .model import DYNAMIC_ROWS, IP, IQ, IR, IVX, IVY, IVZ, gravity_vector
@@ -39,30 +38,64 @@ class KFParams:
 
 
 def matrices(p: KFParams, dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(F, Gd, Q, g_d) for a sample interval dt_s. The design model's A is nilpotent
-    (A^4 = 0: the longest chain is x <- vx <- theta <- q), so the series are exact:
-    F = I + A dt + A^2 dt^2/2 + A^3 dt^3/6, Gd = I dt + A dt^2/2 + A^2 dt^3/6 + A^3 dt^4/24."""
+    """(F, Gd, Q, g_d) for a sample interval dt_s (`discretise`)."""
     if abs(dt_s - p.dt_s) < 1e-12:
         return p.F, p.Gd, p.Q, p.g_d
-    A = p.A
-    A2 = A @ A
-    A3 = A2 @ A
-    eye = np.eye(N_STATES)
-    F = eye + A * dt_s + A2 * dt_s ** 2 / 2 + A3 * dt_s ** 3 / 6
-    Gd = eye * dt_s + A * dt_s ** 2 / 2 + A2 * dt_s ** 3 / 6 + A3 * dt_s ** 4 / 24
+    F, Gd = discretise(p.A, dt_s)
     Q = Gd @ np.diag(p.q_cont / dt_s) @ Gd.T
     return F, Gd, Q, Gd @ p.G_g
+
+
+def discretise(A: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """(F, Gd) = (expm(A dt), int_0^dt expm(A s) ds) of the design model. Its A is
+    nilpotent (A^4 = 0: the longest chain is x <- vx <- theta <- q), so the series are
+    exact: F = I + A dt + A^2 dt^2/2 + A^3 dt^3/6, Gd = I dt + A dt^2/2 + A^2 dt^3/6 +
+    A^3 dt^4/24 (Van Loan's expm([[A, I], [0, 0]] dt) = [[F, Gd], [0, I]] gives the same
+    to rounding; tests/test_state_estimator.py checks both facts)."""
+    A2 = A @ A
+    A3 = A2 @ A
+    if np.any(A3 @ A):
+        raise ValueError("the design model's A is not nilpotent of order 4")
+    eye = np.eye(len(A))
+    F = eye + A * dt_s + A2 * (dt_s ** 2 / 2) + A3 * (dt_s ** 3 / 6)
+    Gd = eye * dt_s + A * (dt_s ** 2 / 2) + A2 * (dt_s ** 3 / 6) + A3 * (dt_s ** 4 / 24)
+    return F, Gd
+
+
+def dare_filter(F: np.ndarray, Q: np.ndarray, R: np.ndarray, tol: float = 1e-13,
+                max_iter: int = 60) -> np.ndarray:
+    """The prior covariance P of the steady-state Kalman filter with every state
+    measured (H = I): the stabilising solution of the discrete Riccati equation
+        P = F P F^T - F P (P + R)^-1 P F^T + Q
+    (scipy.linalg.solve_discrete_are(F.T, I, Q, R)), by the structured doubling
+    algorithm (Chu, Fan & Lin 2005), which converges quadratically: with A0 = F^T,
+    G0 = R^-1, H0 = Q and W = I + G_k H_k,
+        A+ = A W^-1 A,  G+ = G + A W^-1 G A^T,  H+ = H + A^T H W^-1 A,  H_k -> P.
+    numpy only (a start-up without scipy's half-second import)."""
+    n = len(F)
+    eye = np.eye(n)
+    a, g, h = np.array(F.T, dtype=float), np.linalg.inv(R), np.array(Q, dtype=float)
+    with np.errstate(over="ignore", invalid="ignore"):
+        for _ in range(max_iter):
+            w = eye + g @ h
+            wa = np.linalg.solve(w, a)
+            wg = np.linalg.solve(w, g)
+            h_new = h + a.T @ h @ wa
+            g = g + a @ wg @ a.T
+            a = a @ wa
+            if not np.all(np.isfinite(h_new)):
+                break
+            done = np.max(np.abs(h_new - h)) <= tol * max(np.max(np.abs(h_new)), 1e-300)
+            h = h_new
+            if done:
+                return (h + h.T) / 2.0
+    raise ValueError("the Kalman filter's Riccati equation did not converge")
 
 
 def make_params(A: np.ndarray, gravity_m_s2: float, tuning: StateEstimatorTuning,
                 dt_s: float) -> KFParams:
     n = N_STATES
-    # Van Loan: expm([[A, I], [0, 0]] dt) = [[F, Gd], [0, I]].
-    big = np.zeros((2 * n, 2 * n))
-    big[:n, :n] = A
-    big[:n, n:] = np.eye(n)
-    E = scipy.linalg.expm(big * dt_s)
-    F, Gd = E[:n, :n], E[:n, n:]
+    F, Gd = discretise(A, dt_s)
     q = np.zeros(n)
     q[[IVX, IVY, IVZ]] = tuning.accel_noise_m_s2 ** 2
     q[[IP, IQ, IR]] = tuning.ang_accel_noise_rad_s2 ** 2
@@ -72,7 +105,7 @@ def make_params(A: np.ndarray, gravity_m_s2: float, tuning: StateEstimatorTuning
     # Steady state of the filter when every state is measured at the nominal period:
     # the discrete Riccati equation gives the prior covariance, K = P (P + R)^-1.
     R = np.diag(R_diag)
-    P_prior = scipy.linalg.solve_discrete_are(F.T, np.eye(n), Q, R)
+    P_prior = dare_filter(F, Q, R)
     K_ss = P_prior @ np.linalg.inv(P_prior + R)
     P_ss = (np.eye(n) - K_ss) @ P_prior
     L = np.eye(n) - K_ss
