@@ -717,18 +717,46 @@ def _select_vehicle(path: Path, notes: list[str]) -> tuple[int, int]:
     return (1, 1)
 
 
-def _tlog_connection(path: Path):
-    from pymavlink import mavutil
-    # mavlogfile is what mavutil.mavlink_connection returns for a tlog; created directly
-    # it does not route by file name (".bin" would go to the DataFlash reader).
-    conn = mavutil.mavlogfile(str(path), robust_parsing=True)
-    mod = _mavlink2_module()
-    conn.mav = mod.MAVLink(conn, srcSystem=conn.source_system,
-                           srcComponent=conn.source_component)
-    conn.mav.robust_parsing = True
-    conn.WIRE_PROTOCOL_VERSION = "2.0"
-    conn.first_byte = False             # no auto switch (it would set MAVLINK20 globally)
-    return conn
+class _TlogConnection:
+    """pymavlink's tlog reader (mavutil.mavlogfile, what mavutil.mavlink_connection
+    returns for a tlog; created directly it does not route by file name: ".bin" would
+    go to the DataFlash reader) with the MAVLink 2 parser `mav`, the reader opened on
+    first use: the framed fast path of `_tlog_events` needs only `mav`, and a clean log
+    never needs the reader (whose import is 40 ms of a replay's start-up). Any other
+    attribute is the reader's."""
+
+    def __init__(self, path: Path):
+        mod = _mavlink2_module()
+        mav = mod.MAVLink(None, srcSystem=255, srcComponent=0)   # mavlogfile's defaults
+        mav.robust_parsing = True
+        self.__dict__.update(path=path, mav=mav, _conn=None)
+
+    def _open(self):
+        conn = self.__dict__["_conn"]
+        if conn is None:
+            from pymavlink import mavutil
+            conn = mavutil.mavlogfile(str(self.path), robust_parsing=True)
+            mav = self.__dict__["mav"]
+            mav.file = conn
+            conn.mav = mav
+            conn.WIRE_PROTOCOL_VERSION = "2.0"
+            conn.first_byte = False         # no auto switch (it would set MAVLINK20 globally)
+            self.__dict__["_conn"] = conn
+        return conn
+
+    def __getattr__(self, name: str):
+        return getattr(self._open(), name)
+
+    def __setattr__(self, name: str, value) -> None:
+        setattr(self._open(), name, value)
+
+    def close(self) -> None:
+        if self.__dict__["_conn"] is not None:
+            self.__dict__["_conn"].close()
+
+
+def _tlog_connection(path: Path) -> _TlogConnection:
+    return _TlogConnection(path)
 
 
 def _tlog_messages(conn, path: Path, tail: dict[str, int]) -> Iterator[tuple[Any, int]]:
@@ -960,6 +988,9 @@ def _tlog_events(conn, path: Path, tail: dict[str, int], vehicle: tuple[int, int
                 last_t, last_msg = t, True
                 expected = p0 - f0 + 2
                 pos = end
+            if pos == n:            # the end, where pymavlink would find nothing more
+                tail["bytes"] = 0
+                return
             # ---- pymavlink from this record on, in the state it would have here
             conn.f.seek(pos)
             mav.buf = bytearray()

@@ -22,7 +22,6 @@ from typing import Any
 
 import numpy as np
 import orjson
-from mcap.writer import CompressionType, Writer
 
 
 def _jsonable(v: Any) -> Any:
@@ -104,6 +103,9 @@ class McapLog:
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._fh = self.path.open("wb")
+            # imported here: reading a log (replay's parent, its reader) needs none of
+            # the writer, whose import (importlib.metadata, for its version) is 30 ms
+            from mcap.writer import CompressionType, Writer
             self._w = Writer(self._fh, compression=CompressionType.LZ4)
             self._w.start(profile=profile, library="lpvftc")
         except OSError as exc:
