@@ -103,10 +103,9 @@ class McapLog:
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._fh = self.path.open("wb")
-            # imported here: reading a log (replay's parent, its reader) needs none of
-            # the writer, whose import (importlib.metadata, for its version) is 30 ms
-            from mcap.writer import CompressionType, Writer
-            self._w = Writer(self._fh, compression=CompressionType.LZ4)
+            # imported here: reading a log (replay's parent, its reader) needs no writer
+            from .mcapwriter import Writer      # mcap's Writer's file, faster
+            self._w = Writer(self._fh)
             self._w.start(profile=profile, library="lpvftc")
         except OSError as exc:
             self._fail(exc)
@@ -148,8 +147,7 @@ class McapLog:
 
     def _add(self, ch: int, t_s: float, data: bytes) -> None:
         t_ns = int(max(0.0, t_s) * 1e9)
-        self._w.add_message(channel_id=ch, log_time=t_ns, publish_time=t_ns, data=data,
-                            sequence=self._seq)
+        self._w.add_message(ch, t_ns, data, t_ns, self._seq)
         self._seq += 1
         self.messages += 1
         now = time.monotonic()
