@@ -841,3 +841,23 @@ def test_exported_tlog_clock_wraps_as_an_autopilots(tmp_path):
     assert len(stamps) == 300
     expected = [round((t0 + 0.01 * k) * 1000) * 1000 % 2**32 for k in range(300)]
     assert stamps == expected and min(stamps) < 10_000_000 < max(stamps)
+
+
+def test_hand_over_pipes_are_grown_where_the_system_allows():
+    """The reader's and the writer's pipes hold a whole batch (about 100 kB), so that a
+    side never waits on the other to be scheduled for room (Linux: F_SETPIPE_SZ)."""
+    fcntl = pytest.importorskip("fcntl")
+    if not hasattr(fcntl, "F_GETPIPE_SZ"):
+        pytest.skip("no F_GETPIPE_SZ here")
+    from companion import replay as rp
+    with open("/proc/sys/fs/pipe-max-size") as fh:
+        if int(fh.read()) < rp._PIPE_BYTES:
+            pytest.skip("pipe-max-size below 1 MiB here")
+    r, w = rp._pipe()
+    try:
+        assert fcntl.fcntl(w, fcntl.F_GETPIPE_SZ) >= rp._PIPE_BYTES
+        assert rp._PIPE_BYTES >= 8 * rp._ROW.size * rp._BATCH
+        assert rp._PIPE_BYTES >= 8 * rp._SAMPLE.size * rp._BATCH
+    finally:
+        os.close(r)
+        os.close(w)
