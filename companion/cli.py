@@ -8,6 +8,7 @@ status: 0 success, 1 a check failed, 2 bad input (with a one-line message, no tr
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 
 from .config import ConfigError
@@ -21,6 +22,22 @@ SUBCOMMANDS = {
     "replay": ("companion.replay", "run the estimator over a logged flight (MCAP, tlog, ULog)"),
     "bench": ("sitl.bench", "measure hot-path speed and flight quality against the peers"),
 }
+
+# Subcommands whose linear algebra is on 12x12 matrices and smaller, where BLAS threads
+# only cost: OpenBLAS's pool, started by the numpy import, spins on the other cores
+# (a replay on two cores: 14 % more CPU, 2-4 % more wall time, with it). One thread
+# each, unless the user set the variable; synthesis and verification keep the default.
+SINGLE_THREAD_BLAS = ("replay", "companion", "sitl", "scenario", "bench")
+BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def single_thread_blas(name: str) -> None:
+    """Before numpy is imported: one BLAS thread for the subcommand `name` if it is one
+    of SINGLE_THREAD_BLAS (its child processes inherit it), where not set already."""
+    if name in SINGLE_THREAD_BLAS:
+        for var in BLAS_THREAD_VARIABLES:
+            os.environ.setdefault(var, "1")
+
 
 USAGE = "usage: lpvftc {" + ",".join(SUBCOMMANDS) + "} [options]\n\n" + "\n".join(
     f"  {name:10s} {text}" for name, (_, text) in SUBCOMMANDS.items())
@@ -36,6 +53,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"lpvftc: unknown subcommand '{name}'\n{USAGE}", file=sys.stderr)
         return 2
     module_name = SUBCOMMANDS[name][0]
+    single_thread_blas(name)
     try:
         module = importlib.import_module(module_name)
     except ImportError as exc:
