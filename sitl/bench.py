@@ -30,7 +30,8 @@ Stages (`--only` picks some; all by default):
   the log time replayed per wall second, on the real tlog in ../shared/data, on the
   companion MCAP of the lockstep run (30 s) and of a 300 s lockstep flight flown for it
   (60 s with --quick), and on a 100 Hz ground-station tlog of the 30 s flight
-  (sitl.tlog_export, repeated to 300 s); also end to end (the whole command).
+  (sitl.tlog_export, repeated to 300 s); also end to end (the whole command, start-up
+  and outputs included: what the 200x target of the 100 Hz logs is judged on).
 - quality: scenarios 1-3, seeds 1..N, baseline, voltage-comp, lpv and oracle in process
   (sitl.runner.metrics, as `lpvftc scenario`), over all cores: mean, std (ddof 1), min,
   max per metric, and the ratio of lpv to each peer seed by seed.
@@ -123,10 +124,12 @@ TARGETS = (
      "s"),
     ("synth_s scenario 2 common", ("synth_s", "scenario2", "common", "wall_s"), "<=", 10.0,
      "s"),
-    ("replay_rate 100 Hz tlog", ("replay_rate", "tlog_100hz", "samples_per_s"), ">=",
-     20000.0, "samples/s"),
+    # the whole `lpvftc replay` command, interpreter start-up and outputs included
+    ("replay_rate 100 Hz tlog", ("replay_rate", "tlog_100hz", "end_to_end_realtime_x"),
+     ">=", 200.0, "x real time"),
     ("replay_rate 100 Hz companion MCAP", ("replay_rate", "companion_mcap_long",
-                                           "samples_per_s"), ">=", 20000.0, "samples/s"),
+                                           "end_to_end_realtime_x"), ">=", 200.0,
+     "x real time"),
 )
 ORACLE_RATIO_MAX = 1.25          # lpv within 25 % of the oracle on ise_pos_m2s
 
@@ -943,6 +946,7 @@ def _replay_once(log: Path, out: Path) -> dict:
 
 
 LONG_FLIGHT_S = 300.0           # the long companion flight of replay_rate (60 s --quick)
+REPLAY_REPEATS = 5              # runs of each replay (one with --quick); the median counts
 
 
 def _fly_lpv(workdir: Path, name: str, duration_s: float | None) -> tuple[Path, Path]:
@@ -1443,7 +1447,7 @@ def _run_stages(opt: Options, doc: dict, workdir: Path) -> list[str]:
         sitl = _dig(doc, ("lockstep_rtf", "controllers", "lpv", "sitl_log"))
         logs = replay_logs(opt.tlog, comp and Path(comp), sitl and Path(sitl), opt.quick,
                            workdir)
-        return bench_replay(logs, 1 if opt.quick else 3, workdir)
+        return bench_replay(logs, 1 if opt.quick else REPLAY_REPEATS, workdir)
 
     table = (
         ("control_step", "control_step_us",
