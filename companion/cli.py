@@ -33,10 +33,12 @@ BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THR
 
 def single_thread_blas(name: str) -> None:
     """Before numpy is imported: one BLAS thread for the subcommand `name` if it is one
-    of SINGLE_THREAD_BLAS (its child processes inherit it), where not set already."""
+    of SINGLE_THREAD_BLAS (its child processes inherit it), where not set already (an
+    empty value counts as not set, as OpenBLAS reads it)."""
     if name in SINGLE_THREAD_BLAS:
         for var in BLAS_THREAD_VARIABLES:
-            os.environ.setdefault(var, "1")
+            if not os.environ.get(var):
+                os.environ[var] = "1"
 
 
 USAGE = "usage: lpvftc {" + ",".join(SUBCOMMANDS) + "} [options]\n\n" + "\n".join(

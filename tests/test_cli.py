@@ -130,12 +130,13 @@ def test_scenario_refuses_uncertified_gains_unless_forced(tmp_path):
 
 def test_small_matrix_subcommands_run_on_one_blas_thread():
     """replay, companion, sitl, scenario and bench get one BLAS thread before numpy is
-    imported (a value the user set is kept); synth keeps the default."""
+    imported (a value the user set is kept, an empty one is not a value); synth keeps
+    the default."""
     code = ("import os, sys, companion.cli as c; assert 'numpy' not in sys.modules; "
-            "os.environ.pop('OPENBLAS_NUM_THREADS', None); os.environ['MKL_NUM_THREADS'] = '3';"
+            "os.environ['OPENBLAS_NUM_THREADS'] = ''; os.environ['MKL_NUM_THREADS'] = '3';"
             " c.single_thread_blas(sys.argv[1]); "
             "print(os.environ.get('OPENBLAS_NUM_THREADS'), os.environ.get('MKL_NUM_THREADS'))")
-    for name, want in (("replay", "1 3"), ("companion", "1 3"), ("synth", "None 3")):
+    for name, want in (("replay", "1 3"), ("companion", "1 3"), ("synth", "3")):
         out = subprocess.run([sys.executable, "-c", code, name], capture_output=True,
                              text=True, check=True).stdout.split()
         assert " ".join(out) == want, name
