@@ -71,7 +71,7 @@ def dare_filter(F: np.ndarray, Q: np.ndarray, R: np.ndarray, tol: float = 1e-13,
     algorithm (Chu, Fan & Lin 2005), which converges quadratically: with A0 = F^T,
     G0 = R^-1, H0 = Q and W = I + G_k H_k,
         A+ = A W^-1 A,  G+ = G + A W^-1 G A^T,  H+ = H + A^T H W^-1 A,  H_k -> P.
-    numpy only (a start-up without scipy's half-second import)."""
+    numpy only (a start-up without scipy.linalg's import, about 0.2 s)."""
     n = len(F)
     eye = np.eye(n)
     a, g, h = np.array(F.T, dtype=float), np.linalg.inv(R), np.array(Q, dtype=float)
