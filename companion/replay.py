@@ -35,6 +35,7 @@ as float64, so the results are the same bytes as inline.
 from __future__ import annotations
 
 import argparse
+from array import array
 import json
 import math
 import os
@@ -574,7 +575,7 @@ def replay(log_path: Path, args, estimate_only: bool = True, reader: str = "auto
     # full-step state (`anchor`) are re-run with control_step first (`pending`), so
     # the estimates and the state are those of control_step at every step.
     anchor = carry = None
-    pending: list[tuple] = []
+    pending = _Pending()
     try:
         for n, (t_log, meas, inputs, known, reported, restarted, reinit) in enumerate(stream):
             if restarted:
@@ -597,7 +598,7 @@ def replay(log_path: Path, args, estimate_only: bool = True, reader: str = "auto
                 # a new one; from scratch, a detection is new again
                 was_detected = was_detected and carry is not None
                 carry = None
-                pending = []
+                pending.clear()
                 dt = dt_nom
             last_t = meas.t_s
             if t_log - last_log_t > GAP_S:             # False while last_log_t is NaN
@@ -607,14 +608,14 @@ def replay(log_path: Path, args, estimate_only: bool = True, reader: str = "auto
                 skipped_no_input += 1
             if estimate_only and (known or state.steps == 0):
                 out, state = estimate_step(state, meas, params, dt, inputs)
-                pending.append((meas, dt, inputs))
+                pending.add(meas, dt, inputs)
             else:
                 if pending:
                     state = anchor
-                    for args_k in pending:
-                        _, state = control_step(state, args_k[0], _hold(args_k[0]), params,
-                                                args_k[1], u_applied=args_k[2])
-                    pending = []
+                    for meas_k, dt_k, inputs_k in pending:
+                        _, state = control_step(state, meas_k, _hold(meas_k), params, dt_k,
+                                                u_applied=inputs_k)
+                    pending.clear()
                 out, state = control_step(state, meas, _hold(meas), params, dt,
                                           u_applied=inputs)
                 anchor = state
@@ -684,6 +685,38 @@ def replay(log_path: Path, args, estimate_only: bool = True, reader: str = "auto
     if hasattr(stats, "voltage_out_of_range"):
         summary["voltage_readings_out_of_range"] = stats.voltage_out_of_range
     return summary, rows
+
+
+class _Pending:
+    """The estimate-only steps since the last full-step state, to be re-run with
+    control_step when a step's input turns out unknown (see `replay`): (meas, dt,
+    inputs) per step, kept packed as 20 float64 (t_s, x (12), voltage_v, payload_kg, dt,
+    the input (4)) rather than as objects, about a fifth of their memory (they are every
+    step of a log whose input is known throughout: a 100 Hz log of an hour is 360,000
+    of them). The steps come back as they went in, bit for bit."""
+
+    _N = 20
+
+    def __init__(self):
+        self.data = array("d")
+
+    def add(self, meas: Measurement, dt: float, inputs) -> None:
+        self.data.extend((meas.t_s, *meas.x.tolist(), meas.voltage_v, meas.payload_kg, dt,
+                          *inputs))
+
+    def __len__(self) -> int:
+        return len(self.data) // self._N
+
+    def __iter__(self) -> Iterator[tuple[Measurement, float, list[float]]]:
+        d, n = self.data, self._N
+        for i in range(0, len(d), n):
+            row = d[i:i + n]
+            yield (Measurement(t_s=row[0], x=np.array(row[1:13], dtype=float),
+                               voltage_v=row[13], payload_kg=row[14]), row[15],
+                   row[16:20].tolist())
+
+    def clear(self) -> None:
+        self.data = array("d")
 
 
 # --------------------------------------------------------------------------- the outputs

@@ -861,3 +861,32 @@ def test_hand_over_pipes_are_grown_where_the_system_allows():
     finally:
         os.close(r)
         os.close(w)
+
+
+def test_pending_steps_come_back_bit_for_bit():
+    """The estimate-only steps kept for a re-run (replay's `_Pending`, packed floats)
+    come back as the Measurement, interval and input that went in: NaN where nothing was
+    measured or the input is unknown, and the extremes of float64."""
+    from companion.control import Measurement
+    from companion.replay import _Pending
+    rng = np.random.default_rng(5)
+    steps = []
+    for k in range(300):
+        x = rng.normal(size=12) * 10.0 ** rng.integers(-300, 300)
+        x[rng.random(12) < 0.2] = np.nan
+        inputs = [float(v) for v in rng.uniform(0, 1e4, 4)] if k % 7 else [math.nan] * 4
+        steps.append((Measurement(t_s=0.01 * k, x=x, voltage_v=math.nan if k % 5 else 12.3,
+                                  payload_kg=5e-324 if k == 3 else math.nan),
+                      1.7976931348623157e308 if k == 4 else 0.01, inputs))
+    p = _Pending()
+    for m, dt, u in steps:
+        p.add(m, dt, u)
+    assert len(p) == len(steps) and p
+    back = list(p)
+    for (m, dt, u), (m2, dt2, u2) in zip(steps, back):
+        assert np.array_equal(m.x, m2.x, equal_nan=True) and m2.x.dtype == np.float64
+        assert struct.pack("<4d", m.t_s, m.voltage_v, m.payload_kg, dt) == \
+            struct.pack("<4d", m2.t_s, m2.voltage_v, m2.payload_kg, dt2)
+        assert struct.pack("<4d", *u) == struct.pack("<4d", *u2) and type(u2) is list
+    p.clear()
+    assert len(p) == 0 and not p and list(p) == []
