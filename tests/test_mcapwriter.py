@@ -1,8 +1,11 @@
 """companion/mcapwriter.Writer against mcap's own Writer: the same calls make the same
-file, byte for byte; and what it writes reads back through mcap's readers (the
-indexed one uses the summary, chunk indexes and message indexes)."""
+file, byte for byte (with the mcap release this was checked against; with another, whose
+Writer may lay a file out otherwise, the same content as mcap's readers read it); and
+what it writes reads back through mcap's readers (the indexed one uses the summary,
+chunk indexes and message indexes)."""
 import io
 import random
+from importlib.metadata import version
 
 import pytest
 from mcap.reader import make_reader
@@ -10,6 +13,8 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer as McapWriter
 
 from companion.mcapwriter import Writer
+
+BYTES_CHECKED = version("mcap").startswith("1.6.")    # the release the layout was copied from
 
 
 def script(seed: int, n_messages: int) -> list[tuple]:
@@ -61,18 +66,39 @@ def both(calls, chunk_size: int) -> tuple[bytes, bytes]:
     return ref.getvalue(), ours.getvalue()
 
 
+def content(data: bytes) -> tuple:
+    """What mcap's indexed reader finds in a file: schemas, channels, the message count
+    per channel and the time range, and the messages in file order."""
+    reader = make_reader(io.BytesIO(data))
+    summary = reader.get_summary()
+    st = summary.statistics
+    return ({k: (v.name, v.encoding, v.data) for k, v in summary.schemas.items()},
+            {k: (v.topic, v.message_encoding, v.schema_id, dict(v.metadata))
+             for k, v in summary.channels.items()},
+            (st.message_count, dict(st.channel_message_counts), st.message_start_time,
+             st.message_end_time),
+            [(c.id, m.log_time, m.publish_time, m.sequence, m.data)
+             for _, c, m in reader.iter_messages(log_time_order=False)])
+
+
+def same_file(ref: bytes, ours: bytes) -> bool:
+    return ours == ref if BYTES_CHECKED else content(ours) == content(ref)
+
+
 @pytest.mark.parametrize("seed, n, chunk_size", [
     (1, 2000, 1024 * 1024), (2, 3000, 20_000), (3, 500, 1), (4, 0, 1024), (5, 1, 1024)])
-def test_same_bytes_as_mcaps_writer(seed, n, chunk_size):
+def test_same_file_as_mcaps_writer(seed, n, chunk_size):
     ref, ours = both(script(seed, n), chunk_size)
-    assert ours == ref
+    assert same_file(ref, ours)
+    if n:
+        assert content(ours) == content(ref)
 
 
 def test_schemas_and_channels_without_messages():
     calls = [("start", "p", "l"), ("schema", "s", "jsonschema", b"{}"),
              ("channel", "/a", "json", 1, {}), ("flush",)]
     ref, ours = both(calls, 1024)
-    assert ours == ref
+    assert same_file(ref, ours)
 
 
 def test_reads_back_through_mcaps_readers():
