@@ -25,20 +25,24 @@ SUBCOMMANDS = {
 
 # Subcommands whose linear algebra is on 12x12 matrices and smaller, where BLAS threads
 # only cost: OpenBLAS's pool, started by the numpy import, spins on the other cores
-# (a replay on two cores: 14 % more CPU, 2-4 % more wall time, with it). One thread
-# each, unless the user set the variable; synthesis and verification keep the default.
+# (a replay on two cores: up to 14 % more CPU, 2-4 % more wall time, with it). One
+# thread each, unless the user chose a thread count in any of the variables (OpenBLAS
+# reads OPENBLAS_NUM_THREADS first, then OMP_NUM_THREADS). `lpvftc synth` and `verify`
+# keep the default; the bench's synthesis stage runs in the bench's process, on one
+# thread (scenario 2, mode paper: 0.998 s against 1.022 s with the default, medians of 4
+# alternated runs).
 SINGLE_THREAD_BLAS = ("replay", "companion", "sitl", "scenario", "bench")
 BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 def single_thread_blas(name: str) -> None:
     """Before numpy is imported: one BLAS thread for the subcommand `name` if it is one
-    of SINGLE_THREAD_BLAS (its child processes inherit it), where not set already (an
-    empty value counts as not set, as OpenBLAS reads it)."""
-    if name in SINGLE_THREAD_BLAS:
+    of SINGLE_THREAD_BLAS (its child processes inherit it), unless one of the
+    BLAS_THREAD_VARIABLES is set (an empty value counts as not set, as OpenBLAS reads
+    it): then the user's choice stands as it is."""
+    if name in SINGLE_THREAD_BLAS and not any(os.environ.get(v) for v in BLAS_THREAD_VARIABLES):
         for var in BLAS_THREAD_VARIABLES:
-            if not os.environ.get(var):
-                os.environ[var] = "1"
+            os.environ[var] = "1"
 
 
 USAGE = "usage: lpvftc {" + ",".join(SUBCOMMANDS) + "} [options]\n\n" + "\n".join(

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import StateEstimatorTuning, N_STATES
+from .config import ConfigError, StateEstimatorTuning, N_STATES
 from .model import DYNAMIC_ROWS, IP, IQ, IR, IVX, IVY, IVZ, gravity_vector
 
 
@@ -78,8 +78,11 @@ def dare_filter(F: np.ndarray, Q: np.ndarray, R: np.ndarray, tol: float = 1e-13,
     with np.errstate(over="ignore", invalid="ignore"):
         for _ in range(max_iter):
             w = eye + g @ h
-            wa = np.linalg.solve(w, a)
-            wg = np.linalg.solve(w, g)
+            try:
+                wa = np.linalg.solve(w, a)
+                wg = np.linalg.solve(w, g)
+            except np.linalg.LinAlgError:        # I + G H numerically singular
+                break
             h_new = h + a.T @ h @ wa
             g = g + a @ wg @ a.T
             a = a @ wa
@@ -90,6 +93,50 @@ def dare_filter(F: np.ndarray, Q: np.ndarray, R: np.ndarray, tol: float = 1e-13,
             if done:
                 return (h + h.T) / 2.0
     raise ValueError("the Kalman filter's Riccati equation did not converge")
+
+
+def _covariance(P: np.ndarray) -> bool:
+    """Finite and positive semidefinite to rounding (eigenvalues >= -1e-9 of the largest)."""
+    if not np.all(np.isfinite(P)):
+        return False
+    ev = np.linalg.eigvalsh((P + P.T) / 2.0)
+    return bool(ev[-1] > 0.0 and ev[0] >= -1e-9 * ev[-1])
+
+
+def _steady_state(F: np.ndarray, Q: np.ndarray, R: np.ndarray, tuning: StateEstimatorTuning,
+                  dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """(prior covariance, gain K = P (P + R)^-1) of the steady-state filter (`dare_filter`).
+    Corners of the tuning ranges (tiny measurement noise with huge process noise, long
+    periods) can defeat the doubling (I + G H numerically singular); scipy's Schur method,
+    imported only then, is tried next. A ConfigError naming the tuning when neither gives
+    a covariance (`_covariance`) with an invertible P + R and a stable filter (the
+    spectral radius of (I - K) F below 1, as the stabilising solution's is)."""
+    n = len(F)
+    why = ""
+    for solve in ("doubling", "scipy"):
+        try:
+            with np.errstate(all="ignore"):
+                if solve == "doubling":
+                    P = dare_filter(F, Q, R)
+                else:
+                    import scipy.linalg
+                    P = scipy.linalg.solve_discrete_are(F.T, np.eye(n), Q, R)
+                if not _covariance(P):
+                    raise ValueError("no positive semidefinite solution")
+                K = P @ np.linalg.inv(P + R)
+                if not np.all(np.isfinite(K)):
+                    raise ValueError("gain not finite")
+                # the stabilising solution's filter is stable: x+ = (I - K) F x + ...
+                if np.abs(np.linalg.eigvals((np.eye(n) - K) @ F)).max() >= 1.0:
+                    raise ValueError("the steady filter would be unstable")
+            return P, K
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            why = str(exc)
+    raise ConfigError(
+        f"state_estimator tuning (accel_noise_m_s2 {tuning.accel_noise_m_s2:g}, "
+        f"ang_accel_noise_rad_s2 {tuning.ang_accel_noise_rad_s2:g}, meas_noise_std "
+        f"{min(tuning.meas_noise_std):g}..{max(tuning.meas_noise_std):g}) at a {dt_s:g} s "
+        f"period: the Kalman filter has no steady state ({why})")
 
 
 def make_params(A: np.ndarray, gravity_m_s2: float, tuning: StateEstimatorTuning,
@@ -105,8 +152,7 @@ def make_params(A: np.ndarray, gravity_m_s2: float, tuning: StateEstimatorTuning
     # Steady state of the filter when every state is measured at the nominal period:
     # the discrete Riccati equation gives the prior covariance, K = P (P + R)^-1.
     R = np.diag(R_diag)
-    P_prior = dare_filter(F, Q, R)
-    K_ss = P_prior @ np.linalg.inv(P_prior + R)
+    P_prior, K_ss = _steady_state(F, Q, R, tuning, dt_s)
     P_ss = (np.eye(n) - K_ss) @ P_prior
     L = np.eye(n) - K_ss
     steady_W = np.hstack([L @ F, L @ Gd[:, list(DYNAMIC_ROWS)], K_ss])

@@ -130,13 +130,20 @@ def test_scenario_refuses_uncertified_gains_unless_forced(tmp_path):
 
 def test_small_matrix_subcommands_run_on_one_blas_thread():
     """replay, companion, sitl, scenario and bench get one BLAS thread before numpy is
-    imported (a value the user set is kept, an empty one is not a value); synth keeps
-    the default."""
+    imported, unless the user chose a count in any of the variables (OpenBLAS reads
+    OPENBLAS_NUM_THREADS, then OMP_NUM_THREADS: setting one of them must not be undone by
+    setting the other); an empty value is no choice; synth keeps the environment."""
     code = ("import os, sys, companion.cli as c; assert 'numpy' not in sys.modules; "
-            "os.environ['OPENBLAS_NUM_THREADS'] = ''; os.environ['MKL_NUM_THREADS'] = '3';"
-            " c.single_thread_blas(sys.argv[1]); "
-            "print(os.environ.get('OPENBLAS_NUM_THREADS'), os.environ.get('MKL_NUM_THREADS'))")
-    for name, want in (("replay", "1 3"), ("companion", "1 3"), ("synth", "3")):
-        out = subprocess.run([sys.executable, "-c", code, name], capture_output=True,
-                             text=True, check=True).stdout.split()
-        assert " ".join(out) == want, name
+            "[os.environ.pop(v, None) for v in c.BLAS_THREAD_VARIABLES]; "
+            "os.environ.update(dict(a.split('=') for a in sys.argv[2:])); "
+            "c.single_thread_blas(sys.argv[1]); "
+            "print(*[repr(os.environ.get(v)) for v in c.BLAS_THREAD_VARIABLES])")
+    cases = [(("replay",), "'1' '1' '1'"), (("companion", "OPENBLAS_NUM_THREADS="), "'1' '1' '1'"),
+             (("replay", "OMP_NUM_THREADS=2"), "None '2' None"),
+             (("sitl", "MKL_NUM_THREADS=3"), "None None '3'"),
+             (("scenario", "OPENBLAS_NUM_THREADS=4"), "'4' None None"),
+             (("synth",), "None None None")]
+    for args, want in cases:
+        out = subprocess.run([sys.executable, "-c", code, *args], capture_output=True,
+                             text=True, check=True).stdout.strip()
+        assert out == want, (args, out)

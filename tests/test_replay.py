@@ -874,6 +874,8 @@ def test_pending_steps_come_back_bit_for_bit():
     for k in range(300):
         x = rng.normal(size=12) * 10.0 ** rng.integers(-300, 300)
         x[rng.random(12) < 0.2] = np.nan
+        x[0] = -0.0 if k % 3 == 0 else x[0]
+        x[1] = struct.unpack("<d", struct.pack("<Q", 0x7FF8_0000_0000_0000 | k))[0]   # NaN payload
         inputs = [float(v) for v in rng.uniform(0, 1e4, 4)] if k % 7 else [math.nan] * 4
         steps.append((Measurement(t_s=0.01 * k, x=x, voltage_v=math.nan if k % 5 else 12.3,
                                   payload_kg=5e-324 if k == 3 else math.nan),
@@ -884,7 +886,7 @@ def test_pending_steps_come_back_bit_for_bit():
     assert len(p) == len(steps) and p
     back = list(p)
     for (m, dt, u), (m2, dt2, u2) in zip(steps, back):
-        assert np.array_equal(m.x, m2.x, equal_nan=True) and m2.x.dtype == np.float64
+        assert m.x.tobytes() == m2.x.tobytes() and m2.x.dtype == np.float64
         assert struct.pack("<4d", m.t_s, m.voltage_v, m.payload_kg, dt) == \
             struct.pack("<4d", m2.t_s, m2.voltage_v, m2.payload_kg, dt2)
         assert struct.pack("<4d", *u) == struct.pack("<4d", *u2) and type(u2) is list

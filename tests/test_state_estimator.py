@@ -2,6 +2,8 @@
 references: scipy's matrix exponential (Van Loan) and discrete Riccati solver, and the
 scalar random walk's closed-form steady state. The companion computes them with numpy
 only (a start-up without scipy); these tests are what ties them to scipy's."""
+import dataclasses
+import itertools
 import math
 
 import numpy as np
@@ -9,7 +11,8 @@ import pytest
 import scipy.linalg
 
 from companion import model, state_estimator
-from companion.config import DEFAULT_AIRFRAME, DEFAULT_CONTROLLER, load_airframe, load_controller
+from companion.config import (ConfigError, DEFAULT_AIRFRAME, DEFAULT_CONTROLLER, load_airframe,
+                              load_controller)
 
 AF = load_airframe(DEFAULT_AIRFRAME).airframe
 TUNING = load_controller(DEFAULT_CONTROLLER).state_estimator
@@ -72,3 +75,48 @@ def test_a_riccati_equation_without_a_solution_is_refused():
     with pytest.raises(ValueError, match="did not converge"):
         state_estimator.dare_filter(np.array([[2.0]]), np.array([[1.0]]),
                                     np.array([[np.inf]]))
+
+
+def test_a_singular_doubling_step_is_a_value_error(monkeypatch):
+    def singular(*_):
+        raise np.linalg.LinAlgError("Singular matrix")
+    monkeypatch.setattr(state_estimator.np.linalg, "solve", singular)
+    with pytest.raises(ValueError, match="did not converge"):
+        state_estimator.dare_filter(np.eye(2), np.eye(2), np.eye(2))
+
+
+def test_scipy_takes_over_where_the_doubling_fails(monkeypatch):
+    A = model.state_matrix(AF)
+    kf = state_estimator.make_params(A, AF.gravity_m_s2, TUNING, 0.01)
+
+    def fails(*_, **__):
+        raise ValueError("the Kalman filter's Riccati equation did not converge")
+    monkeypatch.setattr(state_estimator, "dare_filter", fails)
+    kf2 = state_estimator.make_params(A, AF.gravity_m_s2, TUNING, 0.01)
+    assert np.abs(kf2.K_ss - kf.K_ss).max() <= 1e-9 * np.abs(kf.K_ss).max()
+    monkeypatch.setattr(scipy.linalg, "solve_discrete_are", fails)
+    with pytest.raises(ConfigError, match="no steady state"):
+        state_estimator.make_params(A, AF.gravity_m_s2, TUNING, 0.01)
+
+
+def test_tuning_corners_give_a_stable_steady_filter_or_a_config_error():
+    """Over the corners of the tuning ranges and periods from 0.1 ms to 1 s, make_params
+    either gives a finite steady-state gain whose filter is stable (spectral radius of
+    (I - K) F below 1, as the steady Kalman filter's must be) or a ConfigError: no other
+    exception (a traceback for the user)."""
+    A = model.state_matrix(AF)
+    solved = 0
+    for acc, ang, meas, dt in itertools.product([1e-6, 1.0, 100.0], [1e-6, 1.0, 1000.0],
+                                                [1e-6, 1e-2, 10.0], [1e-4, 0.01, 0.2, 1.0]):
+        t = dataclasses.replace(TUNING, accel_noise_m_s2=acc, ang_accel_noise_rad_s2=ang,
+                                meas_noise_std=(meas,) * 12)
+        try:
+            kf = state_estimator.make_params(A, AF.gravity_m_s2, t, dt)
+        except ConfigError as exc:
+            assert "no steady state" in str(exc)
+            continue
+        assert np.all(np.isfinite(kf.K_ss)) and np.all(np.isfinite(kf.P_ss))
+        closed = (np.eye(12) - kf.K_ss) @ kf.F
+        assert np.abs(np.linalg.eigvals(closed)).max() < 1.0, (acc, ang, meas, dt)
+        solved += 1
+    assert solved >= 90
