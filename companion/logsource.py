@@ -755,10 +755,6 @@ class _TlogConnection:
             self.__dict__["_conn"].close()
 
 
-def _tlog_connection(path: Path) -> _TlogConnection:
-    return _TlogConnection(path)
-
-
 def _tlog_messages(conn, path: Path, tail: dict[str, int]) -> Iterator[tuple[Any, int]]:
     """(message, bytes skipped before it), by pymavlink alone. pymavlink re-synchronises
     after damage by scanning for a plausible timestamp, dropping the bytes in between
@@ -1040,7 +1036,7 @@ def _open_tlog(path: Path, vehicle, pwm_range_us, motor_map):
     if vehicle is None:
         vehicle = _select_vehicle(path, notes)
     stats = SourceStats(format="tlog", vehicle=vehicle, notes=notes)
-    conn = _tlog_connection(path)
+    conn = _TlogConnection(path)
     tail: dict[str, int] = {"bytes": 0}
     events = _tlog_events(conn, path, tail, vehicle, _TLOG_DECODED, decode_values=True)
     head = []

@@ -97,20 +97,14 @@ class Writer:
                     sequence: int = 0) -> None:
         # statistics (mcap's: the first message's time starts the range, the end starts
         # at 0), then the chunk's own range and index, then the record
-        if self._message_count:
-            if log_time < self._start_time:
-                self._start_time = log_time
-        else:
+        if not self._message_count or log_time < self._start_time:
             self._start_time = log_time
         if log_time > self._end_time:
             self._end_time = log_time
         counts = self._channel_counts
         counts[channel_id] = counts.get(channel_id, 0) + 1
         self._message_count += 1
-        if self._chunk_messages:
-            if log_time < self._chunk_start:
-                self._chunk_start = log_time
-        else:
+        if not self._chunk_messages or log_time < self._chunk_start:
             self._chunk_start = log_time
         if log_time > self._chunk_end:
             self._chunk_end = log_time

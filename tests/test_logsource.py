@@ -635,7 +635,7 @@ def test_records_feed_the_telemetry_assembler(which, dronekit, px4):
 def _pymavlink_events(path: Path):
     """What pymavlink alone reads (logsource._tlog_messages): per message (type, t_s,
     src, skipped, bytes of a BAD_DATA, the message), and the bytes after the last one."""
-    conn = logsource._tlog_connection(path)
+    conn = logsource._TlogConnection(path)
     tail = {"bytes": 0}
     out = []
     try:
@@ -652,7 +652,7 @@ def _pymavlink_events(path: Path):
 
 
 def _fast_events(path: Path, vehicle, decode_values=False):
-    conn = logsource._tlog_connection(path)
+    conn = logsource._TlogConnection(path)
     tail = {"bytes": 0}
     try:
         out = list(logsource._tlog_events(conn, path, tail, vehicle, logsource._TLOG_DECODED,
