@@ -11,16 +11,16 @@ import importlib
 import os
 import sys
 
-from .config import ConfigError
+from companion.core.config import ConfigError
 
 SUBCOMMANDS = {
     "synth": ("gains.synth", "synthesise LMI gains for a scheduling polytope"),
     "verify": ("gains.verify", "re-check gain files with numpy and scipy only"),
-    "scenario": ("sitl.scenario_cmd", "run one of the paper's scenarios"),
-    "sitl": ("sitl.vehicle", "run the simulated quadrotor as a MAVLink vehicle over UDP"),
-    "companion": ("companion.app", "fly a vehicle over MAVLink (SITL or a real autopilot)"),
-    "replay": ("companion.replay", "run the estimator over a logged flight (MCAP, tlog, ULog)"),
-    "bench": ("sitl.bench", "measure hot-path speed and flight quality against the peers"),
+    "scenario": ("sitl.sim.scenario_cmd", "run one of the paper's scenarios"),
+    "sitl": ("sitl.vehicle.app", "run the simulated quadrotor as a MAVLink vehicle over UDP"),
+    "companion": ("companion.apps.companion", "fly a vehicle over MAVLink (SITL or a real autopilot)"),
+    "replay": ("companion.apps.replay", "run the estimator over a logged flight (MCAP, tlog, ULog)"),
+    "bench": ("sitl.tools.bench", "measure hot-path speed and flight quality against the peers"),
 }
 
 # Subcommands whose linear algebra is on 12x12 matrices and smaller, where BLAS threads

@@ -1,11 +1,11 @@
 """Vertex gains of the LPV controller (43)-(44) and of the FDD observer (23), by LMIs.
 
-Input: a design config (`gains/config/*.toml`, `companion.config.load_design`): the
+Input: a design config (`gains/config/*.toml`, `companion.core.config.load_design`): the
 scheduling polytope, the guaranteed-cost weights Q (16, for x_a = [4 integrals; 12
 states]), R (4, scaled input v = u_pwm / pwm_max in [0, 1]), the fixed gamma, the
 strictness margin, and the observer's decay rate alpha [1/s], disk radius r [1/s] and
 measured states. Output: a gain-file document (format "lpvftc-gains/1", read at run time
-by `companion.gainfile`) holding per vertex the controller gain K_i (4x16, v = K x_a),
+by `companion.core.gainfile`) holding per vertex the controller gain K_i (4x16, v = K x_a),
 its certificate (X_i, Y_i, W_i), the observer gain Ko_i (12 x n_meas) and its Lyapunov
 matrix T (P_obs) with F_obs, plus what produced them (config hash and documents, solver,
 status, times) and the worst closed-loop real part over a dense grid.
@@ -44,7 +44,7 @@ Observer, the continuous-time LMI (23), not the discrete Stein form (19) (defect
     minimise ||F||_2 (the LMIs are homogeneous in (T, F); T >= I fixes the scale),
 Ko = T^-1 F. The disk bounds the observer poles for its 0.01 s Euler step. The disk
 |s| <= r alone does not make I + dt (A - Ko C) Schur (a pole at -alpha + j r would not
-be), so that property is checked after the solve (companion.certificate, tests).
+be), so that property is checked after the solve (companion.core.certificate, tests).
 A = model.state_matrix(af) (12x12) does not depend on mass or effectiveness, so the
 observer LMI is the same at every vertex; it is solved once per distinct A.
 
@@ -74,10 +74,10 @@ import cvxpy as cp
 import numpy as np
 import scipy.linalg
 
-from companion import model, scheduling
-from companion.config import ConfigError, DesignConfig, STATE_NAMES, load_design, read_toml
-from companion.gainfile import FORMAT, MODES, GainFileError, parse_document
-from companion import certificate
+from companion.core import model, scheduling
+from companion.core.config import ConfigError, DesignConfig, STATE_NAMES, load_design, read_toml
+from companion.core.gainfile import FORMAT, MODES, GainFileError, parse_document
+from companion.core import certificate
 
 SOLVER = "CLARABEL"
 OBSERVER_FORM = "continuous (23)"
@@ -85,7 +85,7 @@ ACCEPTED_STATUS = (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
 # CLARABEL stops at a relative duality gap of 1e-6 (default 1e-8, which it stalls just
 # short of on these LMIs in mode "common", reporting "inaccurate", decomposed or not);
 # feasibility stays at its 1e-8 default.
-# The result is re-checked with numpy (companion.certificate) before it is accepted.
+# The result is re-checked with numpy (companion.core.certificate) before it is accepted.
 SOLVER_SETTINGS = {"tol_gap_rel": 1e-6}
 # Entries of the vertex data below this, relative to the matrix's largest, are round-off
 # (of B T) when the coupling graph of the block decomposition is built.
@@ -439,7 +439,7 @@ def synthesize(design: DesignConfig, mode: str,
 
     `progress`, if given, is called with one line per step (with elapsed seconds).
     Raises SynthesisError when an LMI is infeasible, the solver fails, or the result
-    does not pass the numpy checks of companion.certificate (stability, certificates).
+    does not pass the numpy checks of companion.core.certificate (stability, certificates).
     """
     if mode not in MODES:
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")

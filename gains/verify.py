@@ -1,11 +1,11 @@
 """Re-verify gain files with numpy and scipy alone (`lpvftc verify [FILE ...]`).
 
-Input: gain files (format "lpvftc-gains/1", see `companion.gainfile`); with no file,
+Input: gain files (format "lpvftc-gains/1", see `companion.core.gainfile`); with no file,
 every gain file shipped in this package folder. Output: a table with one row per check
 per file (file, check, PASS/FAIL, worst value); exit status 0 when every check holds,
 1 when one fails, 2 when a file cannot be read.
 
-The checks themselves live in `companion.certificate` (so that the companion can refuse
+The checks themselves live in `companion.core.certificate` (so that the companion can refuse
 a gain file whose certificate fails without importing gains/): file consistency,
 stability at the vertices and on a grid, the controller LMIs (43)-(44) and their
 certificate, the observer LMI (23) and its poles, and the config hash. This module is
@@ -20,8 +20,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from companion.certificate import Report, Row, certify_file
-from companion.gainfile import GainFileError, shipped_gain_files
+from companion.core.certificate import Report, Row, certify_file
+from companion.core.gainfile import GainFileError, shipped_gain_files
 
 
 def verify_file(path) -> Report:

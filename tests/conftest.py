@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from companion import model, scheduling
-from companion.config import STATE_NAMES, load_airframe, load_controller, load_design
-from companion.gainfile import GainSet
+from companion.core import model, scheduling
+from companion.core.config import STATE_NAMES, load_airframe, load_controller, load_design
+from companion.core.gainfile import GainSet
 
 ROOT = Path(__file__).resolve().parent.parent
 SHARED_DATA = ROOT.parent / "shared" / "data"

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from conftest import ROOT
-from sitl import bench
+from sitl.tools import bench
 
 BENCH_TIMEOUT_S = 1200          # the quick run takes about a minute; a loaded box more
 

@@ -1,4 +1,4 @@
-"""The companion-side certificate check (companion/certificate.py).
+"""The companion-side certificate check (companion/core/certificate.py).
 
 Works on copies of the shipped scenario-2 gain file (with its design file beside it, as
 in gains/): the shipped file certifies; one scaled entry of K fails the controller
@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from companion import certificate
-from companion.config import ConfigError
-from companion.gainfile import GainFileError, load_gains, parse_document, read_gain_document
+from companion.core import certificate
+from companion.core.config import ConfigError
+from companion.core.gainfile import GainFileError, load_gains, parse_document, read_gain_document
 from conftest import ROOT
 
 SHIPPED = ROOT / "gains" / "scenario2.json"

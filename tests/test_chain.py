@@ -18,11 +18,11 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
-from companion import frames  # noqa: E402
-from companion.link import TelemetryAssembler, command_controls  # noqa: E402
-from companion.mcaplog import read_messages  # noqa: E402
+from companion.link import frames  # noqa: E402
+from companion.link.telemetry import TelemetryAssembler, command_controls  # noqa: E402
+from companion.logs.mcaplog import read_messages  # noqa: E402
 from conftest import ROOT  # noqa: E402
-from sitl.udp_run import free_udp_port  # noqa: E402
+from sitl.sim.udp_run import free_udp_port  # noqa: E402
 
 PY = sys.executable
 GAINS2 = ROOT / "gains" / "scenario2.json"
@@ -314,7 +314,7 @@ def test_companion_notices_stale_telemetry_and_recovers(tmp_path, restart):
 BLACKOUT_T0_S = 13.0
 STALE_S = 0.3                 # the companion's default --stale-timeout
 OFFBOARD_S = 0.5              # the vehicle's default --offboard-timeout
-H10_MAX = 4.0 / 27.0          # max of the Hermite basis h10 on [0, 1] (companion.app)
+H10_MAX = 4.0 / 27.0          # max of the Hermite basis h10 on [0, 1] (companion.apps.companion)
 
 
 def _scenario_run(out, *extra):
@@ -386,7 +386,7 @@ def test_200_ms_blackout_is_ridden_through(blackout_runs):
 
 
 def test_long_blackout_trips_stale_and_failsafe_then_recovers(blackout_runs):
-    from companion.link import TIMELINE_SWITCH
+    from companion.link.telemetry import TIMELINE_SWITCH
     clean, long = blackout_runs["clean"], blackout_runs["long"]
     # The first sample after a gap over MAX_SAMPLE_GAP_S starts a time line that the
     # companion follows at its TIMELINE_SWITCH-th sample (link.py): it resumes then.
@@ -415,7 +415,7 @@ def test_long_blackout_trips_stale_and_failsafe_then_recovers(blackout_runs):
     assert m["fdd"]["t_conv_s"] is not None
     assert np.allclose(m["fdd"]["est_final"], m["fdd"]["true"], atol=0.03)
     # While rejoining: the setpoint leaves the vehicle's state at the resume along a
-    # cubic that overshoots by at most H10_MAX T |vz| (companion.mission.rejoin_setpoint),
+    # cubic that overshoots by at most H10_MAX T |vz| (companion.core.mission.rejoin_setpoint),
     # so the altitude error stays below the error at the resume plus that, plus a
     # tracking margin of 0.05 m.
     rejoin = [x for _, x in ctexts if x.startswith("rejoining")]
@@ -503,7 +503,7 @@ def test_time_line_rules_of_the_assembler():
     """A stray ATTITUDE stamped far in the future is refused without disturbing the
     genuine samples; a real jump (restart, the link back after a long gap) is followed
     once TIMELINE_SWITCH samples agree on it; duplicates and a stalled clock never are."""
-    from companion.link import MAX_SAMPLE_GAP_S, TIMELINE_SWITCH
+    from companion.link.telemetry import MAX_SAMPLE_GAP_S, TIMELINE_SWITCH
     a = TelemetryAssembler()
     assert a.on_message("ATTITUDE", _att(1000)) is not None
     assert a.on_message("ATTITUDE", _att(4_000_000)) is None          # the stray one

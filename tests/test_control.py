@@ -9,10 +9,10 @@ import pytest
 import scipy.optimize
 from hypothesis import given, settings, strategies as st
 
-from companion import allocation, model, voltage
-from companion.control import (CONTROLLERS, Measurement, Setpoint, control_step,
+from companion.core import allocation, model, voltage
+from companion.core.control import (CONTROLLERS, Measurement, Setpoint, control_step,
                                initial_state, make_params)
-from companion.model import mixer
+from companion.core.model import mixer
 import conftest
 
 DT = 0.01
@@ -82,8 +82,8 @@ def test_sliding_term_speeds_up_convergence(airframe_cfg, controller_cfg, lqr_ga
 
 def test_estimator_converges_on_nonlinear_plant_without_noise(airframe_cfg, controller_cfg,
                                                              lqr_gains):
-    from sitl import runner
-    from sitl.scenario_config import load_scenario
+    from sitl.sim import runner
+    from sitl.sim.scenario_config import load_scenario
     sc = load_scenario(1)
     sc = dataclasses.replace(sc, noise=dataclasses.replace(sc.noise, std=(0.0,) * 12),
                              duration_s=16.0)
@@ -268,7 +268,7 @@ def test_kalman_steady_state_is_the_converged_full_filter(airframe_cfg, controll
     # The full covariance recursion (filterpy predict/update) converges to the stored
     # steady state, and from there both forms give the same estimates.
     from filterpy.kalman import predict, update
-    from companion import state_estimator as se
+    from companion.core import state_estimator as se
     af = airframe_cfg.airframe
     p = se.make_params(model.state_matrix(af), af.gravity_m_s2,
                        controller_cfg.state_estimator, DT)
@@ -323,9 +323,9 @@ def test_solvers_load_on_first_use_or_at_preload():
     # start, loads both, so no control step waits for an import mid-flight.
     import subprocess
     import sys
-    code = ("import sys, companion.replay, companion.app; "
+    code = ("import sys, companion.apps.replay, companion.apps.companion; "
             "a = [m in sys.modules for m in ('osqp', 'filterpy')]; "
-            "from companion.control import preload; preload(); "
+            "from companion.core.control import preload; preload(); "
             "b = [m in sys.modules for m in ('osqp', 'filterpy')]; print(a, b)")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=120)

@@ -1,4 +1,4 @@
-"""Frame conversions (companion.frames): round trips, exactness of the sign rule, and
+"""Frame conversions (companion.link.frames): round trips, exactness of the sign rule, and
 the physical sign pin against the plant (PAPER-NOTES section 7)."""
 import math
 
@@ -7,9 +7,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from companion import frames
-from companion.config import load_airframe
-from sitl import plant
+from companion.link import frames
+from companion.core.config import load_airframe
+from sitl.sim import plant
 
 CFG = load_airframe()
 AF, BAT = CFG.airframe, CFG.battery

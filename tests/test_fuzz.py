@@ -1,4 +1,4 @@
-"""The wire fuzzer (sitl.fuzz) and the fast part of the campaign (sitl.campaign --quick).
+"""The wire fuzzer (sitl.tools.fuzz) and the fast part of the campaign (sitl.tools.campaign --quick).
 
 Generator: each kind yields what it says, checked with pymavlink's own parser (a bad
 CRC fails its CRC check, a truncated frame is shorter than its header says, ...).
@@ -24,7 +24,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from conftest import ROOT  # noqa: E402
-from sitl import campaign, fuzz  # noqa: E402
+from sitl.tools import campaign, fuzz  # noqa: E402
 
 SEEDS = range(8)
 MIN_COUNTED_FRACTION = 0.5
@@ -267,7 +267,7 @@ def test_counter_paths():
 @pytest.fixture(scope="module")
 def quick(tmp_path_factory):
     out = tmp_path_factory.mktemp("campaign")
-    res = subprocess.run([sys.executable, "-m", "sitl.campaign", "--quick", "--json",
+    res = subprocess.run([sys.executable, "-m", "sitl.tools.campaign", "--quick", "--json",
                           str(out / "c.json"), "--out", str(out / "logs")],
                          cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert (out / "c.json").is_file(), res.stderr[-3000:]
@@ -300,7 +300,7 @@ def test_quick_fuzz_rejections_counted(quick, target):
 
 
 def test_campaign_bad_arguments_one_line_exit_2(tmp_path):
-    res = subprocess.run([sys.executable, "-m", "sitl.campaign", "--quick", "--n", "0"],
+    res = subprocess.run([sys.executable, "-m", "sitl.tools.campaign", "--quick", "--n", "0"],
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert res.returncode == 2
     lines = res.stderr.strip().splitlines()
@@ -327,7 +327,7 @@ def test_vehicle_ignores_commands_from_other_ids(tmp_path):
 
 def test_companion_keeps_up_with_oversized_datagrams(tmp_path):
     """64 KB datagrams of ~3000 valid frames each put the companion seconds behind the
-    telemetry; companion.udpframing drops them whole (and caps frames per datagram)."""
+    telemetry; companion.link.framing drops them whole (and caps frames per datagram)."""
     r = fuzz.fuzz_companion(tmp_path, 200, 1, kinds=["oversized"], max_wall_s=60)
     assert not r.crashed
     assert r.stalls == [] and r.late == 0

@@ -1,4 +1,4 @@
-"""Gain files: the runtime loader (companion/gainfile.py) and `lpvftc verify`.
+"""Gain files: the runtime loader (companion/core/gainfile.py) and `lpvftc verify`.
 
 A small one-variable design (effectiveness of motors 1 and 2, partial measurement) is
 synthesised once through `lpvftc synth`'s main into a temporary folder; every test works
@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from companion.config import ConfigError, load_design
-from companion.gainfile import GainFileError, load_gains, shipped_gain_files
+from companion.core.config import ConfigError, load_design
+from companion.core.gainfile import GainFileError, load_gains, shipped_gain_files
 from gains import synth, verify
 
 SMALL_DESIGN = """\
@@ -225,7 +225,7 @@ def test_verify_fails_on_destabilising_gain(copy, capsys):
     # trace(A_a) = 0 the closed loop then has an eigenvalue in the right half plane.
     gs = load_gains(copy)
     design = load_design(copy.parent / "config" / "small.toml")
-    from companion import model
+    from companion.core import model
     Aa, Ba, _ = model.augmented(design.airframe.airframe, gs.vertices[0].mass_kg,
                                 gs.vertices[0].eff)
     ivz = 4 + 5

@@ -9,9 +9,10 @@ from conftest import ROOT
 
 
 def test_companion_imports_neither_sitl_gains_cvxpy_nor_matplotlib():
-    modules = sorted(p.stem for p in (ROOT / "companion").glob("*.py") if p.stem != "__init__")
+    modules = sorted(".".join(p.relative_to(ROOT).with_suffix("").parts)
+                     for p in (ROOT / "companion").rglob("*.py") if p.stem != "__init__")
     code = ("import importlib, sys\n"
-            f"for m in {modules!r}: importlib.import_module('companion.' + m)\n"
+            f"for m in {modules!r}: importlib.import_module(m)\n"
             "bad = [m for m in sys.modules if m.split('.')[0] in "
             "('sitl', 'gains', 'cvxpy', 'matplotlib', 'clarabel')]\n"
             "print(','.join(sorted(bad)))\n")

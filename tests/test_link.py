@@ -1,4 +1,4 @@
-"""The telemetry assembler (companion.link.TelemetryAssembler) against a plain numpy
+"""The telemetry assembler (companion.link.telemetry.TelemetryAssembler) against a plain numpy
 reference (the assembler as first written: arrays for every vector, the general frame
 conversion, the dataclass constructor), message by message: the same Measurements bit
 for bit, the same matched reports, rejections and counts, the same errors, over random
@@ -12,9 +12,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from companion import frames
-from companion.control import Measurement
-from companion.link import (CONTROL_TOL, MAX_SAMPLE_GAP_S, N_MOTOR_CONTROLS,
+from companion.link.telemetry import frames
+from companion.core.control import Measurement
+from companion.link.telemetry import (CONTROL_TOL, MAX_SAMPLE_GAP_S, N_MOTOR_CONTROLS,
                             POSITION_MAX_AGE_S, TIMELINE_SWITCH, UINT16_MAX,
                             TelemetryAssembler)
 

@@ -11,9 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from companion.mcaplog import McapLog, read_messages
+from companion.logs.mcaplog import McapLog, read_messages
 from conftest import ROOT
-from sitl.udp_run import free_udp_port
+from sitl.sim.udp_run import free_udp_port
 
 DEV_FULL = Path("/dev/full")
 needs_dev_full = pytest.mark.skipif(not DEV_FULL.exists(), reason="no /dev/full here")
@@ -129,7 +129,7 @@ def test_record_conversion_matches_the_plain_form():
     import json
     import numpy as np
     from hypothesis import given, settings, strategies as st
-    from companion.mcaplog import _jsonable
+    from companion.logs.mcaplog import _jsonable
     floats = st.floats(allow_nan=True, allow_infinity=True)
     leaf = st.one_of(floats, st.integers(-10**6, 10**6), st.booleans(), st.none(),
                      st.text(max_size=5),
@@ -154,7 +154,7 @@ def test_plain_messages_are_written_as_log_writes_them(tmp_path):
     # lists of them, when one log writes them with `log` and another with `log_plain`
     # (the replay's fast path), then both files hold the same payload bytes.
     from hypothesis import given, settings, strategies as st
-    from companion.mcaplog import MESSAGE, scan
+    from companion.logs.mcaplog import MESSAGE, scan
     floats = st.floats(allow_nan=True, allow_infinity=True)
     leaf = st.one_of(floats, st.integers(-10**6, 10**6), st.booleans(), st.none())
     value = st.one_of(leaf, st.lists(leaf, max_size=5))

@@ -1,4 +1,4 @@
-"""Log sources (companion.logsource): the two real fixtures against independent passes
+"""Log sources (companion.logs.source): the two real fixtures against independent passes
 (plain pymavlink, pyulog, scipy), the project's own MCAP written here, and messy inputs
 made in tmp_path (damage, truncation, non-logs, several vehicles, clock steps)."""
 from __future__ import annotations
@@ -14,10 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from companion import logsource
-from companion.config import ConfigError
-from companion.logsource import LogError, open_log, read_all
-from companion.mcaplog import McapLog
+from companion.logs import source as logsource
+from companion.core.config import ConfigError
+from companion.logs.source import LogError, open_log, read_all
+from companion.logs.mcaplog import McapLog
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 TLOG = DATA / "dronekit-flight.tlog"
@@ -601,7 +601,7 @@ def test_records_feed_the_telemetry_assembler(which, dronekit, px4):
     """The data fields are the ones link.TelemetryAssembler reads: every ATTITUDE gives a
     Measurement, given a fresh assembler at each RESTART (its time_boot_ms check would
     otherwise reject the whole new boot until it passes the old one)."""
-    from companion.link import TelemetryAssembler
+    from companion.link.telemetry import TelemetryAssembler
     records = (dronekit if which == "tlog" else px4)[0]
     asm, meas, rejected = TelemetryAssembler(), [], 0
 
@@ -1045,7 +1045,7 @@ def _mcap_reference(path: Path, vehicle=(1, 1)) -> tuple[list, int, Counter]:
     and the conversions written out plainly (JSON null = NaN; /measurement through
     frames.ned_from_paper_state, numpy)."""
     from mcap.reader import make_reader
-    from companion import frames
+    from companion.link.telemetry import frames
 
     def nan(v):
         if v is None:
@@ -1347,7 +1347,7 @@ def test_mcap_hot_records_hold_json_loads_numbers(tmp_path):
     # for payloads of numbers only), then the records are the plain json.loads ones,
     # of the same types bit for bit, and the counts agree; and the same as with the
     # fast paths disabled.
-    from companion import mcaplog
+    from companion.logs import mcaplog
     path = tmp_path / "numbers.mcap"
     _numbers_mcap(path)
     records, stats = read_all(path)

@@ -1,4 +1,4 @@
-"""The MCAP reader (companion.mcaplog.scan_blocks) against mcap's own StreamReader: the
+"""The MCAP reader (companion.logs.mcaplog.scan_blocks) against mcap's own StreamReader: the
 same Channel and Message events, payloads of the wanted channels and error, on this
 project's logs whole, cut and with damaged bytes (chunks of one message and of many)."""
 from __future__ import annotations
@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from companion.mcaplog import CHANNEL, MESSAGE, McapLog, scan, scan_blocks
+from companion.logs.mcaplog import CHANNEL, MESSAGE, McapLog, scan, scan_blocks
 
 
 def reference_events(path, want):
@@ -102,7 +102,7 @@ def test_plain_reader_is_json_loads_or_none():
     # null, or None; and it gives it for the usual payloads.
     import json
     from hypothesis import given, settings, strategies as st
-    from companion.mcaplog import plain_reader
+    from companion.logs.mcaplog import plain_reader
     fields = ("a", "b", "c")
     flat, lists = plain_reader(fields), plain_reader(fields, ("c",))
     number = st.one_of(st.integers(-2**70, 2**70), st.floats(), st.booleans(),

@@ -12,7 +12,7 @@ from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer as McapWriter
 
-from companion.mcapwriter import Writer
+from companion.logs.mcapwriter import Writer
 
 BYTES_CHECKED = version("mcap").startswith("1.6.")    # the release the layout was copied from
 

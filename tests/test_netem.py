@@ -8,7 +8,7 @@ import sys
 import threading
 import time
 
-from sitl.udp_run import free_udp_port
+from sitl.sim.udp_run import free_udp_port
 
 
 def _through(n, *args, gap_s=0.0005):
@@ -16,7 +16,7 @@ def _through(n, *args, gap_s=0.0005):
     vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     vehicle.bind(("127.0.0.1", b))
     vehicle.settimeout(0.5)
-    proxy = subprocess.Popen([sys.executable, "-m", "sitl.netem", "--listen", f"127.0.0.1:{a}",
+    proxy = subprocess.Popen([sys.executable, "-m", "sitl.tools.netem", "--listen", f"127.0.0.1:{a}",
                               "--to", f"127.0.0.1:{b}", "--idle-s", "1.5", *args],
                              stdout=subprocess.PIPE, text=True)
     time.sleep(0.5)
@@ -57,6 +57,6 @@ def test_jitter_reorders_but_loses_nothing():
 
 
 def test_refuses_non_loopback():
-    res = subprocess.run([sys.executable, "-m", "sitl.netem", "--listen", "10.0.0.1:5000",
+    res = subprocess.run([sys.executable, "-m", "sitl.tools.netem", "--listen", "10.0.0.1:5000",
                           "--to", "127.0.0.1:5001"], capture_output=True, text=True, timeout=30)
     assert res.returncode == 2 and "loopback" in res.stderr

@@ -1,4 +1,4 @@
-"""Nonlinear plant (sitl.plant): trim, motor signs, agreement with the design model,
+"""Nonlinear plant (sitl.sim.plant): trim, motor signs, agreement with the design model,
 integrator order, motor lag, ground contact and measurements."""
 import dataclasses
 import math
@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from companion import model
-from companion.config import N_STATES, load_airframe
-from sitl import plant
+from companion.core import model
+from companion.core.config import N_STATES, load_airframe
+from sitl.sim import plant
 
 CFG = load_airframe()
 AF, BAT = CFG.airframe, CFG.battery

@@ -14,7 +14,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
-from companion.mcaplog import read_messages  # noqa: E402
+from companion.logs.mcaplog import read_messages  # noqa: E402
 from conftest import SHARED_DATA  # noqa: E402
 
 PY = sys.executable
@@ -133,7 +133,7 @@ def _dump(v) -> str:
 
 
 def _args(log, out):
-    from companion.replay import build_parser
+    from companion.apps.replay import build_parser
     return build_parser().parse_args([str(log), "--out", str(out), "--no-plot"])
 
 
@@ -146,7 +146,7 @@ def _own_mcap_with_input_stretches(path):
     """A made-up own MCAP of a vehicle hovering with motor outputs that are unknown at
     the start, known, unknown again (JSON null = NaN), known: the estimate-only path
     must hand over to the whole step where the input is unknown."""
-    from companion.mcaplog import McapLog
+    from companion.logs.mcaplog import McapLog
     rng = np.random.default_rng(7)
     log = McapLog(path)
     log.log("/mavlink/HEARTBEAT", 0.0, {"type": 2, "autopilot": 12})
@@ -174,7 +174,7 @@ def test_estimate_only_replay_is_the_whole_step_replay(tmp_path, which):
     # real flight (gaps, a restart, irregular intervals), when replay runs estimate-only
     # and with the whole control step at every sample, then every row and the summary
     # are identical (estimates equal as floats).
-    from companion.replay import replay
+    from companion.apps.replay import replay
     if which == "stretches":
         log = tmp_path / "stretches.mcap"
         _own_mcap_with_input_stretches(log)
@@ -207,7 +207,7 @@ def test_estimate_only_replay_is_the_whole_step_replay(tmp_path, which):
 def _rewrite(src, dst, keep=lambda topic, msg: msg):
     """Copy an MCAP log record by record; keep(topic, msg) returns the message to write
     or None to leave it out."""
-    from companion.mcaplog import McapLog
+    from companion.logs.mcaplog import McapLog
     out = McapLog(dst)
     for topic, t, msg in read_messages(src):
         m = keep(topic, msg)
@@ -221,7 +221,7 @@ def sitl_log(tmp_path_factory):
     """A few seconds of sim time of `lpvftc sitl --lockstep` flown by `lpvftc companion`
     on free loopback ports, the SITL's own MCAP log."""
     from conftest import ROOT
-    from sitl.udp_run import free_udp_port
+    from sitl.sim.udp_run import free_udp_port
     d = tmp_path_factory.mktemp("sitl")
     port = free_udp_port()
     sitl_cmd = [PY, "-m", "companion.cli", "sitl", "--scenario", "2", "--seed", "3",
@@ -279,7 +279,7 @@ def test_sitl_log_replays_from_its_measurements_and_applied_commands(sitl_log, t
 def test_sitl_log_truth_never_reaches_the_estimator(sitl_log, tmp_path):
     # Given the same log with the plant's ground truth scrambled, the estimates are
     # identical: replay reads /truth for nothing.
-    from companion.replay import replay
+    from companion.apps.replay import replay
     rng = np.random.default_rng(11)
 
     def scramble(topic, msg):
@@ -334,7 +334,7 @@ def test_reading_in_a_second_process_gives_the_same_results(kind, tmp_path, live
     # Given own logs, a log with unknown inputs at times and a messy real flight (bad
     # frames, a restart, gaps), when the log is read in a child process and inline,
     # then every row and the whole summary (counts, notes, rejections) are identical.
-    from companion.replay import replay
+    from companion.apps.replay import replay
     log = _logs_for_reader(kind, tmp_path, live_run)
     forks = []
     real_fork = os.fork
@@ -357,7 +357,7 @@ def test_reading_in_a_second_process_gives_the_same_results(kind, tmp_path, live
 def _log_failing_part_way(tmp_path, monkeypatch, fail):
     """An own MCAP whose reading calls fail(path) at its 900th record (open_log
     patched); returns the log's path."""
-    from companion import logsource
+    from companion.logs import source as logsource
     log = tmp_path / "stretches.mcap"
     _own_mcap_with_input_stretches(log)
     real_open = logsource.open_log
@@ -379,7 +379,8 @@ def test_reader_process_error_is_raised_in_the_replay(tmp_path, monkeypatch):
     # Given a log whose reading fails part way (a read error), when it is read in the
     # child process, then replay raises the reader's error (one line at the CLI), and no
     # child is left behind.
-    from companion import logsource, replay as rp
+    from companion.logs import source as logsource
+    from companion.apps import replay as rp
 
     def read_error(path):
         raise logsource.LogError(f"{path}: read error: Input/output error")
@@ -393,8 +394,8 @@ def test_reader_process_error_is_raised_in_the_replay(tmp_path, monkeypatch):
 
 
 def test_log_span_reads_the_ends_of_mcap_and_tlog(tmp_path):
-    from companion.mcaplog import McapLog
-    from companion.replay import log_span
+    from companion.logs.mcaplog import McapLog
+    from companion.apps.replay import log_span
     m = McapLog(tmp_path / "a.mcap")
     for k in range(50):
         m.log("/x", 2.0 + 0.1 * k, {"k": k})
@@ -411,7 +412,7 @@ def test_log_span_reads_the_ends_of_mcap_and_tlog(tmp_path):
 
 
 def test_progress_bar_draws_only_after_a_second(monkeypatch, capsys):
-    from companion import replay as rp
+    from companion.apps import replay as rp
     now = [100.0]
     monkeypatch.setattr(rp.time, "monotonic", lambda: now[0])
     p = rp.Progress(10.0, enabled=True)
@@ -437,11 +438,11 @@ def test_progress_bar_draws_only_after_a_second(monkeypatch, capsys):
 
 def test_exported_tlog_replays_like_the_sitl_log(live_run, tmp_path):
     # Given the SITL's own log of a flight and the 100 Hz ground-station tlog made from
-    # it (sitl.tlog_export: SERVO_OUTPUT_RAW in us, MAVLink 2, a GCS heartbeat), when
+    # it (sitl.tools.tlog_export: SERVO_OUTPUT_RAW in us, MAVLink 2, a GCS heartbeat), when
     # both replay, then the tlog has one sample per step, its counts are what was
     # written, and the estimates agree to the tlog's quantisation (1 us of 1000).
-    from companion.replay import replay
-    from sitl.tlog_export import export_tlog
+    from companion.apps.replay import replay
+    from sitl.tools.tlog_export import export_tlog
     sitl = live_run / "sitl_lpv.mcap"
     tl = tmp_path / "gcs.tlog"
     info = export_tlog(sitl, tl)
@@ -560,8 +561,8 @@ def test_damaged_logs_replay_or_are_refused_in_one_line(which, live_run, tmp_pat
     # process and inline, alternately), then it either replays, counting what it could
     # not read, or refuses the file with a ConfigError (one line, exit status 2 at the
     # CLI); nothing else escapes.
-    from companion.config import ConfigError
-    from companion.replay import replay
+    from companion.core.config import ConfigError
+    from companion.apps.replay import replay
     src = {"dronekit": TLOG, "ulog": ULOG, "own_mcap": live_run / "companion_lpv.mcap",
            "sitl_mcap": live_run / "sitl_lpv.mcap"}[which]
     if not src.exists():
@@ -596,7 +597,7 @@ def test_replay_follows_the_live_companions_reinitialisation_after_stale_telemet
     # re-initialises at the same sample (the companion's /events "reinit") and every
     # estimate after it is the live one, as before it.
     from conftest import ROOT
-    from sitl.udp_run import free_udp_port
+    from sitl.sim.udp_run import free_udp_port
     port = free_udp_port()
     sitl_cmd = [PY, "-m", "companion.cli", "sitl", "--scenario", "2", "--seed", "4",
                 "--listen", f"udpin:127.0.0.1:{port}", "--gcs", "none", "--speed", "1",
@@ -643,7 +644,7 @@ def test_replay_follows_the_live_companions_reinitialisation_after_stale_telemet
 def _long_tlog(live_run, path, repeat=20):
     """A 100 Hz ground-station tlog of the live run's flight repeated (10 min of log):
     a replay of a few seconds, long enough to interrupt."""
-    from sitl.tlog_export import export_tlog
+    from sitl.tools.tlog_export import export_tlog
     export_tlog(live_run / "sitl_lpv.mcap", path, repeat=repeat)
     return path
 
@@ -712,7 +713,8 @@ def test_reader_process_that_dies_is_one_error(tmp_path, monkeypatch):
     # Given a reader child that dies part way (killed, out of memory: here it exits),
     # when replay reads from it, then replay raises a one-line LogError naming how the
     # child ended, and no child is left.
-    from companion import logsource, replay as rp
+    from companion.logs import source as logsource
+    from companion.apps import replay as rp
     log = _log_failing_part_way(tmp_path, monkeypatch,
                                 lambda path: os._exit(7))   # in the reader's child
     with pytest.raises(logsource.LogError, match="ended without finishing .exit status 7"):
@@ -729,7 +731,7 @@ def test_unusable_settings_in_an_own_logs_config_are_ignored_and_noted(live_run,
     # rate, a gain file that is a number, no payload, an unknown controller), when it
     # replays, then it replays as with no /config at all (the command-line defaults),
     # with a note for each unusable setting, never a traceback.
-    from companion.replay import replay
+    from companion.apps.replay import replay
     src = live_run / "companion_lpv.mcap"
     bad = {"control_hz": 0, "gains": 5, "payload_kg": None, "controller": "foo"}
     notes_for = {}
@@ -772,7 +774,7 @@ def test_detection_is_reported_once_across_a_gap(live_run, tmp_path):
     # cut out two seconds after the detection (a gap: the state re-initialises keeping
     # the fault estimate and the detection), when it replays, then the summary holds
     # the gap and still one detection, at the time of the uncut log's.
-    from companion.replay import replay
+    from companion.apps.replay import replay
     src = live_run / "companion_lpv.mcap"
     s0, _ = replay(src, _args(src, tmp_path / "a"))
     assert len(s0["detections"]) == 1 and s0["gaps"] == []
@@ -820,9 +822,9 @@ def test_log_that_is_one_of_the_outputs_is_refused(live_run, tmp_path):
 def test_exported_tlog_clock_wraps_as_an_autopilots(tmp_path):
     # Given a SITL log running past 71.6 minutes (SERVO_OUTPUT_RAW's uint32 time_usec),
     # when it is exported, then the export succeeds and the field wraps modulo 2^32.
-    from companion.mcaplog import McapLog
+    from companion.logs.mcaplog import McapLog
     from pymavlink import mavutil
-    from sitl.tlog_export import export_tlog
+    from sitl.tools.tlog_export import export_tlog
     src = tmp_path / "sitl.mcap"
     log = McapLog(src)
     t0 = 4294.0
@@ -849,7 +851,7 @@ def test_hand_over_pipes_are_grown_where_the_system_allows():
     fcntl = pytest.importorskip("fcntl")
     if not hasattr(fcntl, "F_GETPIPE_SZ"):
         pytest.skip("no F_GETPIPE_SZ here")
-    from companion import replay as rp
+    from companion.apps import replay as rp
     with open("/proc/sys/fs/pipe-max-size") as fh:
         if int(fh.read()) < rp._PIPE_BYTES:
             pytest.skip("pipe-max-size below 1 MiB here")
@@ -867,8 +869,8 @@ def test_pending_steps_come_back_bit_for_bit():
     """The estimate-only steps kept for a re-run (replay's `_Pending`, packed floats)
     come back as the Measurement, interval and input that went in: NaN where nothing was
     measured or the input is unknown, and the extremes of float64."""
-    from companion.control import Measurement
-    from companion.replay import _Pending
+    from companion.core.control import Measurement
+    from companion.apps.replay import _Pending
     rng = np.random.default_rng(5)
     steps = []
     for k in range(300):

@@ -1,4 +1,4 @@
-"""Scenario files (sitl.scenario_config): the shipped files load, the schedule behaves
+"""Scenario files (sitl.sim.scenario_config): the shipped files load, the schedule behaves
 at its boundaries, and bad files are refused with a message naming the key."""
 import math
 import re
@@ -6,9 +6,9 @@ import re
 import numpy as np
 import pytest
 
-from companion.config import STATE_NAMES, ConfigError, load_airframe
-from sitl import plant
-from sitl.scenario_config import (SCENARIO_DIR, announcements, events, load_scenario,
+from companion.core.config import STATE_NAMES, ConfigError, load_airframe
+from sitl.sim import plant
+from sitl.sim.scenario_config import (SCENARIO_DIR, announcements, events, load_scenario,
                                   reference_at, truth_at, voltage_at)
 
 DRAIN = SCENARIO_DIR / "scenario3_drain.toml"
@@ -207,7 +207,7 @@ def test_rejoin_setpoint_starts_at_the_vehicle_and_ends_on_the_mission():
     """The cubic Hermite offset: at the start the setpoint is where the vehicle is and
     moves as it moves; at the end it is the mission's reference, at rest relative to it;
     its velocity is the derivative of its position (checked by differences)."""
-    from companion.mission import rejoin_duration, rejoin_setpoint, wrap_angle
+    from companion.core.mission import rejoin_duration, rejoin_setpoint, wrap_angle
     ref_p, ref_v, ref_yaw = np.array([1.0, 1.0, 1.5]), np.array([0.2, 0.0, 0.0]), 0.3
     p0, v0 = np.array([-0.5, 3.2, 1.6]), np.array([-1.5, 2.3, -0.2])
 
@@ -235,12 +235,12 @@ def test_rejoin_setpoint_starts_at_the_vehicle_and_ends_on_the_mission():
         np.testing.assert_allclose((b - a) / (2 * h), rejoin_setpoint(ref_at(t), start, t)[1],
                                    atol=1e-5)
     # The start's deceleration is 4 |dv| / T (h10''(0) = -4 / T), within the bound.
-    from companion.mission import REJOIN_ACC_M_S2
+    from companion.core.mission import REJOIN_ACC_M_S2
     assert 4.0 * np.linalg.norm(v0 - ref_v) / dur <= REJOIN_ACC_M_S2 + 1e-12
 
 
 def test_wrap_angle():
-    from companion.mission import wrap_angle
+    from companion.core.mission import wrap_angle
     for a in (-7.0, -math.pi, -1.0, 0.0, 3.0, math.pi, 10.0):
         w = wrap_angle(a)
         assert -math.pi <= w < math.pi and math.isclose(math.cos(w), math.cos(a), abs_tol=1e-12)

@@ -8,9 +8,9 @@ import sys
 
 import pytest
 
-from companion.gainfile import load_gains
-from sitl import runner
-from sitl.scenario_config import load_scenario
+from companion.core.gainfile import load_gains
+from sitl.sim import runner
+from sitl.sim.scenario_config import load_scenario
 from conftest import ROOT
 
 CONTROLLERS = ("baseline", "voltage-comp", "lpv", "oracle")

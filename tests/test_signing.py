@@ -1,4 +1,4 @@
-"""MAVLink 2 signing (companion.signing, `--signing-key` on `lpvftc sitl` and
+"""MAVLink 2 signing (companion.link.signing, `--signing-key` on `lpvftc sitl` and
 `lpvftc companion`).
 
 Pure parts against independent references (the key file rules, the spec's timestamp
@@ -29,11 +29,11 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
-from companion import signing  # noqa: E402
-from companion.config import ConfigError  # noqa: E402
-from companion.mcaplog import read_messages  # noqa: E402
+from companion.link import signing  # noqa: E402
+from companion.core.config import ConfigError  # noqa: E402
+from companion.logs.mcaplog import read_messages  # noqa: E402
 from conftest import ROOT  # noqa: E402
-from sitl.udp_run import free_udp_port  # noqa: E402
+from sitl.sim.udp_run import free_udp_port  # noqa: E402
 
 PY = sys.executable
 GAINS2 = ROOT / "gains" / "scenario2.json"

@@ -28,11 +28,11 @@ import scipy.sparse as sp
 from filterpy.kalman import predict as kf_predict, update as kf_update
 from filterpy.kalman import predict_steadystate, update_steadystate
 
-from companion import allocation, estimator, model, scheduling, state_estimator, voltage
-from companion.control import (ControllerState, Measurement, OracleTruth, Setpoint, StepOutput,
+from companion.core import allocation, estimator, model, scheduling, state_estimator, voltage
+from companion.core.control import (ControllerState, Measurement, OracleTruth, Setpoint, StepOutput,
                                control_step, estimate_step, initial_state, make_params)
-from companion.mcaplog import CHANNEL, MESSAGE, McapLog, json_loads, read_messages, scan
-from companion.model import IPSI, N_INTEGRALS, TRACKED
+from companion.logs.mcaplog import CHANNEL, MESSAGE, McapLog, json_loads, read_messages, scan
+from companion.core.model import IPSI, N_INTEGRALS, TRACKED
 
 TOL = 1e-10
 DT = 0.01
@@ -119,7 +119,7 @@ def ref_divergence(p, s, residual):
 
 def ref_estimator_update(p, s, x_hat, y, u, x_prev, eff_v, mass_kg, use_vertical,
                          sliding=True, dt_s=None):
-    """The estimator step of companion/estimator.py in plain numpy, 12-row B included.
+    """The estimator step of companion/core/estimator.py in plain numpy, 12-row B included.
     `s` may be the fast form's state (the chains start from the same initial state)."""
     s = estimator.EstimatorState(**ref_est_view(s))
     t = p.tuning
@@ -180,7 +180,7 @@ def ref_mass_estimate(s, lo, hi):
 
 
 def ref_kf_step(p: state_estimator.KFParams, x, P, B, u, y, dt_s=None):
-    """The Kalman filter of companion/state_estimator.py through filterpy."""
+    """The Kalman filter of companion/core/state_estimator.py through filterpy."""
     if dt_s is None and not np.isnan(y).any():
         x = predict_steadystate(x, F=p.F, u=u, B=p.Gd @ B) + p.g_d
         return update_steadystate(x, y, p.K_ss, np.eye(12)), p.P_ss
@@ -246,7 +246,7 @@ def _wrap(a):
 
 
 def ref_control_step(s, meas, sp_, p, dt_s, oracle=None, u_applied=None):
-    """companion.control.control_step in plain numpy on the references above."""
+    """companion.core.control.control_step in plain numpy on the references above."""
     a = p.af.airframe
     cfg = p.cfg
     kind = p.kind
@@ -408,7 +408,7 @@ def test_input_rows_and_input_accel_are_the_full_products(airframe_cfg, controll
     # Given random masses, effectiveness and commands, the 4-row B equals the rows
     # DYNAMIC_ROWS of input_matrix, and the step's B u on floats equals input_matrix @ u
     # there (and input_matrix @ u is zero on the other rows).
-    from companion.control import _input_accel
+    from companion.core.control import _input_accel
     af = airframe_cfg.airframe
     d = make_params("lpv", airframe_cfg, controller_cfg, lqr_gains(2), DT, 1.6).derived
     rows = list(model.DYNAMIC_ROWS)
@@ -449,7 +449,7 @@ def test_kalman_steady_step_is_filterpy(airframe_cfg, controller_cfg):
 
 def test_weights_and_interpolation_are_explicit_products_and_sums(airframe_cfg, controller_cfg,
                                                                  lqr_gains):
-    from companion.control import _weights_fast
+    from companion.core.control import _weights_fast
     rng = np.random.default_rng(SEED + 2)
     for n in (1, 2, 3):
         gains = lqr_gains(n)
@@ -684,7 +684,7 @@ def test_plausibility_screen_is_the_elementwise_test(airframe_cfg, controller_cf
     # Given measurements at and around the plausibility limits (every state near its
     # limit, all well inside, one on a limit, one just beyond, NaN, +-inf), when a step
     # runs, then the fields refused and everything else are those of the plain step.
-    from companion.control import MEAS_LIMIT
+    from companion.core.control import MEAS_LIMIT
     p = make_params("lpv", airframe_cfg, controller_cfg, lqr_gains(2), DT, 1.4)
     hover = np.zeros(12)
     hover[4] = 1.0
@@ -770,7 +770,7 @@ def _write_log(path, flush_s):
         log.close()
         return path.read_bytes()
     from mcap.writer import CompressionType, Writer
-    from companion.mcaplog import _jsonable
+    from companion.logs.mcaplog import _jsonable
     with path.open("wb") as fh:
         w = Writer(fh, compression=CompressionType.NONE, chunk_size=4096)
         w.start(profile="lpvftc", library="test")
@@ -887,7 +887,7 @@ def test_mcap_scan_vouches_only_for_exact_lengths(tmp_path):
 
 
 def test_replay_nan_to_num_is_numpys():
-    from companion.replay import _nan_to_num
+    from companion.apps.replay import _nan_to_num
     for v in (0.0, -0.0, 1.5, -2.0, math.nan, math.inf, -math.inf, 1e308):
         assert _nan_to_num(v) == float(np.nan_to_num(v))
     assert json.dumps(_nan_to_num(-0.0)) == json.dumps(float(np.nan_to_num(-0.0)))

@@ -1,4 +1,4 @@
-"""The Kalman filter's offline parts (companion/state_estimator.py) against independent
+"""The Kalman filter's offline parts (companion/core/state_estimator.py) against independent
 references: scipy's matrix exponential (Van Loan) and discrete Riccati solver, and the
 scalar random walk's closed-form steady state. The companion computes them with numpy
 only (a start-up without scipy); these tests are what ties them to scipy's."""
@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from companion import model, state_estimator
-from companion.config import (ConfigError, DEFAULT_AIRFRAME, DEFAULT_CONTROLLER, load_airframe,
+from companion.core import model, state_estimator
+from companion.core.config import (ConfigError, DEFAULT_AIRFRAME, DEFAULT_CONTROLLER, load_airframe,
                               load_controller)
 
 AF = load_airframe(DEFAULT_AIRFRAME).airframe

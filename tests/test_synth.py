@@ -22,9 +22,9 @@ import scipy.linalg
 from hypothesis import given, settings, strategies as st
 
 import gains
-from companion import certificate, model, scheduling
-from companion.config import STATE_NAMES, load_airframe, load_design
-from companion.gainfile import parse_document
+from companion.core import certificate, model, scheduling
+from companion.core.config import STATE_NAMES, load_airframe, load_design
+from companion.core.gainfile import parse_document
 from gains import synth
 
 DESIGN_DIR = Path(gains.__file__).resolve().parent / "config"

@@ -1,4 +1,4 @@
-"""MAVLink over UDP parsed one datagram at a time (companion.udpframing), on a real
+"""MAVLink over UDP parsed one datagram at a time (companion.link.framing), on a real
 loopback socket with a real pymavlink connection: what is left of a broken datagram
 never swallows the next one, and oversized datagrams are dropped whole."""
 from __future__ import annotations
@@ -11,8 +11,8 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
-from companion import udpframing  # noqa: E402
-from sitl.udp_run import free_udp_port  # noqa: E402
+from companion.link import framing as udpframing  # noqa: E402
+from sitl.sim.udp_run import free_udp_port  # noqa: E402
 
 
 def attitude(ms: int) -> bytes:

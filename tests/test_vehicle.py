@@ -1,7 +1,7 @@
-"""`lpvftc sitl` (sitl.vehicle): the pure pieces against independent references, and the
+"""`lpvftc sitl` (sitl.vehicle.app): the pure pieces against independent references, and the
 vehicle process over real UDP sockets on 127.0.0.1 with pymavlink on both ends.
 
-Every socket test starts `python -m sitl.vehicle` with a short --duration, talks to it as
+Every socket test starts `python -m sitl.vehicle.app` with a short --duration, talks to it as
 a companion would (system 1, component 191, HEARTBEAT first) and bounds every loop by a
 wall-clock deadline.
 """
@@ -18,15 +18,15 @@ import time
 import numpy as np
 import pytest
 
-from sitl import vehicle  # sets MAVLINK20 before pymavlink.mavutil is imported
+from sitl.vehicle import app as vehicle  # sets MAVLINK20 before pymavlink.mavutil is imported
 from pymavlink import mavutil  # noqa: E402
 
-from companion.config import load_airframe
-from companion.frames import paper_state_from_ned
-from companion.mcaplog import read_messages
+from companion.core.config import load_airframe
+from companion.link.frames import paper_state_from_ned
+from companion.logs.mcaplog import read_messages
 from conftest import ROOT
-from sitl import plant
-from sitl.scenario_config import load_scenario, truth_at
+from sitl.sim import plant
+from sitl.sim.scenario_config import load_scenario, truth_at
 
 AF = load_airframe()
 PWM_MAX = AF.airframe.pwm_max
@@ -113,7 +113,7 @@ def test_payload_announcement_window():
 
 
 def test_voltage_noise_matches_the_in_process_runner():
-    from sitl import runner
+    from sitl.sim import runner
     assert vehicle.VOLTAGE_NOISE_STD_V == runner.VOLTAGE_NOISE_STD_V
 
 
@@ -224,7 +224,7 @@ class Sitl:
         self.gcs_port = free_port()
         self.log = tmp_path / f"sitl_{self.port}.mcap"
         self.out = (tmp_path / f"sitl_{self.port}.out").open("w")
-        cmd = [sys.executable, "-m", "sitl.vehicle", "--listen",
+        cmd = [sys.executable, "-m", "sitl.vehicle.app", "--listen",
                f"udpin:127.0.0.1:{self.port}",
                "--gcs", f"udpout:127.0.0.1:{self.gcs_port}" if gcs else "none",
                "--log", str(self.log), *args]

@@ -1,6 +1,6 @@
 """A ground station's tlog of a SITL flight, from the SITL's own MCAP log.
 
-    python -m sitl.tlog_export SITL_MCAP OUT.tlog [--repeat N]
+    python -m sitl.tools.tlog_export SITL_MCAP OUT.tlog [--repeat N]
 
 What a ground station listening to an ArduPilot-like vehicle at 100 Hz would record:
 each tlog record is [8-byte big-endian Unix time, us][MAVLink 2 frame], the frames
@@ -28,10 +28,10 @@ import struct
 import sys
 from pathlib import Path
 
-from companion.config import ConfigError
-from companion.frames import ned_from_paper_state
-from companion.logsource import UINT16_MAX, battery_voltages_mv
-from companion.mcaplog import read_messages
+from companion.core.config import ConfigError
+from companion.link.frames import ned_from_paper_state
+from companion.logs.source import UINT16_MAX, battery_voltages_mv
+from companion.logs.mcaplog import read_messages
 
 T0_UNIX_S = 1_700_000_000.0       # the tlog clock at the first step
 GCS_ID = (255, 190)
@@ -120,7 +120,7 @@ def export_tlog(sitl_mcap: Path, out: Path, repeat: int = 1) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m sitl.tlog_export",
+    ap = argparse.ArgumentParser(prog="python -m sitl.tools.tlog_export",
                                  description=__doc__.split("\n\n")[0])
     ap.add_argument("sitl_mcap", type=Path)
     ap.add_argument("out", type=Path)

@@ -2,7 +2,7 @@
 processes on loopback UDP (lockstep), then the same metrics as in process, computed
 from the two MCAP logs (the vehicle's ground truth and the companion's estimates).
 
-Blackouts: sitl.netem drops everything in windows of *wall* time since the proxy
+Blackouts: sitl.tools.netem drops everything in windows of *wall* time since the proxy
 started. In real time (speed given) that is the flight's time line give or take the
 start-up of the processes. In lockstep it is not: the sim runs several times faster
 than real time while answered, and during a blackout each step waits
@@ -25,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.config import load_airframe
-from companion.mcaplog import read_messages
+from companion.core.config import load_airframe
+from companion.logs.mcaplog import read_messages
 from . import runner
 
 RUN_TIMEOUT_S = 900.0
@@ -45,7 +45,7 @@ def run_udp(sc, scenario_arg: str, controller: str, seed: int, out: Path, gains_
             ) -> tuple[runner.RunLog, dict]:
     """Fly one controller over UDP; returns (RunLog, info with paths and wall time).
 
-    link: arguments for `sitl.netem` (loss, jitter, wall-time blackouts) to put a lossy
+    link: arguments for `sitl.tools.netem` (loss, jitter, wall-time blackouts) to put a lossy
     proxy between the two processes; speed: real time at that factor instead of
     lockstep; blackouts: "T0:DURATION" windows of sim time in which the vehicle's
     companion link is dead (`lpvftc sitl --link-blackout`); companion_args: more
@@ -56,7 +56,7 @@ def run_udp(sc, scenario_arg: str, controller: str, seed: int, out: Path, gains_
     if link:
         comp_port = free_udp_port()
         with open(out / f"netem_{controller}.json", "w") as counts:
-            proxy = subprocess.Popen([sys.executable, "-m", "sitl.netem", "--listen",
+            proxy = subprocess.Popen([sys.executable, "-m", "sitl.tools.netem", "--listen",
                                       f"127.0.0.1:{comp_port}", "--to", f"127.0.0.1:{port}",
                                       "--seed", str(seed), *link],
                                      stdout=counts, stderr=subprocess.DEVNULL)

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-PACKAGE_DIR = Path(__file__).resolve().parent
+PACKAGE_DIR = Path(__file__).resolve().parent.parent
 DEFAULT_AIRFRAME = PACKAGE_DIR / "config" / "airframe.toml"
 DEFAULT_CONTROLLER = PACKAGE_DIR / "config" / "controller.toml"
 

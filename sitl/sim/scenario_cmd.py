@@ -16,15 +16,15 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.config import (ConfigError, DEFAULT_AIRFRAME, DEFAULT_CONTROLLER,
+from companion.core.config import (ConfigError, DEFAULT_AIRFRAME, DEFAULT_CONTROLLER,
                               load_airframe, load_controller)
-from companion.control import CONTROLLERS
-from companion.certificate import flight_check
+from companion.core.control import CONTROLLERS
+from companion.core.certificate import flight_check
 from . import runner
 from .scenario_config import load_scenario
 
 ALL = ("baseline", "voltage-comp", "lpv", "oracle")
-GAINS_DIR = Path(__file__).resolve().parent.parent / "gains"
+GAINS_DIR = Path(__file__).resolve().parents[2] / "gains"
 
 
 def parse_controllers(text: str) -> list[str]:
@@ -130,7 +130,7 @@ def main(argv: list[str]) -> int:
     if args.blackout:
         if args.transport != "udp":
             raise ConfigError("--blackout needs --transport udp")
-        from .vehicle import parse_blackout     # ConfigError on a malformed window
+        from sitl.vehicle.app import parse_blackout     # ConfigError on a malformed window
         for b in args.blackout:
             parse_blackout(b)
     sc, af, ctrl, gains, gains_path = _load(args)   # validate before forking

@@ -19,7 +19,7 @@ signed (signed frames while signing is off).
 
 Sessions (the shell: sockets, a child process, wall clock):
     `fuzz_companion(...)`: plays the vehicle (HEARTBEAT, LOCAL_POSITION_NED, BATTERY_STATUS,
-        SYS_STATUS, ATTITUDE per 10 ms step, as sitl/vehicle.py does), interleaved with
+        SYS_STATUS, ATTITUDE per 10 ms step, as sitl/vehicle/app.py does), interleaved with
         hostile datagrams, one step at a time (it waits up to STEP_WAIT_S for the
         command answering each step). Checks every SET_ACTUATOR_CONTROL_TARGET: finite,
         controls[0..3] in [0, 1], controls[4..7] = 0, addressed to the vehicle (1, 1).
@@ -55,13 +55,13 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
-from companion.config import DEFAULT_AIRFRAME, load_airframe  # noqa: E402
-from companion.frames import ned_from_paper_state, paper_state_from_ned  # noqa: E402
-from companion.mcaplog import read_messages  # noqa: E402
-from companion.mission import load_mission, reference_at  # noqa: E402
-from companion.udpframing import MAX_DATAGRAM_BYTES  # noqa: E402
+from companion.core.config import DEFAULT_AIRFRAME, load_airframe  # noqa: E402
+from companion.link.frames import ned_from_paper_state, paper_state_from_ned  # noqa: E402
+from companion.logs.mcaplog import read_messages  # noqa: E402
+from companion.core.mission import load_mission, reference_at  # noqa: E402
+from companion.link.framing import MAX_DATAGRAM_BYTES  # noqa: E402
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 LOOPBACK = "127.0.0.1"
 GAINS = ROOT / "gains" / "scenario2.json"
 SCENARIO = ROOT / "sitl" / "scenarios" / "scenario2.toml"
@@ -887,7 +887,7 @@ def stabiliser_controls(x12, af, mass_kg: float, z_target_m: float) -> list[floa
     """The harness's own genuine commands for the vehicle fuzz: level, hold altitude,
     from the telemetry (paper frame): the vehicle's fallback law with a fixed hover
     collective. Normalised to [0, 1]."""
-    from .vehicle import fallback_pwm
+    from sitl.vehicle.app import fallback_pwm
     x = np.nan_to_num(np.asarray(x12, dtype=float))
     pwm = fallback_pwm(x, af.hover_pwm(mass_kg), z_target_m, af)
     return [float(u) for u in np.clip(pwm / af.pwm_max, 0.0, 1.0)] + [0.0] * 4

@@ -16,10 +16,10 @@ z up) and SI units. Sections:
     [[waypoint]] one or more, increasing t_s: pos_m, yaw_rad; the reference is the
                  piecewise-linear interpolation, held before the first and after the last
 
-Every key is required and range-checked (companion.config.spec / load_table); a bad,
+Every key is required and range-checked (companion.core.config.spec / load_table); a bad,
 unknown or missing key raises ConfigError naming the file, the key, its unit and range.
 
-Schedule functions (all pure): `truth_at(sc, t)` -> sitl.plant.Truth, `voltage_at`,
+Schedule functions (all pure): `truth_at(sc, t)` -> sitl.sim.plant.Truth, `voltage_at`,
 `reference_at(sc, t)` -> (pos_m (3,), vel_m_s (3,), yaw_rad), `announcements(sc, t0, t1)`,
 `events(sc)`. Events take effect "from t_s on": at t == t_s the new value holds.
 """
@@ -30,14 +30,14 @@ from pathlib import Path
 
 import numpy as np
 
-from companion import mission
-from companion.mission import Waypoint
-from companion.config import (STATE_NAMES, ConfigError, config_hash, load_table, read_toml,
+from companion.core import mission
+from companion.core.mission import Waypoint
+from companion.core.config import (STATE_NAMES, ConfigError, config_hash, load_table, read_toml,
                               spec)
 
 from .plant import Truth
 
-SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
+SCENARIO_DIR = Path(__file__).resolve().parents[1] / "scenarios"
 MAX_DURATION_S = 3600.0
 _SECTIONS_REQUIRED = ("scenario", "noise", "battery", "waypoint")
 _SECTIONS_OPTIONAL = ("fault", "payload")
@@ -110,7 +110,7 @@ class Scenario(ScenarioHeader):
     payloads: tuple[PayloadEvent, ...]
     waypoints: tuple[Waypoint, ...]
     source: str     # file it was loaded from
-    hash: str       # companion.config.config_hash of the parsed file
+    hash: str       # companion.core.config.config_hash of the parsed file
 
     @property
     def n_sub(self) -> int:
@@ -240,7 +240,7 @@ def truth_at(sc: Scenario, t: float) -> Truth:
 
 def reference_at(sc: Scenario, t: float):
     """Reference at time t (s): (pos_m (3,), vel_m_s (3,), yaw_rad), paper frame; the
-    companion's own `companion.mission.reference_at` over the scenario's waypoints."""
+    companion's own `companion.core.mission.reference_at` over the scenario's waypoints."""
     return mission.reference_at(sc.waypoints, t)
 
 

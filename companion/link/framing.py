@@ -3,7 +3,7 @@
 Over UDP a MAVLink frame never spans two datagrams. pymavlink's parser, written for byte
 streams, keeps what is left of a datagram in its buffer and joins it to the next one: a
 truncated frame, or garbage ending in something that looks like a header, then swallows
-the valid frames of the datagrams after it (found by the wire fuzzer, sitl/fuzz.py: a
+the valid frames of the datagrams after it (found by the wire fuzzer, sitl/tools/fuzz.py: a
 bare 10-byte header before each step lost 17 of 20 ATTITUDE). `align_datagrams(conn)` makes a pymavlink UDP
 connection parse each datagram on its own:
 

@@ -3,7 +3,7 @@ loss, delay with jitter (which reorders packets), duplicates and blackouts, in b
 directions, from a seeded generator. Bounded: it exits after --max-s wall seconds or
 when nothing has passed for --idle-s.
 
-    python -m sitl.netem --listen 127.0.0.1:A --to 127.0.0.1:B --loss 0.1 --jitter-ms 20
+    python -m sitl.tools.netem --listen 127.0.0.1:A --to 127.0.0.1:B --loss 0.1 --jitter-ms 20
 
 The companion connects to A (udpout), the vehicle listens on B (udpin). Counts of what
 it did go to stdout as one JSON line at exit.
@@ -109,7 +109,7 @@ def run(listen: tuple[str, int], to: tuple[str, int], imp: Impairment, seed: int
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m sitl.netem", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m sitl.tools.netem", description=__doc__.split("\n\n")[0])
     ap.add_argument("--listen", type=_addr, required=True, help="127.0.0.1:PORT for the companion")
     ap.add_argument("--to", type=_addr, required=True, help="127.0.0.1:PORT of the vehicle")
     ap.add_argument("--loss", type=float, default=0.0)

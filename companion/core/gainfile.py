@@ -277,5 +277,5 @@ def load_gains(path) -> GainSet:
 
 def shipped_gain_files() -> list[Path]:
     """The *.json gain files in the installed `gains` package folder (without importing it)."""
-    folder = Path(__file__).resolve().parent.parent / "gains"
+    folder = Path(__file__).resolve().parents[2] / "gains"
     return sorted(folder.glob("*.json"))

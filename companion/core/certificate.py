@@ -1,6 +1,6 @@
 """The certificate of a gain file, re-checked with numpy (and the companion's own model).
 
-Input: a gain file (format "lpvftc-gains/1", `companion.gainfile`) or its parsed document.
+Input: a gain file (format "lpvftc-gains/1", `companion.core.gainfile`) or its parsed document.
 Output: one `Row` per check (check name, pass/fail, worst value, section) in a `Report`;
 `Report.ok` when all hold, `Report.reason` a one-line account of what failed. Nothing here
 imports cvxpy, gains/ or sitl/, so the companion runs it at start-up and `lpvftc verify`
@@ -31,8 +31,8 @@ is the thin shell that reads the files.
 
 Example, at the companion's start-up (GainFileError is a ConfigError):
 
-    from companion.certificate import certify_file
-    from companion.config import ConfigError
+    from .certificate import certify_file
+    from .config import ConfigError
 
     report = certify_file("gains/scenario2.json")   # raises GainFileError if unreadable
     if not report.ok and not force_gains:

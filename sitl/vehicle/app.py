@@ -3,7 +3,7 @@
 The companion talks to this process as it would to an autopilot: it receives noisy
 telemetry and sends per-motor commands. The truth (faults, mass, voltage) stays here.
 
-State: the plant state s (16,) of `sitl.plant` (paper frame, SI units), the held motor
+State: the plant state s (16,) of `sitl.sim.plant` (paper frame, SI units), the held motor
     command (PWM, [0, pwm_max]), the offboard-loss failsafe mode and the counters.
 Inputs (wire): SET_ACTUATOR_CONTROL_TARGET (motors 1..4 as controls[0..3], normalized
     to [0, 1]: PWM = controls[i] * pwm_max), TIMESYNC requests, HEARTBEAT; on the
@@ -25,7 +25,7 @@ Parameters: the scenario (sitl/scenarios/*.toml), the airframe (companion/config
     airframe.toml), and the options of `build_parser`.
 
 Frames: the measurement is taken in the paper frame (plant.measure) and converted once,
-by companion.frames.ned_from_paper_state. Unmeasured states go out as NaN.
+by companion.link.frames.ned_from_paper_state. Unmeasured states go out as NaN.
 
 Clocks: with --lockstep the plant waits for the command answering each step (matched
 by time_usec == 1000 * time_boot_ms of the step) for at most --lockstep-timeout wall
@@ -57,7 +57,7 @@ sign of life), as if the radio were out; the GCS link is not affected. In lockst
 blacked-out steps are paced at real time (one control period of wall time each,
 instead of waiting for a command that cannot come), so the companion sees the gap in
 wall time as in flight and its stale-telemetry timeout (wall time) acts as it would;
-the blackout itself falls on the same steps in every run (sitl.netem's blackouts are
+the blackout itself falls on the same steps in every run (sitl.tools.netem's blackouts are
 in wall time since the proxy started, which in lockstep falls on arbitrary sim times).
 
 Offboard-loss failsafe (armed by the first valid command, as PX4 arms its offboard-loss
@@ -69,7 +69,7 @@ loop tilts it further every period; with no valid command for --offboard-timeout
 (0.5) the failsafe proper: the same law descending at 0.3 m/s, then disarm on the
 ground. A valid command while still armed leaves either.
 
-Signing (--signing-key FILE, see companion.signing): every packet sent on both links is
+Signing (--signing-key FILE, see companion.link.signing): every packet sent on both links is
 signed (one random link id per process, timestamps from the wall clock); every message
 received on either link that is unsigned, wrongly signed, replayed or too far in the
 future is dropped before it is looked at (it does not count as a sign of life either),
@@ -82,7 +82,7 @@ validation), `fallback_pwm` (the autopilot's fallback controller). The rest is t
 sockets, clocks, signals and the MCAP log (topics /truth, /measurement, /events, /stats,
 log time = sim time). Rejections (invalid commands by reason, bad data per link,
 signing by kind and link) are counted; a stderr status line lists them all at most
-every 10 s while there are new ones, and again at exit (`companion.signing.
+every 10 s while there are new ones, and again at exit (`companion.link.signing.
 StatusReporter`), with one /events record per group with new rejections; /stats holds
 them at exit as "rejections" {group: {kind: n}}.
 """
@@ -110,23 +110,23 @@ from pymavlink import mavutil  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from companion.config import (DEFAULT_AIRFRAME, N_MOTORS, N_STATES, Airframe,  # noqa: E402
+from companion.core.config import (DEFAULT_AIRFRAME, N_MOTORS, N_STATES, Airframe,  # noqa: E402
                               AirframeConfig, ConfigError, load_airframe)
-from companion.frames import ned_from_paper_state  # noqa: E402
-from companion.mcaplog import McapLog  # noqa: E402
-from companion.model import mixer  # noqa: E402
-from companion.udpframing import align_datagrams  # noqa: E402
-from companion.signing import (SETUP_SIGNING_ID, StatusReporter,  # noqa: E402
+from companion.link.frames import ned_from_paper_state  # noqa: E402
+from companion.logs.mcaplog import McapLog  # noqa: E402
+from companion.core.model import mixer  # noqa: E402
+from companion.link.framing import align_datagrams  # noqa: E402
+from companion.link.signing import (SETUP_SIGNING_ID, StatusReporter,  # noqa: E402
                                guard_connection, load_key, new_link_id)
 
-from . import plant  # noqa: E402
-from .scenario_config import (Scenario, announcements, events, load_scenario,  # noqa: E402
+from sitl.sim import plant  # noqa: E402
+from sitl.sim.scenario_config import (Scenario, announcements, events, load_scenario,  # noqa: E402
                               reference_at, truth_at)
 
 PROG = "lpvftc sitl"
 SYSTEM_ID = 1                     # the vehicle's MAVLink system id
 COMPONENT_ID = 1                  # MAV_COMP_ID_AUTOPILOT1
-VOLTAGE_NOISE_STD_V = 0.02        # V, as sitl.runner.VOLTAGE_NOISE_STD_V (a test pins it)
+VOLTAGE_NOISE_STD_V = 0.02        # V, as sitl.sim.runner.VOLTAGE_NOISE_STD_V (a test pins it)
 BATTERY_HZ = 10                   # BATTERY_STATUS and SYS_STATUS rate, sim time
 SLOW_HZ = 1                       # HEARTBEAT and SYSTEM_TIME rate, sim time
 PAYLOAD_REPEATS = 4               # a payload announcement is sent 1 + 4 times
@@ -210,7 +210,7 @@ def payload_announcements(sc: Scenario, k: int, airframe_mass_kg: float) -> tupl
 
     An announced payload event with t_{k-1} < t_s <= t_k is sent at step k and again at
     the next PAYLOAD_REPEATS steps, so step k sends the events in (t_{k-5}, t_k]. As in
-    sitl.runner, nothing is announced at k = 0 (the start mass is announced_mass_kg,
+    sitl.sim.runner, nothing is announced at k = 0 (the start mass is announced_mass_kg,
     known in advance), hence the lower bound is clipped at 0.
     """
     if k <= 0:

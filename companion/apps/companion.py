@@ -46,19 +46,19 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import (ConfigError, DEFAULT_AIRFRAME, DEFAULT_CONTROLLER, load_airframe,
+from companion.core.config import (ConfigError, DEFAULT_AIRFRAME, DEFAULT_CONTROLLER, load_airframe,
                      load_controller)
-from .control import (CONTROLLERS, Setpoint, control_step, initial_state, make_params,
+from companion.core.control import (CONTROLLERS, Setpoint, control_step, initial_state, make_params,
                       preload)
-from .certificate import flight_check
-from .link import TelemetryAssembler, command_controls, sample_interval
-from .mcaplog import McapLog
-from .mission import (load_mission, reference_at, rejoin_duration, rejoin_setpoint,
+from companion.core.certificate import flight_check
+from companion.link.telemetry import TelemetryAssembler, command_controls, sample_interval
+from companion.logs.mcaplog import McapLog
+from companion.core.mission import (load_mission, reference_at, rejoin_duration, rejoin_setpoint,
                       wrap_angle)
-from .model import IPSI
-from .signing import (SETUP_SIGNING_ID, StatusReporter, guard_connection, load_key,
+from companion.core.model import IPSI
+from companion.link.signing import (SETUP_SIGNING_ID, StatusReporter, guard_connection, load_key,
                       new_link_id, summary)
-from .udpframing import align_datagrams
+from companion.link.framing import align_datagrams
 
 COMPONENT_ID = 191          # MAV_COMP_ID_ONBOARD_COMPUTER
 STATUS_CHECK_S = 0.25       # wall s between checks of the status line

@@ -3,24 +3,24 @@
 This is the "truth" side of the simulation: the controller never imports it.
 
 State s (16,), float64, paper frame (x north, y west, z up; body forward-left-up):
-    s[0:12]  the 12 states of `companion.config.STATE_NAMES`
+    s[0:12]  the 12 states of `companion.core.config.STATE_NAMES`
              [x m, vx m/s, y m, vy m/s, z m, vz m/s, phi rad, p rad/s,
               theta rad, q rad/s, psi rad, r rad/s]
              (p, q, r are the Euler-angle rates phi_dot, theta_dot, psi_dot, as in (1));
     s[12:16] the actual rotor thrusts u_1..u_4 in N, the states of the motor lags (3).
 Input u_c (4,): motor PWM commands, saturated to [0, pwm_max] inside the plant
-    (`saturate`). Motor numbering and the wrench order are those of `companion.model`:
+    (`saturate`). Motor numbering and the wrench order are those of `companion.core.model`:
     1 rear, 2 front (clockwise), 3 left, 4 right (counter-clockwise).
 Output: `measure` returns the 12 states plus Gaussian noise, NaN where not measured.
-Parameters: `companion.config.Airframe` (Table 3 plus the assumed drag K1..K6),
-    `companion.config.BatteryMap` (pack voltage -> effectiveness) and `Truth` (the true
+Parameters: `companion.core.config.Airframe` (Table 3 plus the assumed drag K1..K6),
+    `companion.core.config.BatteryMap` (pack voltage -> effectiveness) and `Truth` (the true
     per-motor fault effectiveness l_i in [0, 1], the true total mass in kg and the true
     pack voltage in V). The plant is the only place these true values are read.
 
 Equations:
     motor lag (3):  u_i_dot = omega_m (Km * eff_batt * l_i * sat(u_ci) - u_i)
                     eff_batt = BatteryMap.eff(voltage) clamped to [0, 1]
-    wrench (2):     [u_z, u_theta, u_phi, u_psi] = companion.model.mixer(af) @ [u_1..u_4]
+    wrench (2):     [u_z, u_theta, u_phi, u_psi] = companion.core.model.mixer(af) @ [u_1..u_4]
     dynamics (1):   x''     = ((sin psi sin phi + cos psi sin theta cos phi) u_z - K1 vx) / m
                     y''     = ((sin psi sin theta cos phi - cos psi sin phi) u_z - K2 vy) / m
                     z''     = (cos theta cos phi u_z - K3 vz) / m - g
@@ -45,14 +45,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.config import Airframe, BatteryMap, N_MOTORS, N_STATES
-from companion.model import mixer
+from companion.core.config import Airframe, BatteryMap, N_MOTORS, N_STATES
+from companion.core.model import mixer
 
 N_PLANT = N_STATES + N_MOTORS      # 16: the 12 states and the 4 rotor thrusts
 THRUST = slice(N_STATES, N_PLANT)  # the motor-lag states in s
 IMPACT_SPEED_M_S = 2.0             # touchdown faster than this is flagged by `impact`
 
-# Indices into s (the first 12 follow companion.model).
+# Indices into s (the first 12 follow companion.core.model).
 _IZ, _IVZ = 4, 5
 
 
@@ -88,7 +88,7 @@ class Truth:
 class PlantConstants:
     """Airframe constants as Python floats, for the float-only derivative.
 
-    mix: the 16 entries of companion.model.mixer(af), row-major (wrench order
+    mix: the 16 entries of companion.core.model.mixer(af), row-major (wrench order
     [u_z, u_theta, u_phi, u_psi], columns motors 1..4).
     """
     g: float            # m/s^2
@@ -156,7 +156,7 @@ def _rates(s, tgt, c: PlantConstants, inv_m: float) -> list:
     k4, k5, k6 = c.k_rot
     ix, iy, iz = c.inertia
     wm = c.omega_m
-    # Wrench (2) from the actual rotor thrusts, through companion.model.mixer.
+    # Wrench (2) from the actual rotor thrusts, through companion.core.model.mixer.
     u_z = m00 * t1 + m01 * t2 + m02 * t3 + m03 * t4
     u_theta = m10 * t1 + m11 * t2 + m12 * t3 + m13 * t4
     u_phi = m20 * t1 + m21 * t2 + m22 * t3 + m23 * t4

@@ -3,7 +3,7 @@ loop, and the metrics of `metrics.json`.
 
 The loop is the same as over MAVLink, without the wire: each control period the plant
 is measured (noise from a seeded Generator), the measurement and any payload
-announcement go to `companion.control.control_step`, and its command is held over the
+announcement go to `companion.core.control.control_step`, and its command is held over the
 period while the plant integrates at the physics rate. The truth (fault, mass, voltage)
 is read here only to drive the plant, to feed the `oracle` controller and to score.
 """
@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.config import STATE_NAMES, AirframeConfig, ControllerConfig
-from companion.control import (Measurement, OracleTruth, Setpoint, control_step,
+from companion.core.config import STATE_NAMES, AirframeConfig, ControllerConfig
+from companion.core.control import (Measurement, OracleTruth, Setpoint, control_step,
                                initial_state, make_params)
 from . import plant
 from .scenario_config import Scenario, announcements, reference_at, truth_at

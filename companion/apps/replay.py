@@ -2,7 +2,7 @@
 
 Input: this project's own MCAP logs (the companion's, and the SITL's: its /measurement
 and /applied, never its /truth), MAVLink telemetry logs (.tlog, MAVLink 1 or 2) or PX4
-ULog (.ulg), read by `companion.logsource` into one ordered stream. Each ATTITUDE sample
+ULog (.ulg), read by `companion.logs.source` into one ordered stream. Each ATTITUDE sample
 goes through the same `TelemetryAssembler` and the estimation part of the control step
 (`control.estimate_step`, the estimates of `control.control_step` bit for bit) as in
 the live companion, in log time (the vehicle's time_boot_ms for the sample intervals,
@@ -51,14 +51,14 @@ from typing import Iterator
 
 import numpy as np
 
-from .config import (ConfigError, DEFAULT_AIRFRAME, DEFAULT_CONTROLLER, load_airframe,
+from companion.core.config import (ConfigError, DEFAULT_AIRFRAME, DEFAULT_CONTROLLER, load_airframe,
                      load_controller)
-from .control import (CONTROLLERS, Measurement, Setpoint, control_step, estimate_step,
+from companion.core.control import (CONTROLLERS, Measurement, Setpoint, control_step, estimate_step,
                       initial_state, make_params)
-from .gainfile import load_gains, shipped_gain_files
-from .link import TelemetryAssembler, sample_interval
-from .logsource import LogError
-from .mcaplog import McapLog
+from companion.core.gainfile import load_gains, shipped_gain_files
+from companion.link.telemetry import TelemetryAssembler, sample_interval
+from companion.logs.source import LogError
+from companion.logs.mcaplog import McapLog
 
 DEFAULT_GAINS = "scenario2.json"
 GAP_S = 1.0          # no sample for longer than this is a gap (and restarts the state)
@@ -119,7 +119,7 @@ def _own_config(path: Path) -> dict:
     """The /config record of this project's companion log, or {}: looked for among the
     first messages only, decoding nothing else; a damaged file gives {} (the reader
     then reports the damage)."""
-    from .mcaplog import CHANNEL, json_loads, scan
+    from companion.logs.mcaplog import CHANNEL, json_loads, scan
     try:
         with path.open("rb") as fh:
             if fh.read(8) != b"\x89MCAP0\r\n":
@@ -519,7 +519,7 @@ def replay(log_path: Path, args, estimate_only: bool = True, reader: str = "auto
     "on" always, "off" never; the samples, and so the results, are the same. `sink`:
     where the rows go, in float64 batches (`OutputWriter`); the rows returned are then
     empty."""
-    from .logsource import open_log
+    from companion.logs.source import open_log
     own, own_notes = _own_settings(_own_config(log_path))
     controller = args.controller or own.get("controller") or "lpv"
     if controller == "oracle":

@@ -54,7 +54,7 @@ from collections import Counter
 from pathlib import Path
 from typing import Callable, Mapping, NamedTuple
 
-from .config import ConfigError
+from companion.core.config import ConfigError
 
 KEY_LEN = 32                       # bytes
 KEY_HEX_LEN = 2 * KEY_LEN          # characters

@@ -6,14 +6,14 @@ repeated, so that their ratios hold on a loaded machine; every time figure is a
 distribution (p50 = median, p99) or the median of repeated runs.
 
 Stages (`--only` picks some; all by default):
-- control_step: the companion's step in closed loop (sitl.runner, scenario 2), every
+- control_step: the companion's step in closed loop (sitl.sim.runner, scenario 2), every
   call timed, >= 10,000 steps per controller (lpv and baseline); then each part alone
   (state estimate, fault estimate, scheduling weights, gain interpolation, allocation)
   re-timed on the very inputs the step gave it in that closed loop, recorded by probes
   on the public functions the step calls.
 - loop_latency: telemetry datagram in to command datagram out over loopback UDP, against
   a real `lpvftc companion` process. The bench plays the vehicle with its own UDP socket
-  and pymavlink: the telemetry of the recorded closed-loop flight, as sitl.vehicle sends
+  and pymavlink: the telemetry of the recorded closed-loop flight, as sitl.vehicle.app sends
   it (HEARTBEAT, LOCAL_POSITION_NED, BATTERY_STATUS, SYS_STATUS, NAMED_VALUE_FLOAT,
   ATTITUDE last); the companion steps on each ATTITUDE and answers with a
   SET_ACTUATOR_CONTROL_TARGET whose time_usec = 1000 * time_boot_ms. At 100 Hz, then
@@ -22,18 +22,18 @@ Stages (`--only` picks some; all by default):
   itself sent late still gets one full period). The sample times on
   the wire advance 10 ms per sample as in the recorded flight whatever the wall rate,
   so the companion does the same work per sample as in flight, only faster.
-- sim_rtf: sim seconds per wall second of sitl.runner.run (plant at its physics rate
+- sim_rtf: sim seconds per wall second of sitl.sim.runner.run (plant at its physics rate
   plus the controller), per controller; lockstep_rtf: the vehicle's steps per wall
-  second over UDP in lockstep (sitl.udp_run), divided by the control rate.
+  second over UDP in lockstep (sitl.sim.udp_run), divided by the control rate.
 - synth: wall time of gains.synth.synthesize per design config and mode (not --quick).
 - replay: samples per second of `lpvftc replay` (its summary.json samples_per_s) and
   the log time replayed per wall second, on the real tlog in ../shared/data, on the
   companion MCAP of the lockstep run (30 s) and of a 300 s lockstep flight flown for it
   (60 s with --quick), and on a 100 Hz ground-station tlog of the 30 s flight
-  (sitl.tlog_export, repeated to 300 s); also end to end (the whole command, start-up
+  (sitl.tools.tlog_export, repeated to 300 s); also end to end (the whole command, start-up
   and outputs included: what the 200x target of the 100 Hz logs is judged on).
 - quality: scenarios 1-3, seeds 1..N, baseline, voltage-comp, lpv and oracle in process
-  (sitl.runner.metrics, as `lpvftc scenario`), over all cores: mean, std (ddof 1), min,
+  (sitl.sim.runner.metrics, as `lpvftc scenario`), over all cores: mean, std (ddof 1), min,
   max per metric, and the ratio of lpv to each peer seed by seed.
 Then each target of issue 6 is checked (pass or miss, and by how much).
 
@@ -64,15 +64,15 @@ from pathlib import Path
 
 import numpy as np
 
-from companion import allocation, control, estimator, scheduling, state_estimator
-from companion.config import (DEFAULT_AIRFRAME, DEFAULT_CONTROLLER, ConfigError,
+from companion.core import allocation, control, estimator, scheduling, state_estimator
+from companion.core.config import (DEFAULT_AIRFRAME, DEFAULT_CONTROLLER, ConfigError,
                               load_airframe, load_controller)
-from companion.gainfile import load_gains
-from companion.mcaplog import read_messages
-from . import runner
-from .scenario_config import load_scenario
+from companion.core.gainfile import load_gains
+from companion.logs.mcaplog import read_messages
+from sitl.sim import runner
+from sitl.sim.scenario_config import load_scenario
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 GAINS_DIR = ROOT / "gains"
 DESIGN_DIR = GAINS_DIR / "config"
 SCENARIO_DIR = ROOT / "sitl" / "scenarios"
@@ -271,14 +271,14 @@ def _recorded(fn, sink: list):
 
 
 def runner_step_functions() -> dict:
-    """The functions of companion.control that sitl.runner calls in its loop (today
+    """The functions of companion.core.control that sitl.sim.runner calls in its loop (today
     `control_step`; after a split of the step, its parts): every function of
-    companion.control that runner imported, but the set-up ones."""
+    companion.core.control that runner imported, but the set-up ones."""
     found = {name: obj for name, obj in vars(runner).items()
              if inspect.isfunction(obj) and obj.__module__ == control.__name__
              and name not in ("make_params", "initial_state")}
     if not found:
-        raise RuntimeError("sitl.runner calls no step function of companion.control")
+        raise RuntimeError("sitl.sim.runner calls no step function of companion.core.control")
     return found
 
 
@@ -398,7 +398,7 @@ def bench_control_step(seeds: list[int], min_part_samples: int) -> dict:
             prog.step(f"{c} seed {seed}")
     out = {"scenario": STEP_SCENARIO, "seeds": seeds, "period_us": period_us,
            "timer": "time.perf_counter_ns around each call of "
-                    + ", ".join(f"sitl.runner.{n}" for n in runner_step_functions()),
+                    + ", ".join(f"sitl.sim.runner.{n}" for n in runner_step_functions()),
            "controllers": {}}
     for c, rs in runs.items():
         ns = [t for r in rs for t in r["ns"]]
@@ -432,7 +432,7 @@ def bench_control_step(seeds: list[int], min_part_samples: int) -> dict:
             # the scheduling point each step reported.
             recorded = [((gains, af.battery, o.eff_used if o.detected
                           else np.full(4, o.eff_v), o.mass_kg), {}) for o in outs]
-            fn, via = _weights_public, "companion.scheduling.coordinates + " \
+            fn, via = _weights_public, "companion.core.scheduling.coordinates + " \
                 "weights_from_coordinates (fallback: no call of control._weights_fast seen)"
         elif not recorded:
             parts[part] = {"skipped": f"no call of {mod.__name__}.{attr} during the step"}
@@ -455,7 +455,7 @@ def bench_control_step(seeds: list[int], min_part_samples: int) -> dict:
                and np.allclose(_interpolate_gain(o.mu, gains.K, p_lpv.vertex_eff,
                                                  p_lpv.km_mix_v)[0], o.K, rtol=1e-12,
                                atol=1e-12))
-    parts["gain"] = {"via": "companion.scheduling.interpolate (K) and the wrench gain G",
+    parts["gain"] = {"via": "companion.core.scheduling.interpolate (K) and the wrench gain G",
                      "inputs": len(mus), "matches_step_K": same, **timing_stats(ns, len(mus))}
     prog.step("gain")
     # The whole step again, replayed on its recorded inputs (the same calls, in passes),
@@ -465,7 +465,7 @@ def bench_control_step(seeds: list[int], min_part_samples: int) -> dict:
         (name, fn), = fns.items()
         rec = [(a, k) for a, k, _ in steps]
         ns = _time_calls(fn, rec, min_part_samples)
-        out["controllers"]["lpv"]["replayed"] = {"via": f"sitl.runner.{name}", "inputs": len(rec),
+        out["controllers"]["lpv"]["replayed"] = {"via": f"sitl.sim.runner.{name}", "inputs": len(rec),
                                                  **timing_stats(ns, len(rec)),
                                                  "slowest_inputs": _slowest(ns, rec, outs)}
         if name == "control_step" and hasattr(control, "estimate_step"):
@@ -476,7 +476,7 @@ def bench_control_step(seeds: list[int], min_part_samples: int) -> dict:
                 parts["estimation_part"] = {"skipped": f"control.estimate_step: {exc}"}
             else:
                 parts["estimation_part"] = {
-                    "via": "companion.control.estimate_step (state, fault estimate, voltage, "
+                    "via": "companion.core.control.estimate_step (state, fault estimate, voltage, "
                            "detection; overlaps the parts above)", "inputs": len(est_rec),
                     **timing_stats(ns, len(est_rec))}
     done = [p for p in PARTS if "p50" in parts.get(p, {})]
@@ -497,7 +497,7 @@ def bench_control_step(seeds: list[int], min_part_samples: int) -> dict:
 
 class BenchVehicle:
     """The vehicle's end of the link: a UDP socket on loopback and pymavlink's MAVLink 2
-    encoder and parser (system 1, component 1, as sitl.vehicle)."""
+    encoder and parser (system 1, component 1, as sitl.vehicle.app)."""
 
     def __init__(self):
         from pymavlink.dialects.v20 import common as mavlink2
@@ -541,10 +541,10 @@ class BenchVehicle:
         return False
 
     def encode(self, tel, time_boot_ms: int, applied=None) -> list[bytes]:
-        """The datagrams of one step, in sitl.vehicle.Vehicle.send_telemetry's order;
+        """The datagrams of one step, in sitl.vehicle.app.Vehicle.send_telemetry's order;
         applied: the 8 controls of the command applied over the period that just ended
         (ACTUATOR_CONTROL_TARGET, before ATTITUDE), or None for no report."""
-        from .vehicle import INT16_MAX, PAYLOAD_NAME
+        from sitl.vehicle.app import INT16_MAX, PAYLOAD_NAME
         m, tx = self.m, self.tx
         out = [tx.local_position_ned_encode(time_boot_ms, *tel.pos_ned_m,
                                             *tel.vel_ned_m_s).pack(tx)]
@@ -670,12 +670,12 @@ class CompanionProcess:
 
 
 def _flight_telemetry(number: int, seed: int) -> list:
-    """(wire values of sitl.vehicle.telemetry, applied controls or None) of each sample
+    """(wire values of sitl.vehicle.app.telemetry, applied controls or None) of each sample
     of the lpv closed loop: the telemetry a vehicle would have sent in that flight, with
     the command that drove the motors over the period before each sample (the one the
     controller sent at the previous sample; none reported before the first)."""
-    from companion.link import command_controls
-    from .vehicle import telemetry
+    from companion.link.telemetry import command_controls
+    from sitl.vehicle.app import telemetry
     sc, af, ctrl, gains = scenario_setup(number)
     calls = []
     reps = [(runner, name, _recorded(fn, calls)) for name, fn in runner_step_functions().items()]
@@ -727,12 +727,12 @@ def companion_work(tel: list, n: int, i0: int, hold_ms: int) -> dict:
     """The companion's work per sample without the operating system's wake-up: the
     sample's datagrams are queued on an in-process pymavlink udpin connection first, then
     timed from the first recv_match to the end of the command's send, through the same
-    calls as companion.app (recv_match, TelemetryAssembler, mission reference,
+    calls as companion.apps.companion (recv_match, TelemetryAssembler, mission reference,
     control_step, command_controls, set_actuator_control_target_send)."""
     from pymavlink import mavutil
-    from companion.link import TelemetryAssembler, command_controls
-    from companion.mission import load_mission, reference_at
-    from .udp_run import free_udp_port
+    from companion.link.telemetry import TelemetryAssembler, command_controls
+    from companion.core.mission import load_mission, reference_at
+    from sitl.sim.udp_run import free_udp_port
     sc, af, ctrl, gains = scenario_setup(STEP_SCENARIO)
     params = control.make_params("lpv", af, ctrl, gains, 1.0 / sc.control_hz,
                                  sc.announced_mass_kg)
@@ -877,9 +877,9 @@ def bench_sim_rtf(repeats: int) -> dict:
 
 
 def bench_lockstep_rtf(controllers: list[str], workdir: Path) -> dict:
-    from .udp_run import run_udp
+    from sitl.sim.udp_run import run_udp
     sc, af, _, _ = scenario_setup(STEP_SCENARIO)
-    out = {"scenario": STEP_SCENARIO, "how": "sitl.udp_run.run_udp (lpvftc sitl --lockstep "
+    out = {"scenario": STEP_SCENARIO, "how": "sitl.sim.udp_run.run_udp (lpvftc sitl --lockstep "
            "and lpvftc companion, both logging MCAP); rtf = the vehicle's /stats "
            "steps_per_wall_s / control_hz", "controllers": {}}
     lockdir = workdir / "lockstep"
@@ -906,7 +906,7 @@ def bench_lockstep_rtf(controllers: list[str], workdir: Path) -> dict:
 
 
 def bench_synth() -> dict:
-    from companion.config import load_design
+    from companion.core.config import load_design
     from gains import synth
     designs = sorted(DESIGN_DIR.glob("scenario*.toml"))
     out = {}
@@ -953,8 +953,8 @@ def _fly_lpv(workdir: Path, name: str, duration_s: float | None) -> tuple[Path, 
     """(companion MCAP, SITL MCAP) of an lpv lockstep flight of scenario STEP_SCENARIO,
     its duration changed to duration_s (a copy of its TOML) unless None."""
     import re
-    from .scenario_config import SCENARIO_DIR
-    from .udp_run import run_udp
+    from sitl.sim.scenario_config import SCENARIO_DIR
+    from sitl.sim.udp_run import run_udp
     d = workdir / name
     d.mkdir(exist_ok=True)
     arg = str(STEP_SCENARIO)
@@ -974,9 +974,9 @@ def _fly_lpv(workdir: Path, name: str, duration_s: float | None) -> tuple[Path, 
 def _replay_cpu(log: Path, workdir: Path) -> dict:
     """CPU time per sample of each replay process, us: the estimation (this process),
     the reader child (reading and assembling the samples) and the output writer (on the
-    same rows, alone, in this process), from resource.getrusage around companion.replay."""
+    same rows, alone, in this process), from resource.getrusage around companion.apps.replay."""
     import resource
-    from companion import replay as rp
+    from companion.apps import replay as rp
     args = rp.build_parser().parse_args([str(log), "--out", str(workdir), "--no-plot"])
 
     class Keep:
@@ -1005,7 +1005,7 @@ def _replay_cpu(log: Path, workdir: Path) -> dict:
     return {"estimation": (self1 - self0) / n * 1e6, "reader": (child1 - child0) / n * 1e6,
             "writer": (w1 - w0) / n * 1e6,
             "how": "CPU us per sample (resource.getrusage): this process running "
-                   "companion.replay.replay with the reader in a child (estimation, and "
+                   "companion.apps.replay.replay with the reader in a child (estimation, and "
                    "opening the log and the gains), the child (reading, assembling), then "
                    "OutputWriter alone on the same rows (writing CSV and MCAP)"}
 
@@ -1016,7 +1016,7 @@ def replay_logs(opt_tlog: Path, comp_log: Path | None, sitl_log: Path | None, qu
     flight (30 s, flown here when the lockstep stage did not run) and of a long one
     flown here (scenario 2 lengthened to 300 s, 60 s with --quick: the rate once under
     way, where the 30 s log shows the fixed costs too); a 100 Hz ground-station tlog of
-    the 30 s flight (sitl.tlog_export, the flight repeated to 300 s, 60 s with --quick)."""
+    the 30 s flight (sitl.tools.tlog_export, the flight repeated to 300 s, 60 s with --quick)."""
     from .tlog_export import export_tlog
     if comp_log is None or sitl_log is None:
         comp_log, sitl_log = _fly_lpv(workdir, "replay_flight", None)
@@ -1289,7 +1289,7 @@ def format_report(doc: dict) -> str:
                     for k, v in rp.items() if (c := v.get("cpu_us_per_sample"))]
         if cpu_rows:
             out += ["CPU time per sample of each process (the logs of 5,000 samples and "
-                    "more; resource.getrusage around companion.replay):", ""]
+                    "more; resource.getrusage around companion.apps.replay):", ""]
             out += _table(["log", "estimation us", "reader child us", "writer us",
                            "sum us"], cpu_rows)
     q = _ok(doc, "quality")

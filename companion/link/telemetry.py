@@ -46,8 +46,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import frames
-from .control import Measurement
-from .model import frozen_new
+from companion.core.control import Measurement
+from companion.core.model import frozen_new
 
 UINT16_MAX = 65535
 POSITION_MAX_AGE_S = 0.1    # a LOCAL_POSITION_NED older than this is not used

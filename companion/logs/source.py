@@ -6,9 +6,9 @@ their content, not by the file name:
 - MCAP (magic ``\\x89MCAP0\\r\\n``): this project's logs. The companion's: topics
   ``/mavlink/<TYPE>`` hold the vehicle's MAVLink messages as JSON dicts (null = NaN),
   ``/command`` holds ``u_pwm`` (4 motor PWM values in [0, 0.05]) and ``time_usec``. The
-  SITL's (sitl/vehicle.py): ``/measurement`` {t_s, x_paper_noisy (12, paper frame),
+  SITL's (sitl/vehicle/app.py): ``/measurement`` {t_s, x_paper_noisy (12, paper frame),
   voltage_v}, what the vehicle sent the companion, becomes LOCAL_POSITION_NED, ATTITUDE
-  (NED / FRD through companion.frames, time_boot_ms = round(1000 t_s)) and BATTERY_STATUS
+  (NED / FRD through companion.link.frames, time_boot_ms = round(1000 t_s)) and BATTERY_STATUS
   (mV) at every step; ``/applied`` {t_s, u_pwm, controls, source}, the command the
   vehicle applied over the period ending at t_s (what an autopilot's actuator-output
   log holds), becomes MOTORS (norm = controls, raw = u_pwm as PWM in [0, 0.05]).
@@ -117,8 +117,8 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from .config import ConfigError
-from .frames import ned_from_paper_state_floats
+from companion.core.config import ConfigError
+from companion.link.frames import ned_from_paper_state_floats
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 ULOG_MAGIC = b"ULog\x01\x12\x35"
@@ -160,7 +160,7 @@ KIND_FIELDS = {
 _PASS_THROUGH = ("ATTITUDE", "LOCAL_POSITION_NED", "BATTERY_STATUS", "SYS_STATUS",
                  "NAMED_VALUE_FLOAT", "HEARTBEAT", "STATUSTEXT")
 # ... and, in this project's own MCAP logs only: the vehicle's report of the command it
-# applied (sitl/vehicle.py sends it; companion/link.py matches it to its sample by
+# applied (sitl/vehicle/app.py sends it; companion/link/telemetry.py matches it to its sample by
 # time_usec == 1000 time_boot_ms). Not from a tlog: there an autopilot's own group-0
 # ACTUATOR_CONTROL_TARGET (PX4: roll, pitch, yaw, thrust) must never be taken for
 # motor outputs, and nothing tells a tlog of this SITL from one of PX4 for sure.
@@ -1143,7 +1143,7 @@ def _open_tlog(path: Path, vehicle, pwm_range_us, motor_map):
 # --------------------------------------------------------------------------- MCAP
 
 
-# Topics of the SITL's own log (sitl/vehicle.py) that replay reads: what the vehicle
+# Topics of the SITL's own log (sitl/vehicle/app.py) that replay reads: what the vehicle
 # sent to the companion (/measurement) and what drove its motors (/applied). /truth (the
 # plant's ground truth) is never read: it is counted as ignored like /events and /stats.
 SITL_MEASUREMENT, SITL_APPLIED = "/measurement", "/applied"
@@ -1173,7 +1173,7 @@ def _sitl_measurement(t_s: float, vehicle, d: dict, stats: SourceStats) -> list[
     """A SITL /measurement record {t_s, x_paper_noisy (12, paper frame, null where not
     measured), voltage_v, payload_kg [announcements, kg]} as the telemetry the vehicle
     sends for it: NAMED_VALUE_FLOAT payload_kg, LOCAL_POSITION_NED and ATTITUDE (NED /
-    FRD, companion.frames), BATTERY_STATUS (mV), time_boot_ms from the sim time as the
+    FRD, companion.link.frames), BATTERY_STATUS (mV), time_boot_ms from the sim time as the
     vehicle stamps it (round(1000 t))."""
     x = _nan_list(d["x_paper_noisy"], 12)
     t_sim = float(d["t_s"])

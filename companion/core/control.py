@@ -88,7 +88,7 @@ class ControllerParams:
     kind: str
     af: AirframeConfig
     cfg: ControllerConfig
-    gains: object                 # companion.gainfile.GainSet
+    gains: object                 # companion.core.gainfile.GainSet
     dt_s: float
     announced_mass_kg: float      # total mass the operator announced at start
     kf: state_estimator.KFParams
@@ -639,7 +639,7 @@ def estimate_step(s: ControllerState, meas: Measurement, p: ControllerParams, dt
     (u_applied, or the previous u_prev when that is unknown), where control_step holds
     its own command. The next step reads u_prev only when its own u_applied is unknown;
     a caller that may step on with an unknown input must take control_step for the
-    steps before (companion.replay does, by re-running them). The command part's own
+    steps before (companion.apps.replay does, by re-running them). The command part's own
     fields (eps, G_prev, D0, vc_ratio) are carried unchanged."""
     e = _estimate(s, meas, p, dt_s, oracle, u_applied)
     new = frozen_new(ControllerState, {

@@ -1,12 +1,12 @@
-"""The reliability campaign (issue 5): the wire fuzz of both processes (`sitl.fuzz`),
+"""The reliability campaign (issue 5): the wire fuzz of both processes (`sitl.tools.fuzz`),
 the link-fault runs of scenario 2 over the lossy proxy and through blackouts, and the
 signing attacks of tests/test_signing.py; one table, and the same as JSON.
 
-    python -m sitl.campaign --quick            # the fast part (CI, through tests/test_fuzz.py)
-    python -m sitl.campaign --json out.json    # the full campaign, on demand
+    python -m sitl.tools.campaign --quick            # the fast part (CI, through tests/test_fuzz.py)
+    python -m sitl.tools.campaign --json out.json    # the full campaign, on demand
 
 Sessions:
-    fuzz mix      every kind of `sitl.fuzz` that neither process is known to fail on,
+    fuzz mix      every kind of `sitl.tools.fuzz` that neither process is known to fail on,
                   balanced by datagram count, into each process (quick: QUICK_N
                   datagrams each; full: FULL_N);
     fuzz probes   one session per kind a process is known to fail on (PROBES), so that
@@ -27,8 +27,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from companion.config import ConfigError
-from companion.mcaplog import read_messages
+from companion.core.config import ConfigError
+from companion.logs.mcaplog import read_messages
 from . import fuzz
 
 QUICK_N = 1500                     # hostile datagrams per process, quick mode
@@ -41,7 +41,7 @@ PROBES: dict = {
     # still says something. Empty now: the three the first campaign found (one ATTITUDE
     # stamped in the future locked the companion out; the vehicle obeyed commands from
     # any id; a 64 KB datagram of tiny frames put the companion seconds behind) are fixed
-    # (link.TIMELINE_SWITCH, vehicle --companion-id, companion.udpframing) and in the mix.
+    # (link.TIMELINE_SWITCH, vehicle --companion-id, companion.link.framing) and in the mix.
     "companion": {},
     "sitl": {},
 }
@@ -208,7 +208,7 @@ def _i(v) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m sitl.campaign", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m sitl.tools.campaign", description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="the fast part: the fuzz mix only")
     ap.add_argument("--n", type=int, default=None,
                     help=f"hostile datagrams per process (default {QUICK_N} quick, {FULL_N} full)")

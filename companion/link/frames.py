@@ -29,7 +29,7 @@ import math
 
 import numpy as np
 
-from .config import N_STATES
+from companion.core.config import N_STATES
 
 _D = np.array([1.0, -1.0, -1.0])   # diag of the NED <-> NWU (and FRD <-> FLU) rotation
 _F64 = np.dtype(np.float64)
@@ -157,7 +157,7 @@ def _wrap_pi_float(a: float) -> float:
 
 
 def paper_state_from_ned(pos_ned_m, vel_ned_m_s, att_frd_rad, rates_frd_rad_s) -> np.ndarray:
-    """Paper state (12,) in companion.config.STATE_NAMES order from NED/FRD quantities.
+    """Paper state (12,) in companion.core.config.STATE_NAMES order from NED/FRD quantities.
 
     pos_ned_m, vel_ned_m_s: (3,) NED; att_frd_rad: (roll, pitch, yaw); rates_frd_rad_s:
     (roll, pitch, yaw) rates, mapped with the signs of `frd_to_paper_rates`.
