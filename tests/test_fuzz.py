@@ -24,7 +24,8 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from conftest import ROOT  # noqa: E402
-from sitl.tools import campaign, fuzz  # noqa: E402
+from companion.core.mission import load_mission  # noqa: E402
+from sitl.tools import campaign, fuzz, fuzz_session  # noqa: E402
 
 SEEDS = range(8)
 MIN_COUNTED_FRACTION = 0.5
@@ -41,7 +42,7 @@ def known(msgs) -> list:
 
 
 def vehicle_ctx(rng, t_ms=5000):
-    mission = fuzz.load_mission(fuzz.SCENARIO)
+    mission = load_mission(fuzz.SCENARIO)
     prev = fuzz._vehicle_step(rng, mission, t_ms - fuzz.STEP_MS, 1, 0)
     return fuzz.VehicleStep(t_ms, fuzz._vehicle_step(rng, mission, t_ms, 2, 10), prev, 20)
 
@@ -313,14 +314,14 @@ def test_campaign_bad_arguments_one_line_exit_2(tmp_path):
 def test_companion_survives_a_future_timestamp(tmp_path):
     """One ATTITUDE stamped in the future locked the companion out for good (every
     genuine sample after it was 'not increasing'); link.TIMELINE_SWITCH bounds it."""
-    r = fuzz.fuzz_companion(tmp_path, 20, 1, kinds=["time_forward"], max_wall_s=60)
+    r = fuzz_session.fuzz_companion(tmp_path, 20, 1, kinds=["time_forward"], max_wall_s=60)
     assert not r.crashed
     assert r.stalls == [] and r.recovered
 
 
 def test_vehicle_ignores_commands_from_other_ids(tmp_path):
     """The vehicle obeyed a command for the current step from any system/component."""
-    r = fuzz.fuzz_sitl(tmp_path, 50, 1, kinds=["wrong_source"], max_wall_s=60)
+    r = fuzz_session.fuzz_sitl(tmp_path, 50, 1, kinds=["wrong_source"], max_wall_s=60)
     assert not r.crashed and r.steps > 0
     assert r.foreign_applied == 0
 
@@ -328,6 +329,6 @@ def test_vehicle_ignores_commands_from_other_ids(tmp_path):
 def test_companion_keeps_up_with_oversized_datagrams(tmp_path):
     """64 KB datagrams of ~3000 valid frames each put the companion seconds behind the
     telemetry; companion.link.framing drops them whole (and caps frames per datagram)."""
-    r = fuzz.fuzz_companion(tmp_path, 200, 1, kinds=["oversized"], max_wall_s=60)
+    r = fuzz_session.fuzz_companion(tmp_path, 200, 1, kinds=["oversized"], max_wall_s=60)
     assert not r.crashed
     assert r.stalls == [] and r.late == 0

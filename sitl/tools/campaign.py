@@ -29,7 +29,7 @@ from pathlib import Path
 
 from companion.core.config import ConfigError
 from companion.logs.mcaplog import read_messages
-from . import fuzz
+from . import fuzz, fuzz_session
 
 QUICK_N = 1500                     # hostile datagrams per process, quick mode
 FULL_N = 12000                     # ... full mode (the issue asks for at least 10,000)
@@ -63,7 +63,7 @@ def mix_kinds(target: str) -> list[str]:
 
 def run_fuzz(out: Path, n: int, seed: int, probes: bool, max_wall_s: float) -> list[dict]:
     sessions = []
-    for target, f in (("companion", fuzz.fuzz_companion), ("sitl", fuzz.fuzz_sitl)):
+    for target, f in (("companion", fuzz_session.fuzz_companion), ("sitl", fuzz_session.fuzz_sitl)):
         r = f(out / f"fuzz_{target}_mix", n, seed, kinds=mix_kinds(target),
               max_wall_s=max_wall_s)
         sessions.append({"session": "mix", **r.as_dict()})
