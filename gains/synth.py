@@ -304,15 +304,7 @@ def solve_controller(plants, q_diag, r_diag, gamma: float, margin: float, mode: 
     n, m = plants[0][1].shape
     q = np.asarray(q_diag, dtype=float)
     r = np.asarray(r_diag, dtype=float)
-    riccati = [game_riccati(A, B, G, q, r, gamma) for A, B, G in plants]
-    bad = [i for i, P in enumerate(riccati) if P is None]
-    if bad:
-        A, B, G = plants[bad[0]]
-        raise SynthesisError(
-            f"controller LMIs (43)-(44) are infeasible: at vertex {bad[0]} the Riccati "
-            f"inequality has no solution for gamma = {gamma:g} (needs gamma > "
-            f"{min_gamma(A, B, G, q, r):.4g} at that vertex; raise gamma or lower Q)")
-    s = 1.0 / np.sqrt(np.mean([np.diag(P) for P in riccati], axis=0))
+    s = _riccati_scaling(plants, q, r, gamma)
     si = 1.0 / s
     scaled = [(si[:, None] * A * s[None, :], si[:, None] * B, si[:, None] * G)
               for A, B, G in plants]
@@ -321,67 +313,104 @@ def solve_controller(plants, q_diag, r_diag, gamma: float, margin: float, mode: 
     else:
         w = plants[0][2].shape[1]
         T, blocks = np.eye(m), [Block(tuple(range(n)), tuple(range(w)), tuple(range(m)))]
-    Rw = T.T @ np.diag(r) @ T
-    # Xi = L Xi~ L' with L = diag(S, I, I, I) >= min(1, min s) I, so Xi~ <= -margin~ I
-    # implies Xi <= -margin I; X = S X~ S >= margin I iff X~ >= margin S^-2.
-    margin_s = margin / min(1.0, float(s.min())) ** 2
-
     nx = 1 if mode == "common" else nv
-    cons, sizes = [], []
-    # Per block b: X[b][k], W[b][k] (k over the distinct X), Y[b][i] (i over vertices).
-    Xs, Ws, Ys = [], [], []
-    objective = 0
-    for bi, blk in enumerate(blocks):
-        st, ex, ins = list(blk.states), list(blk.exo), list(blk.inputs)
-        nb = len(st)
-        Xb = [cp.Variable((nb, nb), symmetric=True, name=f"X{k}_{bi}") for k in range(nx)]
-        Wb = [cp.Variable((nb, nb), symmetric=True, name=f"W{k}_{bi}") for k in range(nx)]
-        Yb = [cp.Variable((len(ins), nb), name=f"Y{i}_{bi}") for i in range(nv)]
-        Xs.append(Xb), Ws.append(Wb), Ys.append(Yb)
-        sub = [(A[np.ix_(st, st)], (B @ T)[np.ix_(st, ins)], G[np.ix_(st, ex)])
-               for A, B, G in scaled]
-        Qh = np.diag(np.sqrt(q[st]) * s[st])
-        Rh = _sym_sqrt(Rw[np.ix_(ins, ins)])
-        size = 2 * nb + len(ex) + len(ins)
-        sizes.append(size)
-
-        def X(i):
-            return Xb[0 if mode == "common" else i]
-
-        for k in range(nx):
-            cons.append(_sym(Xb[k]) >> np.diag(margin * si[st] ** 2))
-            # [[W, I], [I, X]] >= 0 holds in either coordinates (congruence by diag(S, S^-1)).
-            cons.append(_sym(cp.bmat([[Wb[k], np.eye(nb)], [np.eye(nb), Xb[k]]])) >> 0)
-            # trace(W) with W = S^-1 W~ S^-1.
-            objective = objective + cp.sum(cp.multiply(cp.diag(Wb[k]), si[st] ** 2))
-        for i in range(nv):
-            for j in range(i, nv):
-                M = _xi(*sub[j], X(i), Yb[i], Qh, Rh, gamma)
-                if j != i:
-                    M = M + _xi(*sub[i], X(j), Yb[j], Qh, Rh, gamma)
-                cons.append(_sym(M) << -margin_s * np.eye(size))
-    prob = cp.Problem(cp.Minimize(objective), cons)
+    lmis = [_block_lmis(bi, blk, scaled, T, q, r, s, gamma, margin, nx)
+            for bi, blk in enumerate(blocks)]
+    prob = cp.Problem(cp.Minimize(sum(b.objective for b in lmis)),
+                      [c for b in lmis for c in b.constraints])
     if progress is not None:
-        n_lmi = nv * (nv + 1) // 2
-        progress(f"solving controller LMIs (43)-(44) with {SOLVER}: {n_lmi} LMIs of size "
-                 f"{sum(sizes)}, {nx} X, {nv} Y, in {len(blocks)} independent block(s) of "
-                 f"size {', '.join(map(str, sizes))} ...")
+        sizes = [b.size for b in lmis]
+        progress(f"solving controller LMIs (43)-(44) with {SOLVER}: {nv * (nv + 1) // 2} LMIs "
+                 f"of size {sum(sizes)}, {nx} X, {nv} Y, in {len(blocks)} independent "
+                 f"block(s) of size {', '.join(map(str, sizes))} ...")
     solve_s = _solve(prob, "controller LMIs")
     if prob.status not in ACCEPTED_STATUS:
         raise SynthesisError(f"controller LMIs (43)-(44) are {prob.status} for these Q, R, "
                              f"gamma = {gamma:g}, margin = {margin:g}")
-    # Back to full matrices: block-diagonal X~, W~; Y~ = T Y_w.
+    Xl, Yl, Wl = _full_solution(blocks, lmis, T, s, n, m, nv, mode)
+    # K_i = Y_i X_i^-1 (49); X symmetric, so K' = X^-1 Y'.
+    Kl = [np.linalg.solve(Xi, Yi.T).T for Xi, Yi in zip(Xl, Yl)]
+    return ControllerSolution(X=Xl, Y=Yl, W=Wl, K=Kl, status=prob.status,
+                              objective=float(prob.value), solve_s=solve_s,
+                              blocks=tuple(blocks))
+
+
+def _riccati_scaling(plants, q: np.ndarray, r: np.ndarray, gamma: float) -> np.ndarray:
+    """The state scaling s of solve_controller, s_k = 1 / sqrt(mean over vertices of
+    P_kk) of the vertex game Riccati solutions; SynthesisError where one has none."""
+    riccati = [game_riccati(A, B, G, q, r, gamma) for A, B, G in plants]
+    bad = [i for i, P in enumerate(riccati) if P is None]
+    if bad:
+        A, B, G = plants[bad[0]]
+        raise SynthesisError(
+            f"controller LMIs (43)-(44) are infeasible: at vertex {bad[0]} the Riccati "
+            f"inequality has no solution for gamma = {gamma:g} (needs gamma > "
+            f"{min_gamma(A, B, G, q, r):.4g} at that vertex; raise gamma or lower Q)")
+    return 1.0 / np.sqrt(np.mean([np.diag(P) for P in riccati], axis=0))
+
+
+@dataclass
+class _BlockLmis:
+    """The variables, constraints and objective term of one block of (43)-(44):
+    X[k], W[k] over the distinct X (one in common mode), Y[i] over the vertices."""
+    X: list
+    W: list
+    Y: list
+    constraints: list
+    objective: object
+    size: int                       # the size of the block's Xi
+
+
+def _block_lmis(bi: int, blk: Block, scaled, T, q, r, s, gamma: float, margin: float,
+                nx: int) -> _BlockLmis:
+    """(43)-(44) restricted to one block of `decouple`, in the scaled coordinates."""
+    si = 1.0 / s
+    nv = len(scaled)
+    Rw = T.T @ np.diag(r) @ T
+    # Xi = L Xi~ L' with L = diag(S, I, I, I) >= min(1, min s) I, so Xi~ <= -margin~ I
+    # implies Xi <= -margin I; X = S X~ S >= margin I iff X~ >= margin S^-2.
+    margin_s = margin / min(1.0, float(s.min())) ** 2
+    st, ex, ins = list(blk.states), list(blk.exo), list(blk.inputs)
+    nb = len(st)
+    Xb = [cp.Variable((nb, nb), symmetric=True, name=f"X{k}_{bi}") for k in range(nx)]
+    Wb = [cp.Variable((nb, nb), symmetric=True, name=f"W{k}_{bi}") for k in range(nx)]
+    Yb = [cp.Variable((len(ins), nb), name=f"Y{i}_{bi}") for i in range(nv)]
+    sub = [(A[np.ix_(st, st)], (B @ T)[np.ix_(st, ins)], G[np.ix_(st, ex)])
+           for A, B, G in scaled]
+    Qh = np.diag(np.sqrt(q[st]) * s[st])
+    Rh = _sym_sqrt(Rw[np.ix_(ins, ins)])
+    size = 2 * nb + len(ex) + len(ins)
+    cons, objective = [], 0
+    for k in range(nx):
+        cons.append(_sym(Xb[k]) >> np.diag(margin * si[st] ** 2))
+        # [[W, I], [I, X]] >= 0 holds in either coordinates (congruence by diag(S, S^-1)).
+        cons.append(_sym(cp.bmat([[Wb[k], np.eye(nb)], [np.eye(nb), Xb[k]]])) >> 0)
+        # trace(W) with W = S^-1 W~ S^-1.
+        objective = objective + cp.sum(cp.multiply(cp.diag(Wb[k]), si[st] ** 2))
+    for i in range(nv):
+        for j in range(i, nv):
+            M = _xi(*sub[j], Xb[0 if nx == 1 else i], Yb[i], Qh, Rh, gamma)
+            if j != i:
+                M = M + _xi(*sub[i], Xb[0 if nx == 1 else j], Yb[j], Qh, Rh, gamma)
+            cons.append(_sym(M) << -margin_s * np.eye(size))
+    return _BlockLmis(Xb, Wb, Yb, cons, objective, size)
+
+
+def _full_solution(blocks, lmis, T, s, n: int, m: int, nv: int, mode: str):
+    """The solved blocks back to full, unscaled matrices: X~, W~ block diagonal,
+    Y~ = T Y_w; X = S X~ S, W = S^-1 W~ S^-1, Y = T Y_w S. Returns (X, Y, W) per vertex."""
+    nx = 1 if mode == "common" else nv
     Xt = [np.zeros((n, n)) for _ in range(nx)]
     Wt = [np.zeros((n, n)) for _ in range(nx)]
     Yw = [np.zeros((m, n)) for _ in range(nv)]
-    for blk, Xb, Wb, Yb in zip(blocks, Xs, Ws, Ys):
+    for blk, b in zip(blocks, lmis):
         ss = np.ix_(blk.states, blk.states)
         for k in range(nx):
-            Xt[k][ss] = (Xb[k].value + Xb[k].value.T) / 2
-            Wt[k][ss] = (Wb[k].value + Wb[k].value.T) / 2
+            Xt[k][ss] = (b.X[k].value + b.X[k].value.T) / 2
+            Wt[k][ss] = (b.W[k].value + b.W[k].value.T) / 2
         for i in range(nv):
-            Yw[i][np.ix_(blk.inputs, blk.states)] = Yb[i].value
-    S, Si = np.diag(s), np.diag(si)
+            Yw[i][np.ix_(blk.inputs, blk.states)] = b.Y[i].value
+    S, Si = np.diag(s), np.diag(1.0 / s)
     Xv = [S @ Xk @ S for Xk in Xt]
     Wv = [Si @ Wk @ Si for Wk in Wt]
     # W enters no other constraint: where the solver's tolerance leaves W - X^-1 slightly
@@ -393,11 +422,7 @@ def solve_controller(plants, q_diag, r_diag, gamma: float, margin: float, mode: 
     Xl = [Xv[0 if mode == "common" else i] for i in range(nv)]
     Wl = [Wv[0 if mode == "common" else i] for i in range(nv)]
     Yl = [T @ Yi @ S for Yi in Yw]
-    # K_i = Y_i X_i^-1 (49); X symmetric, so K' = X^-1 Y'.
-    Kl = [np.linalg.solve(Xi, Yi.T).T for Xi, Yi in zip(Xl, Yl)]
-    return ControllerSolution(X=Xl, Y=Yl, W=Wl, K=Kl, status=prob.status,
-                              objective=float(prob.value), solve_s=solve_s,
-                              blocks=tuple(blocks))
+    return Xl, Yl, Wl
 
 
 def solve_observer(A: np.ndarray, C: np.ndarray, decay_1_s: float, max_eig_1_s: float,
