@@ -12,11 +12,11 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from companion.link.telemetry import frames
 from companion.core.control import Measurement
+from companion.link import frames
+from companion.link.battery import UINT16_MAX
 from companion.link.telemetry import (CONTROL_TOL, MAX_SAMPLE_GAP_S, N_MOTOR_CONTROLS,
-                            POSITION_MAX_AGE_S, TIMELINE_SWITCH, UINT16_MAX,
-                            TelemetryAssembler)
+                                      POSITION_MAX_AGE_S, TIMELINE_SWITCH, TelemetryAssembler)
 
 
 class ReferenceAssembler:

@@ -46,10 +46,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import frames
+from .battery import pack_voltage_v, sys_status_voltage_v
 from companion.core.control import Measurement
 from companion.core.model import frozen_new
 
-UINT16_MAX = 65535
 POSITION_MAX_AGE_S = 0.1    # a LOCAL_POSITION_NED older than this is not used
 MAX_SAMPLE_GAP_S = 1.0      # a longer gap between samples restarts the controller state
 TIMELINE_SWITCH = 5         # consistent samples off the accepted time line that make
@@ -115,17 +115,17 @@ class TelemetryAssembler:
         elif mtype == "ACTUATOR_CONTROL_TARGET":
             self._applied(m)
         elif mtype == "BATTERY_STATUS":
-            mv = m.voltages[0]
-            if mv == UINT16_MAX:
+            v = pack_voltage_v(m.voltages)
+            if v is None:
                 self._reject("battery_status without pack voltage")
                 return None
-            extra = m.voltages[1] if mv >= UINT16_MAX - 1 and m.voltages[1] != UINT16_MAX else 0
-            self.voltage_v = (mv + extra) / 1000.0
+            self.voltage_v = v
             self.voltage_fresh = True
             self.have_battery_status = True
         elif mtype == "SYS_STATUS":
-            if not self.have_battery_status and m.voltage_battery != UINT16_MAX:
-                self.voltage_v = m.voltage_battery / 1000.0
+            v = sys_status_voltage_v(m.voltage_battery)
+            if not self.have_battery_status and v is not None:
+                self.voltage_v = v
                 self.voltage_fresh = True
         elif mtype == "NAMED_VALUE_FLOAT":
             name = m.name.decode() if isinstance(m.name, bytes) else str(m.name)
