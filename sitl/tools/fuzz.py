@@ -51,6 +51,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from companion.core.mission import reference_at  # noqa: E402
+from companion.link.battery import UINT16_MAX  # noqa: E402
 from companion.link.framing import MAX_DATAGRAM_BYTES  # noqa: E402
 from companion.link.frames import ned_from_paper_state  # noqa: E402
 
@@ -75,7 +76,6 @@ STOP_TIMEOUT_S = 30.0             # SIGTERM to exit, /stats written
 FLOOD_FACTOR = 10                 # flood: 10x the normal datagrams of a step
 REPRO_KEEP = 40                   # datagrams kept as a crash reproducer
 HOSTILE_PER_STEP = 5              # mean hostile datagrams per step
-UINT16_MAX = 65535
 MSG_ID_COMMAND = 139              # SET_ACTUATOR_CONTROL_TARGET
 HEADER_V2 = 10
 HEADER_V1 = 6
