@@ -47,11 +47,13 @@ from typing import NamedTuple
 import numpy as np
 
 from . import allocation, estimator, scheduling, state_estimator, voltage
+from .angles import wrap_pi
 from .config import AirframeConfig, ControllerConfig, N_MOTORS, N_STATES
+from .controllers import CONTROLLERS, ControllerSpec, controller_spec
 from .model import IPSI, N_INTEGRALS, frozen_new, mixer, state_matrix
 from .scheduling import var_eff_range
 
-CONTROLLERS = ("baseline", "voltage-comp", "lpv", "lpv-nosm", "oracle")
+__all__ = ["CONTROLLERS", "ControllerSpec"]  # re-exported: the CLI's choices (controllers.py)
 # Plausibility bounds of a measurement, per state (m, m/s, rad, rad/s): a value beyond
 # them, or not finite, is treated as not measured in this sample.
 MEAS_LIMIT = np.array([1e4, 100.0, 1e4, 100.0, 1e4, 100.0, 4.0, 50.0, 4.0, 50.0, 4.0, 50.0])
@@ -85,7 +87,7 @@ class OracleTruth:
 
 @dataclass(frozen=True)
 class ControllerParams:
-    kind: str
+    spec: ControllerSpec          # what this kind of controller does (controllers.py)
     af: AirframeConfig
     cfg: ControllerConfig
     gains: object                 # companion.core.gainfile.GainSet
@@ -102,6 +104,11 @@ class ControllerParams:
     mass_range: tuple[float, float]
     alloc_weight: np.ndarray
     derived: "Derived"            # the same constants in the forms the step uses
+
+    @property
+    def kind(self) -> str:
+        """The controller's name (its spec's)."""
+        return self.spec.name
 
 
 @dataclass(frozen=True)
@@ -168,11 +175,11 @@ class StepOutput:
     rejected_fields: int          # measurement fields refused as implausible this step
 
 
-def make_params(kind: str, af: AirframeConfig, cfg: ControllerConfig, gains, dt_s: float,
-                announced_mass_kg: float) -> ControllerParams:
-    """Precompute everything the step needs. Raises ValueError for an unknown kind."""
-    if kind not in CONTROLLERS:
-        raise ValueError(f"unknown controller '{kind}' (choose from {', '.join(CONTROLLERS)})")
+def make_params(kind: str | ControllerSpec, af: AirframeConfig, cfg: ControllerConfig, gains,
+                dt_s: float, announced_mass_kg: float) -> ControllerParams:
+    """Precompute everything the step needs. `kind` is a name of CONTROLLERS or a spec;
+    raises ValueError for an unknown name."""
+    spec = kind if isinstance(kind, ControllerSpec) else controller_spec(kind)
     a = af.airframe
     A = state_matrix(a)
     Ko_full = np.zeros((N_STATES, N_STATES))
@@ -204,7 +211,7 @@ def make_params(kind: str, af: AirframeConfig, cfg: ControllerConfig, gains, dt_
                                             * km_mix[1:]).ravel().tolist()),
         kf_mats={}, eff_v_last=[(math.nan, None)])
     return ControllerParams(
-        kind=kind, af=af, cfg=cfg, gains=gains, dt_s=dt_s,
+        spec=spec, af=af, cfg=cfg, gains=gains, dt_s=dt_s,
         announced_mass_kg=announced_mass_kg,
         kf=kf,
         est=estimator.make_params(a, cfg.estimator, dt_s, announced_mass_kg, A, Ko_full, P_obs),
@@ -262,8 +269,7 @@ def initial_state(p: ControllerParams, meas: Measurement,
         u_start = np.clip(u0, 0.0, a.pwm_max)
     else:
         u_start = np.full(N_MOTORS, a.hover_pwm(mass))
-    estimating = p.kind in ("lpv", "lpv-nosm")
-    est = estimator.initial_state(x0) if estimating else None
+    est = estimator.initial_state(x0) if p.spec.estimates_faults else None
     t_detect = math.nan
     if carry is not None and est is not None and carry.est is not None:
         l_keep = np.clip(np.asarray(carry.est.l_hat, dtype=float), p.cfg.estimator.eff_min, 1.0)
@@ -277,10 +283,6 @@ def initial_state(p: ControllerParams, meas: Measurement,
         v_filt=math.nan if carry is None else carry.v_filt, vc_ratio=math.nan,
         est=est, mass_announced=mass, suspect_since=np.full(N_MOTORS, math.nan),
         t_detect=t_detect, G_prev=None, D0=None, steps=0)
-
-
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def _input_accel(d: Derived, mass_kg: float, eff: list, u: list) -> tuple:
@@ -330,13 +332,10 @@ _NOT_SUSPECT = np.full(N_MOTORS, math.nan)      # suspect_since while no motor i
 _NOT_SUSPECT.flags.writeable = False
 
 
-def _estimate(s: ControllerState, meas: Measurement, p: ControllerParams, dt_s: float,
-              oracle: OracleTruth | None, u_applied) -> Estimate:
-    """Steps 1-6 and the scheduling point of step 7 of `control_step`: everything that
-    does not depend on the command computed in this step."""
-    a = p.af.airframe
-    cfg = p.cfg
-    kind = p.kind
+def _screen(meas: Measurement) -> tuple[np.ndarray, bool, int]:
+    """(y, complete, rejected): the measurement with implausible fields (beyond
+    MEAS_LIMIT, or infinite) set to NaN, whether every state is measured and plausible,
+    and how many fields were refused."""
     y = np.asarray(meas.x, dtype=float)
     rejected = 0
     complete = np.abs(y).dot(_INV_LIMIT) < _PLAUSIBLE_SCREEN     # every state plausible
@@ -347,28 +346,124 @@ def _estimate(s: ControllerState, meas: Measurement, p: ControllerParams, dt_s: 
             rejected = int(np.count_nonzero(~np.isnan(y) & ~plausible))
             if rejected:
                 y = np.where(plausible, y, np.nan)
-    first = s.steps == 0
+    return y, bool(complete), rejected
 
-    # 1. Motor-lag model of what the rotors did over the last period (command u_prev).
+
+def _motor_lag(s: ControllerState, p: ControllerParams, dt_s: float, u_applied, first: bool):
+    """(u_last, inputs_known, lag, lag_mean): the command that drove the motors over the
+    last period (u_applied where known, else u_prev) and the first-order motor-lag model
+    (3) over it, lag = u + (lag - u) e, e = exp(-w dt), with its mean over the period
+    u + (lag - u) (1 - e)/(w dt)."""
     u_last = s.u_prev.tolist() if u_applied is None else \
         np.asarray(u_applied, dtype=float).tolist()
     inputs_known = all(map(math.isfinite, u_last))
     if not inputs_known:
         u_last = s.u_prev.tolist()
-    dt_model = None if abs(dt_s - p.dt_s) < 1e-12 else dt_s
-    #    lag = u + (lag - u) e, its mean over the period u + (lag - u) (1 - e)/(w dt)
     if first:
-        lag, lag_mean = s.lag, s.lag.tolist()
+        return u_last, inputs_known, s.lag, s.lag.tolist()
+    w = p.af.airframe.omega_m_rad_s
+    e = math.exp(-w * dt_s)
+    f = (1.0 - e) / (w * dt_s)
+    u0, u1, u2, u3 = u_last
+    g0, g1, g2, g3 = s.lag.tolist()
+    lag = np.array((u0 + (g0 - u0) * e, u1 + (g1 - u1) * e, u2 + (g2 - u2) * e,
+                    u3 + (g3 - u3) * e))
+    lag_mean = [u0 + (g0 - u0) * f, u1 + (g1 - u1) * f, u2 + (g2 - u2) * f,
+                u3 + (g3 - u3) * f]
+    return u_last, inputs_known, lag, lag_mean
+
+
+def _voltage(s: ControllerState, meas: Measurement, p: ControllerParams, dt_s: float):
+    """(v_filt, v_valid, eff_v, eff_v_outside): the voltage validated, low-pass filtered
+    and mapped to effectiveness (voltage.effectiveness, kept for the last v_filt: a
+    sample without a voltage leaves it as it was)."""
+    cfg = p.cfg
+    v_filt = s.v_filt
+    v_valid = voltage.valid(cfg.voltage, meas.voltage_v)
+    if v_valid:
+        v_filt = voltage.lowpass(s.v_filt, meas.voltage_v, cfg.voltage.lpf_tau_s, dt_s)
+    if not math.isfinite(v_filt):
+        return v_filt, v_valid, 1.0, False
+    memo = p.derived.eff_v_last
+    last = memo[0]
+    if last[0] == v_filt:
+        eff_v, eff_v_out = last[1]
     else:
-        w = a.omega_m_rad_s
-        e = math.exp(-w * dt_s)
-        f = (1.0 - e) / (w * dt_s)
-        u0, u1, u2, u3 = u_last
-        g0, g1, g2, g3 = s.lag.tolist()
-        lag = np.array((u0 + (g0 - u0) * e, u1 + (g1 - u1) * e, u2 + (g2 - u2) * e,
-                        u3 + (g3 - u3) * e))
-        lag_mean = [u0 + (g0 - u0) * f, u1 + (g1 - u1) * f, u2 + (g2 - u2) * f,
-                    u3 + (g3 - u3) * f]
+        eff_v, eff_v_out = voltage.effectiveness(p.af.battery, v_filt, *p.eff_range)
+        memo[0] = (v_filt, (eff_v, eff_v_out))
+    return v_filt, v_valid, eff_v, eff_v_out
+
+
+def _detect(s: ControllerState, p: ControllerParams, t: float, l_hat: list,
+            estimating: bool, oracle: OracleTruth | None) -> tuple[np.ndarray, float]:
+    """(suspect_since, t_detect): a fault estimate outside the band for the dwell time
+    (latched); for a kind that reads the truth, the instant the truth departs from the
+    healthy announced vehicle."""
+    suspect_since = s.suspect_since
+    t_detect = s.t_detect
+    if p.spec.reads_truth:
+        assert oracle is not None, "the oracle controller needs the plant's truth"
+        changed = (np.any(oracle.fault < 1.0) or
+                   abs(oracle.mass_kg - p.announced_mass_kg) > 1e-9)
+        if changed and not math.isfinite(t_detect):
+            t_detect = t
+        return suspect_since, t_detect
+    if not estimating or math.isfinite(t_detect):
+        return suspect_since, t_detect
+    band = p.cfg.detection.band
+    l0, l1, l2, l3 = l_hat
+    if not (abs(l0 - 1.0) > band or abs(l1 - 1.0) > band or abs(l2 - 1.0) > band
+            or abs(l3 - 1.0) > band):
+        return _NOT_SUSPECT, t_detect                       # every motor inside the band
+    dwell = p.cfg.detection.dwell_s - 1e-9
+    since = []
+    for li, si in zip(l_hat, s.suspect_since.tolist()):
+        if abs(li - 1.0) > band:
+            since.append(t if si != si else si)      # NaN: suspect from now
+            if t - since[-1] >= dwell:
+                t_detect = t
+        else:
+            since.append(math.nan)
+    return np.array(since, dtype=float), t_detect
+
+
+def _belief(p: ControllerParams, eff_v: float, l_hat: list, detected: bool,
+            mass_announced: float, mass_est: float, oracle: OracleTruth | None):
+    """Step 7's scheduling point, what this controller believes: (eff_used, eff_sched,
+    mass_used, mass_source). eff_used is the effectiveness the command is allocated
+    with (and the next step's model B), eff_sched the gain schedule's (None: not
+    scheduled)."""
+    if not p.spec.scheduled:
+        return np.ones(N_MOTORS), None, p.announced_mass_kg, "announced"
+    if p.spec.reads_truth:
+        eff_b, _ = voltage.effectiveness(p.af.battery, oracle.voltage_v, *p.eff_range)
+        eff_used = np.clip(eff_b * oracle.fault, p.eff_range[0], 1.0)
+        return eff_used, eff_used.tolist(), oracle.mass_kg, "truth"
+    # The allocation, the trim and the state estimator use the estimate at every step;
+    # the gain schedule takes it once a fault is detected.
+    l0, l1, l2, l3 = l_hat
+    eff_list = [eff_v * l0, eff_v * l1, eff_v * l2, eff_v * l3]
+    eff_sched = eff_list if detected else [eff_v] * N_MOTORS     # eff_v * 1
+    if math.isfinite(mass_announced):
+        mass_used, mass_source = mass_announced, "announced"
+    elif math.isfinite(mass_est):
+        mass_used, mass_source = mass_est, "estimated"
+    else:
+        mass_used, mass_source = p.gains.nominal_mass_kg, "nominal"
+    return np.array(eff_list), eff_sched, mass_used, mass_source
+
+
+def _estimate(s: ControllerState, meas: Measurement, p: ControllerParams, dt_s: float,
+              oracle: OracleTruth | None, u_applied) -> Estimate:
+    """Steps 1-6 and the scheduling point of step 7 of `control_step`: everything that
+    does not depend on the command computed in this step."""
+    a = p.af.airframe
+    y, complete, rejected = _screen(meas)
+    first = s.steps == 0
+    dt_model = None if abs(dt_s - p.dt_s) < 1e-12 else dt_s
+
+    # 1. Motor-lag model of what the rotors did over the last period (command u_prev).
+    u_last, inputs_known, lag, lag_mean = _motor_lag(s, p, dt_s, u_applied, first)
 
     # 2. State estimate (Kalman filter on the design model with the believed B).
     if first:
@@ -382,29 +477,14 @@ def _estimate(s: ControllerState, meas: Measurement, p: ControllerParams, dt_s: 
                                                _kf_matrices(p, dt_model))
 
     # 3. Voltage: validated, filtered, mapped to effectiveness.
-    v_filt = s.v_filt
-    v_valid = voltage.valid(cfg.voltage, meas.voltage_v)
-    if v_valid:
-        v_filt = voltage.lowpass(s.v_filt, meas.voltage_v, cfg.voltage.lpf_tau_s, dt_s)
-    if math.isfinite(v_filt):
-        # voltage.effectiveness(p.af.battery, v_filt, *p.eff_range), kept for the last
-        # v_filt (a sample without a voltage leaves it as it was)
-        memo = p.derived.eff_v_last
-        last = memo[0]
-        if last[0] == v_filt:
-            eff_v, eff_v_out = last[1]
-        else:
-            eff_v, eff_v_out = voltage.effectiveness(p.af.battery, v_filt, *p.eff_range)
-            memo[0] = (v_filt, (eff_v, eff_v_out))
-    else:
-        eff_v, eff_v_out = 1.0, False
+    v_filt, v_valid, eff_v, eff_v_out = _voltage(s, meas, p, dt_s)
 
     # 4. Payload announcements.
     mass_announced = s.mass_announced
     if math.isfinite(meas.payload_kg) and 0.0 <= meas.payload_kg < 100.0:
         mass_announced = a.mass_kg + meas.payload_kg
 
-    # 5. Fault and mass estimation.
+    # 5. Fault and mass estimation (16)-(17), (25)-(29).
     est = s.est
     reset = ""
     use_vertical = math.isfinite(mass_announced)
@@ -417,7 +497,7 @@ def _estimate(s: ControllerState, meas: Measurement, p: ControllerParams, dt_s: 
         x_est = y.copy() if complete else np.where(np.isnan(y), x_hat, y)
         if not first and inputs_known:
             est = estimator.update_fast(p.est, est, x_est, y, lag_mean, s.x_est.tolist(),
-                                        eff_v, m_reg, use_vertical, kind != "lpv-nosm",
+                                        eff_v, m_reg, use_vertical, p.spec.sliding_mode,
                                         dt_model, complete)
             if est.resets != s.est.resets:
                 reset = est.last_reset
@@ -426,64 +506,58 @@ def _estimate(s: ControllerState, meas: Measurement, p: ControllerParams, dt_s: 
     else:
         l_hat = np.ones(N_MOTORS)
         x_est = x_hat
-    l0, l1, l2, l3 = l_hat.tolist()
+    l_list = l_hat.tolist()
 
-    # 6. Fault detection: an estimate outside the band for the dwell time (latched).
+    # 6. Fault detection.
     t = meas.t_s
-    suspect_since = s.suspect_since
-    t_detect = s.t_detect
-    if kind == "oracle":
-        assert oracle is not None, "the oracle controller needs the plant's truth"
-        changed = (np.any(oracle.fault < 1.0) or
-                   abs(oracle.mass_kg - p.announced_mass_kg) > 1e-9)
-        if changed and not math.isfinite(t_detect):
-            t_detect = t
-    elif est is not None and not math.isfinite(t_detect):
-        band = cfg.detection.band
-        if not (abs(l0 - 1.0) > band or abs(l1 - 1.0) > band or abs(l2 - 1.0) > band
-                or abs(l3 - 1.0) > band):
-            suspect_since = _NOT_SUSPECT                     # every motor inside the band
-        else:
-            dwell = cfg.detection.dwell_s - 1e-9
-            since = []
-            for li, si in zip((l0, l1, l2, l3), s.suspect_since.tolist()):
-                if abs(li - 1.0) > band:
-                    since.append(t if si != si else si)      # NaN: suspect from now
-                    if t - since[-1] >= dwell:
-                        t_detect = t
-                else:
-                    since.append(math.nan)
-            suspect_since = np.array(since, dtype=float)
+    suspect_since, t_detect = _detect(s, p, t, l_list, est is not None, oracle)
     detected = math.isfinite(t_detect)
 
     # 7. Scheduling point: what this controller believes.
-    eff_sched = None
-    if kind in ("baseline", "voltage-comp"):
-        eff_used = np.ones(N_MOTORS)
-        mass_used, mass_source = p.announced_mass_kg, "announced"
-    elif kind == "oracle":
-        eff_b, _ = voltage.effectiveness(p.af.battery, oracle.voltage_v, *p.eff_range)
-        eff_used = np.clip(eff_b * oracle.fault, p.eff_range[0], 1.0)
-        eff_sched = eff_used.tolist()
-        mass_used, mass_source = oracle.mass_kg, "truth"
-    else:
-        # The allocation, the trim and the state estimator use the estimate at every
-        # step; the gain schedule takes it once a fault is detected (below).
-        eff_list = [eff_v * l0, eff_v * l1, eff_v * l2, eff_v * l3]
-        eff_used = np.array(eff_list)
-        eff_sched = eff_list if detected else [eff_v] * N_MOTORS     # eff_v * 1
-        if use_vertical:
-            mass_used, mass_source = mass_announced, "announced"
-        elif math.isfinite(mass_est):
-            mass_used, mass_source = mass_est, "estimated"
-        else:
-            mass_used, mass_source = p.gains.nominal_mass_kg, "nominal"
-    # the effectiveness the command is allocated with, and the next step's model B
-    eff_model = eff_used if kind not in ("baseline", "voltage-comp") else np.ones(N_MOTORS)
+    eff_used, eff_sched, mass_used, mass_source = _belief(p, eff_v, l_list, detected,
+                                                          mass_announced, mass_est, oracle)
     return _new_tuple(Estimate, (x_hat, v_filt, eff_v, eff_v_out, l_hat, eff_used, mass_used,
                                  mass_source, mass_est, detected, t_detect, reset, rejected, t,
                                  P, x_est, lag, u_last, est, mass_announced, suspect_since,
-                                 eff_sched, eff_model, v_valid))
+                                 eff_sched, eff_used, v_valid))
+
+
+def _schedule(s: ControllerState, e: Estimate, p: ControllerParams):
+    """(mu, outside, K, G, switch_factor, D0): the rest of step 7, the gain at the
+    scheduling point, K(delta) = sum_i mu_i K_i (51)-(54) with its wrench gain
+    G = Km pwm_max Mix diag(l_delta) K, and the smooth switching (50) from the gain in
+    use at the detection instant, G(t) = G_sched + (G(t0) - G_sched(t0)) e^{-tau (t-t0)}.
+    A kind that is not scheduled flies K_b."""
+    if not p.spec.scheduled:
+        return np.zeros(len(p.gains.vertices)), False, p.K_b, p.G_b, 1.0, s.D0
+    d = p.derived
+    mu_list, outside = _weights_fast(d, e.eff_sched, e.mass_kg)
+    mu = np.array(mu_list)
+    K = (mu @ d.K_rows).reshape(d.K_shape)                # scheduling.interpolate
+    G_sched = (p.km_mix_v * (mu @ p.vertex_eff)) @ K      # Km pwm_max Mix diag(l) K
+    if not e.detected:
+        return mu, outside, K, G_sched, 1.0, s.D0
+    D0 = s.D0
+    if D0 is None:
+        D0 = (s.G_prev if s.G_prev is not None else G_sched) - G_sched
+    switch_factor = math.exp(-p.cfg.switching.tau_1_s * max(0.0, e.t_s - e.t_detect))
+    return mu, outside, K, G_sched + D0 * switch_factor, switch_factor, D0
+
+
+def _voltage_comp(s: ControllerState, e: Estimate, meas: Measurement, p: ControllerParams,
+                  dt_s: float, u: list, saturated: bool) -> tuple[list, bool, float]:
+    """(u, saturated, vc_ratio): ArduPilot's voltage compensation, the command divided
+    by lift_max of the filtered voltage ratio (MOT_BAT_VOLT_MAX/MIN, MOT_THST_EXPO)."""
+    cfg = p.cfg
+    pwm_max = p.af.airframe.pwm_max
+    ratio = voltage.comp_ratio(cfg.voltage_comp, meas.voltage_v if e.v_valid else e.voltage_v)
+    vc_ratio = voltage.lowpass(s.vc_ratio, ratio, 1.0 / (2.0 * math.pi * cfg.voltage_comp.lpf_hz),
+                               dt_s)
+    lift = voltage.lift_max(cfg.voltage_comp, vc_ratio)
+    u = [v / lift for v in u]
+    saturated = saturated or any(v > pwm_max for v in u)
+    u = [pwm_max if v > pwm_max else (0.0 if 0.0 > v else v) for v in u]   # np.clip
+    return u, saturated, vc_ratio
 
 
 def _command(s: ControllerState, e: Estimate, meas: Measurement, sp: Setpoint,
@@ -492,31 +566,11 @@ def _command(s: ControllerState, e: Estimate, meas: Measurement, sp: Setpoint,
     control law, allocation, voltage compensation and integrators, from the estimate."""
     a = p.af.airframe
     cfg = p.cfg
-    kind = p.kind
-    d = p.derived
     pwm_max = a.pwm_max
     x_hat, detected, t_detect, t = e.x_hat, e.detected, e.t_detect, e.t_s
-    mass_used, eff_used, alloc_eff = e.mass_kg, e.eff_used, e.eff_model
+    mass_used, eff_used = e.mass_kg, e.eff_used
     mass_announced, v_filt = e.mass_announced, e.voltage_v
-    if kind in ("baseline", "voltage-comp"):
-        mu, outside = np.zeros(len(p.gains.vertices)), False
-        K, G_sched = p.K_b, p.G_b
-    else:
-        mu_list, outside = _weights_fast(d, e.eff_sched, mass_used)
-        mu = np.array(mu_list)
-        K = (mu @ d.K_rows).reshape(d.K_shape)                # scheduling.interpolate
-        G_sched = (p.km_mix_v * (mu @ p.vertex_eff)) @ K      # Km pwm_max Mix diag(l) K
-
-    # Smooth switching (50) from the gain in use at the detection instant.
-    D0 = s.D0
-    switch_factor = 1.0
-    if detected and kind not in ("baseline", "voltage-comp"):
-        if D0 is None:
-            D0 = (s.G_prev if s.G_prev is not None else G_sched) - G_sched
-        switch_factor = math.exp(-cfg.switching.tau_1_s * max(0.0, t - t_detect))
-        G = G_sched + D0 * switch_factor
-    else:
-        G = G_sched
+    mu, outside, K, G, switch_factor, D0 = _schedule(s, e, p)
 
     # 8. Control law with bumpless transfer, trim feedforward and allocation.
     #    x_err = x_hat - x_ref, x_ref = [x, vx, y, vy, z, vz] of the setpoint and its yaw
@@ -526,15 +580,16 @@ def _command(s: ControllerState, e: Estimate, meas: Measurement, sp: Setpoint,
     v0, v1, v2 = np.asarray(sp.vel_m_s, dtype=float).tolist()
     yaw = float(sp.yaw_rad)
     x_err = [xh[0] - p0, xh[1] - v0, xh[2] - p1, xh[3] - v1, xh[4] - p2, xh[5] - v2,
-             xh[6], xh[7], xh[8], xh[9], _wrap(xh[IPSI] - yaw), xh[11]]
+             xh[6], xh[7], xh[8], xh[9], wrap_pi(xh[IPSI] - yaw), xh[11]]
     eps = s.eps
     # Bumpless transfer at the discrete changes of the schedule: a payload announcement,
-    # the detection instant (the start of the switch (50)), a change of the oracle's
-    # truth. The gain's continuous drift with the estimate is left alone: re-solving the
+    # the detection instant (the start of the switch (50)), a change of the truth a kind
+    # reads. The gain's continuous drift with the estimate is left alone: re-solving the
     # integrators every step would feed the estimate's noise into them and leave a
     # steady offset.
-    jump = (mass_announced != s.mass_announced or (detected and s.D0 is None)
-            or (kind == "oracle" and not np.array_equal(eff_used, s.eff_model)))
+    jump = (mass_announced != s.mass_announced
+            or (detected and s.D0 is None)
+            or (p.spec.reads_truth and not np.array_equal(eff_used, s.eff_model)))
     if (cfg.switching.bumpless and jump and s.G_prev is not None
             and not np.array_equal(G, s.G_prev)):
         target = s.G_prev[:, :N_INTEGRALS] @ eps + (s.G_prev[:, N_INTEGRALS:]
@@ -545,16 +600,10 @@ def _command(s: ControllerState, e: Estimate, meas: Measurement, sp: Setpoint,
     trim_mass = mass_used if cfg.switching.trim_feedforward else p.gains.nominal_mass_kg
     w = G @ x_a
     w[0] += trim_mass * a.gravity_m_s2
-    u, saturated = allocation.allocate_pwm(p.km_mix, alloc_eff, w, pwm_max, p.alloc_weight)
+    u, saturated = allocation.allocate_pwm(p.km_mix, eff_used, w, pwm_max, p.alloc_weight)
     vc_ratio = s.vc_ratio
-    if kind == "voltage-comp" and math.isfinite(v_filt):
-        ratio = voltage.comp_ratio(cfg.voltage_comp, meas.voltage_v if e.v_valid else v_filt)
-        vc_ratio = voltage.lowpass(s.vc_ratio, ratio, 1.0 / (2.0 * math.pi * cfg.voltage_comp.lpf_hz),
-                                   dt_s)
-        lift = voltage.lift_max(cfg.voltage_comp, vc_ratio)
-        u = [v / lift for v in u]
-        saturated = saturated or any(v > pwm_max for v in u)
-        u = [pwm_max if v > pwm_max else (0.0 if 0.0 > v else v) for v in u]   # np.clip
+    if p.spec.voltage_comp and math.isfinite(v_filt):
+        u, saturated, vc_ratio = _voltage_comp(s, e, meas, p, dt_s, u, saturated)
     # The command that leaves is finite and inside [0, pwm_max], whatever came in.
     if not all(map(math.isfinite, u)):
         u = [a.hover_pwm(trim_mass)] * N_MOTORS
@@ -563,7 +612,7 @@ def _command(s: ControllerState, e: Estimate, meas: Measurement, sp: Setpoint,
 
     # Integral states: eps_dot = y_ref - S_r C x, frozen while saturated (anti-windup).
     if not (cfg.switching.antiwindup and saturated):
-        e_int = (p0 - xh[0], p1 - xh[2], p2 - xh[4], _wrap(yaw - xh[IPSI]))  # model.TRACKED
+        e_int = (p0 - xh[0], p1 - xh[2], p2 - xh[4], wrap_pi(yaw - xh[IPSI]))  # model.TRACKED
         eps = np.array([ei + dt_s * de for ei, de in zip(eps_list, e_int)])
 
     out = frozen_new(StepOutput, {
@@ -575,7 +624,7 @@ def _command(s: ControllerState, e: Estimate, meas: Measurement, sp: Setpoint,
         "estimator_reset": e.estimator_reset, "rejected_fields": e.rejected_fields})
     new = frozen_new(ControllerState, {
         "t_s": t, "x_hat": x_hat, "x_est": e.x_est, "P": e.P, "eps": eps, "u_prev": u,
-        "lag": e.lag, "eff_model": alloc_eff, "mass_model": mass_used, "v_filt": v_filt,
+        "lag": e.lag, "eff_model": e.eff_model, "mass_model": mass_used, "v_filt": v_filt,
         "vc_ratio": vc_ratio, "est": e.est, "mass_announced": mass_announced,
         "suspect_since": e.suspect_since, "t_detect": t_detect, "G_prev": G, "D0": D0,
         "steps": s.steps + 1})

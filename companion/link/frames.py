@@ -12,7 +12,7 @@ Both frame pairs differ by the same rotation of pi about the x (north / forward)
 D = diag(1, -1, -1). Conjugating the ZYX rotation by D flips the signs of the y and z
 angles, so:
     x_p = x_N,     y_p = -y_E,        z_p = -z_D         (positions, velocities)
-    phi_p = phi,   theta_p = -theta,  psi_p = -psi        (attitude; yaw wrapped to (-pi, pi])
+    phi_p = phi,   theta_p = -theta,  psi_p = -psi        (attitude; yaw wrapped to [-pi, pi))
     and the same signs for the rates.
 These are exact for positions, velocities and Euler angles. For rates they are exact
 component by component both for Euler-angle rates and for body rates (D maps FRD body
@@ -25,23 +25,13 @@ NaN passes through unchanged (unmeasured components).
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
+from companion.core.angles import wrap_pi
 from companion.core.config import N_STATES
 
 _D = np.array([1.0, -1.0, -1.0])   # diag of the NED <-> NWU (and FRD <-> FLU) rotation
 _F64 = np.dtype(np.float64)
-
-
-def wrap_pi(angle_rad):
-    """Angle wrapped to (-pi, pi]; float in, float out; array in, array out."""
-    a = np.asarray(angle_rad, dtype=float)
-    w = np.pi - np.mod(np.pi - a, 2.0 * np.pi)
-    # np.mod may round up to exactly 2 pi for a tiny negative argument: keep -pi out.
-    w = np.where(w <= -np.pi, w + 2.0 * np.pi, w)
-    return float(w) if w.ndim == 0 else w
 
 
 def _vec3(v, name: str) -> np.ndarray:
@@ -88,13 +78,13 @@ def paper_to_ned_vel(vel_paper_m_s) -> np.ndarray:
 
 def frd_to_paper_att(roll_rad, pitch_rad, yaw_rad):
     """FRD/NED ZYX angles (rad) -> paper (phi, theta, psi) = (roll, -pitch, -yaw), psi
-    wrapped to (-pi, pi]."""
+    wrapped to [-pi, pi) (companion.core.angles)."""
     return _out(roll_rad), _neg(pitch_rad), wrap_pi(_neg(yaw_rad))
 
 
 def paper_to_frd_att(phi_rad, theta_rad, psi_rad):
     """Paper (phi, theta, psi) rad -> FRD (roll, pitch, yaw) = (phi, -theta, -psi), yaw
-    wrapped to (-pi, pi]."""
+    wrapped to [-pi, pi) (companion.core.angles)."""
     return _out(phi_rad), _neg(theta_rad), wrap_pi(_neg(psi_rad))
 
 
@@ -144,18 +134,6 @@ def body_rates_from_euler_rates(att_rad, euler_rates_rad_s) -> np.ndarray:
 # --------------------------------------------------------------------------- whole state
 
 
-_PI = math.pi
-_TWO_PI = 2.0 * math.pi
-
-
-def _wrap_pi_float(a: float) -> float:
-    """wrap_pi of a Python float, on floats: the same operations (Python's float % is
-    numpy's np.mod for floats: fmod, then + the divisor when the signs differ), the same
-    result bit for bit, NaN and infinities included."""
-    w = _PI - (_PI - a) % _TWO_PI
-    return w + _TWO_PI if w <= -_PI else w
-
-
 def paper_state_from_ned(pos_ned_m, vel_ned_m_s, att_frd_rad, rates_frd_rad_s) -> np.ndarray:
     """Paper state (12,) in companion.core.config.STATE_NAMES order from NED/FRD quantities.
 
@@ -193,10 +171,10 @@ def paper_state_from_ned_floats(n_m: float, e_m: float, d_m: float, vn_m_s: floa
                                 pitch_rate_rad_s: float, yaw_rate_rad_s: float) -> np.ndarray:
     """`paper_state_from_ned` of twelve Python floats (NED position and velocity, FRD
     attitude and rates), bit for bit: the signs are exact negations and the yaw wrap is
-    `_wrap_pi_float`. For a caller that holds the wire values as floats (the telemetry
-    assembler), without building four arrays first."""
+    `wrap_pi`'s float path. For a caller that holds the wire values as floats (the
+    telemetry assembler), without building four arrays first."""
     return np.fromiter((n_m, vn_m_s, -e_m, -ve_m_s, -d_m, -vd_m_s, roll_rad, roll_rate_rad_s,
-                        -pitch_rad, -pitch_rate_rad_s, _wrap_pi_float(-yaw_rad),
+                        -pitch_rad, -pitch_rate_rad_s, wrap_pi(-yaw_rad),
                         -yaw_rate_rad_s), _F64, N_STATES)
 
 
@@ -217,8 +195,8 @@ def ned_from_paper_state_floats(x12) -> tuple:
     """`ned_from_paper_state` of 12 Python floats, as its four arrays' `tolist()` (tuples
     here), bit for bit, on floats: the same products by the signs of D for position and
     velocity (x * 1.0, x * -1.0: a NaN keeps its sign, as in numpy's multiply), the same
-    negations for attitude and rates, the yaw wrap by `_wrap_pi_float`
+    negations for attitude and rates, the yaw wrap by `wrap_pi` (its float path)
     (tests/test_frames.py)."""
     x0, x1, x2, x3, x4, x5, x6, x7, x8, x9, x10, x11 = x12
     return ((x0 * 1.0, x2 * -1.0, x4 * -1.0), (x1 * 1.0, x3 * -1.0, x5 * -1.0),
-            (x6, -x8, _wrap_pi_float(-x10)), (x7, -x9, -x11))
+            (x6, -x8, wrap_pi(-x10)), (x7, -x9, -x11))

@@ -16,7 +16,7 @@ import numpy as np
 
 from companion.core.config import STATE_NAMES, AirframeConfig, ControllerConfig
 from companion.core.control import (Measurement, OracleTruth, Setpoint, control_step,
-                               initial_state, make_params)
+                                    initial_state, make_params)
 from . import plant
 from .scenario_config import Scenario, announcements, reference_at, truth_at
 
@@ -88,7 +88,7 @@ def run(sc: Scenario, controller: str, seed: int, af: AirframeConfig, ctrl: Cont
         pos_ref, vel_ref, yaw_ref = reference_at(sc, t)
         sp = Setpoint(pos_m=np.asarray(pos_ref), vel_m_s=np.asarray(vel_ref), yaw_rad=yaw_ref)
         oracle = OracleTruth(truth.fault, truth.mass_kg, truth.voltage_v) \
-            if controller == "oracle" else None
+            if params.spec.reads_truth else None
         if cs is None:
             cs = initial_state(params, meas)
         out, cs = control_step(cs, meas, sp, params, dt, oracle)
@@ -103,8 +103,7 @@ def run(sc: Scenario, controller: str, seed: int, af: AirframeConfig, ctrl: Cont
         cols["f"].append(truth.fault)
         cols["m"].append((truth.mass_kg, out.mass_kg))
         cols["v"].append(truth.voltage_v)
-        cols["l"].append(out.l_hat if controller in ("lpv", "lpv-nosm")
-                         else np.full(4, np.nan))
+        cols["l"].append(out.l_hat if params.spec.estimates_faults else np.full(4, np.nan))
         cols["e"].append(out.eff_used)
         cols["ev"].append(out.eff_v)
         cols["det"].append(out.detected)

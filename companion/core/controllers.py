@@ -1,0 +1,83 @@
+"""The controller kinds as data: one `ControllerSpec` per kind in CONTROLLER_SPECS says
+what the kind does, and the control step (companion.core.control) reads only these
+fields, never the name.
+
+Adding a controller: one row in CONTROLLER_SPECS, plus the code of whatever is new
+about it (a new field here and the branch of the step that reads it). The names the
+command line offers (`CONTROLLERS`) follow from the table.
+
+The distinctions the step makes:
+- scheduled: the gain is the vertex interpolation K(delta) of (51)-(54) at what the
+  controller believes (voltage-derived effectiveness, mass, and once a fault is
+  detected the fault estimate), with smooth switching (50), the trim on the mass used
+  and the allocation on the effectiveness used. Not scheduled: the fixed healthy gain
+  K_b at the mass announced at start, that mass's trim and a healthy allocation (the
+  paper's baseline).
+- estimates_faults: runs the observer (16)-(17) and the adaptive law (25)-(29), detects
+  a fault from the estimate (band and dwell time), and schedules on it.
+- sliding_mode: the adaptive law keeps the finite-time term of R(t) (29); without it,
+  the paper's comparison law.
+- reads_truth: believes the plant's truth (OracleTruth: fault, mass, voltage) instead of
+  any estimate, and "detects" at the instant the truth departs from the healthy
+  announced vehicle (an upper bound on what estimation can give).
+- voltage_comp: scales the command by 1/lift_max from the battery voltage as
+  ArduPilot does (MOT_BAT_VOLT_MAX/MIN, MOT_THST_EXPO).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    name: str
+    summary: str
+    scheduled: bool          # K(delta), trim and allocation follow the belief; else K_b
+    estimates_faults: bool   # observer (16)-(17) and adaptive law (25)-(29)
+    sliding_mode: bool       # R(t)'s finite-time term in (29)
+    reads_truth: bool        # schedules on the plant's truth (OracleTruth)
+    voltage_comp: bool       # ArduPilot's voltage compensation of the command
+
+    def __post_init__(self):
+        if self.sliding_mode and not self.estimates_faults:
+            raise ValueError(f"{self.name}: sliding_mode needs estimates_faults")
+        if self.reads_truth and (self.estimates_faults or not self.scheduled):
+            raise ValueError(f"{self.name}: reads_truth is a scheduled kind without an "
+                             "estimator")
+        if self.estimates_faults and not self.scheduled:
+            raise ValueError(f"{self.name}: an estimate is only used by a scheduled kind")
+
+
+CONTROLLER_SPECS: tuple[ControllerSpec, ...] = (
+    ControllerSpec("baseline", "fixed healthy gain K_b and trim, no estimation (the "
+                   "paper's comparison)", scheduled=False, estimates_faults=False,
+                   sliding_mode=False, reads_truth=False, voltage_comp=False),
+    ControllerSpec("voltage-comp", "baseline with the command scaled by 1/lift_max from "
+                   "the battery voltage, as ArduPilot does", scheduled=False,
+                   estimates_faults=False, sliding_mode=False, reads_truth=False,
+                   voltage_comp=True),
+    ControllerSpec("lpv", "the paper's method: scheduled on voltage, mass and the fault "
+                   "estimate, with smooth switching (50)", scheduled=True,
+                   estimates_faults=True, sliding_mode=True, reads_truth=False,
+                   voltage_comp=False),
+    ControllerSpec("lpv-nosm", "lpv with the adaptive law without the sliding-mode term "
+                   "R(t)", scheduled=True, estimates_faults=True, sliding_mode=False,
+                   reads_truth=False, voltage_comp=False),
+    ControllerSpec("oracle", "lpv given the true fault, mass and voltage the instant they "
+                   "change", scheduled=True, estimates_faults=False, sliding_mode=False,
+                   reads_truth=True, voltage_comp=False),
+)
+
+SPECS_BY_NAME: dict[str, ControllerSpec] = {s.name: s for s in CONTROLLER_SPECS}
+CONTROLLERS: tuple[str, ...] = tuple(SPECS_BY_NAME)
+# The kinds that can run from a log or a live link: those that need no plant truth.
+LINK_CONTROLLERS: tuple[str, ...] = tuple(s.name for s in CONTROLLER_SPECS
+                                          if not s.reads_truth)
+
+
+def controller_spec(name: str) -> ControllerSpec:
+    """The spec of controller `name`; ValueError naming the choices for another."""
+    spec = SPECS_BY_NAME.get(name)
+    if spec is None:
+        raise ValueError(f"unknown controller '{name}' (choose from {', '.join(CONTROLLERS)})")
+    return spec
