@@ -134,6 +134,10 @@ def read_toml(path: Path) -> dict:
         raise ConfigError(f"{path}: not a text file") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    except RecursionError:
+        raise ConfigError(f"{path}: not valid TOML (nested too deeply)") from None
+    except MemoryError:
+        raise ConfigError(f"{path}: too large to read") from None
 
 
 def _sections(doc: dict, path: Path, names: tuple[str, ...]) -> None:

@@ -70,6 +70,8 @@ def read_gain_document(path) -> dict:
         raise GainFileError(f"{path}: permission denied") from None
     except UnicodeDecodeError:
         raise GainFileError(f"{path}: not a UTF-8 text file") from None
+    except MemoryError:
+        raise GainFileError(f"{path}: too large to read") from None
     except OSError as exc:
         raise GainFileError(f"{path}: cannot read ({exc.strerror})") from None
     try:
@@ -77,6 +79,10 @@ def read_gain_document(path) -> dict:
     except json.JSONDecodeError as exc:
         raise GainFileError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno} "
                             f"column {exc.colno})") from None
+    except RecursionError:
+        raise GainFileError(f"{path}: not valid JSON (nested too deeply)") from None
+    except MemoryError:
+        raise GainFileError(f"{path}: too large to read") from None
     except ValueError as exc:
         raise GainFileError(f"{path}: {exc}") from None
     if not isinstance(doc, dict):
