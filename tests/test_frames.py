@@ -77,13 +77,13 @@ def test_body_euler_rate_round_trip(r, p, y, wx, wy, wz):
     np.testing.assert_allclose(frames.body_rates_from_euler_rates(att, e), w, atol=1e-9)
 
 
-def test_wrap_pi_half_open_interval():
-    assert frames.wrap_pi(math.pi) == pytest.approx(math.pi)
-    assert frames.wrap_pi(-math.pi) == pytest.approx(math.pi)
-    assert frames.wrap_pi(3 * math.pi / 2) == pytest.approx(-math.pi / 2)
-    w = frames.wrap_pi(np.array([-1e-300, -7.0, 7.0, 0.0]))
-    assert np.all((w > -math.pi) & (w <= math.pi))
-    assert math.isnan(frames.wrap_pi(float("nan")))
+def test_frames_wrap_the_yaw_into_the_one_convention():
+    # frames takes its wrap from companion.core.angles: [-pi, pi), -pi kept, +pi to -pi.
+    from companion.core import angles
+    assert frames.wrap_pi is angles.wrap_pi
+    assert frames.frd_to_paper_att(0.0, 0.0, -math.pi)[2] == -math.pi     # psi = +pi
+    assert frames.frd_to_paper_att(0.0, 0.0, math.pi)[2] == -math.pi      # psi = -pi
+    assert frames.paper_to_frd_att(0.0, 0.0, 3 * math.pi / 2)[2] == pytest.approx(math.pi / 2)
 
 
 def test_state_order_follows_state_names():
@@ -180,15 +180,6 @@ def test_fast_whole_state_is_the_array_path_bit_for_bit(pos, vel, att, rates):
     assert fast.tobytes() == ref.tobytes() or all(
         (a != a and b != b) or np.float64(a).tobytes() == np.float64(b).tobytes()
         for a, b in zip(fast.tolist(), ref.tolist()))
-
-
-@settings(max_examples=400)
-@given(any_float)
-def test_wrap_pi_float_is_wrap_pi(a):
-    with np.errstate(invalid="ignore"):
-        ref = frames.wrap_pi(a)
-    got = frames._wrap_pi_float(a)
-    assert (got != got and ref != ref) or np.float64(got).tobytes() == np.float64(ref).tobytes()
 
 
 @settings(max_examples=400)
