@@ -115,3 +115,28 @@ def _upper_csc(H: np.ndarray):
     return _osqp()["sp"].csc_matrix((np.array(data, dtype=float),
                                      np.array(indices, dtype=np.int32),
                                      np.array(indptr, dtype=np.int32)), shape=(n, n))
+
+
+def allocate_plain(km_mix: np.ndarray, eff: np.ndarray, w: np.ndarray, pwm_max: float,
+                   weight: np.ndarray) -> tuple[np.ndarray, bool]:
+    """(u_pwm, saturated) of `allocate_pwm` in its plain form, for reading and for the
+    tests that hold the fast form to it: u = (Km Mix diag(eff))^-1 w when that lies in
+    [0, pwm_max], else the box-constrained least squares with OSQP set up the ordinary
+    way (scipy's triu of the dense Hessian, OSQP's own defaults for the rest)."""
+    import osqp
+    import scipy.sparse as sp
+    eff, w = np.asarray(eff, dtype=float), np.asarray(w, dtype=float)
+    E = km_mix * eff[None, :]
+    u = np.linalg.solve(E, w)
+    if np.all(u >= 0.0) and np.all(u <= pwm_max) and np.all(np.isfinite(u)):
+        return u, False
+    Es = np.diag(weight) @ E * pwm_max          # v = u / pwm_max for conditioning
+    ws = weight * w
+    solver = osqp.OSQP()
+    solver.setup(P=sp.csc_matrix(Es.T @ Es), q=-Es.T @ ws, A=sp.identity(N_MOTORS, format="csc"),
+                 l=np.zeros(N_MOTORS), u=np.ones(N_MOTORS), verbose=False, eps_abs=1e-9,
+                 eps_rel=1e-9, polishing=True, max_iter=4000)
+    v = solver.solve(raise_error=False).x
+    if v is None or not np.all(np.isfinite(v)):
+        v = np.clip(np.linalg.lstsq(Es, ws, rcond=None)[0], 0.0, 1.0)
+    return np.clip(v, 0.0, 1.0) * pwm_max, True

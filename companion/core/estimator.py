@@ -490,3 +490,122 @@ def mass_estimate(s: EstimatorState, lo_kg: float, hi_kg: float) -> float:
     if s.inv_mass_den <= 1e-9 or s.inv_mass_num <= 0.0:
         return float("nan")
     return float(min(max(s.inv_mass_den / s.inv_mass_num, lo_kg), hi_kg))     # np.clip
+
+
+# --------------------------------------------------------------------------- plain form
+# The same estimator written as the equations read, in numpy (4x4 matrices and
+# 4-vectors as arrays, B as the full 12x4 matrix), for reading and for the tests that
+# hold `update_fast` to it (tests/test_plain_vs_fast.py, to 1e-10 over seeded random
+# chains and closed loops). `update_fast` is what the step runs.
+
+EST_SHAPES = {"l_hat": (4,), "x_f": (4,), "k_f": (4,), "phi_f": (4, 4), "M": (4, 4),
+              "N": (4,), "x_obs": (12,)}
+
+
+def as_arrays(s: EstimatorState) -> dict:
+    """Every field of an EstimatorState, the numerical ones as float arrays of the shapes
+    the equations give them (EST_SHAPES), whichever container the state keeps them in
+    (the fast form's tuples, the plain form's arrays)."""
+    out = {}
+    for name in EstimatorState.__dataclass_fields__:
+        v = getattr(s, name)
+        if name in EST_SHAPES:
+            v = np.asarray(v, dtype=float).reshape(EST_SHAPES[name])
+        out[name] = v
+    return out
+
+
+def initial_state_plain(x0: np.ndarray) -> EstimatorState:
+    """`initial_state` with the matrices as arrays: healthy estimate l = 1, filters and
+    (26)'s M(0) = 0, N(0) = 0, the observer (16) and x_f at rest on x0."""
+    x0 = np.asarray(x0, dtype=float)
+    return EstimatorState(
+        l_hat=np.ones(N_MOTORS), x_f=x0[_ROWS].copy(), k_f=np.zeros(N_MOTORS),
+        phi_f=np.zeros((N_MOTORS, N_MOTORS)), M=np.zeros((N_MOTORS, N_MOTORS)),
+        N=np.zeros(N_MOTORS), x_obs=x0.copy(), inv_mass_num=0.0, inv_mass_den=0.0,
+        resets=0, last_reset="")
+
+
+def _rates(p: EstimatorParams, dt_s: float | None) -> tuple[float, float, float, float]:
+    """(dt, alpha, beta, beta_mass) at the interval dt_s (None: the nominal period):
+    alpha = 1 - e^{-dt/kappa}, beta = 1 - e^{-k_FF dt}, beta_mass likewise."""
+    if dt_s is None:
+        return p.dt_s, p.alpha, p.beta, p.beta_mass
+    t = p.tuning
+    return (dt_s, 1.0 - math.exp(-dt_s / t.kappa_s), 1.0 - math.exp(-t.k_ff_1_s * dt_s),
+            1.0 - math.exp(-t.mass_k_ff_1_s * dt_s))
+
+
+def _observer_plain(p: EstimatorParams, s: EstimatorState, y: np.ndarray, phi: np.ndarray,
+                    known: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """(x_obs+, e_x): the scheduled observer (16)-(17), Euler-discretised,
+        x_obs+ = x_obs + dt (A x_obs + B l + k - Ko e_x),   e_x = C x_obs - y
+    with B = Phi_{k-1} and k on the rows vz, q, p, r (zero elsewhere) and e_x zero
+    where y is not measured (an infinite y is taken as the largest float). A gap longer
+    than 1.5 periods (beyond the Euler step the gains were checked for) restarts the
+    observer on the measurement."""
+    innov = np.where(np.isnan(y), 0.0, s.x_obs - np.nan_to_num(y))
+    if dt > 1.5 * p.dt_s:
+        return np.where(np.isnan(y), s.x_obs, y), innov
+    B = np.zeros((len(s.x_obs), N_MOTORS))
+    B[_ROWS, :] = phi
+    k_full = np.zeros(len(s.x_obs))
+    k_full[_ROWS] = known
+    return s.x_obs + dt * (p.A @ s.x_obs + B @ s.l_hat + k_full - p.Ko @ innov), innov
+
+
+def update_plain(p: EstimatorParams, s: EstimatorState, x_hat: np.ndarray, y: np.ndarray,
+                 u_mean_pwm: np.ndarray, x_prev: np.ndarray, eff_v: float, mass_kg: float,
+                 use_vertical: bool, sliding: bool = True, dt_s: float | None = None
+                 ) -> EstimatorState:
+    """`update` as the equations read (the module docstring's), in numpy. `s` may be
+    either form's state; the result keeps its matrices as arrays."""
+    s = EstimatorState(**as_arrays(s))
+    t = p.tuning
+    x_hat, y = np.asarray(x_hat, dtype=float), np.asarray(y, dtype=float)
+    dt, alpha, beta, beta_mass = _rates(p, dt_s)
+    # Regressor of the period that just ended, Phi_{k-1} = diag(c/m, 1/Iy, 1/Ix, 1/Iz)
+    # Km Mix diag(eff_v u) (defect 2), and its first-order filters (defect 3):
+    # y_r = alpha (x_r - x_f)/dt - k_f = Phi_f l for constant l.
+    phi, known = regressor(p, np.asarray(x_prev, dtype=float),
+                           np.asarray(u_mean_pwm, dtype=float), eff_v, mass_kg)
+    phi_f = s.phi_f + alpha * (phi - s.phi_f)
+    k_f = s.k_f + alpha * (known - s.k_f)
+    x_r = x_hat[_ROWS]
+    y_r = alpha * (x_r - s.x_f) / dt - k_f
+    x_f = s.x_f + alpha * (x_r - s.x_f)
+    # (26) on the weighted rows (the vertical row's weight 0 when it is left out):
+    # M <- M + beta (Phi_w^T Phi_w - M), N <- N + beta (Phi_w^T y_w - N), so N = M l.
+    w = p.row_norm if use_vertical else p.row_norm * np.array([0.0, 1.0, 1.0, 1.0])
+    phi_w = w[:, None] * phi_f
+    M = s.M + beta * (phi_w.T @ phi_w - s.M)
+    N = s.N + beta * (phi_w.T @ (w * y_r) - s.N)
+    # Observer (16)-(17).
+    x_obs, innov = _observer_plain(p, s, y, phi, known, dt)
+    # Adaptive law (28) with R(t) of (29), backward Euler with c frozen at the previous
+    # residual (and a boundary layer on ||M l - N||):
+    #   R = M Omega_f1 (M l - N)/||M l - N|| + M Omega_f2 (M l - N) = c M (M l - N),
+    #   (I + dt Gamma c M^2) l+ = l + dt Gamma c M N - dt Gamma w_o Phi_x^T P e_x.
+    res = M @ s.l_hat - N
+    nrm = float(np.linalg.norm(res))
+    c = t.omega_f2 + (t.omega_f1 / max(nrm, t.sliding_boundary) if sliding else 0.0)
+    observer_term = np.zeros(N_MOTORS)
+    if t.observer_weight > 0.0:
+        phi_x = np.zeros((len(s.x_obs), N_MOTORS))
+        phi_x[_ROWS, :] = w[:, None] * phi
+        observer_term = t.observer_weight * (phi_x.T @ (p.P_obs @ innov))
+    h = dt * t.gamma
+    lhs = np.eye(N_MOTORS) + (h * c) * (M @ M)
+    rhs = s.l_hat + (h * c) * (M @ N) - h * observer_term
+    l_hat = np.clip(np.linalg.solve(lhs, rhs), t.eff_min, 1.0)     # projection
+    # Mass: the vertical row y_vz = (1/m) h, h the filtered specific thrust times m.
+    hm = phi_f[0] @ l_hat * mass_kg
+    num = s.inv_mass_num + beta_mass * (hm * y_r[0] - s.inv_mass_num)
+    den = s.inv_mass_den + beta_mass * (hm * hm - s.inv_mass_den)
+    new = EstimatorState(l_hat=l_hat, x_f=x_f, k_f=k_f, phi_f=phi_f, M=M, N=N, x_obs=x_obs,
+                         inv_mass_num=num, inv_mass_den=den, resets=s.resets,
+                         last_reset=s.last_reset)
+    reason = divergence(p, new, nrm)
+    if reason:
+        return replace(initial_state_plain(x_hat), resets=s.resets + 1, last_reset=reason)
+    return new

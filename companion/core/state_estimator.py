@@ -227,3 +227,25 @@ def step_bu(p: KFParams, x: np.ndarray, P: np.ndarray, bu_dyn, y: np.ndarray,
     H = np.eye(N_STATES)[ok]
     x, P = kf_update(x, P, y[ok], np.diag(p.R_diag[ok]), H)
     return x, P
+
+
+def step_plain(p: KFParams, x: np.ndarray, P: np.ndarray, B: np.ndarray, u_pwm: np.ndarray,
+               y: np.ndarray, dt_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """`step` in its textbook form, through filterpy with the full 12x4 B, for reading
+    and for the tests that hold `step_steady` and `step_bu` to it:
+        predict  x- = F x + Gd B u + Gd G g,   P- = F P F^T + Q
+        update   K = P- H^T (H P- H^T + R)^-1, x+ = x- + K (y - H x-), H the measured rows
+    with, at the nominal period and every state measured, the steady-state gain K_ss
+    (filterpy's predict_steadystate / update_steadystate) and P = P_ss."""
+    from filterpy.kalman import predict, predict_steadystate, update, update_steadystate
+    u = np.asarray(u_pwm, dtype=float)
+    if dt_s is None and not np.isnan(y).any():
+        x = predict_steadystate(x, F=p.F, u=u, B=p.Gd @ B) + p.g_d
+        return update_steadystate(x, y, p.K_ss, np.eye(N_STATES)), p.P_ss
+    F, Gd, Q, g_d = matrices(p, p.dt_s if dt_s is None else dt_s)
+    x, P = predict(x, P, F=F, Q=Q, u=u, B=Gd @ B)
+    x = x + g_d
+    ok = ~np.isnan(y)
+    if not ok.any():
+        return x, P
+    return update(x, P, y[ok], np.diag(p.R_diag[ok]), np.eye(N_STATES)[ok])
