@@ -8,22 +8,16 @@ Inputs
               voltage_v (V, NaN when the sample has none), payload_kg (kg above the
               airframe's own mass, NaN when no announcement arrived with this sample)
     setpoint  Setpoint: pos_m (3,) and vel_m_s (3,) paper frame, yaw_rad
-    params    ControllerParams (make_params): controller kind, airframe, tuning, gains
+    params    ControllerParams (make_params): controller spec, airframe, tuning, gains
     dt_s      time since the previous sample (s), derived and clamped by the shell
-    oracle    OracleTruth, read only by the `oracle` controller (the plant's truth)
+    oracle    OracleTruth, read only by a kind whose spec reads_truth (the plant's truth)
 Output
     StepOutput: u_pwm (4,) in [0, pwm_max] and everything worth logging.
 
-Controllers, all through this function:
-- baseline:     fixed healthy gain K_b (the gain at effectiveness 1 and the mass
-                announced at start), fixed trim, no estimation (the paper's comparison);
-- voltage-comp: baseline, with the commands scaled by 1/lift_max from the battery
-                voltage as ArduPilot does (MOT_BAT_VOLT_MAX/MIN, MOT_THST_EXPO);
-- lpv:          the paper's method: voltage-derived effectiveness and mass schedule the
-                gain from the start; the fault estimate joins the schedule once a fault
-                is detected, with smooth switching (50) from the gain in use;
-- lpv-nosm:     lpv with the adaptive law without the sliding-mode term R(t);
-- oracle:       lpv given the true fault, mass and voltage the instant they change.
+Controllers, all through this function: what each kind does is its ControllerSpec
+(companion.core.controllers, one row per kind: baseline, voltage-comp, lpv, lpv-nosm,
+oracle); the step reads the spec's fields (scheduled, estimates_faults, sliding_mode,
+reads_truth, voltage_comp), never the name.
 
 Control law, per step (PAPER-NOTES section 4 plus the pieces that make it work):
     x_a = [eps; x_hat - x_ref]                      (eps_dot = y_ref - [x, y, z, psi])
@@ -34,8 +28,10 @@ Control law, per step (PAPER-NOTES section 4 plus the pieces that make it work):
 so the trim is m g / (4 Km eff) per motor (u_trim of the issue) and the integrators only
 carry the residual. When G jumps (payload announcement, detection), eps is re-initialised
 so that G x_a, and with it the command, stays continuous (bumpless transfer); eps is
-frozen while the allocation
-saturates (anti-windup).
+frozen while the allocation saturates (anti-windup).
+
+The plain form of this step, the same equations in numpy on the plain forms of the
+modules, is `companion.core.control_plain.control_step_plain`.
 """
 from __future__ import annotations
 
@@ -670,8 +666,9 @@ def control_step(s: ControllerState, meas: Measurement, sp: Setpoint, p: Control
 
     The 4x4 and 4-vector algebra runs on Python floats and the 12-state products on
     numpy, in the order of the equations but for the order of some sums, so the results
-    are those of the plain numpy form up to rounding (tests/test_speed_equivalence.py
-    holds them to 1e-10); live and replay run this same code, so they agree bit for bit."""
+    are those of the plain form, `control_plain.control_step_plain`, up to rounding
+    (tests/test_plain_vs_fast.py holds them to 1e-10); live and replay run this same
+    code, so they agree bit for bit."""
     return _command(s, _estimate(s, meas, p, dt_s, oracle, u_applied), meas, sp, p, dt_s)
 
 

@@ -22,6 +22,9 @@ The distinctions the step makes:
   announced vehicle (an upper bound on what estimation can give).
 - voltage_comp: scales the command by 1/lift_max from the battery voltage as
   ArduPilot does (MOT_BAT_VOLT_MAX/MIN, MOT_THST_EXPO).
+Outside the step, `in_all` says whether `--controller all` flies the kind (the paper's
+comparison set), and `reads_truth` that a kind cannot run from a link or a log
+(LINK_CONTROLLERS are the others).
 """
 from __future__ import annotations
 
@@ -37,6 +40,7 @@ class ControllerSpec:
     sliding_mode: bool       # R(t)'s finite-time term in (29)
     reads_truth: bool        # schedules on the plant's truth (OracleTruth)
     voltage_comp: bool       # ArduPilot's voltage compensation of the command
+    in_all: bool = True      # flown by `--controller all` (the paper's comparison set)
 
     def __post_init__(self):
         if self.sliding_mode and not self.estimates_faults:
@@ -62,7 +66,7 @@ CONTROLLER_SPECS: tuple[ControllerSpec, ...] = (
                    voltage_comp=False),
     ControllerSpec("lpv-nosm", "lpv with the adaptive law without the sliding-mode term "
                    "R(t)", scheduled=True, estimates_faults=True, sliding_mode=False,
-                   reads_truth=False, voltage_comp=False),
+                   reads_truth=False, voltage_comp=False, in_all=False),
     ControllerSpec("oracle", "lpv given the true fault, mass and voltage the instant they "
                    "change", scheduled=True, estimates_faults=False, sliding_mode=False,
                    reads_truth=True, voltage_comp=False),
@@ -70,6 +74,8 @@ CONTROLLER_SPECS: tuple[ControllerSpec, ...] = (
 
 SPECS_BY_NAME: dict[str, ControllerSpec] = {s.name: s for s in CONTROLLER_SPECS}
 CONTROLLERS: tuple[str, ...] = tuple(SPECS_BY_NAME)
+# The kinds `--controller all` flies, in the table's order.
+ALL_CONTROLLERS: tuple[str, ...] = tuple(s.name for s in CONTROLLER_SPECS if s.in_all)
 # The kinds that can run from a log or a live link: those that need no plant truth.
 LINK_CONTROLLERS: tuple[str, ...] = tuple(s.name for s in CONTROLLER_SPECS
                                           if not s.reads_truth)

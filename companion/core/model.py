@@ -99,7 +99,7 @@ def frozen_new(cls, fields: dict):
     """cls(**fields) for a frozen dataclass without defaults or __post_init__, made by
     taking `fields` (a new dict, not used afterwards) as the instance dict: the generated
     __init__ sets each field through object.__setattr__, most of the cost of the step's
-    three records. Every field must be given (tests/test_speed_equivalence.py checks the
+    three records. Every field must be given (tests/test_plain_vs_fast.py checks the
     records against cls(**fields))."""
     obj = _new_object(cls)
     _set_attribute(obj, "__dict__", fields)
