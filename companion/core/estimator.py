@@ -261,13 +261,47 @@ def update_fast(p: EstimatorParams, s: EstimatorState, x_hat: np.ndarray, y: np.
     four rows only, and of P_obs e_x the rows the observer term reads. Matrix entries
     are named after their row and column (f12 = Phi_f[1, 2])."""
     t = p.tuning
-    if dt_s is None:
-        dt, alpha, beta, beta_mass = p.dt_s, p.alpha, p.beta, p.beta_mass
-    else:
-        dt = dt_s
-        alpha = 1.0 - math.exp(-dt / t.kappa_s)
-        beta = 1.0 - math.exp(-t.k_ff_1_s * dt)
-        beta_mass = 1.0 - math.exp(-t.mass_k_ff_1_s * dt)
+    dt, alpha, beta, beta_mass = _rates(p, dt_s)
+    q, f, kn, k_f, x_f, yr = _regression_fast(p, s, x_hat, x_prev, u_mean_pwm, eff_v, mass_kg,
+                                             alpha, dt)
+    w, m, nv = _moments_fast(p, s, f, yr, use_vertical, beta)
+    x_obs, innov = _observer_fast(p, s, y, y_complete, q, kn, dt, dt_s)
+    (l0, l1, l2, l3), nrm = _adaptive_law_fast(p, s, m, nv, q, w, innov, dt, sliding)
+    f00, f01, f02, f03 = f[:4]
+    m00, m01, m02, m03, m11, m12, m13, m22, m23, m33 = m
+    n0, n1, n2, n3 = nv
+
+    # Mass: the vertical row y_vz = (1/m) h with h the filtered specific thrust times m.
+    h = (f00 * l0 + f01 * l1 + f02 * l2 + f03 * l3) * mass_kg
+    num = s.inv_mass_num + beta_mass * (h * yr[0] - s.inv_mass_num)
+    den = s.inv_mass_den + beta_mass * (h * h - s.inv_mass_den)
+
+    new = frozen_new(EstimatorState, {
+        "l_hat": np.array((l0, l1, l2, l3)), "x_f": x_f, "k_f": k_f, "phi_f": f,
+        "M": (m00, m01, m02, m03, m01, m11, m12, m13, m02, m12, m22, m23,
+              m03, m13, m23, m33),
+        "N": nv, "x_obs": x_obs, "inv_mass_num": num, "inv_mass_den": den,
+        "resets": s.resets, "last_reset": s.last_reset})
+    # What `divergence` finds, without its tests when they cannot fire: a sum that is
+    # finite has finite terms (a false alarm, an overflow, only costs the exact test; the
+    # lower triangle of M is the upper one), and a finite M has a finite phi_f (each
+    # non-finite phi_f[i, j] reaches M[j, j]).
+    if (nrm <= t.reset_residual and x_obs.dot(x_obs) < _OBS_SAFE_SQ
+            and math.isfinite(m00 + m01 + m02 + m03 + m11 + m12 + m13 + m22 + m23 + m33
+                              + n0 + n1 + n2 + n3)):
+        return new
+    reason = divergence(p, new, nrm)
+    if reason:
+        fresh = initial_state(x_hat)
+        return replace(fresh, resets=s.resets + 1, last_reset=reason)
+    return new
+
+
+
+def _regression_fast(p: EstimatorParams, s: EstimatorState, x_hat: np.ndarray, x_prev: list,
+                     u_mean_pwm: list, eff_v: float, mass_kg: float, alpha: float, dt: float):
+    """(Phi_{k-1}, Phi_f, k_{k-1}, k_f, x_f, y_r) of `update_fast`, as flat tuples (the 4x4
+    ones row-major): the regressor of the period that just ended and the filters."""
     g, d_vz, d_q, d_p, d_r, i_y, i_x, i_z = p.consts
     xp = x_prev
     # Phi_{k-1} and k_{k-1} (`regressor`), the regressor over the period that just ended:
@@ -320,7 +354,18 @@ def update_fast(p: EstimatorParams, s: EstimatorState, x_hat: np.ndarray, y: np.
     xf1 += alpha * (xr1 - xf1)
     xf2 += alpha * (xr2 - xf2)
     xf3 += alpha * (xr3 - xf3)
+    return ((q00, q01, q02, q03, q10, q11, q12, q13, q20, q21, q22, q23, q30, q31, q32, q33),
+            (f00, f01, f02, f03, f10, f11, f12, f13, f20, f21, f22, f23, f30, f31, f32, f33),
+            (kn0, kn1, kn2, kn3), (kf0, kf1, kf2, kf3), (xf0, xf1, xf2, xf3),
+            (yr0, yr1, yr2, yr3))
 
+
+def _moments_fast(p: EstimatorParams, s: EstimatorState, f: tuple, yr: tuple,
+                  use_vertical: bool, beta: float):
+    """(row weights, M's upper triangle (10), N) of `update_fast`: (26) on the weighted
+    rows."""
+    f00, f01, f02, f03, f10, f11, f12, f13, f20, f21, f22, f23, f30, f31, f32, f33 = f
+    yr0, yr1, yr2, yr3 = yr
     # Row weights (the vertical row's 0 when it is left out): Phi_w, y_w. Then (26):
     # M <- M + beta (Phi_w^T Phi_w - M), N <- N + beta (Phi_w^T y_w - N).
     w0, w1, w2, w3 = p.row_w[bool(use_vertical)]
@@ -345,7 +390,15 @@ def update_fast(p: EstimatorParams, s: EstimatorState, x_hat: np.ndarray, y: np.
     n1 += beta * (a01 * yw0 + a11 * yw1 + a21 * yw2 + a31 * yw3 - n1)
     n2 += beta * (a02 * yw0 + a12 * yw1 + a22 * yw2 + a32 * yw3 - n2)
     n3 += beta * (a03 * yw0 + a13 * yw1 + a23 * yw2 + a33 * yw3 - n3)
+    return ((w0, w1, w2, w3), (m00, m01, m02, m03, m11, m12, m13, m22, m23, m33),
+            (n0, n1, n2, n3))
 
+
+def _observer_fast(p: EstimatorParams, s: EstimatorState, y: np.ndarray, y_complete: bool,
+                   q: tuple, kn: tuple, dt: float, dt_s: float | None):
+    """(x_obs+, e_x) of `update_fast`: the observer (16)-(17)."""
+    q00, q01, q02, q03, q10, q11, q12, q13, q20, q21, q22, q23, q30, q31, q32, q33 = q
+    kn0, kn1, kn2, kn3 = kn
     # Observer (16)-(17), Euler step; e_x on the measured components only.
     x_obs0 = s.x_obs
     l0, l1, l2, l3 = s.l_hat.tolist()
@@ -382,7 +435,19 @@ def update_fast(p: EstimatorParams, s: EstimatorState, x_hat: np.ndarray, y: np.
         # A sample gap longer than the Euler step the observer gains were checked for:
         # restart the observer on the measurement rather than integrate unstably.
         x_obs = np.where(np.isnan(y), x_obs0, y)
+    return x_obs, innov
 
+
+def _adaptive_law_fast(p: EstimatorParams, s: EstimatorState, m: tuple, nv: tuple, q: tuple,
+                       w: tuple, innov: np.ndarray, dt: float, sliding: bool):
+    """((l0, l1, l2, l3), ||M l - N||) of `update_fast`: the adaptive law (28)-(29) and
+    the projection onto [eff_min, 1]."""
+    t = p.tuning
+    m00, m01, m02, m03, m11, m12, m13, m22, m23, m33 = m
+    n0, n1, n2, n3 = nv
+    q00, q01, q02, q03, q10, q11, q12, q13, q20, q21, q22, q23, q30, q31, q32, q33 = q
+    w0, w1, w2, w3 = w
+    l0, l1, l2, l3 = s.l_hat.tolist()
     # Adaptive law (28)-(29), semi-implicit. Both terms of R(t) are M c (M l - N) with
     # c = Omega_f2 + Omega_f1 / ||M l - N||; c is frozen at the previous residual (with a
     # boundary layer, so that near zero the finite-time term turns linear instead of
@@ -436,34 +501,7 @@ def update_fast(p: EstimatorParams, s: EstimatorState, x_hat: np.ndarray, y: np.
     l1 = 1.0 if l1 > 1.0 else (lo if lo > l1 else l1)
     l2 = 1.0 if l2 > 1.0 else (lo if lo > l2 else l2)
     l3 = 1.0 if l3 > 1.0 else (lo if lo > l3 else l3)
-
-    # Mass: the vertical row y_vz = (1/m) h with h the filtered specific thrust times m.
-    h = (f00 * l0 + f01 * l1 + f02 * l2 + f03 * l3) * mass_kg
-    num = s.inv_mass_num + beta_mass * (h * yr0 - s.inv_mass_num)
-    den = s.inv_mass_den + beta_mass * (h * h - s.inv_mass_den)
-
-    new = frozen_new(EstimatorState, {
-        "l_hat": np.array((l0, l1, l2, l3)), "x_f": (xf0, xf1, xf2, xf3),
-        "k_f": (kf0, kf1, kf2, kf3),
-        "phi_f": (f00, f01, f02, f03, f10, f11, f12, f13, f20, f21, f22, f23,
-                  f30, f31, f32, f33),
-        "M": (m00, m01, m02, m03, m01, m11, m12, m13, m02, m12, m22, m23,
-              m03, m13, m23, m33),
-        "N": (n0, n1, n2, n3), "x_obs": x_obs, "inv_mass_num": num, "inv_mass_den": den,
-        "resets": s.resets, "last_reset": s.last_reset})
-    # What `divergence` finds, without its tests when they cannot fire: a sum that is
-    # finite has finite terms (a false alarm, an overflow, only costs the exact test; the
-    # lower triangle of M is the upper one), and a finite M has a finite phi_f (each
-    # non-finite phi_f[i, j] reaches M[j, j]).
-    if (nrm <= t.reset_residual and x_obs.dot(x_obs) < _OBS_SAFE_SQ
-            and math.isfinite(m00 + m01 + m02 + m03 + m11 + m12 + m13 + m22 + m23 + m33
-                              + n0 + n1 + n2 + n3)):
-        return new
-    reason = divergence(p, new, nrm)
-    if reason:
-        fresh = initial_state(x_hat)
-        return replace(fresh, resets=s.resets + 1, last_reset=reason)
-    return new
+    return (l0, l1, l2, l3), nrm
 
 
 def known_prev_full(known: np.ndarray) -> np.ndarray:
