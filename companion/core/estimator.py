@@ -45,6 +45,11 @@ What is identifiable from what (the rows are orthogonal in the motor space):
   effectiveness found on the rotational rows (`update_mass`). In steady hover, where the
   commands hardly vary, a common loss of effectiveness and a heavier payload cannot be
   told apart: both show only as more thrust for the same acceleration.
+
+Two forms of the same step: `update_plain` writes the equations above as they read, in
+numpy; `update_fast` (what the control step runs) writes them out on Python floats, in
+parts (_regression_fast, _moments_fast, _observer_fast, _adaptive_law_fast).
+tests/test_plain_vs_fast.py holds the two equal to 1e-10.
 """
 from __future__ import annotations
 

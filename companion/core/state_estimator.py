@@ -8,6 +8,8 @@ Discrete model, exact for the linear design model with a zero-order hold:
 Process noise: white accelerations (accel_noise on vx, vy, vz; ang_accel_noise on p, q,
 r), mapped through Gd. The paper used a Luenberger observer and a 30/(s+30) low-pass;
 a Kalman filter with the same model is the standard form of that observer.
+`step_plain` is the textbook form through filterpy; `step_steady` and `step_bu`, what
+the control step runs, are held to it by tests/test_plain_vs_fast.py.
 """
 from __future__ import annotations
 
