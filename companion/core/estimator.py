@@ -45,6 +45,11 @@ What is identifiable from what (the rows are orthogonal in the motor space):
   effectiveness found on the rotational rows (`update_mass`). In steady hover, where the
   commands hardly vary, a common loss of effectiveness and a heavier payload cannot be
   told apart: both show only as more thrust for the same acceleration.
+
+Two forms of the same step: `update_plain` writes the equations above as they read, in
+numpy; `update_fast` (what the control step runs) writes them out on Python floats, in
+parts (_regression_fast, _moments_fast, _observer_fast, _adaptive_law_fast).
+tests/test_plain_vs_fast.py holds the two equal to 1e-10.
 """
 from __future__ import annotations
 
@@ -261,13 +266,47 @@ def update_fast(p: EstimatorParams, s: EstimatorState, x_hat: np.ndarray, y: np.
     four rows only, and of P_obs e_x the rows the observer term reads. Matrix entries
     are named after their row and column (f12 = Phi_f[1, 2])."""
     t = p.tuning
-    if dt_s is None:
-        dt, alpha, beta, beta_mass = p.dt_s, p.alpha, p.beta, p.beta_mass
-    else:
-        dt = dt_s
-        alpha = 1.0 - math.exp(-dt / t.kappa_s)
-        beta = 1.0 - math.exp(-t.k_ff_1_s * dt)
-        beta_mass = 1.0 - math.exp(-t.mass_k_ff_1_s * dt)
+    dt, alpha, beta, beta_mass = _rates(p, dt_s)
+    q, f, kn, k_f, x_f, yr = _regression_fast(p, s, x_hat, x_prev, u_mean_pwm, eff_v, mass_kg,
+                                             alpha, dt)
+    w, m, nv = _moments_fast(p, s, f, yr, use_vertical, beta)
+    x_obs, innov = _observer_fast(p, s, y, y_complete, q, kn, dt, dt_s)
+    (l0, l1, l2, l3), nrm = _adaptive_law_fast(p, s, m, nv, q, w, innov, dt, sliding)
+    f00, f01, f02, f03 = f[:4]
+    m00, m01, m02, m03, m11, m12, m13, m22, m23, m33 = m
+    n0, n1, n2, n3 = nv
+
+    # Mass: the vertical row y_vz = (1/m) h with h the filtered specific thrust times m.
+    h = (f00 * l0 + f01 * l1 + f02 * l2 + f03 * l3) * mass_kg
+    num = s.inv_mass_num + beta_mass * (h * yr[0] - s.inv_mass_num)
+    den = s.inv_mass_den + beta_mass * (h * h - s.inv_mass_den)
+
+    new = frozen_new(EstimatorState, {
+        "l_hat": np.array((l0, l1, l2, l3)), "x_f": x_f, "k_f": k_f, "phi_f": f,
+        "M": (m00, m01, m02, m03, m01, m11, m12, m13, m02, m12, m22, m23,
+              m03, m13, m23, m33),
+        "N": nv, "x_obs": x_obs, "inv_mass_num": num, "inv_mass_den": den,
+        "resets": s.resets, "last_reset": s.last_reset})
+    # What `divergence` finds, without its tests when they cannot fire: a sum that is
+    # finite has finite terms (a false alarm, an overflow, only costs the exact test; the
+    # lower triangle of M is the upper one), and a finite M has a finite phi_f (each
+    # non-finite phi_f[i, j] reaches M[j, j]).
+    if (nrm <= t.reset_residual and x_obs.dot(x_obs) < _OBS_SAFE_SQ
+            and math.isfinite(m00 + m01 + m02 + m03 + m11 + m12 + m13 + m22 + m23 + m33
+                              + n0 + n1 + n2 + n3)):
+        return new
+    reason = divergence(p, new, nrm)
+    if reason:
+        fresh = initial_state(x_hat)
+        return replace(fresh, resets=s.resets + 1, last_reset=reason)
+    return new
+
+
+
+def _regression_fast(p: EstimatorParams, s: EstimatorState, x_hat: np.ndarray, x_prev: list,
+                     u_mean_pwm: list, eff_v: float, mass_kg: float, alpha: float, dt: float):
+    """(Phi_{k-1}, Phi_f, k_{k-1}, k_f, x_f, y_r) of `update_fast`, as flat tuples (the 4x4
+    ones row-major): the regressor of the period that just ended and the filters."""
     g, d_vz, d_q, d_p, d_r, i_y, i_x, i_z = p.consts
     xp = x_prev
     # Phi_{k-1} and k_{k-1} (`regressor`), the regressor over the period that just ended:
@@ -320,7 +359,18 @@ def update_fast(p: EstimatorParams, s: EstimatorState, x_hat: np.ndarray, y: np.
     xf1 += alpha * (xr1 - xf1)
     xf2 += alpha * (xr2 - xf2)
     xf3 += alpha * (xr3 - xf3)
+    return ((q00, q01, q02, q03, q10, q11, q12, q13, q20, q21, q22, q23, q30, q31, q32, q33),
+            (f00, f01, f02, f03, f10, f11, f12, f13, f20, f21, f22, f23, f30, f31, f32, f33),
+            (kn0, kn1, kn2, kn3), (kf0, kf1, kf2, kf3), (xf0, xf1, xf2, xf3),
+            (yr0, yr1, yr2, yr3))
 
+
+def _moments_fast(p: EstimatorParams, s: EstimatorState, f: tuple, yr: tuple,
+                  use_vertical: bool, beta: float):
+    """(row weights, M's upper triangle (10), N) of `update_fast`: (26) on the weighted
+    rows."""
+    f00, f01, f02, f03, f10, f11, f12, f13, f20, f21, f22, f23, f30, f31, f32, f33 = f
+    yr0, yr1, yr2, yr3 = yr
     # Row weights (the vertical row's 0 when it is left out): Phi_w, y_w. Then (26):
     # M <- M + beta (Phi_w^T Phi_w - M), N <- N + beta (Phi_w^T y_w - N).
     w0, w1, w2, w3 = p.row_w[bool(use_vertical)]
@@ -345,7 +395,15 @@ def update_fast(p: EstimatorParams, s: EstimatorState, x_hat: np.ndarray, y: np.
     n1 += beta * (a01 * yw0 + a11 * yw1 + a21 * yw2 + a31 * yw3 - n1)
     n2 += beta * (a02 * yw0 + a12 * yw1 + a22 * yw2 + a32 * yw3 - n2)
     n3 += beta * (a03 * yw0 + a13 * yw1 + a23 * yw2 + a33 * yw3 - n3)
+    return ((w0, w1, w2, w3), (m00, m01, m02, m03, m11, m12, m13, m22, m23, m33),
+            (n0, n1, n2, n3))
 
+
+def _observer_fast(p: EstimatorParams, s: EstimatorState, y: np.ndarray, y_complete: bool,
+                   q: tuple, kn: tuple, dt: float, dt_s: float | None):
+    """(x_obs+, e_x) of `update_fast`: the observer (16)-(17)."""
+    q00, q01, q02, q03, q10, q11, q12, q13, q20, q21, q22, q23, q30, q31, q32, q33 = q
+    kn0, kn1, kn2, kn3 = kn
     # Observer (16)-(17), Euler step; e_x on the measured components only.
     x_obs0 = s.x_obs
     l0, l1, l2, l3 = s.l_hat.tolist()
@@ -382,7 +440,19 @@ def update_fast(p: EstimatorParams, s: EstimatorState, x_hat: np.ndarray, y: np.
         # A sample gap longer than the Euler step the observer gains were checked for:
         # restart the observer on the measurement rather than integrate unstably.
         x_obs = np.where(np.isnan(y), x_obs0, y)
+    return x_obs, innov
 
+
+def _adaptive_law_fast(p: EstimatorParams, s: EstimatorState, m: tuple, nv: tuple, q: tuple,
+                       w: tuple, innov: np.ndarray, dt: float, sliding: bool):
+    """((l0, l1, l2, l3), ||M l - N||) of `update_fast`: the adaptive law (28)-(29) and
+    the projection onto [eff_min, 1]."""
+    t = p.tuning
+    m00, m01, m02, m03, m11, m12, m13, m22, m23, m33 = m
+    n0, n1, n2, n3 = nv
+    q00, q01, q02, q03, q10, q11, q12, q13, q20, q21, q22, q23, q30, q31, q32, q33 = q
+    w0, w1, w2, w3 = w
+    l0, l1, l2, l3 = s.l_hat.tolist()
     # Adaptive law (28)-(29), semi-implicit. Both terms of R(t) are M c (M l - N) with
     # c = Omega_f2 + Omega_f1 / ||M l - N||; c is frozen at the previous residual (with a
     # boundary layer, so that near zero the finite-time term turns linear instead of
@@ -436,34 +506,7 @@ def update_fast(p: EstimatorParams, s: EstimatorState, x_hat: np.ndarray, y: np.
     l1 = 1.0 if l1 > 1.0 else (lo if lo > l1 else l1)
     l2 = 1.0 if l2 > 1.0 else (lo if lo > l2 else l2)
     l3 = 1.0 if l3 > 1.0 else (lo if lo > l3 else l3)
-
-    # Mass: the vertical row y_vz = (1/m) h with h the filtered specific thrust times m.
-    h = (f00 * l0 + f01 * l1 + f02 * l2 + f03 * l3) * mass_kg
-    num = s.inv_mass_num + beta_mass * (h * yr0 - s.inv_mass_num)
-    den = s.inv_mass_den + beta_mass * (h * h - s.inv_mass_den)
-
-    new = frozen_new(EstimatorState, {
-        "l_hat": np.array((l0, l1, l2, l3)), "x_f": (xf0, xf1, xf2, xf3),
-        "k_f": (kf0, kf1, kf2, kf3),
-        "phi_f": (f00, f01, f02, f03, f10, f11, f12, f13, f20, f21, f22, f23,
-                  f30, f31, f32, f33),
-        "M": (m00, m01, m02, m03, m01, m11, m12, m13, m02, m12, m22, m23,
-              m03, m13, m23, m33),
-        "N": (n0, n1, n2, n3), "x_obs": x_obs, "inv_mass_num": num, "inv_mass_den": den,
-        "resets": s.resets, "last_reset": s.last_reset})
-    # What `divergence` finds, without its tests when they cannot fire: a sum that is
-    # finite has finite terms (a false alarm, an overflow, only costs the exact test; the
-    # lower triangle of M is the upper one), and a finite M has a finite phi_f (each
-    # non-finite phi_f[i, j] reaches M[j, j]).
-    if (nrm <= t.reset_residual and x_obs.dot(x_obs) < _OBS_SAFE_SQ
-            and math.isfinite(m00 + m01 + m02 + m03 + m11 + m12 + m13 + m22 + m23 + m33
-                              + n0 + n1 + n2 + n3)):
-        return new
-    reason = divergence(p, new, nrm)
-    if reason:
-        fresh = initial_state(x_hat)
-        return replace(fresh, resets=s.resets + 1, last_reset=reason)
-    return new
+    return (l0, l1, l2, l3), nrm
 
 
 def known_prev_full(known: np.ndarray) -> np.ndarray:
@@ -490,3 +533,122 @@ def mass_estimate(s: EstimatorState, lo_kg: float, hi_kg: float) -> float:
     if s.inv_mass_den <= 1e-9 or s.inv_mass_num <= 0.0:
         return float("nan")
     return float(min(max(s.inv_mass_den / s.inv_mass_num, lo_kg), hi_kg))     # np.clip
+
+
+# --------------------------------------------------------------------------- plain form
+# The same estimator written as the equations read, in numpy (4x4 matrices and
+# 4-vectors as arrays, B as the full 12x4 matrix), for reading and for the tests that
+# hold `update_fast` to it (tests/test_plain_vs_fast.py, to 1e-10 over seeded random
+# chains and closed loops). `update_fast` is what the step runs.
+
+EST_SHAPES = {"l_hat": (4,), "x_f": (4,), "k_f": (4,), "phi_f": (4, 4), "M": (4, 4),
+              "N": (4,), "x_obs": (12,)}
+
+
+def as_arrays(s: EstimatorState) -> dict:
+    """Every field of an EstimatorState, the numerical ones as float arrays of the shapes
+    the equations give them (EST_SHAPES), whichever container the state keeps them in
+    (the fast form's tuples, the plain form's arrays)."""
+    out = {}
+    for name in EstimatorState.__dataclass_fields__:
+        v = getattr(s, name)
+        if name in EST_SHAPES:
+            v = np.asarray(v, dtype=float).reshape(EST_SHAPES[name])
+        out[name] = v
+    return out
+
+
+def initial_state_plain(x0: np.ndarray) -> EstimatorState:
+    """`initial_state` with the matrices as arrays: healthy estimate l = 1, filters and
+    (26)'s M(0) = 0, N(0) = 0, the observer (16) and x_f at rest on x0."""
+    x0 = np.asarray(x0, dtype=float)
+    return EstimatorState(
+        l_hat=np.ones(N_MOTORS), x_f=x0[_ROWS].copy(), k_f=np.zeros(N_MOTORS),
+        phi_f=np.zeros((N_MOTORS, N_MOTORS)), M=np.zeros((N_MOTORS, N_MOTORS)),
+        N=np.zeros(N_MOTORS), x_obs=x0.copy(), inv_mass_num=0.0, inv_mass_den=0.0,
+        resets=0, last_reset="")
+
+
+def _rates(p: EstimatorParams, dt_s: float | None) -> tuple[float, float, float, float]:
+    """(dt, alpha, beta, beta_mass) at the interval dt_s (None: the nominal period):
+    alpha = 1 - e^{-dt/kappa}, beta = 1 - e^{-k_FF dt}, beta_mass likewise."""
+    if dt_s is None:
+        return p.dt_s, p.alpha, p.beta, p.beta_mass
+    t = p.tuning
+    return (dt_s, 1.0 - math.exp(-dt_s / t.kappa_s), 1.0 - math.exp(-t.k_ff_1_s * dt_s),
+            1.0 - math.exp(-t.mass_k_ff_1_s * dt_s))
+
+
+def _observer_plain(p: EstimatorParams, s: EstimatorState, y: np.ndarray, phi: np.ndarray,
+                    known: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """(x_obs+, e_x): the scheduled observer (16)-(17), Euler-discretised,
+        x_obs+ = x_obs + dt (A x_obs + B l + k - Ko e_x),   e_x = C x_obs - y
+    with B = Phi_{k-1} and k on the rows vz, q, p, r (zero elsewhere) and e_x zero
+    where y is not measured (an infinite y is taken as the largest float). A gap longer
+    than 1.5 periods (beyond the Euler step the gains were checked for) restarts the
+    observer on the measurement."""
+    innov = np.where(np.isnan(y), 0.0, s.x_obs - np.nan_to_num(y))
+    if dt > 1.5 * p.dt_s:
+        return np.where(np.isnan(y), s.x_obs, y), innov
+    B = np.zeros((len(s.x_obs), N_MOTORS))
+    B[_ROWS, :] = phi
+    k_full = np.zeros(len(s.x_obs))
+    k_full[_ROWS] = known
+    return s.x_obs + dt * (p.A @ s.x_obs + B @ s.l_hat + k_full - p.Ko @ innov), innov
+
+
+def update_plain(p: EstimatorParams, s: EstimatorState, x_hat: np.ndarray, y: np.ndarray,
+                 u_mean_pwm: np.ndarray, x_prev: np.ndarray, eff_v: float, mass_kg: float,
+                 use_vertical: bool, sliding: bool = True, dt_s: float | None = None
+                 ) -> EstimatorState:
+    """`update` as the equations read (the module docstring's), in numpy. `s` may be
+    either form's state; the result keeps its matrices as arrays."""
+    s = EstimatorState(**as_arrays(s))
+    t = p.tuning
+    x_hat, y = np.asarray(x_hat, dtype=float), np.asarray(y, dtype=float)
+    dt, alpha, beta, beta_mass = _rates(p, dt_s)
+    # Regressor of the period that just ended, Phi_{k-1} = diag(c/m, 1/Iy, 1/Ix, 1/Iz)
+    # Km Mix diag(eff_v u) (defect 2), and its first-order filters (defect 3):
+    # y_r = alpha (x_r - x_f)/dt - k_f = Phi_f l for constant l.
+    phi, known = regressor(p, np.asarray(x_prev, dtype=float),
+                           np.asarray(u_mean_pwm, dtype=float), eff_v, mass_kg)
+    phi_f = s.phi_f + alpha * (phi - s.phi_f)
+    k_f = s.k_f + alpha * (known - s.k_f)
+    x_r = x_hat[_ROWS]
+    y_r = alpha * (x_r - s.x_f) / dt - k_f
+    x_f = s.x_f + alpha * (x_r - s.x_f)
+    # (26) on the weighted rows (the vertical row's weight 0 when it is left out):
+    # M <- M + beta (Phi_w^T Phi_w - M), N <- N + beta (Phi_w^T y_w - N), so N = M l.
+    w = p.row_norm if use_vertical else p.row_norm * np.array([0.0, 1.0, 1.0, 1.0])
+    phi_w = w[:, None] * phi_f
+    M = s.M + beta * (phi_w.T @ phi_w - s.M)
+    N = s.N + beta * (phi_w.T @ (w * y_r) - s.N)
+    # Observer (16)-(17).
+    x_obs, innov = _observer_plain(p, s, y, phi, known, dt)
+    # Adaptive law (28) with R(t) of (29), backward Euler with c frozen at the previous
+    # residual (and a boundary layer on ||M l - N||):
+    #   R = M Omega_f1 (M l - N)/||M l - N|| + M Omega_f2 (M l - N) = c M (M l - N),
+    #   (I + dt Gamma c M^2) l+ = l + dt Gamma c M N - dt Gamma w_o Phi_x^T P e_x.
+    res = M @ s.l_hat - N
+    nrm = float(np.linalg.norm(res))
+    c = t.omega_f2 + (t.omega_f1 / max(nrm, t.sliding_boundary) if sliding else 0.0)
+    observer_term = np.zeros(N_MOTORS)
+    if t.observer_weight > 0.0:
+        phi_x = np.zeros((len(s.x_obs), N_MOTORS))
+        phi_x[_ROWS, :] = w[:, None] * phi
+        observer_term = t.observer_weight * (phi_x.T @ (p.P_obs @ innov))
+    h = dt * t.gamma
+    lhs = np.eye(N_MOTORS) + (h * c) * (M @ M)
+    rhs = s.l_hat + (h * c) * (M @ N) - h * observer_term
+    l_hat = np.clip(np.linalg.solve(lhs, rhs), t.eff_min, 1.0)     # projection
+    # Mass: the vertical row y_vz = (1/m) h, h the filtered specific thrust times m.
+    hm = phi_f[0] @ l_hat * mass_kg
+    num = s.inv_mass_num + beta_mass * (hm * y_r[0] - s.inv_mass_num)
+    den = s.inv_mass_den + beta_mass * (hm * hm - s.inv_mass_den)
+    new = EstimatorState(l_hat=l_hat, x_f=x_f, k_f=k_f, phi_f=phi_f, M=M, N=N, x_obs=x_obs,
+                         inv_mass_num=num, inv_mass_den=den, resets=s.resets,
+                         last_reset=s.last_reset)
+    reason = divergence(p, new, nrm)
+    if reason:
+        return replace(initial_state_plain(x_hat), resets=s.resets + 1, last_reset=reason)
+    return new
