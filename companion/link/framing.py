@@ -16,7 +16,10 @@ connection parse each datagram on its own:
 - at most MAX_FRAMES_PER_DATAGRAM frames are taken from one datagram, the rest is
   dropped ("frames beyond cap").
 
-Each kind is counted in `DatagramFraming.counts`. Everything else (signing, message
+Each kind is counted in `DatagramFraming.counts`.
+
+`frame_length` is the project's one MAVLink frame-length parser (the tlog reader, the
+wire fuzzer and the log-format detection use it). Everything else (signing, message
 statistics, source address learning) stays pymavlink's: the replacement calls the
 connection's own recv, pre_message and post_message. Serial and TCP links are byte
 streams and are left alone.
@@ -26,6 +29,28 @@ from __future__ import annotations
 MAX_DATAGRAM_BYTES = 8192          # a jumbo frame's worth; MAVLink senders pack <= an MTU
 MAX_FRAMES_PER_DATAGRAM = 128      # a 1500-byte MTU holds at most ~125 of the smallest frames
 KINDS = ("partial frame dropped", "oversized datagram", "frames beyond cap")
+
+MAVLINK1_STX, MAVLINK2_STX = 0xFE, 0xFD
+HEADER_V1, HEADER_V2 = 6, 10       # bytes before the payload, STX included
+CRC_BYTES, SIGNATURE_BYTES = 2, 13
+MAVLINK_IFLAG_SIGNED = 0x01        # MAVLink 2 incompat flag: a signature follows the CRC
+
+
+def frame_length(buf, i: int = 0) -> int | None:
+    """Bytes of the MAVLink frame whose STX is buf[i], as its header announces it:
+    header + payload + CRC, + the signature of a signed MAVLink 2 frame; None when buf[i]
+    is not a STX or the header bytes needed (2 for MAVLink 1, 3 for MAVLink 2) are not
+    in buf."""
+    n = len(buf)
+    if i + 1 >= n:
+        return None
+    stx = buf[i]
+    if stx == MAVLINK1_STX:
+        return HEADER_V1 + buf[i + 1] + CRC_BYTES
+    if stx == MAVLINK2_STX and i + 2 < n:
+        signed = SIGNATURE_BYTES if buf[i + 2] & MAVLINK_IFLAG_SIGNED else 0
+        return HEADER_V2 + buf[i + 1] + CRC_BYTES + signed
+    return None
 
 
 class DatagramFraming:

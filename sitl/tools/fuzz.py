@@ -59,7 +59,7 @@ from companion.core.config import DEFAULT_AIRFRAME, load_airframe  # noqa: E402
 from companion.link.frames import ned_from_paper_state, paper_state_from_ned  # noqa: E402
 from companion.logs.mcaplog import read_messages  # noqa: E402
 from companion.core.mission import load_mission, reference_at  # noqa: E402
-from companion.link.framing import MAX_DATAGRAM_BYTES  # noqa: E402
+from companion.link.framing import MAX_DATAGRAM_BYTES, frame_length  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 LOOPBACK = "127.0.0.1"
@@ -153,9 +153,7 @@ def pack(msg, src: tuple[int, int], seq: int = 0, mavlink1: bool = False,
 
 def declared_length(frame: bytes) -> int:
     """Frame length its header announces (header + payload + CRC [+ signature])."""
-    if frame[0] == mavlink2.PROTOCOL_MARKER_V2:
-        return HEADER_V2 + frame[1] + 2 + (13 if frame[2] & 0x01 else 0)
-    return HEADER_V1 + frame[1] + 2
+    return frame_length(frame, 0)
 
 
 def crc_of(frame: bytes, crc_extra: int) -> int:
