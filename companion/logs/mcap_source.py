@@ -19,7 +19,9 @@ framing); each is parsed by mcap's record classes, each chunk broken up by mcap'
 whose CRC fails, is damage: the reader skips to the next record that parses (a chunk
 whose CRC holds, or the data end), and reports the stretch as one `records.Damage`
 spanning the log times of the good messages on either side, with the messages the
-chunk's message index records (written after it) say it held, by topic. JSON payloads
+chunk's message index records (written after it) say it held, by topic; and, where the
+summary survived, the messages lost in all by topic (`SourceStats.messages_lost`, its
+statistics against the messages read). JSON payloads
 are decoded by orjson; json reads only what orjson refuses (NaN and Infinity literals,
 which other writers may write; this project writes null).
 """
@@ -269,8 +271,9 @@ class _McapRecords:
     """The record stream of one MCAP file: `mcap_events` converted, counted into the
     stats, damage collected."""
 
-    def __init__(self, stats: SourceStats, handler: MavlinkHandler):
-        self.stats, self.handler = stats, handler
+    def __init__(self, stats: SourceStats, handler: MavlinkHandler, path: Path):
+        self.stats, self.handler, self.path = stats, handler, path
+        self.read_by_channel: dict[int, int] = {}
         self.vehicle = stats.vehicle
         self.damage = DamageLog(stats)
         self.clock = Clock(relative=False)
@@ -281,10 +284,12 @@ class _McapRecords:
         st, channels, damage, clock = self.stats, self.channels, self.damage, self.clock
         ignored = st.ignored
         unknown = ("?", None)
+        read = self.read_by_channel
         for ev in events:
             kind = ev[0]
             if kind is MESSAGE:
                 st.messages_total += 1
+                read[ev[1]] = read.get(ev[1], 0) + 1
                 topic, what = channels.get(ev[1], unknown)
                 t = clock(ev[2] / 1e9)
                 damage.good(t)
@@ -344,11 +349,31 @@ class _McapRecords:
         self.sitl_topics.add(what)
         return recs
 
+    def lost_by_summary(self) -> dict[str, int]:
+        """topic -> messages the summary's statistics count that were not read; {} when
+        the summary is unreadable (a cut file) or does not add up (offsets moved by a
+        cut)."""
+        from mcap.reader import make_reader
+        try:
+            with self.path.open("rb") as fh:
+                summary = make_reader(fh).get_summary()
+            counts = summary.statistics.channel_message_counts
+            topics = {cid: ch.topic for cid, ch in summary.channels.items()}
+        except Exception:           # noqa: BLE001 - damaged: nothing known
+            return {}
+        read = self.read_by_channel
+        if any(read.get(cid, 0) > n for cid, n in counts.items()) or \
+                set(read) - set(counts):
+            return {}
+        return {topics.get(cid, f"channel {cid}"): n - read.get(cid, 0)
+                for cid, n in counts.items() if n > read.get(cid, 0)}
+
     def finish(self) -> None:
         st = self.stats
         self.damage.finish()
         st.duration_s = self.clock.duration_s
         if st.damage:
+            st.messages_lost = self.lost_by_summary()
             lost = sum(1 for d in st.damage if math.isinf(d.t_end_s))
             st.notes.append(f"file damaged or truncated: {len(st.damage)} stretches "
                             f"unreadable{', the last to the end' if lost else ''} "
@@ -391,7 +416,7 @@ def open_source(path: Path, vehicle, pwm_range_us, motor_map):
     vehicle = (1, 1) if vehicle is None else vehicle
     stats = SourceStats(format=FORMAT, vehicle=vehicle)
     reader = _McapRecords(stats, MavlinkHandler(stats, motor_map, pwm_range_us,
-                                                MAV_PASS_THROUGH))
+                                                MAV_PASS_THROUGH), path)
     fh, data = open_data(path)
 
     def records() -> Iterator[Record]:

@@ -19,10 +19,12 @@ tlog that frame no valid record, a file cut inside a record) is one `Damage` in
   be read after it (a cut file);
 - every message lost in the stretch has its log time in [t_start_s, t_end_s];
 - what: one line (where in the file, how many bytes, why);
-- lost: messages known to be lost, by type or topic, where the file tells (an MCAP
-  chunk's message index records); {} where it does not.
+- lost: messages known to be lost in it, by type or topic, where the file tells (an
+  MCAP chunk's message index records, when they survived); {} where it does not.
 
-Each stretch also counts as one bad message (`messages_bad`).
+Each stretch also counts as one bad message (`messages_bad`). Where the file says how
+many messages it held in all (an MCAP's summary, when it survived), the messages lost
+in all are in `SourceStats.messages_lost` (topic -> count).
 """
 from __future__ import annotations
 
@@ -99,6 +101,9 @@ class SourceStats:
     voltage_out_of_range: int = 0               # pack voltages outside [3, 60] V or NaN
     notes: list[str] = field(default_factory=list)
     damage: list[Damage] = field(default_factory=list)   # unreadable stretches, in order
+    # messages lost in all, by type or topic, where the file says how many it held (an
+    # MCAP's summary statistics against the messages read); {}: none lost, or unknown
+    messages_lost: dict[str, int] = field(default_factory=dict)
 
     def summary(self) -> str:
         """Several lines for a human."""
@@ -113,7 +118,11 @@ class SourceStats:
                  f"ignored: {fmt(self.ignored)}",
                  f"other sources: {fmt(self.other_sources) or 'none'}"]
         lines += [f"note: {n}" for n in self.notes]
-        lines += [f"damage: {d.describe()}" for d in self.damage]
+        lines += [f"damage: {d.describe()}" for d in self.damage[:5]]
+        if len(self.damage) > 5:
+            lines.append(f"damage: and {len(self.damage) - 5} more stretches")
+        if self.messages_lost:
+            lines.append("lost: " + fmt(self.messages_lost))
         return "\n".join(lines)
 
 
