@@ -46,6 +46,8 @@ def exchange(datagrams: list[bytes], aligned: bool):
                 idle += 1
                 continue
             idle = 0
+            if aligned:         # nothing of a datagram is left in the parser
+                assert conn.mav.buf_len() == 0
             if m.get_type() == "ATTITUDE":
                 got.append(m.time_boot_ms)
     finally:
@@ -83,6 +85,15 @@ def test_oversized_datagrams_are_dropped_whole_and_frames_are_capped():
     # The ATTITUDE behind the cap in `many` is dropped with the rest of that datagram.
     assert got == [10, 20, 40]
     assert counts["oversized datagram"] == 1 and counts["frames beyond cap"] == 1
+
+
+def test_split_datagram_cuts_frames_by_their_headers():
+    a, h = attitude(10), heartbeat()
+    assert udpframing.split_datagram(a + h + a) == ([a, h, a], None)
+    assert udpframing.split_datagram(b"\x00\x01" + a + b"\x07" + h) == ([a, h], None)
+    assert udpframing.split_datagram(a + h[:5]) == ([a], "partial frame dropped")
+    assert udpframing.split_datagram(h * 3, cap=2) == ([h, h], "frames beyond cap")
+    assert udpframing.split_datagram(b"\xfd") == ([], "partial frame dropped")
 
 
 def test_only_udp_links_are_changed(tmp_path):

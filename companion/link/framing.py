@@ -16,15 +16,19 @@ connection parse each datagram on its own:
 - at most MAX_FRAMES_PER_DATAGRAM frames are taken from one datagram, the rest is
   dropped ("frames beyond cap").
 
-Each kind is counted in `DatagramFraming.counts`.
-
-`frame_length` is the project's one MAVLink frame-length parser (the tlog reader, the
-wire fuzzer and the log-format detection use it). Everything else (signing, message
-statistics, source address learning) stays pymavlink's: the replacement calls the
-connection's own recv, pre_message and post_message. Serial and TCP links are byte
+Each kind is counted in `DatagramFraming.counts`. The frames are cut out of the datagram
+here and handed to pymavlink's parser one whole frame at a time; everything else
+(decoding, CRC, signing, message statistics, source address learning) stays pymavlink's:
+the replacement calls the connection's own recv, pre_message, parse_char and
+post_message, and never touches the parser's buffer. Serial and TCP links are byte
 streams and are left alone.
+
+`frame_length` is the project's one MAVLink frame-length parser (the datagram split,
+the tlog reader and the wire fuzzer use it).
 """
 from __future__ import annotations
+
+from collections import deque
 
 MAX_DATAGRAM_BYTES = 8192          # a jumbo frame's worth; MAVLink senders pack <= an MTU
 MAX_FRAMES_PER_DATAGRAM = 128      # a 1500-byte MTU holds at most ~125 of the smallest frames
@@ -53,37 +57,49 @@ def frame_length(buf, i: int = 0) -> int | None:
     return None
 
 
+def split_datagram(data: bytes, cap: int = MAX_FRAMES_PER_DATAGRAM
+                   ) -> tuple[list[bytes], str | None]:
+    """The MAVLink frames of one datagram, by their headers' lengths (`frame_length`),
+    and what was dropped: None, "partial frame dropped" (the datagram ends inside a
+    frame) or "frames beyond cap" (more than `cap` frames: the rest). Bytes between
+    frames that are not a STX are skipped, as pymavlink's parser skips them."""
+    frames: list[bytes] = []
+    i, n = 0, len(data)
+    while i < n:
+        if data[i] != MAVLINK1_STX and data[i] != MAVLINK2_STX:
+            i += 1
+            continue
+        flen = frame_length(data, i)
+        if flen is None or i + flen > n:
+            return frames, "partial frame dropped"
+        if len(frames) >= cap:
+            return frames, "frames beyond cap"
+        frames.append(data[i:i + flen])
+        i += flen
+    return frames, None
+
+
 class DatagramFraming:
-    """Replaces `conn.recv_msg` of one pymavlink UDP connection (see the module doc)."""
+    """Replaces `conn.recv_msg` of one pymavlink UDP connection (see the module doc): each
+    datagram is split into its frames here (`split_datagram`) and each whole frame is
+    handed to pymavlink's parser on its own, so that its buffer is empty between frames
+    (nothing of one datagram is left to join the next) without touching its state."""
 
     def __init__(self, conn):
         self.conn = conn
-        self.expected0 = conn.mav.expected_length      # the parser's state when empty
-        self.frames = 0                                # frames taken from this datagram
+        self.pending: deque[bytes] = deque()      # frames of this datagram not parsed yet
         self.counts = {k: 0 for k in KINDS}
-
-    def _drop_buffer(self, why: str) -> None:
-        self.counts[why] += 1
-        mav = self.conn.mav
-        mav.buf = bytearray()
-        mav.buf_index = 0
-        mav.expected_length = self.expected0
 
     def recv_msg(self):
         conn = self.conn
         conn.pre_message()
         while True:
-            mav = conn.mav           # auto_mavlink_version may replace it (MAVLink 1 -> 2)
-            if mav.buf_len() > 0:
-                if self.frames >= MAX_FRAMES_PER_DATAGRAM:
-                    self._drop_buffer("frames beyond cap")
-                else:
-                    m = mav.parse_char(b"")
-                    if m is not None:
-                        self.frames += 1
-                        conn.post_message(m)
-                        return m
-                    self._drop_buffer("partial frame dropped")
+            while self.pending:
+                # auto_mavlink_version may replace conn.mav (MAVLink 1 -> 2)
+                m = conn.mav.parse_char(self.pending.popleft())
+                if m is not None:
+                    conn.post_message(m)
+                    return m
             data = conn.recv()
             if not data:
                 return None
@@ -92,14 +108,10 @@ class DatagramFraming:
                 continue
             if conn.first_byte:
                 conn.auto_mavlink_version(data)
-                mav = conn.mav
-            self.frames = 0
-            m = mav.parse_char(data)
-            if m is not None:
-                self.frames = 1
-                conn.post_message(m)
-                return m
-            # less than one frame in it: dropped at the top of the loop
+            frames, dropped = split_datagram(bytes(data))
+            if dropped is not None:
+                self.counts[dropped] += 1
+            self.pending.extend(frames)
 
 
 def align_datagrams(conn) -> DatagramFraming | None:

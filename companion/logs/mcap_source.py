@@ -285,6 +285,7 @@ class _McapRecords:
         ignored = st.ignored
         unknown = ("?", None)
         read = self.read_by_channel
+        t = -math.inf                   # the log time of the last message read
         for ev in events:
             kind = ev[0]
             if kind is MESSAGE:
@@ -292,7 +293,8 @@ class _McapRecords:
                 read[ev[1]] = read.get(ev[1], 0) + 1
                 topic, what = channels.get(ev[1], unknown)
                 t = clock(ev[2] / 1e9)
-                damage.good(t)
+                if damage.open:
+                    damage.good(t)
                 if what is None:
                     ignored[topic] = ignored.get(topic, 0) + 1
                     continue
@@ -300,14 +302,17 @@ class _McapRecords:
             elif kind is CHANNEL:
                 channels[ev[1]] = (ev[2], _used(ev[2], ev[3]))
             elif kind is DAMAGE:
-                damage.damaged(ev[1])
+                damage.damaged(ev[1], t)
             else:                                       # LOST
                 damage.add_lost({channels.get(ev[1], (f"channel {ev[1]}",))[0]: ev[2]})
 
     def message(self, t: float, topic: str, what: str, payload: bytes) -> list[Record]:
         st = self.stats
         try:
-            d = loads(payload)
+            try:
+                d = orjson.loads(payload)
+            except orjson.JSONDecodeError:          # NaN, Infinity: see `loads`
+                d = json.loads(payload)
             if type(d) is not dict:
                 raise ValueError("not a JSON object")
             if what and what[0] != "/":             # /mavlink/<TYPE>

@@ -143,48 +143,42 @@ def bump(d: dict[str, int], key: str, n: int = 1) -> None:
 
 
 class DamageLog:
-    """Collects the unreadable stretches of one file as it is read: `damaged(what)` where
-    a stretch starts (after the last good message, `good(t_s)`), closed by the next good
-    message; consecutive damage is one stretch. `finish()` closes an open one at +inf."""
+    """Collects the unreadable stretches of one file as it is read: `damaged(what,
+    t_last_good)` where damage is met (t_last_good: the log time of the last good
+    message, -inf for none), `good(t_s)` at the next good message while one is `open`;
+    consecutive damage is one stretch. `finish()` closes an open one at +inf."""
 
     def __init__(self, stats: SourceStats):
         self.stats = stats
-        self.last_good_t = -math.inf
-        self._open: list | None = None      # [what parts, lost]
+        self.open = False
+        self._start = -math.inf
+        self._parts: list[str] = []
+        self._lost: dict[str, int] = {}
 
-    def damaged(self, what: str, lost: dict | None = None) -> None:
-        if self._open is None:
-            self._open = [[], {}]
+    def damaged(self, what: str, t_last_good: float) -> None:
+        if not self.open:
+            self.open = True
+            self._start, self._parts, self._lost = t_last_good, [], {}
             self.stats.messages_bad += 1
-        self._open[0].append(what)
-        for k, v in (lost or {}).items():
-            self._open[1][k] = self._open[1].get(k, 0) + v
+        self._parts.append(what)
 
     def add_lost(self, lost: dict) -> None:
         """Messages known lost in the open stretch (an MCAP message index after a bad
         chunk)."""
-        if self._open is not None:
+        if self.open:
             for k, v in lost.items():
-                self._open[1][k] = self._open[1].get(k, 0) + v
+                self._lost[k] = self._lost.get(k, 0) + v
 
     def good(self, t_s: float) -> None:
-        if self._open is not None:
-            self._close(t_s)
-        self.last_good_t = t_s
-
-    def _close(self, t_end: float) -> None:
-        parts, lost = self._open
-        self._open = None
-        what = parts[0] if len(parts) == 1 else f"{parts[0]}; and {len(parts) - 1} more"
-        self.stats.damage.append(Damage(self.last_good_t, t_end, what, lost))
-
-    @property
-    def open(self) -> bool:
-        return self._open is not None
+        """Close the open stretch at the log time of the first good message after it."""
+        if self.open:
+            self.open = False
+            parts = self._parts
+            what = parts[0] if len(parts) == 1 else f"{parts[0]}; and {len(parts) - 1} more"
+            self.stats.damage.append(Damage(self._start, t_s, what, self._lost))
 
     def finish(self) -> None:
-        if self._open is not None:
-            self._close(math.inf)
+        self.good(math.inf)
 
 
 # --------------------------------------------------------------------------- pure helpers

@@ -433,7 +433,7 @@ class _TlogRecords:
             self.bad_frames += 1
             self.bad_bytes += nbytes
         was_open = self.damage.open
-        self.damage.damaged(why)
+        self.damage.damaged(why, self.clock.last)
         if was_open:                    # the stretch counted once; each bad part too
             st.messages_bad += 1
 
@@ -446,7 +446,8 @@ class _TlogRecords:
                 continue
             st.messages_total += 1
             t = clock(t_raw)
-            self.damage.good(t)
+            if self.damage.open:
+                self.damage.good(t)
             if msg is None:             # not the vehicle's
                 key = f"{src[0]}/{src[1]}"
                 other[key] = other.get(key, 0) + 1
