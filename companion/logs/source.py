@@ -78,14 +78,24 @@ Statistics: `SourceStats` is filled while the stream is consumed; ``vehicle`` an
 ``format`` are known at once, every count is complete when the iterator is exhausted.
 ``messages_used`` / ``ignored`` are keyed by the type name in the file: MAVLink type
 (also for MCAP ``/mavlink/<TYPE>``), MCAP topic otherwise, ULog topic (``name[i]`` for
-instance i > 0). A cut last record and (tlog) each block of bytes pymavlink skipped
-while re-synchronising count as one message, bad. ULog vehicle_angular_velocity
-samples used for an ATTITUDE are "used", the others "ignored".
+instance i > 0). A cut last record and (tlog) each block of bytes skipped while
+re-synchronising count as one message, bad. ULog vehicle_angular_velocity samples used
+for an ATTITUDE are "used", the others "ignored".
+
+Damage: every stretch of the file that could not be read is a `Damage(t_start_s,
+t_end_s, what, lost)` in ``stats.damage`` (the log times of the good messages on either
+side: every lost message's time is in [t_start_s, t_end_s]; +inf when the file ends in
+it), and, where the file says how many messages it held (an MCAP's summary),
+``stats.messages_lost`` counts the messages lost by topic (see `records`). How replay
+tells how many samples it lost and where: the samples whose log time falls inside a
+span are missing (for a 100 Hz log, about (t_end_s - t_start_s) * 100 - 1 of them per
+span); a span to +inf is a cut end.
+
 Errors: a missing, unreadable or unrecognised file raises `LogError` (a ConfigError)
 with one line naming the file, from `open_log` itself (the format is checked there and
 the first valid message is read before it returns); a read error later in the file
 raises LogError from the iterator. Corrupt frames inside a file are counted
-(``messages_bad``) and skipped, never raised.
+(``messages_bad``), reported (``damage``) and skipped, never raised.
 """
 from __future__ import annotations
 

@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import Iterator
 
 from companion.link.framing import (CRC_BYTES, HEADER_V1, HEADER_V2, MAVLINK1_STX,
-                                    MAVLINK2_STX, MAVLINK_IFLAG_SIGNED, SIGNATURE_BYTES,
+                                    MAVLINK2_STX, MAVLINK_IFLAG_SIGNED,
                                     frame_length)
 
 from .mavlink_handler import DECODED, PASS_THROUGH, MavlinkHandler

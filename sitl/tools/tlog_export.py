@@ -30,7 +30,7 @@ from pathlib import Path
 
 from companion.core.config import ConfigError
 from companion.link.frames import ned_from_paper_state
-from companion.logs.source import UINT16_MAX, battery_voltages_mv
+from companion.logs.records import UINT16_MAX, battery_voltages_mv
 from companion.logs.mcaplog import read_messages
 
 T0_UNIX_S = 1_700_000_000.0       # the tlog clock at the first step
