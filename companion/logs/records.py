@@ -214,6 +214,13 @@ def normalise_pwm_ints(raw: tuple, pwm_range_us: tuple[float, float]) -> tuple:
     (tests/test_logsource.py)."""
     lo, hi = pwm_range_us
     span = hi - lo
+    if len(raw) == 4:                           # the motors: unrolled
+        a, b, c, d = ((float(raw[0]) - lo) / span, (float(raw[1]) - lo) / span,
+                      (float(raw[2]) - lo) / span, (float(raw[3]) - lo) / span)
+        return (0.0 if a < 0.0 else (1.0 if a > 1.0 else a),
+                0.0 if b < 0.0 else (1.0 if b > 1.0 else b),
+                0.0 if c < 0.0 else (1.0 if c > 1.0 else c),
+                0.0 if d < 0.0 else (1.0 if d > 1.0 else d))
     out = []
     for r in raw:
         v = (float(r) - lo) / span

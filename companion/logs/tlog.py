@@ -387,7 +387,13 @@ def tlog_events(data, vehicle: tuple[int, int], wanted: frozenset = DECODED
             yield inf[0], ts * 1e-6, (sysid, comp), None
             continue
         try:
-            msg = _decode(data, pos + STAMP_BYTES, f, inf, decode)
+            if inf[2] == _DECODE_VALUES and f[5] - f[4] >= inf[3][0].size:
+                unpacker, reorder = inf[3]          # _decode's common case, inline
+                msg = unpacker.unpack_from(data, f[4])
+                if reorder is not None:
+                    msg = reorder(msg)
+            else:
+                msg = _decode(data, pos + STAMP_BYTES, f, inf, decode)
         except Exception as exc:        # noqa: BLE001 - pymavlink's to judge
             yield BAD, ts * 1e-6, end - pos, f"{type(exc).__name__} at byte {pos}"
             continue
