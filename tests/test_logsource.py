@@ -711,7 +711,7 @@ def assert_framing_is_pymavlinks(path: Path, vehicle=(1, 1), ref=None) -> Counte
     how = Counter()
     for i, (g, m) in enumerate(zip(got, ref)):
         if g[0] == tlog.BAD:
-            assert m.get_type() == "BAD_DATA" and g[2] == len(m.get_msgbuf()) + 8, (i, g)
+            assert m.get_type() == "BAD_DATA" and g[2] == len(m.get_msgbuf()), (i, g)
             how["bad"] += 1
             continue
         src = (m.get_srcSystem(), m.get_srcComponent())

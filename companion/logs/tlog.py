@@ -370,16 +370,19 @@ def tlog_events(data, vehicle: tuple[int, int], wanted: frozenset = DECODED
     """(type, t_s, src, message) per valid record of the tlog in `data`, in file order:
     message = the values tuple, a pymavlink message, a `_Stamp` or `_NO_STAMP` for the
     vehicle's, None for other sources'; and (BAD, t_s or None, bytes, why) per bad part
-    of `frames` (t_s: the record's own stamp where it was framed)."""
+    of `frames` (for a whole frame: its record's stamp and the frame's bytes, as
+    pymavlink's BAD_DATA holds them; else None and the bytes skipped)."""
     mod = _mavlink2_module()
     decode = mod.MAVLink(None, srcSystem=255, srcComponent=0).decode
     table = _table(mod, wanted)
     for ev in frames(data, table):
         pos, end, f = ev[0], ev[1], ev[2]
         if f is None:
-            framed = ev[3].startswith("invalid")
-            t = int.from_bytes(data[pos:pos + 8], "big") * 1e-6 if framed else None
-            yield BAD, t, end - pos, ev[3]
+            if ev[3].startswith("invalid"):     # a whole frame: its stamp, its bytes
+                yield BAD, int.from_bytes(data[pos:pos + 8], "big") * 1e-6, \
+                    end - pos - STAMP_BYTES, ev[3]
+            else:
+                yield BAD, None, end - pos, ev[3]
             continue
         ts, sysid, comp, msgid = f[0], f[1], f[2], f[3]
         inf = table.get(msgid) or (f"UNKNOWN_{msgid}", b"", _DECODE_NOTHING, None)
