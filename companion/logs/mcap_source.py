@@ -159,6 +159,9 @@ def mcap_events(data) -> Iterator[tuple]:
     messages a damaged chunk's message index says it held."""
     from mcap.records import Channel, Message, MessageIndex
     n, pos = len(data), len(MCAP_MAGIC)
+    if data[:pos] != MCAP_MAGIC:
+        yield DAMAGE, "no MCAP magic at the start: not read"
+        return
     after_bad_chunk = False
     while pos < n:
         f = _frame(data, pos)
