@@ -1,8 +1,9 @@
 """MCAP log writer with JSON-schema channels (Foxglove opens them as they are).
 
-Shell code: owns a file, written by mcap's own `mcap.writer.Writer` (LZ4 chunks of 1 MiB,
-every index, the summary with statistics and CRCs). Messages are JSON objects; each topic gets a JSON schema from
-the first message's keys (numbers, strings, booleans, arrays). Chunks are flushed at
+Shell code: owns a file, written by mcap's own `mcap.writer.Writer` (LZ4 chunks of at
+most 1 MiB, every index, the summary with statistics, CRCs). Messages are JSON objects
+(orjson); each topic gets a JSON schema from the first message's keys (numbers,
+strings, booleans, arrays). Chunks are flushed at
 least every `flush_s` seconds of wall time, so a killed process loses at most that
 much; `close()` writes the summary. An I/O error (full disk, a path that became
 unwritable) is reported once on stderr and the log is disabled: logging never stops
@@ -176,12 +177,21 @@ def scan(fh, want):
     log_time_ns, payload or None) per message of the MCAP file open in `fh` (binary), in
     file order; the payload only for the channels where want(topic, encoding) is true.
     Damaged stretches are skipped (`mcap_source.mcap_events`)."""
+    import mmap
     from .mcap_source import mcap_events
-    fh.seek(0)
+    try:
+        data = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
+    except (AttributeError, OSError, ValueError):     # not a file on disk, or empty
+        fh.seek(0)
+        data = fh.read()
     wanted: dict[int, bool] = {}
-    for ev in mcap_events(fh.read()):
-        if ev[0] is CHANNEL:
-            wanted[ev[1]] = want(ev[2], ev[3])
-            yield ev
-        elif ev[0] is MESSAGE:
-            yield ev if wanted.get(ev[1]) else (MESSAGE, ev[1], ev[2], None)
+    try:
+        for ev in mcap_events(data):
+            if ev[0] is CHANNEL:
+                wanted[ev[1]] = want(ev[2], ev[3])
+                yield ev
+            elif ev[0] is MESSAGE:
+                yield ev if wanted.get(ev[1]) else (MESSAGE, ev[1], ev[2], None)
+    finally:
+        if isinstance(data, mmap.mmap):
+            data.close()
