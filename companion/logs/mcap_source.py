@@ -106,9 +106,11 @@ def _chunk_data(body: bytes) -> bytes:
 def _chunk_events(buf: bytes, Channel) -> list:
     """The (CHANNEL, ...) and (MESSAGE, ...) events of a chunk's records: what mcap's
     breakup_chunk reads, with each Message record unpacked by one struct call instead
-    of mcap's Message.read (field by field through a stream: 2.6 times the cost of the
-    whole read of a companion log, see tests/test_logs_mcap.py), Channel records by
-    mcap's Channel.read; other records are skipped by their length."""
+    of mcap's Message.read (field by field through a stream), Channel records by mcap's
+    Channel.read; other records are skipped by their length. Why: breakup_chunk costs
+    4.9 us per record against 1.2 here (CPU time, both decompressing and checking the
+    CRC, the companion log of `lpvftc scenario 2 --transport udp`), 19 us of each
+    100 Hz sample of that log (5.2 records a sample)."""
     out = []
     append = out.append
     unpack_head, unpack_msg = _HEAD.unpack_from, _MESSAGE_HEAD.unpack_from
