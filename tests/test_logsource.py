@@ -19,6 +19,7 @@ from companion.logs import records as records_mod
 from companion.logs import source as logsource
 from companion.logs.mavlink_handler import DECODED
 from companion.core.config import ConfigError
+from companion.link.battery import battery_voltages_mv
 from companion.logs.source import LogError, open_log, read_all
 from companion.logs.mcaplog import McapLog
 
@@ -268,13 +269,6 @@ def test_quaternion_conversion_against_rotation_matrices():
     R = Rotation.from_euler("ZYX", np.stack([yaw, pitch, roll], -1)).as_matrix()
     np.testing.assert_allclose(R, R_ref, atol=1e-9)
     assert np.all(np.isnan(logsource.euler_zyx_from_quat([np.nan, 0, 0, 0])))
-
-
-def test_battery_voltage_above_uint16_goes_into_the_second_cell():
-    assert logsource.battery_voltages_mv(16.2004)[:2] == [16200, 65535]
-    v = logsource.battery_voltages_mv(70.0)
-    assert v[0] == 65534 and v[0] + v[1] == 70000 and v[2:] == [65535] * 8
-    assert math.isnan(logsource.battery_voltages_mv(math.nan)[0])
 
 
 # --------------------------------------------------------------------------- own MCAP
@@ -1141,7 +1135,7 @@ def _mcap_reference(path: Path, vehicle=(1, 1)) -> tuple[list, int, Counter]:
                         time_boot_ms=tb, x=pos[0], y=pos[1], z=pos[2], vx=vel[0], vy=vel[1],
                         vz=vel[2])))
                     out.append((t, "BATTERY_STATUS", {
-                        "voltages": logsource.battery_voltages_mv(v)}))
+                        "voltages": battery_voltages_mv(v)}))
                     out.append((t, "ATTITUDE", dict(
                         time_boot_ms=tb, roll=att[0], pitch=att[1], yaw=att[2],
                         rollspeed=rates[0], pitchspeed=rates[1], yawspeed=rates[2])))

@@ -27,8 +27,10 @@ from typing import Any
 
 import numpy as np
 
-from .records import (KIND_FIELDS, UINT16_MAX, Record, SourceStats, bump, make_record,
-                      normalise_pwm, normalise_pwm_ints, text, voltage_out_of_range)
+from companion.link.battery import pack_voltage_v, sys_status_voltage_v
+
+from .records import (KIND_FIELDS, Record, SourceStats, bump, make_record, normalise_pwm,
+                      normalise_pwm_ints, text, voltage_out_of_range)
 
 RESTART_MIN_JUMP_MS = 1000      # time_boot_ms going back by more than this = restart
 LPN_FRESH_S = 1.0               # a real LOCAL_POSITION_NED suppresses synthesis this long
@@ -213,14 +215,12 @@ class MavlinkHandler:
                 self._on_real_lpn(t_s, d)
         elif mtype == "BATTERY_STATUS":
             d["voltages"] = list(d["voltages"])
-            v = d["voltages"]
-            if v[0] != UINT16_MAX:
-                extra = v[1] if v[0] >= UINT16_MAX - 1 and v[1] != UINT16_MAX else 0
-                if voltage_out_of_range((v[0] + extra) / 1000.0):
-                    self.stats.voltage_out_of_range += 1
+            v = pack_voltage_v(d["voltages"])
+            if v is not None and voltage_out_of_range(v):
+                self.stats.voltage_out_of_range += 1
         elif mtype == "SYS_STATUS":
-            if d["voltage_battery"] != UINT16_MAX and \
-                    voltage_out_of_range(d["voltage_battery"] / 1000.0):
+            v = sys_status_voltage_v(d["voltage_battery"])
+            if v is not None and voltage_out_of_range(v):
                 self.stats.voltage_out_of_range += 1
         elif mtype in ("NAMED_VALUE_FLOAT", "STATUSTEXT"):
             key = "name" if mtype == "NAMED_VALUE_FLOAT" else "text"

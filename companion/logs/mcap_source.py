@@ -41,7 +41,9 @@ import orjson
 from companion.link.frames import ned_from_paper_state_floats
 
 from .mavlink_handler import MAV_PASS_THROUGH, MavlinkHandler
-from .records import (Clock, DamageLog, LogError, Record, SourceStats, battery_voltages_mv,
+from companion.link.battery import battery_voltages_mv
+
+from .records import (Clock, DamageLog, LogError, Record, SourceStats,
                       make_record, none_to_nan, voltage_out_of_range)
 
 FORMAT = "mcap"

@@ -37,7 +37,6 @@ import numpy as np
 
 from companion.core.config import ConfigError
 
-UINT16_MAX = 65535                 # MAVLink's "not sent" for a uint16 voltage
 VOLTAGE_MIN_V, VOLTAGE_MAX_V = 3.0, 60.0
 
 KINDS = ("ATTITUDE", "LOCAL_POSITION_NED", "BATTERY_STATUS", "SYS_STATUS",
@@ -226,22 +225,6 @@ def normalise_pwm_ints(raw: tuple, pwm_range_us: tuple[float, float]) -> tuple:
         v = (float(r) - lo) / span
         out.append(0.0 if v < 0.0 else (1.0 if v > 1.0 else v))
     return tuple(out)
-
-
-def battery_voltages_mv(voltage_v: float) -> list:
-    """BATTERY_STATUS.voltages for a pack voltage: [mV, 65535 x 9]; above 65534 mV,
-    voltages[0] = 65534 and the excess goes into voltages[1] (MAVLink rule). A NaN or
-    infinite voltage is passed on as it is (a float in voltages[0])."""
-    cells: list = [UINT16_MAX] * 10
-    if not math.isfinite(voltage_v):
-        cells[0] = float(voltage_v)
-        return cells
-    mv = int(round(voltage_v * 1000.0))
-    if mv > UINT16_MAX - 1:
-        cells[0], cells[1] = UINT16_MAX - 1, mv - (UINT16_MAX - 1)
-    else:
-        cells[0] = mv
-    return cells
 
 
 def voltage_out_of_range(v: float) -> bool:

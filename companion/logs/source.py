@@ -108,8 +108,7 @@ import numpy as np
 from companion.core.config import ConfigError
 
 from . import mcap_source, tlog, ulog
-from .records import (KIND_FIELDS, KINDS, UINT16_MAX, VOLTAGE_MAX_V, VOLTAGE_MIN_V,  # noqa: F401
-                      Damage, LogError, Record, SourceStats, battery_voltages_mv,
+from .records import (KIND_FIELDS, KINDS, Damage, LogError, Record, SourceStats,
                       euler_zyx_from_quat, normalise_pwm)
 
 FORMATS = (mcap_source, ulog, tlog)      # sniffed in this order
@@ -184,5 +183,5 @@ def read_all(path, **kwargs) -> tuple[list[Record], SourceStats]:
 
 
 __all__ = ["FORMATS", "KINDS", "KIND_FIELDS", "Damage", "LogError", "Record", "SourceStats",
-           "UINT16_MAX", "battery_voltages_mv", "detect_format", "euler_zyx_from_quat",
+           "detect_format", "euler_zyx_from_quat",
            "normalise_pwm", "open_log", "read_all"]

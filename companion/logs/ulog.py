@@ -25,7 +25,9 @@ from typing import Iterator
 
 import numpy as np
 
-from .records import (Clock, Damage, LogError, Record, SourceStats, battery_voltages_mv,
+from companion.link.battery import battery_voltages_mv
+
+from .records import (Clock, Damage, LogError, Record, SourceStats,
                       bump, euler_zyx_from_quat, normalise_pwm, text, voltage_out_of_range)
 
 FORMAT = "ulog"

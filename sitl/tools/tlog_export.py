@@ -30,7 +30,7 @@ from pathlib import Path
 
 from companion.core.config import ConfigError
 from companion.link.frames import ned_from_paper_state
-from companion.logs.records import UINT16_MAX, battery_voltages_mv
+from companion.link.battery import UINT16_MAX, wire_battery
 from companion.logs.mcaplog import read_messages
 
 T0_UNIX_S = 1_700_000_000.0       # the tlog clock at the first step
@@ -97,12 +97,12 @@ def export_tlog(sitl_mcap: Path, out: Path, repeat: int = 1) -> dict:
                 pos, vel, att, rates = (a.tolist() for a in ned_from_paper_state(st["x"]))
                 put(t, m.MAVLink_local_position_ned_message(ms, *pos, *vel))
                 if k % 10 == 0:
-                    cells = battery_voltages_mv(st["voltage_v"])
-                    if not all(isinstance(c, int) for c in cells):
-                        cells = [UINT16_MAX] * 10       # no reading
+                    if math.isfinite(st["voltage_v"]):
+                        mv, cells = wire_battery(st["voltage_v"])
+                    else:
+                        mv, cells = UINT16_MAX, [UINT16_MAX] * 10       # no reading
                     put(t, m.MAVLink_battery_status_message(0, 0, 0, 32767, cells, -1, -1,
                                                             -1, -1))
-                    mv = cells[0] if cells[0] != UINT16_MAX else UINT16_MAX
                     put(t, m.MAVLink_sys_status_message(0, 0, 0, 0, mv, -1, -1, 0, 0, 0, 0,
                                                         0, 0))
                 if k % 100 == 0:
