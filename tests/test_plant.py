@@ -309,3 +309,56 @@ def test_truth_validates():
         plant.Truth(fault=np.ones(3), mass_kg=1.4, voltage_v=12.5)
     with pytest.raises(ValueError):
         plant.Truth(fault=np.ones(4), mass_kg=0.0, voltage_v=12.5)
+
+
+def test_sense_draws_the_states_then_the_voltage():
+    # Given one seed, when sense is called, then its readings are plant.measure's with
+    # the same stream, followed by exactly one more standard normal for the voltage.
+    from sitl.sim.sensing import VOLTAGE_NOISE_STD_V, sense
+    s, std, idx = _busy_state(), np.linspace(0.005, 0.05, 12), [0, 2, 4, 6, 8, 10]
+    got = sense(s, 12.3, np.random.default_rng(5), std, idx)
+    ref_rng = np.random.default_rng(5)
+    x = plant.measure(s, ref_rng, std, idx)
+    np.testing.assert_array_equal(got.x_paper_noisy, x)
+    assert got.voltage_v == 12.3 + VOLTAGE_NOISE_STD_V * ref_rng.standard_normal()
+
+
+def test_runner_measures_as_sense_does(monkeypatch):
+    # Given an in-process run (sitl.sim.runner), whatever form its sensing takes, when
+    # each step's Generator state before its measurement is replayed through
+    # sitl.sim.sensing.sense, then sense gives the Measurement the runner built, bit for
+    # bit, and leaves the Generator where the runner's next step found it (the same
+    # draws in the same order); the vehicle measures through sense.
+    from conftest import ROOT
+    from companion.core import config as cfg
+    from companion.core.gainfile import load_gains
+    from sitl.sim import runner
+    from sitl.sim.scenario_config import load_scenario, truth_at
+    from sitl.sim.sensing import sense
+    sc = dataclasses.replace(load_scenario(3), duration_s=0.3)
+    before, made = [], []
+    real_measure, real_meas = plant.measure, runner.Measurement
+
+    def measure(s, rng, noise_std, measured_idx):
+        before.append((np.array(s, dtype=float), rng.bit_generator.state, rng))
+        return real_measure(s, rng, noise_std, measured_idx)
+
+    def measurement(**kw):
+        made.append(kw)
+        return real_meas(**kw)
+    monkeypatch.setattr(plant, "measure", measure)
+    monkeypatch.setattr(runner, "Measurement", measurement)
+    runner.run(sc, "baseline", 4, cfg.load_airframe(), cfg.load_controller(),
+               load_gains(ROOT / "gains" / sc.gains))
+    monkeypatch.undo()                    # sense below measures unrecorded
+    assert len(before) == len(made) == int(round(sc.duration_s * sc.control_hz)) + 1
+    std = np.asarray(sc.noise.std, dtype=float)
+    for k, ((s, state, rng), meas) in enumerate(zip(before, made)):
+        replay = np.random.Generator(type(rng.bit_generator)())
+        replay.bit_generator.state = state
+        got = sense(s, truth_at(sc, meas["t_s"]).voltage_v, replay, std,
+                    sc.noise.measured_idx)
+        assert got.x_paper_noisy.tobytes() == np.asarray(meas["x"]).tobytes(), k
+        assert got.voltage_v == meas["voltage_v"], k
+        if k + 1 < len(before):
+            assert replay.bit_generator.state == before[k + 1][1], k
