@@ -328,15 +328,35 @@ def of(msgs, kind):
     return [m for m in msgs if m.get_type() == kind]
 
 
+def _realtime_complete(msgs, gcs_msgs, sent_ts) -> bool:
+    """Everything the real-time test waits for has arrived: on the companion link two
+    HEARTBEATs (1 Hz sim), a SYSTEM_TIME, two BATTERY_STATUS and SYS_STATUS (10 Hz),
+    more than 50 ATTITUDEs and the TIMESYNC reply; on the GCS link HEARTBEAT, ATTITUDE
+    and its TIMESYNC reply."""
+    kinds = [m.get_type() for m in msgs]
+    gcs_kinds = {g.get_type() for g in gcs_msgs}
+    return (kinds.count("HEARTBEAT") >= 2 and "SYSTEM_TIME" in kinds
+            and kinds.count("BATTERY_STATUS") >= 2 and kinds.count("SYS_STATUS") >= 2
+            and kinds.count("ATTITUDE") > 50
+            and any(m.get_type() == "TIMESYNC" and m.ts1 == sent_ts for m in msgs)
+            and {"HEARTBEAT", "ATTITUDE"} <= gcs_kinds
+            and any(g.get_type() == "TIMESYNC" and g.ts1 == sent_ts + 1 for g in gcs_msgs))
+
+
 def test_realtime_telemetry_heartbeat_battery_timesync_and_gcs(sitl):
-    v = sitl("--speed", "2", "--duration", "1.5")
+    # Given a vehicle in real time at twice real speed, whose flight (10 s sim, longer
+    # than the test needs) starts whenever its process is up, when the test has found
+    # it and collected what it waits for (or the flight ended), then the vehicle is
+    # stopped by a signal: the waiting is counted from what is waited for, not from
+    # the process start, so a loaded machine only makes it later.
+    v = sitl("--speed", "2", "--duration", "10")
     peer = Peer(f"udpout:127.0.0.1:{v.port}")
     gcs = Peer(f"udpin:127.0.0.1:{v.gcs_port}")
     try:
         sent_ts = 123456789
-        msgs, gcs_msgs, ts_sent = [], [], False
+        msgs, gcs_msgs, ts_sent, gcs_ts_sent, complete = [], [], False, False, False
         end = time.monotonic() + WALL_LIMIT_S
-        while time.monotonic() < end:
+        while time.monotonic() < end and not _realtime_complete(msgs, gcs_msgs, sent_ts):
             peer.heartbeat()
             m = peer.recv(0.02)
             if m is not None:
@@ -345,18 +365,20 @@ def test_realtime_telemetry_heartbeat_battery_timesync_and_gcs(sitl):
                     peer.conn.mav.timesync_send(0, sent_ts)
                     ts_sent = True
                 if m.get_type() == "STATUSTEXT" and m.text == vehicle.STATUS_COMPLETE:
+                    complete = True
                     break
-            g = gcs.recv(0.0)
-            if g is not None:
+            while (g := gcs.recv(0.0)) is not None:
                 gcs_msgs.append(g)
-                if len(gcs_msgs) == 1:          # a GCS may time-sync too
+                if not gcs_ts_sent:             # a GCS may time-sync too
                     gcs.conn.mav.timesync_send(0, sent_ts + 1)
-        while (g := gcs.recv(0.05)) is not None and len(gcs_msgs) < 10000:
-            gcs_msgs.append(g)
-        assert v.wait() == 0
+                    gcs_ts_sent = True
+        if not complete:
+            v.proc.send_signal(signal.SIGINT)
+        assert v.wait(timeout=WALL_LIMIT_S) == 0
     finally:
         peer.close()
         gcs.close()
+    assert _realtime_complete(msgs, gcs_msgs, sent_ts)
 
     m = mavutil.mavlink
     hbs = of(msgs, "HEARTBEAT")
@@ -396,8 +418,8 @@ def test_realtime_telemetry_heartbeat_battery_timesync_and_gcs(sitl):
     assert g_hb.type == m.MAV_TYPE_QUADROTOR and g_hb.get_srcSystem() == 1
     assert [r.ts1 for r in of(gcs_msgs, "TIMESYNC")] == [sent_ts + 1]
     stats = v.records("/stats")[0]
-    assert stats["completed"] and stats["timesync_answered"] == 2
-    assert stats["failsafe_entries"] == 0
+    assert stats["completed"] is complete and stats["timesync_answered"] == 2
+    assert stats["steps"] >= len(att) and stats["failsafe_entries"] == 0
 
 
 def test_lockstep_holds_without_commands_then_runs_fast(sitl):
