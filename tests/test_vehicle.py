@@ -278,6 +278,14 @@ class Peer:
         m = self.conn.recv_match(blocking=True, timeout=timeout)
         return None if m is None or m.get_type() == "BAD_DATA" else m
 
+    def queued(self):
+        """Every message queued now, without waiting (BAD_DATA left out)."""
+        got = []
+        while (m := self.conn.recv_match(blocking=False)) is not None:
+            if m.get_type() != "BAD_DATA":
+                got.append(m)
+        return got
+
     def command(self, time_boot_ms, controls, ts=1, tc=1, src=None):
         c = list(controls) + [0.0] * (8 - len(controls))
         mav = self.conn.mav
@@ -367,7 +375,7 @@ def test_realtime_telemetry_heartbeat_battery_timesync_and_gcs(sitl):
                 if m.get_type() == "STATUSTEXT" and m.text == vehicle.STATUS_COMPLETE:
                     complete = True
                     break
-            while (g := gcs.recv(0.0)) is not None:
+            for g in gcs.queued():
                 gcs_msgs.append(g)
                 if not gcs_ts_sent:             # a GCS may time-sync too
                     gcs.conn.mav.timesync_send(0, sent_ts + 1)
