@@ -19,6 +19,7 @@ from conftest import ROOT
 from sitl.tools import bench
 
 BENCH_TIMEOUT_S = 1200          # the quick run takes about a minute; a loaded box more
+WALL_S = 20.0                   # longest wait for a socket answer
 
 
 def lpvftc(*args, timeout=120):
@@ -64,6 +65,10 @@ def test_stages_machine_and_table(quick):
     for title in ("## control_step_us", "## loop_latency_us", "## sim_rtf", "## quality",
                   "## targets"):
         assert title in stdout
+    # every speed table carries its ratio to the reference timed in the same run
+    for column in ("p50 / baseline p50", "p50 / baseline step p50", "p50 / echo p50",
+                   "rtf / bare plant rtf", "samples/s / library's"):
+        assert f"| {column} |" in stdout, column
 
 
 def test_every_p50_at_most_its_p99(quick):
@@ -112,6 +117,9 @@ def test_control_step_counts_and_parts(quick):
     assert all(0.0 <= r["t_s"] <= 30.0 and 0 <= r["step"] < 3001 for r in slow)
     assert parts["gain"]["matches_step_K"] == parts["gain"]["inputs"]
     assert close(parts["sum_of_p50"], sum(parts[p]["p50"] for p in bench.PARTS))
+    base_p50 = cs["controllers"]["baseline"]["p50"]
+    for p in list(bench.PARTS) + ["estimation_part"]:
+        assert close(parts[p]["ratio_p50_to_baseline_step_p50"], parts[p]["p50"] / base_p50), p
 
 
 def test_loop_latency_counts_and_rate_search(quick):
@@ -134,6 +142,15 @@ def test_loop_latency_counts_and_rate_search(quick):
     for r in runs + [work]:
         i0, i1 = r["flight_samples"]
         assert 600 <= i0 < i1 <= 3001
+    # the reference: the echo, on the same samples right after each companion trial
+    assert set(ll["echo_at_100hz"]) == set(ll["at_100hz"])
+    for key, echo in ll["echo_at_100hz"].items():
+        res = ll["at_100hz"][key]
+        assert echo["samples"] == echo["answered"] == res["samples"]
+        assert echo["flight_samples"] == res["flight_samples"]
+        assert echo["duplicates"] == echo["unknown"] == 0        # one ATTITUDE per sample
+        assert close(res["ratio_to_echo_p50"], res["latency_us"]["p50"] / echo["latency_us"]["p50"])
+        assert close(res["ratio_to_echo_p99"], res["latency_us"]["p99"] / echo["latency_us"]["p99"])
     tol = ll["miss_tolerance"]
     for r in ll["search"]:
         assert r["sustained"] == (r["missed"] <= math.floor(tol * r["samples"]))
@@ -160,15 +177,31 @@ def test_rtf_and_replay(quick):
     assert rp["tlog_100hz"]["samples"] == 2 * lpv["steps"]      # the flight twice over
     assert rp["companion_mcap_long"]["samples"] == 6001         # 60 s at 100 Hz, t = 0 too
     assert rp["companion_mcap_long"]["duration_s"] == pytest.approx(60.0, abs=0.05)
-    for name in ("companion_mcap_long", "tlog_100hz"):      # 5,000 samples and more
-        c = rp[name]["cpu_us_per_sample"]
-        assert c["estimation"] > 0 and c["reader"] > 0 and c["writer"] > 0, c
-    assert rp["companion_mcap"]["cpu_us_per_sample"] is None
     assert "skipped" in rp["tlog"] or rp["tlog"]["samples"] > 0
     for v in rp.values():
-        if "skipped" not in v:
-            assert close(v["samples_per_s"], float(np.median(v["runs"])))
-            assert v["end_to_end_samples_per_s"] < v["samples_per_s"]
+        if "skipped" in v:
+            continue
+        assert close(v["samples_per_s"], float(np.median(v["runs"])))
+        lib = v["library_parse"]
+        # the library parses every message; a sample takes several of them
+        assert lib["messages"] > v["samples"]
+        assert len(lib["wall_s"]) == len(lib["samples_per_s"]) == len(v["runs"])
+        want = [r / (v["samples"] / w) for r, w in zip(v["runs"], lib["wall_s"])]
+        assert all(close(a, b, 1e-9) for a, b in zip(v["ratio_to_library_parse"], want))
+        assert close(v["ratio_to_library_parse_median"], float(np.median(want)), 1e-9)
+        assert "end_to_end_samples_per_s" not in v and "cpu_us_per_sample" not in v
+
+
+def test_rtf_ratios_to_the_bare_plant(quick):
+    doc, _ = quick
+    for c, v in doc["sim_rtf"]["controllers"].items():
+        # one bare-plant run before each controller run, paired
+        assert len(v["bare_plant_rtf"]) == len(v["rtf"]) == 1 and v["bare_plant_rtf"][0] > 0
+        assert all(close(r, a / b) for r, a, b in zip(v["ratio_to_bare_plant"], v["rtf"],
+                                                    v["bare_plant_rtf"])), c
+        assert close(v["ratio_to_bare_plant_median"], float(np.median(v["ratio_to_bare_plant"])))
+    lpv = doc["lockstep_rtf"]["controllers"]["lpv"]
+    assert close(lpv["ratio_to_bare_plant"], lpv["rtf"] / lpv["bare_plant_rtf"])
 
 
 def test_quality_statistics_recomputed_from_per_seed_values(quick):
@@ -305,3 +338,54 @@ def test_failed_stage_is_recorded_and_the_others_kept(tmp_path):
     t = [t for t in doc["targets"] if t["target"] == "replay_rate 100 Hz tlog"]
     assert t and t[0]["value"] is None and t[0]["pass"] is None
     assert "## replay_rate: FAILED" in res.stdout
+
+
+# ---------------------------------------------------------------- references
+
+
+def test_echo_sends_every_datagram_back_unchanged():
+    import socket as socketlib
+    from sitl.tools.bench.loop import BenchVehicle, EchoProcess
+    veh = BenchVehicle()
+    echo = EchoProcess(veh)
+    try:
+        sent = [bytes([i]) * (1 + 37 * i) for i in range(20)]
+        veh.sock.setblocking(True)
+        veh.sock.settimeout(WALL_S)
+        got = []
+        for buf in sent:
+            veh.sock.sendto(buf, veh.peer)
+            data, addr = veh.sock.recvfrom(65535)
+            got.append(data)
+            assert addr == veh.peer
+        assert got == sent
+    except socketlib.timeout:
+        pytest.fail("the echo did not answer")
+    finally:
+        echo.stop()
+        veh.close()
+    assert echo.proc.returncode is not None
+
+
+def test_library_parse_counts_every_message_of_an_mcap_and_a_tlog(tmp_path):
+    # Given logs written here with a known number of messages, the reference parse
+    # (mcap's reader, pymavlink's tlog reader) counts each one once.
+    import struct
+    from pymavlink.dialects.v20 import common as mavlink2
+    from companion.logs.mcaplog import McapLog
+    from sitl.tools.bench.replay import library_parse
+    mcap_path = tmp_path / "few.mcap"
+    log = McapLog(mcap_path, profile="lpvftc-test")
+    for k in range(37):
+        log.log("/a" if k % 3 else "/b", k * 0.01, {"t_s": k * 0.01, "k": k})
+    log.close()
+    assert library_parse(mcap_path)["messages"] == 37
+    tx = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    tlog = tmp_path / "few.tlog"
+    with tlog.open("wb") as f:
+        for k in range(29):
+            msg = (tx.attitude_encode(10 * k, 0.1, 0.0, 0.0, 0.0, 0.0, 0.0) if k % 2
+                   else tx.heartbeat_encode(2, 0, 0, 0, 4))
+            f.write(struct.pack(">Q", 1_700_000_000_000_000 + 10_000 * k) + msg.pack(tx))
+    res = library_parse(tlog)
+    assert res["messages"] == 29 and res["wall_s"] > 0
