@@ -660,10 +660,11 @@ def test_failsafe_on_loss_and_regain_in_lockstep(sitl):
 
 
 def test_failsafe_lands_and_disarms_in_real_time(sitl):
-    """--speed 5: hover commands for the first 0.5 s of sim time the test sees, then
+    """--speed 2: hover commands for the first 0.5 s of sim time the test sees, then
     heartbeats only: the vehicle announces the failsafe, descends about 1 m at 0.3 m/s
-    and disarms on the ground."""
-    v = sitl("--speed", "5", "--offboard-timeout", "0.3", "--duration", "8")
+    and disarms on the ground. The offboard timeout (0.5 s sim, 0.25 s wall) is what
+    the test's own answers may lag on a loaded machine without a false failsafe."""
+    v = sitl("--speed", "2", "--offboard-timeout", "0.5", "--duration", "8")
     peer = Peer(f"udpout:127.0.0.1:{v.port}")
     first = []
 

@@ -3,6 +3,14 @@
 The companion talks to this process as it would to an autopilot: it receives noisy
 telemetry and sends per-motor commands. The truth (faults, mass, voltage) stays here.
 
+Where it lives (sitl/vehicle/): this module is the command's entry (`main`); options.py
+the command line (`parse_options` -> `Options`); telemetry.py what is sent (pure
+`telemetry`, `battery_mv`, `payload_announcements`, `applied_report`, and the sending);
+commands.py command intake and the hold / stabilise / failsafe law (pure
+`parse_command`, `fallback_pwm`); link.py the links and receiving; loop.py the clock,
+the periods and the log (`Vehicle`). The measurement is sitl.sim.sensing.sense, the
+same as the in-process runner's.
+
 State: the plant state s (16,) of `sitl.sim.plant` (paper frame, SI units), the held motor
     command (PWM, [0, pwm_max]), the offboard-loss failsafe mode and the counters.
 Inputs (wire): SET_ACTUATOR_CONTROL_TARGET (motors 1..4 as controls[0..3], normalized
@@ -77,18 +85,12 @@ and counted by kind and link (/stats "signing_rejected", "gcs_signing_rejected";
 stderr status line at most every 10 s while there are new rejections). SETUP_SIGNING is
 never acted on nor forwarded, signed or not ("setup_signing_refused").
 
-Where it lives (sitl/vehicle/): this module is the command's entry (`main`);
-options.py the command line (`parse_options` -> `Options`); telemetry.py what is sent
-(pure `telemetry`, `battery_mv`, `payload_announcements`, `applied_report`, and the
-sending); commands.py command intake and the hold / stabilise / failsafe law (pure
-`parse_command`, `fallback_pwm`); link.py the links and receiving; loop.py the clock,
-the periods and the log (`Vehicle`); the measurement is sitl.sim.sensing.sense, the
-same as the in-process runner's. The shell: sockets, clocks, signals and the MCAP log
-(topics /truth, /measurement, /events, /stats, log time = sim time). Rejections (invalid commands by reason, bad data per link,
-signing by kind and link) are counted; a stderr status line lists them all at most
-every 10 s while there are new ones, and again at exit (`companion.link.signing.
-StatusReporter`), with one /events record per group with new rejections; /stats holds
-them at exit as "rejections" {group: {kind: n}}.
+The shell (sockets, clocks, signals and the MCAP log: topics /truth, /measurement,
+/applied, /events, /stats, log time = sim time) counts rejections (invalid commands by
+reason, bad data per link, signing by kind and link); a stderr status line lists them
+all at most every 10 s while there are new ones, and again at exit
+(`companion.link.signing.StatusReporter`), with one /events record per group with new
+rejections; /stats holds them at exit as "rejections" {group: {kind: n}}.
 """
 from __future__ import annotations
 

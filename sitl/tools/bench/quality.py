@@ -82,6 +82,3 @@ def bench_quality(n_seeds: int, jobs: int) -> dict:
             "wall_s": time.perf_counter() - t0, "std": "sample standard deviation (ddof 1)",
             "ratio": "lpv / peer on the same seed, then median and spread of the ratios",
             "scenarios": summarise_quality(results, seeds)}
-
-
-# --------------------------------------------------------------------------- machine

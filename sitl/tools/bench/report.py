@@ -86,6 +86,8 @@ def evaluate_targets(doc: dict) -> list[dict]:
     return rows
 
 
+# --------------------------------------------------------------------------- machine
+
 
 def _version(dist: str):
     try:
@@ -118,7 +120,8 @@ def machine() -> dict:
             else os.cpu_count(),
             "platform": platform.platform(), "python": platform.python_version(),
             "numpy": np.__version__, "scipy": _version("scipy"),
-            "pymavlink": _version("pymavlink"), "cvxpy": _version("cvxpy"),
+            "pymavlink": _version("pymavlink"), "mcap": _version("mcap"),
+            "cvxpy": _version("cvxpy"),
             "osqp": _version("osqp"), "git_commit": _git("rev-parse", "HEAD"),
             "git_dirty": None if status is None else bool(status),
             "load_avg_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
