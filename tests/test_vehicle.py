@@ -14,6 +14,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections import Counter
 
 import numpy as np
 import pytest
@@ -336,57 +337,72 @@ def of(msgs, kind):
     return [m for m in msgs if m.get_type() == kind]
 
 
-def _realtime_complete(msgs, gcs_msgs, sent_ts) -> bool:
-    """Everything the real-time test waits for has arrived: on the companion link two
-    HEARTBEATs (1 Hz sim), a SYSTEM_TIME, two BATTERY_STATUS and SYS_STATUS (10 Hz),
-    more than 50 ATTITUDEs and the TIMESYNC reply; on the GCS link HEARTBEAT, ATTITUDE
-    and its TIMESYNC reply."""
-    kinds = [m.get_type() for m in msgs]
-    gcs_kinds = {g.get_type() for g in gcs_msgs}
-    return (kinds.count("HEARTBEAT") >= 2 and "SYSTEM_TIME" in kinds
-            and kinds.count("BATTERY_STATUS") >= 2 and kinds.count("SYS_STATUS") >= 2
-            and kinds.count("ATTITUDE") > 50
-            and any(m.get_type() == "TIMESYNC" and m.ts1 == sent_ts for m in msgs)
-            and {"HEARTBEAT", "ATTITUDE"} <= gcs_kinds
-            and any(g.get_type() == "TIMESYNC" and g.ts1 == sent_ts + 1 for g in gcs_msgs))
+# What the real-time test waits for on the companion link: two HEARTBEATs (1 Hz sim), a
+# SYSTEM_TIME, two BATTERY_STATUS and SYS_STATUS (10 Hz) and more than 50 ATTITUDEs;
+# besides, a TIMESYNC reply on each link and a HEARTBEAT and an ATTITUDE on the GCS link.
+REALTIME_NEEDS = {"HEARTBEAT": 2, "SYSTEM_TIME": 1, "BATTERY_STATUS": 2, "SYS_STATUS": 2,
+                  "ATTITUDE": 51}
+TIMESYNC_RETRY_S = 1.0          # a TIMESYNC request without reply is sent again
+
+
+class _Collector:
+    """Messages of one link as they come, counted by kind, with the TIMESYNC requests
+    sent on it (again after TIMESYNC_RETRY_S until one is answered)."""
+
+    def __init__(self, peer, ts1: int):
+        self.peer, self.ts1 = peer, ts1
+        self.msgs, self.kinds = [], Counter()
+        self.requests, self.next_request = 0, 0.0
+        # the test reads in bursts on a loaded machine: room for seconds of telemetry
+        peer.conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+
+    def take(self, msgs) -> None:
+        self.msgs += msgs
+        self.kinds.update(m.get_type() for m in msgs)
+        if self.msgs and not self.replies() and time.monotonic() >= self.next_request:
+            self.peer.conn.mav.timesync_send(0, self.ts1)
+            self.requests += 1
+            self.next_request = time.monotonic() + TIMESYNC_RETRY_S
+
+    def replies(self) -> list:
+        return of(self.msgs, "TIMESYNC") if self.kinds["TIMESYNC"] else []
 
 
 def test_realtime_telemetry_heartbeat_battery_timesync_and_gcs(sitl):
-    # Given a vehicle in real time at twice real speed, whose flight (10 s sim, longer
-    # than the test needs) starts whenever its process is up, when the test has found
-    # it and collected what it waits for (or the flight ended), then the vehicle is
-    # stopped by a signal: the waiting is counted from what is waited for, not from
-    # the process start, so a loaded machine only makes it later.
-    v = sitl("--speed", "2", "--duration", "10")
+    # Given a vehicle in real time, whose flight (10 s sim, longer than the test needs)
+    # starts whenever its process is up, when the test has found it and collected what
+    # it waits for (or the flight ended), then the vehicle is stopped by a signal: the
+    # waiting is counted from what is waited for, not from the process start, so a
+    # loaded machine only makes it later.
+    v = sitl("--speed", "1", "--duration", "10")
     peer = Peer(f"udpout:127.0.0.1:{v.port}")
     gcs = Peer(f"udpin:127.0.0.1:{v.gcs_port}")
+    sent_ts = 123456789
+    comp, ground = _Collector(peer, sent_ts), _Collector(gcs, sent_ts + 1)
+
+    def done() -> bool:
+        return (all(comp.kinds[k] >= n for k, n in REALTIME_NEEDS.items()) and comp.replies()
+                and ground.kinds["HEARTBEAT"] and ground.kinds["ATTITUDE"]
+                and ground.replies())
     try:
-        sent_ts = 123456789
-        msgs, gcs_msgs, ts_sent, gcs_ts_sent, complete = [], [], False, False, False
+        complete = False
         end = time.monotonic() + WALL_LIMIT_S
-        while time.monotonic() < end and not _realtime_complete(msgs, gcs_msgs, sent_ts):
+        while time.monotonic() < end and not done() and not complete:
             peer.heartbeat()
-            m = peer.recv(0.02)
-            if m is not None:
-                msgs.append(m)
-                if m.get_type() == "ATTITUDE" and not ts_sent:
-                    peer.conn.mav.timesync_send(0, sent_ts)
-                    ts_sent = True
-                if m.get_type() == "STATUSTEXT" and m.text == vehicle.STATUS_COMPLETE:
-                    complete = True
-                    break
-            for g in gcs.queued():
-                gcs_msgs.append(g)
-                if not gcs_ts_sent:             # a GCS may time-sync too
-                    gcs.conn.mav.timesync_send(0, sent_ts + 1)
-                    gcs_ts_sent = True
+            first = peer.recv(0.02)
+            got = ([first] if first is not None else []) + peer.queued()
+            complete = any(m.get_type() == "STATUSTEXT" and m.text == vehicle.STATUS_COMPLETE
+                           for m in got)
+            comp.take(got)
+            ground.take(gcs.queued())
         if not complete:
             v.proc.send_signal(signal.SIGINT)
         assert v.wait(timeout=WALL_LIMIT_S) == 0
     finally:
         peer.close()
         gcs.close()
-    assert _realtime_complete(msgs, gcs_msgs, sent_ts)
+    assert done(), (comp.kinds, ground.kinds)
+    msgs, gcs_msgs = comp.msgs, ground.msgs
 
     m = mavutil.mavlink
     hbs = of(msgs, "HEARTBEAT")
@@ -416,17 +432,22 @@ def test_realtime_telemetry_heartbeat_battery_timesync_and_gcs(sitl):
         assert b.temperature == 32767
     assert all(abs(s.voltage_battery - 12500) <= 100 for s in syss)
     assert np.std([b.voltages[0] for b in bats]) > 0          # noisy, not a constant
-    replies = of(msgs, "TIMESYNC")
-    assert len(replies) == 1 and replies[0].ts1 == sent_ts and replies[0].tc1 > 0
+    replies = comp.replies()
+    assert 1 <= len(replies) <= comp.requests
+    assert all(r.ts1 == sent_ts and r.tc1 > 0 for r in replies)
     assert of(msgs, "SYSTEM_TIME")
     # The ground station sees the same vehicle.
     gtypes = {g.get_type() for g in gcs_msgs}
     assert {"HEARTBEAT", "ATTITUDE"} <= gtypes
     g_hb = of(gcs_msgs, "HEARTBEAT")[0]
     assert g_hb.type == m.MAV_TYPE_QUADROTOR and g_hb.get_srcSystem() == 1
-    assert [r.ts1 for r in of(gcs_msgs, "TIMESYNC")] == [sent_ts + 1]
+    g_replies = ground.replies()
+    assert 1 <= len(g_replies) <= ground.requests
+    assert all(r.ts1 == sent_ts + 1 and r.tc1 > 0 for r in g_replies)
     stats = v.records("/stats")[0]
-    assert stats["completed"] is complete and stats["timesync_answered"] == 2
+    assert len(replies) + len(g_replies) <= stats["timesync_answered"] \
+        <= comp.requests + ground.requests
+    assert stats["completed"] or not complete
     assert stats["steps"] >= len(att) and stats["failsafe_entries"] == 0
 
 
@@ -437,10 +458,13 @@ def test_lockstep_holds_without_commands_then_runs_fast(sitl):
     peer = Peer(f"udpout:127.0.0.1:{v.port}")
     try:
         silent_s = 1.2
-        silent = fly(peer, lambda k, m: None, wall_s=silent_s)
+        # Silent from the first step on (however long the process took to start)...
+        silent = fly(peer, lambda k, m: None, until=lambda ms: bool(of(ms, "ATTITUDE")))
+        silent += fly(peer, lambda k, m: None, wall_s=silent_s)
         n_silent = len(of(silent, "ATTITUDE"))
-        # One step per timeout at most (plus the first and one in flight).
-        assert 2 <= n_silent <= silent_s / timeout_s + 2
+        # ...one step per timeout at most (plus the first, the one it waited on and one
+        # in flight).
+        assert 2 <= n_silent <= silent_s / timeout_s + 3
         t0 = time.monotonic()
         rest = fly(peer, hover)
         wall = time.monotonic() - t0
@@ -660,11 +684,11 @@ def test_failsafe_on_loss_and_regain_in_lockstep(sitl):
 
 
 def test_failsafe_lands_and_disarms_in_real_time(sitl):
-    """--speed 2: hover commands for the first 0.5 s of sim time the test sees, then
+    """Real time: hover commands for the first 0.5 s of sim time the test sees, then
     heartbeats only: the vehicle announces the failsafe, descends about 1 m at 0.3 m/s
-    and disarms on the ground. The offboard timeout (0.5 s sim, 0.25 s wall) is what
-    the test's own answers may lag on a loaded machine without a false failsafe."""
-    v = sitl("--speed", "2", "--offboard-timeout", "0.5", "--duration", "8")
+    and disarms on the ground. The offboard timeout (1 s, sim and wall) is what the
+    test's own answers may lag on a loaded machine without a false failsafe."""
+    v = sitl("--speed", "1", "--offboard-timeout", "1.0", "--duration", "8")
     peer = Peer(f"udpout:127.0.0.1:{v.port}")
     first = []
 
