@@ -68,12 +68,6 @@ def test_parse_command_rejects(fields, reason):
     assert vehicle.parse_command(fields, PWM_MAX) == (None, reason)
 
 
-def test_battery_fields_in_millivolts_with_overflow_into_second_cell():
-    assert vehicle.battery_mv(12.5) == (12500, (12500,) + (65535,) * 9)
-    v, cells = vehicle.battery_mv(70.0)           # 70000 mV > 65534
-    assert v == 65534 and cells[:2] == (65534, 70000 - 65534) and cells[2:] == (65535,) * 8
-
-
 def test_rates_of_the_slow_streams():
     hz = 100
     ks = range(0, 301)
@@ -111,11 +105,6 @@ def test_payload_announcement_window():
     assert ms == 12000 and kg == pytest.approx(1.4 - 1.4)
     assert vehicle.payload_announcements(SC2, 0, AF.airframe.mass_kg) == ()
     assert hz == 100
-
-
-def test_voltage_noise_matches_the_in_process_runner():
-    from sitl.sim import runner
-    assert vehicle.VOLTAGE_NOISE_STD_V == runner.VOLTAGE_NOISE_STD_V
 
 
 def test_fallback_at_its_target_and_level_commands_equal_motors_below_hover():

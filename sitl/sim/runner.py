@@ -19,8 +19,8 @@ from companion.core.control import (Measurement, OracleTruth, Setpoint, control_
                                     initial_state, make_params)
 from . import plant
 from .scenario_config import Scenario, announcements, reference_at, truth_at
+from .sensing import sense
 
-VOLTAGE_NOISE_STD_V = 0.02      # V, noise of the pack voltage reading (ADC and sag)
 CONV_TOL = 0.03                 # an estimate has converged within this of the truth
 FINAL_WINDOW_S = 5.0            # z_final_err_m averages over the last 5 s
 CRASH_ANGLE_RAD = 1.2           # |roll| or |pitch| beyond this is a loss of control
@@ -80,8 +80,7 @@ def run(sc: Scenario, controller: str, seed: int, af: AirframeConfig, ctrl: Cont
     for k in range(n):
         t = k * dt
         truth = truth_at(sc, t)
-        y = plant.measure(s, rng, noise_std, measured_idx)
-        v_meas = truth.voltage_v + VOLTAGE_NOISE_STD_V * rng.standard_normal()
+        y, v_meas = sense(s, truth.voltage_v, rng, noise_std, measured_idx)
         ann = announcements(sc, t - dt, t) if k > 0 else []
         payload = ann[-1][1] - a.mass_kg if ann else math.nan
         meas = Measurement(t_s=t, x=y, voltage_v=v_meas, payload_kg=payload)

@@ -5,7 +5,7 @@ telemetry and sends per-motor commands. The truth (faults, mass, voltage) stays 
 
 Where it lives (sitl/vehicle/): this module is the command's entry (`main`); options.py
 the command line (`parse_options` -> `Options`); telemetry.py what is sent (pure
-`telemetry`, `battery_mv`, `payload_announcements`, `applied_report`, and the sending);
+`telemetry`, `payload_announcements`, `applied_report`, and the sending);
 commands.py command intake and the hold / stabilise / failsafe law (pure
 `parse_command`, `fallback_pwm`); link.py the links and receiving; loop.py the clock,
 the periods and the log (`Vehicle`). The measurement is sitl.sim.sensing.sense, the
@@ -110,10 +110,9 @@ from .loop import (COMPANION_LOST_WALL_S, RESYNC_BEHIND_S, STATUS_COMPLETE,  # n
                    Vehicle, _Stop)
 from .options import (PROG, Options, build_parser, check_link, parse_blackout,  # noqa: F401
                       parse_options)
-from .telemetry import (BATTERY_HZ, INT16_MAX, MV_MAX, PAYLOAD_NAME,  # noqa: F401
-                        PAYLOAD_REPEATS, SLOW_HZ, UINT16_MAX, Telemetry, applied_report,
-                        battery_mv, due, payload_announcements, step_time_s, telemetry,
-                        time_boot_ms)
+from .telemetry import (BATTERY_HZ, INT16_MAX, PAYLOAD_NAME, PAYLOAD_REPEATS,  # noqa: F401
+                        SLOW_HZ, Telemetry, applied_report, due, payload_announcements,
+                        step_time_s, telemetry, time_boot_ms)
 
 def main(argv=None) -> int:
     """`lpvftc sitl [options]`: 0 done or stopped by a signal, 2 bad input."""

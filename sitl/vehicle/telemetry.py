@@ -2,7 +2,7 @@
 
 Pure part: `telemetry` turns the noisy paper-frame measurement of step k and the noisy
 pack voltage into `Telemetry` (NED/FRD, MAVLink units; companion.link.frames does the
-frame change), `battery_mv` the BATTERY_STATUS / SYS_STATUS voltage fields,
+frame change; companion.link.battery the BATTERY_STATUS / SYS_STATUS voltage fields),
 `payload_announcements` the NAMED_VALUE_FLOAT "payload_kg" values due at step k, and
 `applied_report` the ACTUATOR_CONTROL_TARGET report of the command that drove the
 motors over the period that just ended. The shell part, `TelemetrySender` (a part of
@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from pymavlink import mavutil
 
+from companion.link.battery import wire_battery
 from companion.link.frames import ned_from_paper_state
 from sitl.sim.scenario_config import Scenario, announcements
 
@@ -25,8 +26,6 @@ BATTERY_HZ = 10                   # BATTERY_STATUS and SYS_STATUS rate, sim time
 SLOW_HZ = 1                       # HEARTBEAT and SYSTEM_TIME rate, sim time
 PAYLOAD_REPEATS = 4               # a payload announcement is sent 1 + 4 times
 PAYLOAD_NAME = b"payload_kg"      # NAMED_VALUE_FLOAT name (exactly char[10])
-UINT16_MAX = 65535                # "not sent" in the uint16 voltage fields
-MV_MAX = 65534                    # largest voltage a uint16 mV field can carry
 INT16_MAX = 32767                 # BATTERY_STATUS temperature: unknown
 
 
@@ -68,20 +67,6 @@ def due(k: int, control_hz: int, rate_hz: int) -> bool:
     return k == 0 or (k * rate_hz) // control_hz != ((k - 1) * rate_hz) // control_hz
 
 
-def battery_mv(voltage_v: float) -> tuple[int, tuple]:
-    """(SYS_STATUS voltage_battery, BATTERY_STATUS voltages[10]) of a pack voltage in V.
-
-    Cells unknown: voltages[0] is the whole pack; above 65534 mV it carries 65534 and the
-    excess goes into voltages[1] (MAVLink BATTERY_STATUS); unused entries are UINT16_MAX.
-    """
-    mv = int(round(min(max(float(voltage_v), 0.0), 2 * MV_MAX / 1000.0) * 1000.0))
-    if mv > MV_MAX:
-        cells = (MV_MAX, mv - MV_MAX) + (UINT16_MAX,) * 8
-    else:
-        cells = (mv,) + (UINT16_MAX,) * 9
-    return min(mv, MV_MAX), cells
-
-
 def payload_announcements(sc: Scenario, k: int, airframe_mass_kg: float) -> tuple:
     """Announcements on the wire at step k: ((time_boot_ms of the event, payload_kg), ...).
 
@@ -104,7 +89,7 @@ def telemetry(y_paper, voltage_v: float, k: int, sc: Scenario,
     the noisy pack voltage (V). Pure."""
     pos, vel, att, rates = ned_from_paper_state(np.asarray(y_paper, dtype=float))
     hz = sc.control_hz
-    v_mv, cells = battery_mv(voltage_v)
+    v_mv, cells = wire_battery(voltage_v)
     return Telemetry(
         time_boot_ms=time_boot_ms(step_time_s(k, hz)),
         pos_ned_m=tuple(float(v) for v in pos), vel_ned_m_s=tuple(float(v) for v in vel),
