@@ -18,17 +18,16 @@ import numpy as np
 
 from companion.core.config import (ConfigError, DEFAULT_AIRFRAME, DEFAULT_CONTROLLER,
                               load_airframe, load_controller)
-from companion.core.control import CONTROLLERS
+from companion.core.controllers import ALL_CONTROLLERS, CONTROLLERS, controller_spec
 from companion.core.certificate import flight_check
 from . import runner
 from .scenario_config import load_scenario
 
-ALL = ("baseline", "voltage-comp", "lpv", "oracle")
 GAINS_DIR = Path(__file__).resolve().parents[2] / "gains"
 
 
 def parse_controllers(text: str) -> list[str]:
-    names = list(ALL) if text == "all" else [c.strip() for c in text.split(",") if c.strip()]
+    names = list(ALL_CONTROLLERS) if text == "all" else [c.strip() for c in text.split(",") if c.strip()]
     bad = [c for c in names if c not in CONTROLLERS]
     if bad or not names:
         raise ConfigError(f"--controller: unknown controller '{bad[0] if bad else text}' "
@@ -123,10 +122,11 @@ def main(argv: list[str]) -> int:
         raise ConfigError("link impairments and --speed need --transport udp")
     if args.transport == "udp":
         if args.controller == "all":
-            names = [n for n in names if n != "oracle"]
-        if "oracle" in names:
-            raise ConfigError("--controller oracle needs the plant's truth: use --transport "
-                              "inproc")
+            names = [n for n in names if not controller_spec(n).reads_truth]
+        truth = [n for n in names if controller_spec(n).reads_truth]
+        if truth:
+            raise ConfigError(f"--controller {truth[0]} needs the plant's truth: use "
+                              "--transport inproc")
     if args.blackout:
         if args.transport != "udp":
             raise ConfigError("--blackout needs --transport udp")

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from companion.core.controllers import controller_spec
 from companion.core.config import load_airframe
 from companion.logs.mcaplog import read_messages
 from . import runner
@@ -149,7 +150,8 @@ def log_from_mcap(sc, controller: str, sitl_log: Path, comp_log: Path,
         if reason:
             crashed = True
             break
-    l_hat = ecol("l_hat", 4) if controller in ("lpv", "lpv-nosm") else np.full((n, 4), np.nan)
+    l_hat = (ecol("l_hat", 4) if controller_spec(controller).estimates_faults
+             else np.full((n, 4), np.nan))
     detected = ecol("detected", None, 0.0)
     t_detect = next((float(ti) for ti, d in zip(t, detected) if d > 0.5), math.nan)
     pwm = col("pwm", 4)

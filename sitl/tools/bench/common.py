@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from companion.core.controllers import ALL_CONTROLLERS
 from companion.core import control
 from companion.core.config import (DEFAULT_AIRFRAME, DEFAULT_CONTROLLER, load_airframe,
                                    load_controller)
@@ -31,7 +32,7 @@ DEFAULT_TLOG = ROOT.parent / "shared" / "data" / "dronekit-flight.tlog"
 
 STAGES = ("control_step", "loop_latency", "sim_rtf", "lockstep_rtf", "synth", "replay",
           "quality")
-QUALITY_CONTROLLERS = ("baseline", "voltage-comp", "lpv", "oracle")
+QUALITY_CONTROLLERS = ALL_CONTROLLERS       # the paper's comparison set
 STEP_SCENARIO = 2
 
 

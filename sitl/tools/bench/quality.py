@@ -16,7 +16,7 @@ from .common import QUALITY_CONTROLLERS, Progress, paired_ratios, scenario_setup
 QUALITY_SCENARIOS = (1, 2, 3)
 QUALITY_METRICS = ("z_max_dev_after_fault_m", "ise_pos_m2s", "z_final_err_m", "t_conv_s",
                    "detection_delay_s")
-PEERS = ("baseline", "voltage-comp", "oracle")     # lpv is compared with each
+PEERS = tuple(c for c in QUALITY_CONTROLLERS if c != "lpv")     # lpv is compared with each
 
 
 def _quality_job(job: tuple) -> tuple:
