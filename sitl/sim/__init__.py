@@ -1,0 +1,4 @@
+"""The simulation: the paper's nonlinear plant (plant.py), the sensing step (sensing.py),
+scenario files (scenario_config.py, sitl/scenarios/*.toml), the in-process loop and its
+metrics (runner.py), `lpvftc scenario` (scenario_cmd.py; over UDP through udp_run.py) and
+the figures (plots.py)."""
