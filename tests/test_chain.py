@@ -6,9 +6,12 @@ import csv
 import json
 import math
 import os
+import select
 import signal
+import socket
 import subprocess
 import sys
+import threading
 import time
 from types import SimpleNamespace
 
@@ -23,6 +26,7 @@ from companion.link.telemetry import TelemetryAssembler, command_controls  # noq
 from companion.logs.mcaplog import read_messages  # noqa: E402
 from conftest import ROOT  # noqa: E402
 from sitl.sim.udp_run import free_udp_port  # noqa: E402
+from sitl.vehicle.app import STATUS_DISARMED, STATUS_LOST  # noqa: E402
 
 PY = sys.executable
 GAINS2 = ROOT / "gains" / "scenario2.json"
@@ -208,44 +212,139 @@ def _companion(port, log, *extra):
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
 
 
+class _Relay:
+    """A loopback UDP relay between the companion (which connects to `port`) and the
+    vehicle (listening on `to`), passing every datagram unchanged and noting, with the
+    wall time it passed, what the test waits for: the companion's commands (time_usec),
+    the vehicle's time (ATTITUDE time_boot_ms) and its STATUSTEXTs."""
+
+    def __init__(self, to: int):
+        self.side_c = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.side_c.bind(("127.0.0.1", 0))
+        self.port = self.side_c.getsockname()[1]
+        self.side_v = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.side_v.bind(("127.0.0.1", 0))
+        self.to = ("127.0.0.1", to)
+        self.from_companion = 0                          # datagrams from the companion
+        self.commands: list[tuple[float, int]] = []      # (wall s, time_usec) passed
+        self.vehicle_ms = -1                             # last ATTITUDE time_boot_ms passed
+        self.texts: list[tuple[float, str]] = []         # (wall s, STATUSTEXT) passed
+        self.lock = threading.Lock()
+        self.done = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        parse = {sock: mavutil.mavlink.MAVLink(None) for sock in (self.side_c, self.side_v)}
+        companion = None
+        while not self.done.is_set():
+            ready, _, _ = select.select([self.side_c, self.side_v], [], [], 0.05)
+            for sock in ready:
+                try:
+                    data, addr = sock.recvfrom(65536)
+                    if sock is self.side_c:
+                        companion = addr
+                        self.from_companion += 1
+                        self.side_v.sendto(data, self.to)
+                    elif companion is not None:
+                        self.side_c.sendto(data, companion)
+                except OSError:
+                    continue                 # the companion's port is gone once it is killed
+                now = time.monotonic()
+                with self.lock:
+                    for m in parse[sock].parse_buffer(data) or []:
+                        kind = m.get_type()
+                        if kind == "SET_ACTUATOR_CONTROL_TARGET":
+                            self.commands.append((now, int(m.time_usec)))
+                        elif kind == "ATTITUDE":
+                            self.vehicle_ms = int(m.time_boot_ms)
+                        elif kind == "STATUSTEXT":
+                            text = m.text
+                            if isinstance(text, bytes):
+                                text = text.decode(errors="replace")
+                            self.texts.append((now, text))
+
+    def wait(self, what, timeout_s: float = 120.0) -> bool:
+        """Wait (bounded, a guard and not a measurement) until what() holds."""
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            with self.lock:
+                if what():
+                    return True
+            time.sleep(0.02)
+        return False
+
+    def close(self) -> None:
+        self.done.set()
+        self.thread.join(timeout=5)
+        self.side_c.close()
+        self.side_v.close()
+
+
 def test_kill_companion_triggers_failsafe_and_leaves_a_readable_log(tmp_path):
+    """Timed by what it waits for, never by process start-up (which takes from one to
+    twenty seconds on a loaded machine): the vehicle is started once the companion is
+    up (its first heartbeat), the companion killed once the vehicle has received 200 of
+    its commands, and the failsafe measured from the kill on the vehicle's own clock."""
     port = free_udp_port()
     sitl_log, comp_log = tmp_path / "sitl.mcap", tmp_path / "comp.mcap"
-    sitl = subprocess.Popen([PY, "-m", "companion.cli", "sitl", "--scenario", "2", "--listen",
-                             f"udpin:127.0.0.1:{port}", "--gcs", "none", "--speed", "1.0",
-                             "--duration", "6", "--log", str(sitl_log)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    comp = _companion(port, comp_log)
+    relay = _Relay(port)
+    errs = [open(tmp_path / name, "w") for name in ("sitl.err", "comp.err")]
+    comp = subprocess.Popen([PY, "-m", "companion.cli", "companion", "--connect",
+                             f"udpout:127.0.0.1:{relay.port}", "--controller", "lpv", "--gains",
+                             str(GAINS2), "--mission", str(SCEN2), "--payload-kg", "0.2",
+                             "--wait", "600", "--log", str(comp_log)],
+                            stdout=subprocess.DEVNULL, stderr=errs[1])
+    sitl = None
     try:
-        # Wait until the companion has flown for a while, then kill it hard.
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and (not comp_log.exists()
-                                               or comp_log.stat().st_size < 200_000):
-            time.sleep(0.1)
-        time.sleep(1.5)
-        comp.send_signal(signal.SIGKILL)
-        killed_at = time.monotonic()
-        comp.wait(timeout=10)
+        up = relay.wait(lambda: relay.from_companion > 0)
+        sitl = subprocess.Popen([PY, "-m", "companion.cli", "sitl", "--scenario", "2",
+                                 "--listen", f"udpin:127.0.0.1:{port}", "--gcs", "none",
+                                 "--speed", "1.0", "--duration", "600", "--log", str(sitl_log)],
+                                stdout=subprocess.DEVNULL, stderr=errs[0])
+        flying = up and relay.wait(lambda: len(relay.commands) >= 200)
+        with relay.lock:
+            t_kill = relay.vehicle_ms / 1000.0      # the vehicle's time as last passed on
+            killed_wall = time.monotonic()
+            comp.send_signal(signal.SIGKILL)
+        comp.wait(timeout=30)
+        failsafe = flying and relay.wait(lambda: any(
+            wall >= killed_wall and text == STATUS_LOST for wall, text in relay.texts))
+        sitl.send_signal(signal.SIGTERM)            # its log is closed on the way out
         sitl.wait(timeout=60)
     finally:
         for p in (sitl, comp):
-            if p.poll() is None:
+            if p is not None and p.poll() is None:
                 p.kill()
+                p.wait(timeout=30)
+        relay.close()
+        for f in errs:
+            f.close()
+    report = "".join((tmp_path / n).read_text()[-1500:] for n in ("sitl.err", "comp.err"))
+    assert up and flying and failsafe, report
+    assert sitl.returncode == 0, report
+    sent = [usec for _, usec in relay.commands]
+    t_sent = sent[-1] / 1e6                  # the sample the last command answered
     events = [m for t, _, m in read_messages(sitl_log) if t == "/events"]
-    fs = [e for e in events if "failsafe" in e["text"].lower() or e["kind"] == "failsafe"]
-    assert fs, events
-    cmds = [m["t_s"] for t, _, m in read_messages(comp_log) if t == "/command"]
-    assert len(cmds) > 50
-    # In real time the vehicle's sim clock stands for the wall clock: the failsafe fires
-    # 0.5 s (its --offboard-timeout) after the last command arrived, i.e. at the kill
-    # plus 0.5 s; the companion's log must reach to within about 1 s of the kill.
-    t_fs = min(e["t_s"] for e in fs)
-    t_kill = t_fs - 0.5
-    assert cmds[-1] < t_fs
-    assert t_kill - cmds[-1] <= 1.0 + 0.1
+    fs = [e for e in events if e["kind"] == "failsafe"]
+    # Commands lost to load before the kill may have had their own failsafe and
+    # recovery; the one that counts is the last, which nothing ended.
+    assert fs and fs[-1]["text"] in (STATUS_LOST, STATUS_DISARMED), events
+    t_fs = max(e["t_s"] for e in fs if e["text"] == STATUS_LOST)
+    # On the vehicle's clock: the failsafe came its --offboard-timeout (0.5 s) after the
+    # last command, which arrived after the sample it answered; and measured from the
+    # kill, within that timeout plus the time a command in flight at the kill took to
+    # arrive (a period or two; up to a second on a loaded machine).
+    assert t_fs >= t_sent + OFFBOARD_S - 1e-9
+    assert t_kill <= t_fs <= t_kill + OFFBOARD_S + 1.0
+    # The killed companion's log is readable and holds what it sent, in order, up to the
+    # last chunk it flushed (every 0.5 s of wall time): all but about a flush interval.
+    logged = [m["time_usec"] for t, _, m in read_messages(comp_log) if t == "/command"]
+    assert len(logged) > 50
+    assert logged == sent[:len(logged)]
+    assert t_sent - logged[-1] / 1e6 <= 1.5
     truth = [m["t_s"] for t, _, m in read_messages(sitl_log) if t == "/truth"]
-    assert truth[-1] >= cmds[-1]
-    assert killed_at > 0
+    assert truth[-1] >= t_fs
 
 
 @pytest.mark.parametrize("restart", [False, True])
