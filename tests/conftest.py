@@ -15,7 +15,12 @@ from companion.core.config import STATE_NAMES, load_airframe, load_controller, l
 from companion.core.gainfile import GainSet
 
 ROOT = Path(__file__).resolve().parent.parent
-SHARED_DATA = ROOT.parent / "shared" / "data"
+# The real flight logs (dronekit-flight.tlog, px4-sitl-takeoff.ulg) some tests replay:
+# the folder LPVFTC_SHARED_DATA names, else shared/data beside the checkout (where the
+# project's workspace lays it). A clone without them skips those tests.
+SHARED_DATA_ENV = "LPVFTC_SHARED_DATA"
+SHARED_DATA = (Path(os.environ[SHARED_DATA_ENV]).expanduser().resolve()
+               if os.environ.get(SHARED_DATA_ENV) else ROOT.parent / "shared" / "data")
 
 
 def linear_plant(af, mass_kg, fault, dt):
@@ -57,12 +62,15 @@ def make_lqr_gainset(design_path: Path) -> GainSet:
 
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
-    """The real flight logs in ../shared/data. CI lays shared/ beside the clone, so
-    there a missing folder is a failure; elsewhere the tests that need it skip."""
+    """The real flight logs (see SHARED_DATA). A folder named by LPVFTC_SHARED_DATA
+    must exist, and CI lays shared/ beside the clone: there a missing folder is a
+    failure; elsewhere the tests that need it skip, saying where they looked."""
     if not SHARED_DATA.is_dir():
-        if os.environ.get("CI"):
-            pytest.fail(f"{SHARED_DATA} is missing")
-        pytest.skip("../shared/data is not beside this checkout")
+        if os.environ.get(SHARED_DATA_ENV) or os.environ.get("CI"):
+            pytest.fail(f"{SHARED_DATA} is missing ({SHARED_DATA_ENV} names the folder "
+                        "of the real flight logs)")
+        pytest.skip(f"no real flight logs: {SHARED_DATA} is missing (set "
+                    f"{SHARED_DATA_ENV} to the folder holding them)")
     return SHARED_DATA
 
 

@@ -19,7 +19,7 @@ from companion.core.config import ConfigError
 from companion.logs.source import LogError, open_log, read_all
 from companion.logs.mcaplog import McapLog
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+from conftest import SHARED_DATA as DATA
 TLOG = DATA / "dronekit-flight.tlog"
 ULG = DATA / "px4-sitl-takeoff.ulg"
 PWM_RANGE_US = (1000.0, 2000.0)
