@@ -23,9 +23,7 @@ from companion.link.battery import battery_voltages_mv
 from companion.logs.source import LogError, open_log, read_all
 from companion.logs.mcaplog import McapLog
 
-# the real logs: ../shared/data beside the checkout, or where LPVFTC_SHARED_DATA says
-DATA = Path(os.environ.get("LPVFTC_SHARED_DATA")
-            or Path(__file__).resolve().parents[1].parent / "shared" / "data")
+from conftest import SHARED_DATA as DATA
 TLOG = DATA / "dronekit-flight.tlog"
 ULG = DATA / "px4-sitl-takeoff.ulg"
 PWM_RANGE_US = (1000.0, 2000.0)
