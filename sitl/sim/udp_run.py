@@ -39,6 +39,19 @@ def free_udp_port() -> int:
         return s.getsockname()[1]
 
 
+START_WAIT_S = 120.0        # how long each process waits for the other to start (a loaded
+                            # machine took 20 s to start a companion)
+LOCKSTEP_STALE_S = 10.0     # the companion's stale timeout in a clean lockstep run
+
+
+def lockstep_stale_args(speed, link, blackouts) -> list[str]:
+    """The companion's stale timeout for a clean lockstep run (no speed, lossy link or
+    blackout): there the telemetry's wall-time gaps are the machine's scheduling, not the
+    link's, so the default 0.3 s would let a busy machine re-initialise the controller
+    and change the flight; a run with impairments keeps the companion's default."""
+    return [] if (speed or link or blackouts) else ["--stale-timeout", repr(LOCKSTEP_STALE_S)]
+
+
 def run_udp(sc, scenario_arg: str, controller: str, seed: int, out: Path, gains_path: Path,
             airframe: Path, config: Path, link: list[str] | None = None,
             speed: float | None = None, lockstep_timeout_s: float = 0.5,
@@ -66,7 +79,8 @@ def run_udp(sc, scenario_arg: str, controller: str, seed: int, out: Path, gains_
     py = sys.executable
     sitl_cmd = [py, "-m", "companion.cli", "sitl", "--scenario", scenario_arg, "--seed",
                 str(seed), "--listen", f"udpin:127.0.0.1:{port}", "--gcs", "none",
-                "--log", str(sitl_log), "--airframe", str(airframe)]
+                "--log", str(sitl_log), "--airframe", str(airframe),
+                "--wait-companion", repr(START_WAIT_S)]
     sitl_cmd += (["--speed", repr(speed)] if speed else
                  ["--lockstep", "--lockstep-timeout", repr(lockstep_timeout_s)])
     for b in blackouts or ():
@@ -77,7 +91,8 @@ def run_udp(sc, scenario_arg: str, controller: str, seed: int, out: Path, gains_
                 repr(sc.announced_mass_kg - load_airframe(airframe).airframe.mass_kg),
                 "--airframe",
                 str(airframe), "--config", str(config), "--control-hz", str(sc.control_hz),
-                "--log", str(comp_log), "--exit-on-complete", *(companion_args or ())]
+                "--log", str(comp_log), "--exit-on-complete", "--wait", repr(START_WAIT_S),
+                *lockstep_stale_args(speed, link, blackouts), *(companion_args or ())]
     t0 = time.perf_counter()
     with open(out / f"sitl_{controller}.stderr", "w") as e1, \
             open(out / f"companion_{controller}.stderr", "w") as e2:
