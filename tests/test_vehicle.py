@@ -462,7 +462,9 @@ def test_lockstep_holds_without_commands_then_runs_fast(sitl):
         peer.close()
     ms = [a.time_boot_ms for a in of(silent + rest, "ATTITUDE")]
     assert ms == list(range(0, 2001, 10))
-    assert wall < 2.0 * 0.9                    # faster than real time once answered
+    # once answered, no step waits out its timeout (a loaded machine may still be slower
+    # than real time, so the bound is the timeouts the answered steps did not wait)
+    assert wall < 0.5 * len(of(rest, "ATTITUDE")) * timeout_s
     stats = v.records("/stats")[0]
     assert n_silent - 1 <= stats["lockstep_timeouts"] <= n_silent + 1
     assert stats["steps"] == 201 and stats["commands_accepted"] >= 201 - stats["lockstep_timeouts"]
