@@ -31,6 +31,9 @@ class Impairment:
     blackouts: list = field(default_factory=list)   # [(t0_s, t1_s)] since start: drop all
 
 
+RCVBUF_BYTES = 4 << 20      # receive buffer of each side (the kernel may cap it)
+
+
 def _addr(text: str) -> tuple[str, int]:
     host, _, port = text.rpartition(":")
     if host not in ("127.0.0.1", "localhost"):
@@ -47,8 +50,12 @@ def run(listen: tuple[str, int], to: tuple[str, int], imp: Impairment, seed: int
         max_s: float, idle_s: float) -> dict:
     rng = random.Random(seed)
     side_c = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    side_c.bind(listen)
     side_v = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    for s in (side_c, side_v):
+        # room for a burst while the proxy is not scheduled: the losses are its own, drawn
+        # from the seed, not a full socket buffer's
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
+    side_c.bind(listen)
     side_v.bind(("127.0.0.1", 0))
     companion = None
     queue: list = []
