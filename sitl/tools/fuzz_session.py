@@ -39,6 +39,11 @@ from .fuzz import (COMPANION, COMPANION_COUNTERS, COMPANION_KINDS, GAINS, HOSTIL
                    pack, sitl_hostile, stabiliser_controls)
 
 
+# Before a process's first output, a stall counts only after this much more (its first
+# step may wait for work a loaded machine does slowly: 1.3 s was seen); then STALL_S.
+FIRST_OUTPUT_GRACE_S = 10.0
+
+
 def _udp_socket() -> socket.socket:
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
@@ -259,7 +264,7 @@ class _CompanionSession:
                     self.answered_usec.add(msg.time_usec)
                     lag = time.monotonic() - self.genuine_usec[msg.time_usec]
                     res.latencies.append(lag)
-                    res.late += lag > STALL_S
+                    res.late += lag > STALL_S and len(self.answered_usec) > 1
                 if msg.time_usec == t_ms * 1000:
                     answered = True
             if not child.alive():
@@ -270,7 +275,8 @@ class _CompanionSession:
         res = self.res
         hb = pack(mavlink2.MAVLink_heartbeat_message(2, 12, 129, 0, 4, 3), VEHICLE, self.seq)
         self.sender.send(hb, self.addr)
-        t_wall0 = last_out = time.monotonic()
+        t_wall0 = time.monotonic()
+        last_out = t_wall0 + FIRST_OUTPUT_GRACE_S      # the first answer may take start-up work
         stalled_since = None
         k = drain = 0                       # drain: clean steps answered in a row after
         while drain < RECOVER_STEPS:
@@ -420,7 +426,8 @@ class _SitlSession:
 
     def run(self, child: _Child, clock: _Clock, att) -> None:
         res = self.res
-        t_wall0 = last_out = self.last_hb = time.monotonic()
+        t_wall0 = self.last_hb = time.monotonic()
+        last_out = t_wall0 + FIRST_OUTPUT_GRACE_S      # the first step may take start-up work
         fast = 0                            # clean steps in a row answered at once
         while fast < RECOVER_STEPS:
             if not child.alive():
