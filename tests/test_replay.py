@@ -328,30 +328,26 @@ def _logs_for_reader(kind, tmp_path, live_run):
     return TLOG
 
 
-@pytest.mark.parametrize("kind", ["own_mcap", "sitl_mcap", "stretches", "dronekit"])
-def test_reading_in_a_second_process_gives_the_same_results(kind, tmp_path, live_run,
-                                                            monkeypatch):
+@pytest.mark.parametrize("kind", ["own_mcap", "stretches", "dronekit"])
+def test_reader_option_is_accepted_and_changes_nothing(kind, tmp_path, live_run,
+                                                       monkeypatch):
     # Given own logs, a log with unknown inputs at times and a messy real flight (bad
-    # frames, a restart, gaps), when the log is read in a child process and inline,
-    # then every row and the whole summary (counts, notes, rejections) are identical.
+    # frames, a restart, gaps), when replay runs with each --reader value, then it
+    # starts no process and every row and the whole summary (counts, notes,
+    # rejections) are identical.
     from companion.apps.replay import replay
     log = _logs_for_reader(kind, tmp_path, live_run)
     forks = []
-    real_fork = os.fork
-
-    def counted_fork():
-        pid = real_fork()
-        if pid:
-            forks.append(pid)
-        return pid
-    monkeypatch.setattr(os, "fork", counted_fork)
-    s_on, rows_on = replay(log, _args(log, tmp_path / "a"), reader="on")
-    assert len(forks) == 1                  # read in a child
-    s_off, rows_off = replay(log, _args(log, tmp_path / "b"), reader="off")
-    assert len(forks) == 1                  # inline
-    assert len(rows_on) > 100
-    assert _dump(rows_on) == _dump(rows_off)
-    assert _dump(s_on) == _dump(s_off)
+    monkeypatch.setattr(os, "fork", lambda: forks.append(1) or -1)
+    runs = [replay(log, _args(log, tmp_path / mode), reader=mode)
+            for mode in ("on", "off", "auto")]
+    assert forks == []
+    assert len(runs[0][1]) > 100
+    wall = ("replay_wall_s", "samples_per_s", "outputs_wall_s")
+    for s, rows in runs[1:]:
+        assert _dump(rows) == _dump(runs[0][1])
+        assert _dump({k: v for k, v in s.items() if k not in wall}) == \
+            _dump({k: v for k, v in runs[0][0].items() if k not in wall})
 
 
 def _log_failing_part_way(tmp_path, monkeypatch, fail):
@@ -375,10 +371,10 @@ def _log_failing_part_way(tmp_path, monkeypatch, fail):
     return log
 
 
-def test_reader_process_error_is_raised_in_the_replay(tmp_path, monkeypatch):
-    # Given a log whose reading fails part way (a read error), when it is read in the
-    # child process, then replay raises the reader's error (one line at the CLI), and no
-    # child is left behind.
+def test_reader_error_is_raised_in_the_replay(tmp_path, monkeypatch):
+    # Given a log whose reading fails part way (a read error), when it is replayed
+    # (whatever --reader says), then replay raises the reader's error (one line at the
+    # CLI), and no child process was made.
     from companion.logs import source as logsource
     from companion.apps import replay as rp
 
@@ -462,11 +458,10 @@ def test_exported_tlog_replays_like_the_sitl_log(live_run, tmp_path):
 
 
 @pytest.mark.parametrize("log_name", ["companion_lpv.mcap", "sitl_lpv.mcap"])
-def test_outputs_written_in_a_second_process_are_the_same(live_run, tmp_path, log_name):
-    # Given a log, when `lpvftc replay` writes its outputs from a child process while it
-    # estimates (--reader on) and all in one process (--reader off), then the CSV is the
-    # same byte for byte, the MCAP holds the same messages and the summaries agree
-    # (but for the wall times).
+def test_outputs_are_the_same_whatever_the_reader_option(live_run, tmp_path, log_name):
+    # Given a log, when `lpvftc replay` runs with --reader on and off (accepted, and
+    # ignored: one process), then the CSV is the same byte for byte, the MCAP holds the
+    # same messages and the summaries agree (but for the wall times).
     log = live_run / log_name
     out = {}
     for mode in ("on", "off"):
@@ -474,7 +469,7 @@ def test_outputs_written_in_a_second_process_are_the_same(live_run, tmp_path, lo
         assert res.returncode == 0, res.stderr
         out[mode] = tmp_path / mode
     assert (out["on"] / "estimates.csv").read_bytes() == (out["off"] / "estimates.csv").read_bytes()
-    wall = ("replay_wall_s", "samples_per_s")
+    wall = ("replay_wall_s", "samples_per_s", "outputs_wall_s")
 
     def messages(d):
         return [(t, ts, {k: v for k, v in m.items() if k not in wall})
@@ -584,6 +579,119 @@ def test_damaged_logs_replay_or_are_refused_in_one_line(which, live_run, tmp_pat
             # block may fall where the reader does not look: the summary, an index)
             assert s["messages_bad"] > 0, how
     assert replayed >= 2
+
+
+def _replay_cli(log, out, *extra):
+    res = lpvftc("replay", str(log), "--out", str(out), "--no-plot", *extra)
+    s = (json.loads((out / "summary.json").read_text())
+         if (out / "summary.json").exists() else None)
+    return res, s
+
+
+def _sample_times(log):
+    """Log times of the ATTITUDE samples of an own companion log (as replay dates them:
+    the MCAP log time of the record)."""
+    from mcap.reader import make_reader
+    with open(log, "rb") as fh:
+        return [m.log_time / 1e9 for _, ch, m in make_reader(fh).iter_messages(
+            topics=["/mavlink/ATTITUDE"])]
+
+
+def test_clean_logs_lose_no_samples(live_run, tmp_path):
+    # Given the live run's own logs (companion and SITL), undamaged, when they replay,
+    # then no sample is lost, and --strict exits 0.
+    for name in ("companion_lpv.mcap", "sitl_lpv.mcap"):
+        res, s = _replay_cli(live_run / name, tmp_path / name, "--strict")
+        assert res.returncode == 0, res.stderr
+        assert s["samples_lost"] == 0 and s["samples_lost_spans"] == []
+        assert "lost" not in res.stderr
+
+
+def test_mcap_altered_in_the_middle_says_where_samples_were_lost(live_run, tmp_path):
+    # Given the live run's companion MCAP with 4 KB in its middle overwritten with noise,
+    # when it replays, then the summary counts the samples lost, their span lies over
+    # the damage (the samples of the uncut log missing from the replay fall in it), the
+    # count is the samples missing, stderr says it in a line per span and a total, and
+    # --strict makes the exit status 1 with the outputs written.
+    import random
+    src = live_run / "companion_lpv.mcap"
+    data = src.read_bytes()
+    rng = random.Random(12)
+    i = len(data) // 2
+    bad = tmp_path / "altered.mcap"
+    bad.write_bytes(data[:i] + bytes(rng.randrange(256) for _ in range(4096))
+                    + data[i + 4096:])
+    res, s = _replay_cli(bad, tmp_path / "r")
+    assert res.returncode == 0, res.stderr
+    res_strict, s_strict = _replay_cli(bad, tmp_path / "strict", "--strict")
+    assert res_strict.returncode == 1 and "Traceback" not in res_strict.stderr
+    assert s_strict["samples_lost"] == s["samples_lost"]
+    all_t = _sample_times(src)
+    rep_t = {r["t_s"] for _, _, r in read_messages(tmp_path / "r" / "estimates.mcap")
+             if "vehicle_t_s" in r}
+    missing = [t for t in all_t if t not in rep_t]
+    assert s["samples_lost"] > 0 and missing
+    assert abs(s["samples_lost"] - len(missing)) <= 2
+    for t in missing:
+        assert any(a < t <= b + 1e-9 for a, b, _ in s["samples_lost_spans"]), t
+    lines = [ln for ln in res.stderr.splitlines() if "samples lost" in ln]
+    assert len(lines) == len(s["samples_lost_spans"][:5]) + 1
+    assert f"{s['samples_lost']} samples lost in all" in lines[-1]
+
+
+@pytest.mark.parametrize("fmt", ["mcap", "tlog"])
+def test_log_with_its_middle_third_cut_says_where_samples_were_lost(fmt, live_run,
+                                                                    tmp_path):
+    # Given a 100 Hz log (the live run's companion MCAP, the tlog exported from its SITL
+    # log) with its middle third of bytes cut out, when it replays, then the samples of
+    # the cut stretch are counted lost, in a span that lies over the cut.
+    from companion.logs import source
+    from sitl.tools.tlog_export import export_tlog
+    if fmt == "mcap":
+        if not hasattr(source, "Damage"):
+            pytest.skip("this reader reports no damaged stretches (source.Damage)")
+        src = live_run / "companion_lpv.mcap"
+    else:
+        src = tmp_path / "full.tlog"
+        export_tlog(live_run / "sitl_lpv.mcap", src)
+    data = src.read_bytes()
+    n = len(data)
+    bad = tmp_path / f"cut.{fmt}"
+    bad.write_bytes(data[:n // 3] + data[2 * n // 3:])
+    res, s = _replay_cli(src, tmp_path / "full")
+    assert res.returncode == 0 and s["samples_lost"] == 0, res.stderr
+    res, s_cut = _replay_cli(bad, tmp_path / "cut", "--strict")
+    assert res.returncode == 1, res.stderr
+    full_t = [r["t_s"] for _, _, r in read_messages(tmp_path / "full" / "estimates.mcap")
+              if "vehicle_t_s" in r]
+    cut_t = {r["t_s"] for _, _, r in read_messages(tmp_path / "cut" / "estimates.mcap")
+             if "vehicle_t_s" in r}
+    missing = [t for t in full_t if t not in cut_t]
+    assert len(missing) > len(full_t) // 5          # about a third of the samples
+    assert abs(s_cut["samples_lost"] - len(missing)) <= 0.02 * len(missing) + 2
+    for t in missing:
+        assert any(a < t <= b + 1e-9 for a, b, _ in s_cut["samples_lost_spans"]), t
+
+
+def test_sample_line_counts_holes_and_the_end_in_both_clocks():
+    # Given sample times at 100 Hz with 8 samples missing in both clocks (1.00 to
+    # 1.07 s), a jump of the vehicle clock alone, a pause of the log clock alone and a
+    # restart (time back), and a log whose summary ends 0.5 s after the last sample,
+    # then 8 + 50 samples are lost, in those two spans only.
+    from companion.apps.replay_lost import SampleLine
+    line = SampleLine()
+    t_log = [0.01 * k for k in range(100)] + [0.01 * k for k in range(108, 200)]
+    t_veh = list(t_log)
+    t_veh[150:] = [t + 5.0 for t in t_veh[150:]]          # the vehicle clock jumps alone
+    t_log[170:] = [t + 0.3 for t in t_log[170:]]          # the log clock pauses alone
+    t_veh[180:] = [t - 100.0 for t in t_veh[180:]]        # a restart
+    for a, b in zip(t_log, t_veh):
+        line.add(a, b)
+    n, spans = line.lost(log_end_s=t_log[-1] + 0.5)
+    assert n == 58
+    assert spans == [[pytest.approx(0.99), pytest.approx(1.08), 8],
+                     [pytest.approx(t_log[-1]), pytest.approx(t_log[-1] + 0.5), 50]]
+    assert SampleLine().lost(log_end_s=10.0) == (0, [])
 
 
 # --------------------------------------------------------------------------- stale link
@@ -709,20 +817,6 @@ def test_interrupted_replay_keeps_earlier_outputs_and_leaves_no_process(
     assert _processes_naming(str(out)) == []
 
 
-def test_reader_process_that_dies_is_one_error(tmp_path, monkeypatch):
-    # Given a reader child that dies part way (killed, out of memory: here it exits),
-    # when replay reads from it, then replay raises a one-line LogError naming how the
-    # child ended, and no child is left.
-    from companion.logs import source as logsource
-    from companion.apps import replay as rp
-    log = _log_failing_part_way(tmp_path, monkeypatch,
-                                lambda path: os._exit(7))   # in the reader's child
-    with pytest.raises(logsource.LogError, match="ended without finishing .exit status 7"):
-        rp.replay(log, _args(log, tmp_path / "a"), reader="on")
-    with pytest.raises(ChildProcessError):
-        os.waitpid(-1, os.WNOHANG)
-
-
 # --------------------------------------------------------------------------- settings
 
 
@@ -843,26 +937,6 @@ def test_exported_tlog_clock_wraps_as_an_autopilots(tmp_path):
     assert len(stamps) == 300
     expected = [round((t0 + 0.01 * k) * 1000) * 1000 % 2**32 for k in range(300)]
     assert stamps == expected and min(stamps) < 10_000_000 < max(stamps)
-
-
-def test_hand_over_pipes_are_grown_where_the_system_allows():
-    """The reader's and the writer's pipes hold a whole batch (about 100 kB), so that a
-    side never waits on the other to be scheduled for room (Linux: F_SETPIPE_SZ)."""
-    fcntl = pytest.importorskip("fcntl")
-    if not hasattr(fcntl, "F_GETPIPE_SZ"):
-        pytest.skip("no F_GETPIPE_SZ here")
-    from companion.apps import replay as rp
-    with open("/proc/sys/fs/pipe-max-size") as fh:
-        if int(fh.read()) < rp._PIPE_BYTES:
-            pytest.skip("pipe-max-size below 1 MiB here")
-    r, w = rp._pipe()
-    try:
-        assert fcntl.fcntl(w, fcntl.F_GETPIPE_SZ) >= rp._PIPE_BYTES
-        assert rp._PIPE_BYTES >= 8 * rp._ROW.size * rp._BATCH
-        assert rp._PIPE_BYTES >= 8 * rp._SAMPLE.size * rp._BATCH
-    finally:
-        os.close(r)
-        os.close(w)
 
 
 def test_pending_steps_come_back_bit_for_bit():
