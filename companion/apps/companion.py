@@ -15,13 +15,18 @@ sample by `link.TelemetryAssembler.applied_norm`); the control step gets it as
 command after a lost one and the failsafe's after a gap. No matching report: None, the
 step assumes its own last command.
 
-Re-initialisation: after stale telemetry, or a gap longer than link.MAX_SAMPLE_GAP_S,
-the controller state starts again from the first new sample with
-`control.initial_state(..., carry=<the state before the gap>, u_applied=<the reported
-applied command, if matched>)`: the announced mass, the fault estimate and the detection
-survive; filters, integrators and the gain in use start afresh, the motor-lag model from
-what the motors are being driven with. A time line going back (a vehicle restart) starts
-from scratch.
+Re-initialisation (`core.reinit`, the rule replay follows too): after stale telemetry,
+or a gap longer than link.MAX_SAMPLE_GAP_S, the controller state starts again from the
+first new sample with `control.initial_state(..., carry=<the state before the gap>,
+u_applied=<the reported applied command, if matched>)`: the announced mass, the fault
+estimate and the detection survive; filters, integrators and the gain in use start
+afresh, the motor-lag model from what the motors are being driven with. A time line
+going back (a vehicle restart) starts from scratch. The mission is then rejoined from
+where the vehicle is (`mission.rejoin_setpoint`).
+
+Units of the shell: `_setup` (arguments, files, the controller's parameters), `_open`
+(the link), `_Session.run` (the loop), `_Session._receive` (one message),
+`_Session._sample` (one step's I/O), `_Session.close` (shutdown: status, /stats).
 
 With --signing-key FILE (see `signing`) it signs everything it sends (a random link id
 per process, timestamps from the wall clock) and drops every message from the link that
@@ -48,9 +53,9 @@ import numpy as np
 
 from companion.core.config import (ConfigError, DEFAULT_AIRFRAME, DEFAULT_CONTROLLER, load_airframe,
                      load_controller)
-from companion.core.control import (CONTROLLERS, Setpoint, control_step, initial_state, make_params,
-                      preload)
+from companion.core.control import CONTROLLERS, Setpoint, control_step, make_params, preload
 from companion.core.certificate import flight_check
+from companion.core.reinit import regressor_input, reported, start_step
 from companion.link.telemetry import TelemetryAssembler, command_controls, sample_interval
 from companion.logs.mcaplog import McapLog
 from companion.core.mission import (load_mission, reference_at, rejoin_duration, rejoin_setpoint,
@@ -120,29 +125,34 @@ def _msg_record(msg) -> dict:
     return {k: (v.decode(errors="replace") if isinstance(v, bytes) else v) for k, v in d.items()}
 
 
-def main(argv: list[str]) -> int:
-    args = build_parser().parse_args(argv)
-    if args.controller == "oracle":
-        raise ConfigError("--controller oracle needs the plant's truth: it runs in process "
-                          "only (lpvftc scenario --transport inproc)")
-    if args.controller not in CONTROLLERS:
-        raise ConfigError(f"--controller: unknown controller '{args.controller}'")
-    if not (0.0 <= args.payload_kg < 100.0):
-        raise ConfigError(f"--payload-kg {args.payload_kg} is out of range [0, 100) kg")
-    key = load_key(args.signing_key) if args.signing_key is not None else None
-    af = load_airframe(args.airframe)
-    ctrl = load_controller(args.config)
-    gains, problems = flight_check(args.gains, af)
-    if problems and not args.force_gains:
-        raise ConfigError(f"{args.gains}: refused: {'; '.join(problems)} "
-                          f"(--force-gains flies it anyway)")
-    mission = load_mission(args.mission)
-    dt_nom = 1.0 / args.control_hz
-    params = make_params(args.controller, af, ctrl, gains, dt_nom,
-                         af.airframe.mass_kg + args.payload_kg)
-    preload()      # the solvers some steps need, imported now rather than mid-flight
+class _Setup:
+    """What the companion flies with, from the command line and its files."""
 
-    os.environ.setdefault("MAVLINK20", "1")
+    def __init__(self, args):
+        if args.controller == "oracle":
+            raise ConfigError("--controller oracle needs the plant's truth: it runs in "
+                              "process only (lpvftc scenario --transport inproc)")
+        if args.controller not in CONTROLLERS:
+            raise ConfigError(f"--controller: unknown controller '{args.controller}'")
+        if not (0.0 <= args.payload_kg < 100.0):
+            raise ConfigError(f"--payload-kg {args.payload_kg} is out of range [0, 100) kg")
+        self.key = load_key(args.signing_key) if args.signing_key is not None else None
+        self.af = load_airframe(args.airframe)
+        ctrl = load_controller(args.config)
+        self.gains, self.problems = flight_check(args.gains, self.af)
+        if self.problems and not args.force_gains:
+            raise ConfigError(f"{args.gains}: refused: {'; '.join(self.problems)} "
+                              f"(--force-gains flies it anyway)")
+        self.mission = load_mission(args.mission)
+        self.dt_nom = 1.0 / args.control_hz
+        self.params = make_params(args.controller, self.af, ctrl, self.gains, self.dt_nom,
+                                  self.af.airframe.mass_kg + args.payload_kg)
+        preload()      # the solvers some steps need, imported now rather than mid-flight
+
+
+def _open(args, setup: _Setup):
+    """(connection, signing guard or None, datagram framing or None); None when the
+    connection cannot be opened (said on stderr)."""
     from pymavlink import mavutil
     try:
         conn = mavutil.mavlink_connection(args.connect, source_system=args.system,
@@ -150,243 +160,303 @@ def main(argv: list[str]) -> int:
                                           autoreconnect=True)
     except Exception as exc:  # pymavlink raises plain OSError/serial errors
         print(f"lpvftc companion: cannot open {args.connect}: {exc}", file=sys.stderr)
-        return 2
+        return None
     guard = None
-    if key is not None:
+    if setup.key is not None:
         try:
-            guard = guard_connection(conn, key, new_link_id())
+            guard = guard_connection(conn, setup.key, new_link_id())
         except ConfigError:
             conn.close()
             raise
-    framing = align_datagrams(conn)       # UDP: one datagram at a time (udpframing)
-    mav = conn.mav
-    log = McapLog(args.log) if args.log else None
+    return conn, guard, align_datagrams(conn)   # UDP: one datagram at a time (framing)
 
-    stop = {"now": False}
 
-    def _stop(signum, frame):
-        stop["now"] = True
-    signal.signal(signal.SIGINT, _stop)
-    signal.signal(signal.SIGTERM, _stop)
+class _Session:
+    """The companion's loop over one link: its state between messages and its counts."""
 
-    def say(text: str, t: float) -> None:
+    def __init__(self, args, setup: _Setup, link, log):
+        from pymavlink import mavutil
+        self.ml = mavutil.mavlink
+        self.args, self.setup, self.log = args, setup, log
+        self.conn, self.guard, self.framing = link
+        self.mav = self.conn.mav
+        self.vehicle = (args.vehicle_system, args.vehicle_component)
+        self.pwm_max = setup.af.airframe.pwm_max
+        self.stop = False
+        self.wall0 = time.monotonic()
+        self.last_hb = -math.inf
+        self.healthy = True
+        self.state = None
+        self.asm = TelemetryAssembler()
+        self.last_t = math.nan
+        self.last_rx_wall = time.monotonic()
+        self.stale = False
+        self.rejoin = None         # (t0, duration, e0, de0, e_yaw0) after a re-init (mission.py)
+        self.t_log = 0.0
+        self.steps = self.reinits = self.applied_matched = 0
+        self.other_sources = {"other system": 0, "other component": 0}
+        self.seen_vehicle = False
+        self.exit_code = 0
+        self.setup_signing_refused = 0
+        self.reporter = StatusReporter(self.wall0)
+        self.next_status_check = self.wall0
+        # The vehicle's messages are logged after the command they lead to has been
+        # sent (converting and writing them costs more than the step): same records,
+        # same order.
+        self.pending: list = []
+
+    def say(self, text: str, t: float) -> None:
         print(f"lpvftc companion: {text}", file=sys.stderr)
-        if log:
-            log.log("/events", t, {"t_s": t, "kind": "status", "text": text})
+        if self.log:
+            self.log.log("/events", t, {"t_s": t, "kind": "status", "text": text})
 
-    vehicle = (args.vehicle_system, args.vehicle_component)
-    if log:
-        # What replay needs to rebuild the same controller (lpvftc replay on this log).
-        log.log("/config", 0.0, {"controller": args.controller, "gains": str(args.gains),
-                                 "gains_hash": gains.config_hash, "payload_kg": args.payload_kg,
-                                 "airframe": str(args.airframe), "config": str(args.config),
-                                 "control_hz": args.control_hz,
-                                 "vehicle": list(vehicle)})
-    wall0 = time.monotonic()
-    last_hb = -math.inf
-    healthy = True
-    state = None
-    asm = TelemetryAssembler()
-    last_t = math.nan
-    last_rx_wall = time.monotonic()
-    stale = False
-    carry = None               # the state before a gap, for the re-initialisation
-    rejoin = None              # (t0, duration, e0, de0, e_yaw0) after a re-init (mission.py)
-    t_log = 0.0
-    steps = 0
-    reinits = 0
-    applied_matched = 0
-    other_sources = {"other system": 0, "other component": 0}
-    seen_vehicle = False
-    exit_code = 0
-    setup_signing_refused = 0
-    pwm_max = af.airframe.pwm_max
-    reporter = StatusReporter(wall0)
-    next_status_check = wall0
+    def flush_pending(self) -> None:
+        for topic, t_rec, m in self.pending:
+            self.log.log(topic, t_rec, _msg_record(m))
+        self.pending.clear()
 
-    # The vehicle's messages are logged after the command they lead to has been sent
-    # (converting and writing them costs more than the step): same records, same order.
-    pending: list = []
-
-    def flush_pending() -> None:
-        for topic, t_rec, m in pending:
-            log.log(topic, t_rec, _msg_record(m))
-        pending.clear()
-
-    def rejections() -> dict:
-        groups = {"telemetry": dict(asm.rejected), "other sources": dict(other_sources)}
-        if framing is not None:
-            groups["framing"] = dict(framing.counts)
-        if guard is not None:
-            groups["signing"] = dict(guard.counts)
+    def rejections(self) -> dict:
+        groups = {"telemetry": dict(self.asm.rejected),
+                  "other sources": dict(self.other_sources)}
+        if self.framing is not None:
+            groups["framing"] = dict(self.framing.counts)
+        if self.guard is not None:
+            groups["signing"] = dict(self.guard.counts)
         return groups
 
-    def status(final: bool) -> None:
+    def status(self, final: bool) -> None:
         now = time.monotonic()
-        rep = reporter.flush(rejections(), now) if final else reporter.poll(rejections(), now)
+        rep = (self.reporter.flush(self.rejections(), now) if final
+               else self.reporter.poll(self.rejections(), now))
         if rep is not None:
             print(f"lpvftc companion: {rep.line}", file=sys.stderr)
-            if log:
+            if self.log:
                 for group, text in rep.parts.items():
-                    log.log("/events", t_log, {"t_s": t_log, "kind": group, "text": text})
+                    self.log.log("/events", self.t_log,
+                                 {"t_s": self.t_log, "kind": group, "text": text})
 
-    if guard is not None:
-        say(f"signing on: link id {guard.link_id}", t_log)
-    if problems:
-        say(f"WARNING: flying {args.gains} although {'; '.join(problems)} (--force-gains)",
-            t_log)
-    try:
-        while not stop["now"]:
-            now = time.monotonic()
-            if args.max_runtime and now - wall0 > args.max_runtime:
+    def start(self) -> None:
+        """The first records: /config (what replay needs to rebuild the same
+        controller), signing and a forced gain file said."""
+        args, setup = self.args, self.setup
+        if self.log:
+            self.log.log("/config", 0.0, {
+                "controller": args.controller, "gains": str(args.gains),
+                "gains_hash": setup.gains.config_hash, "payload_kg": args.payload_kg,
+                "airframe": str(args.airframe), "config": str(args.config),
+                "control_hz": args.control_hz, "vehicle": list(self.vehicle)})
+        if self.guard is not None:
+            self.say(f"signing on: link id {self.guard.link_id}", self.t_log)
+        if setup.problems:
+            self.say(f"WARNING: flying {args.gains} although {'; '.join(setup.problems)} "
+                     "(--force-gains)", self.t_log)
+
+    def _tick(self, now: float) -> bool:
+        """The loop's timed duties before each receive; False: stop."""
+        args = self.args
+        if args.max_runtime and now - self.wall0 > args.max_runtime:
+            return False
+        if now - self.last_hb >= 1.0:
+            ml = self.ml
+            self.mav.heartbeat_send(ml.MAV_TYPE_ONBOARD_CONTROLLER, ml.MAV_AUTOPILOT_INVALID,
+                                    0, 0, ml.MAV_STATE_ACTIVE if self.healthy
+                                    else ml.MAV_STATE_CRITICAL)
+            self.last_hb = now
+        if not self.seen_vehicle and now - self.wall0 > args.wait:
+            self.say(f"no heartbeat from vehicle {self.vehicle[0]}/{self.vehicle[1]} within "
+                     f"{args.wait:g} s", self.t_log)
+            self.exit_code = 1
+            return False
+        if now >= self.next_status_check:
+            self.next_status_check = now + STATUS_CHECK_S
+            if self.reporter.due(now):
+                self.status(final=False)
+        return True
+
+    def run(self) -> None:
+        conn, guard = self.conn, self.guard
+        while not self.stop:
+            if not self._tick(time.monotonic()):
                 break
-            if now - last_hb >= 1.0:
-                mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
-                                   mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
-                                   mavutil.mavlink.MAV_STATE_ACTIVE if healthy
-                                   else mavutil.mavlink.MAV_STATE_CRITICAL)
-                last_hb = now
-            if not seen_vehicle and now - wall0 > args.wait:
-                say(f"no heartbeat from vehicle {vehicle[0]}/{vehicle[1]} within {args.wait:g} s",
-                    t_log)
-                exit_code = 1
-                break
-            if now >= next_status_check:
-                next_status_check = now + STATUS_CHECK_S
-                if reporter.due(now):
-                    status(final=False)
             msg = conn.recv_match(blocking=True, timeout=0.02)
             if msg is not None and guard is not None and guard.screen(msg):
                 msg = None     # counted in guard.counts; as good as nothing received
             # Stale is judged on samples, not on datagrams: a flood of junk or of other
             # sources' messages must not hide that the vehicle's telemetry stopped.
-            if seen_vehicle and not stale and time.monotonic() - last_rx_wall > args.stale_timeout:
-                stale, healthy = True, False
-                say(f"telemetry stale (none for {args.stale_timeout:g} s): not commanding",
-                    t_log)
+            if (self.seen_vehicle and not self.stale
+                    and time.monotonic() - self.last_rx_wall > self.args.stale_timeout):
+                self.stale, self.healthy = True, False
+                self.say(f"telemetry stale (none for {self.args.stale_timeout:g} s): "
+                         "not commanding", self.t_log)
             if msg is None:
                 continue
-            mtype = msg.get_type()
-            if msg.get_msgId() == SETUP_SIGNING_ID:
-                setup_signing_refused += 1     # never acted on, never logged (a key)
-                continue
-            if mtype == "BAD_DATA":
-                asm.rejected["bad data"] = asm.rejected.get("bad data", 0) + 1
-                continue
-            if (msg.get_srcSystem(), msg.get_srcComponent()) != vehicle:
-                other_sources["other system" if msg.get_srcSystem() != vehicle[0]
-                              else "other component"] += 1
-                continue
-            if not seen_vehicle and mtype == "HEARTBEAT":
-                seen_vehicle = True
-                say(f"vehicle {vehicle[0]}/{vehicle[1]} found", t_log)
-            if log:
-                # Logged after the command of the step goes out (see below), in order;
-                # a full queue is written before this message joins it, so that an
-                # ATTITUDE is always still queued when its step's events (a "reinit")
-                # are logged: they precede it in the log, where replay looks for them.
-                if len(pending) >= PENDING_MAX:
-                    flush_pending()
-                pending.append((f"/mavlink/{mtype}", t_log, msg))
-            if mtype == "STATUSTEXT":
-                text = msg.text.decode(errors="replace") if isinstance(msg.text, bytes) else msg.text
-                if args.exit_on_complete and "scenario complete" in text:
-                    break
-                continue
-            meas = asm.on_message(mtype, msg)
-            if meas is None:
-                continue
-            last_rx_wall = time.monotonic()
-            t = meas.t_s
-            t_log = t
-            # The command that drove the motors over the period ending at this sample,
-            # as the vehicle reports it (None: not reported in time, assume our own).
-            applied = asm.applied_norm
-            u_applied = None if applied is None else [v * pwm_max for v in applied]
-            if applied is not None:
-                applied_matched += 1
-            resumed = stale
-            if stale:
-                stale, healthy = False, True
-                say("telemetry resumed: controller state re-initialised", t)
-            dt = sample_interval(t, last_t)
-            if state is not None and (dt is None or resumed):
-                # A gap or a stale link: start again, keeping what still holds; time
-                # going back (the vehicle restarted): from scratch.
-                carry, state = (state if t > last_t else None), None
-                if carry is None:
-                    rejoin = None
-            if state is None:
-                if carry is not None:
-                    reinits += 1
-                    if log:
-                        log.log("/events", t, {
-                            "t_s": t, "kind": "reinit",
-                            "text": "controller state re-initialised, keeping the announced "
-                                    f"mass {carry.mass_announced:.3f} kg and the fault estimate; "
-                                    "lag model from the "
-                                    + ("reported applied command" if u_applied is not None
-                                       else "hover trim (no applied command reported)")})
-                    # Rejoin the mission from where the vehicle is: the failsafe
-                    # let it drift, and a step in the tracking error with the
-                    # integrators at zero saturates the motors.
-                    x0 = meas.x
-                    p0 = np.array([x0[0], x0[2], x0[4]], dtype=float)
-                    v0 = np.nan_to_num(np.array([x0[1], x0[3], x0[5]], dtype=float))
-                    if np.all(np.isfinite(p0)) and math.isfinite(x0[IPSI]):
-                        r_pos, r_vel, r_yaw = reference_at(mission, t)
-                        dur = rejoin_duration(p0, v0, r_pos, r_vel)
-                        rejoin = (t, dur, p0 - r_pos, v0 - r_vel, wrap_angle(x0[IPSI] - r_yaw))
-                        say(f"rejoining the mission from {np.round(p0, 2).tolist()} m, "
-                            f"{np.round(v0, 2).tolist()} m/s over {dur:.1f} s", t)
-                    else:
-                        rejoin = None
-                state = initial_state(params, meas, carry=carry, u_applied=u_applied)
-                carry = None
-                dt = dt_nom
-            last_t = t
-            pos, vel, yaw = reference_at(mission, t)
-            if rejoin is not None:
-                if t >= rejoin[0] + rejoin[1]:
-                    rejoin = None
-                else:
-                    pos, vel, yaw = rejoin_setpoint((pos, vel, yaw), rejoin, t)
-            out, state = control_step(state, meas, Setpoint(pos, vel, yaw), params, dt,
-                                      u_applied=u_applied)
-            controls = command_controls(out.u_pwm, af.airframe.pwm_max)
-            time_usec = int(round(t * 1000.0)) * 1000
-            mav.set_actuator_control_target_send(time_usec, 0, vehicle[0], vehicle[1], controls)
-            steps += 1
-            if log:
-                flush_pending()
-                log.log("/estimate", t, _estimate_record(out, t))
-                log.log("/command", t, {"t_s": t, "time_usec": time_usec, "u_pwm": out.u_pwm,
-                                        "controls": controls[:4],
-                                        "u_applied": ([math.nan] * 4 if u_applied is None
-                                                      else u_applied), "ref_pos_m": pos,
-                                        "ref_yaw_rad": yaw})
-                if out.estimator_reset:
-                    log.log("/events", t, {"t_s": t, "kind": "estimator_reset",
-                                           "text": out.estimator_reset})
-    finally:
-        status(final=True)
+            meas = self._receive(msg)
+            if meas is _STOP:
+                break
+            if meas is not None:
+                self._sample(meas)
+
+    def _receive(self, msg):
+        """One message: filtered, counted, queued for the log; the Measurement it
+        completes, None, or _STOP (the vehicle said the scenario is complete)."""
+        mtype = msg.get_type()
+        if msg.get_msgId() == SETUP_SIGNING_ID:
+            self.setup_signing_refused += 1     # never acted on, never logged (a key)
+            return None
+        if mtype == "BAD_DATA":
+            self.asm.rejected["bad data"] = self.asm.rejected.get("bad data", 0) + 1
+            return None
+        vehicle = self.vehicle
+        if (msg.get_srcSystem(), msg.get_srcComponent()) != vehicle:
+            self.other_sources["other system" if msg.get_srcSystem() != vehicle[0]
+                               else "other component"] += 1
+            return None
+        if not self.seen_vehicle and mtype == "HEARTBEAT":
+            self.seen_vehicle = True
+            self.say(f"vehicle {vehicle[0]}/{vehicle[1]} found", self.t_log)
+        if self.log:
+            # Logged after the command of the step goes out (see _sample), in order; a
+            # full queue is written before this message joins it, so that an ATTITUDE
+            # is always still queued when its step's events (a "reinit") are logged:
+            # they precede it in the log, where replay looks for them.
+            if len(self.pending) >= PENDING_MAX:
+                self.flush_pending()
+            self.pending.append((f"/mavlink/{mtype}", self.t_log, msg))
+        if mtype == "STATUSTEXT":
+            text = msg.text.decode(errors="replace") if isinstance(msg.text, bytes) else msg.text
+            if self.args.exit_on_complete and "scenario complete" in text:
+                return _STOP
+            return None
+        return self.asm.on_message(mtype, msg)
+
+    def _sample(self, meas) -> None:
+        """One step's I/O: the re-initialisation rule, the step, the command sent, the
+        step's records logged."""
+        self.last_rx_wall = time.monotonic()
+        t = meas.t_s
+        self.t_log = t
+        # The command that drove the motors over the period ending at this sample, as
+        # the vehicle reports it (not reported in time: the step assumes its own).
+        applied = reported(self.asm.applied_norm, self.pwm_max)
+        if applied.reported:
+            self.applied_matched += 1
+        resumed = self.stale
+        if self.stale:
+            self.stale, self.healthy = False, True
+            self.say("telemetry resumed: controller state re-initialised", t)
+        before = self.state
+        start = start_step(before, meas, self.last_t, sample_interval(t, self.last_t),
+                           self.setup.params, self.setup.dt_nom, resumed, applied)
+        if start.new:
+            if start.carried:
+                self._reinit_events(meas, before, applied)
+            else:
+                self.rejoin = None          # from scratch: nothing to rejoin
+        self.last_t = t
+        pos, vel, yaw = reference_at(self.setup.mission, t)
+        if self.rejoin is not None:
+            if t >= self.rejoin[0] + self.rejoin[1]:
+                self.rejoin = None
+            else:
+                pos, vel, yaw = rejoin_setpoint((pos, vel, yaw), self.rejoin, t)
+        u_applied = regressor_input(applied)
+        out, self.state = control_step(start.state, meas, Setpoint(pos, vel, yaw),
+                                       self.setup.params, start.dt_s, u_applied=u_applied)
+        controls = command_controls(out.u_pwm, self.pwm_max)
+        time_usec = int(round(t * 1000.0)) * 1000
+        self.mav.set_actuator_control_target_send(time_usec, 0, self.vehicle[0],
+                                                  self.vehicle[1], controls)
+        self.steps += 1
+        log = self.log
         if log:
-            flush_pending()
-            stats = {"steps": steps, "received": asm.counts, "rejected": asm.rejected,
-                     "other_sources": sum(other_sources.values()),
-                     "rejections": rejections(), "reinits": reinits,
+            self.flush_pending()
+            log.log("/estimate", t, _estimate_record(out, t))
+            log.log("/command", t, {"t_s": t, "time_usec": time_usec, "u_pwm": out.u_pwm,
+                                    "controls": controls[:4],
+                                    "u_applied": ([math.nan] * 4 if u_applied is None
+                                                  else u_applied), "ref_pos_m": pos,
+                                    "ref_yaw_rad": yaw})
+            if out.estimator_reset:
+                log.log("/events", t, {"t_s": t, "kind": "estimator_reset",
+                                       "text": out.estimator_reset})
+
+    def _reinit_events(self, meas, carry, applied) -> None:
+        """A re-initialisation that kept the state before it (`carry`): counted, logged
+        ("reinit", which replay follows) and the mission rejoined from where the vehicle
+        is: the failsafe let it drift, and a step in the tracking error with the
+        integrators at zero saturates the motors."""
+        t = meas.t_s
+        self.reinits += 1
+        if self.log:
+            self.log.log("/events", t, {
+                "t_s": t, "kind": "reinit",
+                "text": "controller state re-initialised, keeping the announced "
+                        f"mass {carry.mass_announced:.3f} kg and the fault estimate; "
+                        "lag model from the "
+                        + ("reported applied command" if applied.reported
+                           else "hover trim (no applied command reported)")})
+        x0 = meas.x
+        p0 = np.array([x0[0], x0[2], x0[4]], dtype=float)
+        v0 = np.nan_to_num(np.array([x0[1], x0[3], x0[5]], dtype=float))
+        if np.all(np.isfinite(p0)) and math.isfinite(x0[IPSI]):
+            r_pos, r_vel, r_yaw = reference_at(self.setup.mission, t)
+            dur = rejoin_duration(p0, v0, r_pos, r_vel)
+            self.rejoin = (t, dur, p0 - r_pos, v0 - r_vel, wrap_angle(x0[IPSI] - r_yaw))
+            self.say(f"rejoining the mission from {np.round(p0, 2).tolist()} m, "
+                     f"{np.round(v0, 2).tolist()} m/s over {dur:.1f} s", t)
+        else:
+            self.rejoin = None
+
+    def close(self) -> None:
+        """Shutdown: the last status line, /stats, the log and the link closed."""
+        self.status(final=True)
+        log, guard, asm = self.log, self.guard, self.asm
+        if log:
+            self.flush_pending()
+            stats = {"steps": self.steps, "received": asm.counts, "rejected": asm.rejected,
+                     "other_sources": sum(self.other_sources.values()),
+                     "rejections": self.rejections(), "reinits": self.reinits,
                      "timeline_resets": asm.timeline_resets,
-                     "applied_matched": applied_matched, "applied_late": asm.applied_late}
-            if setup_signing_refused:
-                stats["setup_signing_refused"] = setup_signing_refused
+                     "applied_matched": self.applied_matched,
+                     "applied_late": asm.applied_late}
+            if self.setup_signing_refused:
+                stats["setup_signing_refused"] = self.setup_signing_refused
             if guard is not None:
                 stats.update(signing_link_id=guard.link_id,
                              signing_rejected=dict(guard.counts))
-            log.log("/stats", t_log, stats)
+            log.log("/stats", self.t_log, stats)
             log.close()
-        conn.close()
-    signed = (f", signing rejected {guard.total()} ({summary(guard.counts)})"
-              if guard is not None else "")
-    print(f"lpvftc companion: {steps} steps, rejected {sum(asm.rejected.values())}, "
-          f"other sources {sum(other_sources.values())}{signed}", file=sys.stderr)
-    return exit_code
+        self.conn.close()
+
+    def final_line(self) -> str:
+        guard = self.guard
+        signed = (f", signing rejected {guard.total()} ({summary(guard.counts)})"
+                  if guard is not None else "")
+        return (f"lpvftc companion: {self.steps} steps, rejected "
+                f"{sum(self.asm.rejected.values())}, other sources "
+                f"{sum(self.other_sources.values())}{signed}")
+
+
+_STOP = object()      # _Session._receive: the vehicle said the scenario is complete
+
+
+def main(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    setup = _Setup(args)
+    os.environ.setdefault("MAVLINK20", "1")
+    link = _open(args, setup)
+    if link is None:
+        return 2
+    session = _Session(args, setup, link, McapLog(args.log) if args.log else None)
+
+    def _stop(signum, frame):
+        session.stop = True
+    signal.signal(signal.SIGINT, _stop)
+    signal.signal(signal.SIGTERM, _stop)
+    session.start()
+    try:
+        session.run()
+    finally:
+        session.close()
+    print(session.final_line(), file=sys.stderr)
+    return session.exit_code
