@@ -698,17 +698,21 @@ def test_sample_line_counts_holes_and_the_end_in_both_clocks():
 
 
 def test_replay_follows_the_live_companions_reinitialisation_after_stale_telemetry(tmp_path):
-    # Given a real-time flight whose companion link is dead for 0.6 s of sim time (the
-    # companion, with no sample for 0.3 s of wall time, stops and re-initialises when
-    # the telemetry resumes: a wall-clock judgement, the sample interval itself is
-    # under the 1 s gap rule), when its companion log is replayed, then replay
-    # re-initialises at the same sample (the companion's /events "reinit") and every
-    # estimate after it is the live one, as before it.
+    # Given a flight whose companion link is dead for 0.6 s of sim time (the companion,
+    # with no sample for 0.3 s of wall time, stops and re-initialises when the
+    # telemetry resumes: a wall-clock judgement, the sample interval itself is under
+    # the 1 s gap rule), when its companion log is replayed, then replay re-initialises
+    # at the same sample (the companion's /events "reinit") and every estimate after it
+    # is the live one, as before it. The vehicle runs in lockstep: its sim time starts
+    # with the companion's heartbeat and advances with its commands, so the blackout
+    # falls 2 s of flight after the companion found the vehicle however slowly the
+    # processes start; the blacked-out steps are paced at real time (lpvftc sitl
+    # --link-blackout), so the companion's wall-clock stale timeout sees them.
     from conftest import ROOT
     from sitl.sim.udp_run import free_udp_port
     port = free_udp_port()
     sitl_cmd = [PY, "-m", "companion.cli", "sitl", "--scenario", "2", "--seed", "4",
-                "--listen", f"udpin:127.0.0.1:{port}", "--gcs", "none", "--speed", "1",
+                "--listen", f"udpin:127.0.0.1:{port}", "--gcs", "none", "--lockstep",
                 "--duration", "4", "--link-blackout", "2:0.6"]
     comp_log = tmp_path / "companion.mcap"
     comp_cmd = [PY, "-m", "companion.cli", "companion", "--connect",
