@@ -30,7 +30,9 @@ the first few, and the total) and in summary.json (samples_lost, samples_lost_sp
 with --strict any loss makes the exit status 1, after the outputs are written.
 
 Output in DIR: estimates.csv, estimates.mcap, replay.png, summary.json, written under
-.partial names and renamed when all is written (`replay_outputs`). One process: the
+.partial names and renamed when all is written (`replay_outputs`). summary.json's
+samples_per_s is samples per wall second of reading and estimating (the time spent
+writing the rows, outputs_wall_s, apart; replay_wall_s is the whole replay). One process: the
 reading, the estimation and the writing take turns (--reader is accepted and ignored).
 """
 from __future__ import annotations
@@ -167,7 +169,6 @@ class _Run:
         self.reinits = 0                # the live companion's re-initialisations followed
         self.out_of_range_s = 0.0
         self.was_detected = False
-        self.sink_s = 0.0               # wall time in the sink (writing the outputs)
         # Estimate-only steps (control.estimate_step) where the log gives the input. The
         # command part of the step matters to the estimates only through u_prev, which a
         # step reads when its input is unknown; for such a step the steps since the last
@@ -242,10 +243,8 @@ class _Run:
 
     def flush(self) -> None:
         if self.rows:
-            t0 = time.perf_counter()
             self.sink.add(self.rows)
             self.rows = []
-            self.sink_s += time.perf_counter() - t0
 
 
 def replay(log_path: Path, args, estimate_only: bool = True, reader: str = "auto",
@@ -256,7 +255,6 @@ def replay(log_path: Path, args, estimate_only: bool = True, reader: str = "auto
     runs in one process). `sink`: where the rows go, in batches of tuples
     (`OutputWriter`); the rows returned are then empty."""
     from companion.logs.source import open_log
-    t0 = time.perf_counter()
     setup = _Setup(log_path, args)
     records, stats = open_log(log_path, vehicle=tuple(args.vehicle) if args.vehicle else None,
                               pwm_range_us=tuple(args.pwm_range_us),
@@ -279,11 +277,6 @@ def replay(log_path: Path, args, estimate_only: bool = True, reader: str = "auto
         stream.close()
     progress.done()
     summary = _summary(log_path, args, setup, stats, tally, run)
-    wall = time.perf_counter() - t0
-    summary["replay_wall_s"] = round(wall, 3)
-    busy = wall - run.sink_s                    # reading and estimating
-    summary["samples_per_s"] = round(summary["samples"] / busy, 1) if busy > 0 else None
-    summary["outputs_wall_s"] = round(run.sink_s, 3)
     return summary, (collect.rows() if collect is not None else [])
 
 
@@ -380,6 +373,13 @@ def main(argv: list[str]) -> int:
     try:
         try:
             summary, _ = replay(args.log, args, sink=writer)
+            wall = time.perf_counter() - t0
+            # the target is reading and estimating: the time in the writer apart
+            busy = wall - writer.busy_s
+            summary["replay_wall_s"] = round(wall, 3)
+            summary["outputs_wall_s"] = round(writer.busy_s, 3)
+            summary["samples_per_s"] = (round(summary["samples"] / busy, 1) if busy > 0
+                                        else None)
         except BaseException:
             writer.abort()
             raise

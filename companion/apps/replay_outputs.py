@@ -84,15 +84,18 @@ class OutputWriter:
             raise OutputError(f"--out {self.out}: {self.mcap.error}")
         self.plot_rows: list[tuple] = []
         self.last_t = 0.0
+        self.busy_s = 0.0           # wall time in `add` (writing the rows), s
 
     def _part(self, name: str) -> Path:
         return self.out / f"{name}.partial"
 
     def add(self, rows: list[tuple]) -> None:
+        t0 = time.perf_counter()
         try:
             self._add(rows)
         except OSError as exc:
             raise OutputError(f"--out {self.out}: {exc.strerror or exc}") from None
+        self.busy_s += time.perf_counter() - t0
 
     def _add(self, rows: list[tuple]) -> None:
         csv_row = CSV_ROW
