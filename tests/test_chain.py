@@ -248,6 +248,74 @@ def test_kill_companion_triggers_failsafe_and_leaves_a_readable_log(tmp_path):
     assert killed_at > 0
 
 
+def _reinit_setup(airframe_cfg, controller_cfg, lqr_gains):
+    from companion.core.control import Measurement, control_step, make_params, Setpoint
+    af = airframe_cfg
+    p = make_params("lpv", af, controller_cfg, lqr_gains(2), 0.01, af.airframe.mass_kg + 0.2)
+    sp = Setpoint(np.array([0.0, 0.0, 1.0]), np.zeros(3), 0.0)
+
+    def meas(t):
+        return Measurement(t_s=t, x=np.zeros(12))
+    return p, sp, meas, control_step
+
+
+def test_reinit_rule_continues_carries_or_starts_from_scratch(airframe_cfg, controller_cfg,
+                                                              lqr_gains):
+    # Given a state after a few steps with a fault estimate, when the next sample comes
+    # in time, late (a gap), after the shell's own reason (a stale link), or earlier (a
+    # restart), then the one rule of the companion and of replay (core.reinit) goes on
+    # with the same state and the sample interval, carries the fault estimate and the
+    # announced mass into a new state at the nominal interval, or starts from scratch.
+    import dataclasses
+    from companion.core.reinit import NOT_KNOWN, reported, start_step
+    from companion.link.telemetry import sample_interval
+    p, sp, meas, control_step = _reinit_setup(airframe_cfg, controller_cfg, lqr_gains)
+    first = start_step(None, meas(1.0), math.nan, sample_interval(1.0, math.nan), p, 0.01,
+                       False, NOT_KNOWN)
+    assert first.new and not first.carried and first.dt_s == 0.01
+    _, s = control_step(first.state, meas(1.0), sp, p, first.dt_s)
+    faulty = np.array([1.0, 0.6, 1.0, 1.0])
+    s = dataclasses.replace(s, est=dataclasses.replace(s.est, l_hat=faulty),
+                            mass_announced=1.234)
+
+    def at(t, again=False, applied=NOT_KNOWN):
+        return start_step(s, meas(t), 1.0, sample_interval(t, 1.0), p, 0.01, again, applied)
+    on = at(1.02)
+    assert on.state is s and not on.new and on.dt_s == pytest.approx(0.02)
+    pwm = p.af.airframe.pwm_max
+    for late in (at(2.5), at(1.02, again=True), at(2.5, applied=reported([0.3] * 4, pwm))):
+        assert late.new and late.carried and late.dt_s == 0.01
+        assert late.state.steps == 0 and late.state.mass_announced == 1.234
+        np.testing.assert_array_equal(late.state.est.l_hat, faulty)
+    # the lag model starts from the vehicle's report, else from the hover trim
+    np.testing.assert_allclose(at(2.5, applied=reported([0.3] * 4, pwm)).state.lag,
+                               [0.3 * pwm] * 4)
+    np.testing.assert_allclose(at(2.5).state.lag, p.af.airframe.hover_pwm(1.234))
+    back = at(0.5)
+    assert back.new and not back.carried
+    np.testing.assert_array_equal(back.state.est.l_hat, np.ones(4))
+    assert back.state.mass_announced == p.announced_mass_kg
+
+
+def test_applied_command_rule_says_what_a_step_regresses_on():
+    # Given what a shell knows of the command that drove the motors, then a step
+    # regresses on it when all four are known, on its own last command when the shell
+    # has none (None), and on nothing (all NaN) when part of it is unknown; the lag
+    # model starts only from a vehicle's report.
+    from companion.core.reinit import (NO_INPUT, NOT_KNOWN, Applied, lag_start,
+                                       regressor_input, reported)
+    rep = reported([0.25, 0.5, 0.75, 1.0], 0.05)
+    assert rep.reported and rep.known
+    assert rep.u_pwm == [v * 0.05 for v in (0.25, 0.5, 0.75, 1.0)]     # PWM = control * pwm_max
+    assert regressor_input(rep) == rep.u_pwm and lag_start(rep) == rep.u_pwm
+    assert regressor_input(NOT_KNOWN) is None and lag_start(NOT_KNOWN) is None
+    holes = Applied([0.01, math.nan, 0.01, 0.01], True)
+    assert not holes.known and regressor_input(holes) == NO_INPUT
+    assert all(map(math.isnan, NO_INPUT)) and lag_start(holes) is None
+    ours = Applied([0.01] * 4, False)               # a logged command, not a report
+    assert regressor_input(ours) == ours.u_pwm and lag_start(ours) is None
+
+
 @pytest.mark.parametrize("restart", [False, True])
 def test_companion_notices_stale_telemetry_and_recovers(tmp_path, restart):
     """A scripted vehicle: heartbeat and telemetry, a 0.8 s silence, telemetry again: on
