@@ -54,9 +54,8 @@ from companion.core.control import (CONTROLLERS, Setpoint, control_step, estimat
 from companion.core.gainfile import load_gains
 from companion.core.reinit import regressor_input, start_step
 from companion.link.telemetry import sample_interval
-from companion.logs.source import LogError  # noqa: F401 - replay's errors, for callers
 from .replay_lost import SampleLine, lost_lines
-from .replay_outputs import Collect, OutputError, OutputWriter, Progress  # noqa: F401
+from .replay_outputs import Collect, OutputWriter, Progress
 from .replay_own import (DEFAULT_GAINS, log_span, mcap_bounds, own_config, own_settings,
                          resolve_gains)
 from .replay_pending import Pending
