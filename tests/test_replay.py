@@ -697,6 +697,9 @@ def test_sample_line_counts_holes_and_the_end_in_both_clocks():
 # --------------------------------------------------------------------------- stale link
 
 
+START_WAIT_S = 300          # s either process may wait for the other to start
+
+
 def test_replay_follows_the_live_companions_reinitialisation_after_stale_telemetry(tmp_path):
     # Given a flight whose companion link is dead for 0.6 s of sim time (the companion,
     # with no sample for 0.3 s of wall time, stops and re-initialises when the
@@ -707,23 +710,28 @@ def test_replay_follows_the_live_companions_reinitialisation_after_stale_telemet
     # with the companion's heartbeat and advances with its commands, so the blackout
     # falls 2 s of flight after the companion found the vehicle however slowly the
     # processes start; the blacked-out steps are paced at real time (lpvftc sitl
-    # --link-blackout), so the companion's wall-clock stale timeout sees them.
+    # --link-blackout), so the companion's wall-clock stale timeout sees them. Each
+    # side waits as long as the other may take to start on a loaded machine (with two
+    # CPU-bound processes beside the tests, the companion's first heartbeat came over
+    # 30 s after its start).
     from conftest import ROOT
     from sitl.sim.udp_run import free_udp_port
     port = free_udp_port()
     sitl_cmd = [PY, "-m", "companion.cli", "sitl", "--scenario", "2", "--seed", "4",
                 "--listen", f"udpin:127.0.0.1:{port}", "--gcs", "none", "--lockstep",
-                "--duration", "4", "--link-blackout", "2:0.6"]
+                "--duration", "4", "--link-blackout", "2:0.6",
+                "--wait-companion", str(START_WAIT_S)]
     comp_log = tmp_path / "companion.mcap"
     comp_cmd = [PY, "-m", "companion.cli", "companion", "--connect",
                 f"udpout:127.0.0.1:{port}", "--gains", str(ROOT / "gains" / "scenario2.json"),
                 "--mission", str(ROOT / "sitl" / "scenarios" / "scenario2.toml"),
-                "--payload-kg", "0.2", "--exit-on-complete", "--log", str(comp_log)]
+                "--payload-kg", "0.2", "--exit-on-complete", "--log", str(comp_log),
+                "--wait", str(START_WAIT_S)]
     sitl = subprocess.Popen(sitl_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     comp = subprocess.Popen(comp_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
-        _, err = sitl.communicate(timeout=120)
-        _, cerr = comp.communicate(timeout=60)
+        _, err = sitl.communicate(timeout=2 * START_WAIT_S)
+        _, cerr = comp.communicate(timeout=START_WAIT_S)
     finally:
         for p in (sitl, comp):
             if p.poll() is None:
