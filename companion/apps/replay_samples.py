@@ -8,8 +8,8 @@ reinit); `restarted`: the autopilot restarted since the previous sample (time li
 dropped); `reinit`: the live companion re-initialised its state at this sample (its
 /events "reinit", logged just before the sample's messages). The applied command is
 the vehicle's report matched to the sample (as live), else the log's last command or
-motor outputs (MOTORS records are the vehicle's own report: a SITL log's /applied;
-COMMAND records are what the companion sent).
+motor outputs (MOTORS records are the vehicle's own report: a SITL log's /applied, an
+autopilot's logged motor outputs; COMMAND records are what the companion sent).
 
 Counts go into a `Tally`: restarts, applied reports matched, assembler rejections and
 time-line resets.

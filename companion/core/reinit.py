@@ -36,8 +36,9 @@ class Applied(NamedTuple):
     u_pwm: list[float] | None   # (4,) PWM; None: the shell has none (the step then
                                 # assumes its own last command); NaN entries: unknown
     reported: bool              # the vehicle's report of it (ACTUATOR_CONTROL_TARGET
-                                # matched to the sample, a SITL log's /applied), not a
-                                # command the companion sent or a log's motor outputs
+                                # matched to the sample, a SITL log's /applied, an
+                                # autopilot's logged motor outputs), not a command the
+                                # companion sent
 
     @property
     def known(self) -> bool:
