@@ -207,7 +207,8 @@ def test_rejoin_setpoint_starts_at_the_vehicle_and_ends_on_the_mission():
     """The cubic Hermite offset: at the start the setpoint is where the vehicle is and
     moves as it moves; at the end it is the mission's reference, at rest relative to it;
     its velocity is the derivative of its position (checked by differences)."""
-    from companion.core.mission import rejoin_duration, rejoin_setpoint, wrap_angle
+    from companion.core.angles import wrap_pi as wrap_angle
+    from companion.core.mission import rejoin_duration, rejoin_setpoint
     ref_p, ref_v, ref_yaw = np.array([1.0, 1.0, 1.5]), np.array([0.2, 0.0, 0.0]), 0.3
     p0, v0 = np.array([-0.5, 3.2, 1.6]), np.array([-1.5, 2.3, -0.2])
 
@@ -239,8 +240,3 @@ def test_rejoin_setpoint_starts_at_the_vehicle_and_ends_on_the_mission():
     assert 4.0 * np.linalg.norm(v0 - ref_v) / dur <= REJOIN_ACC_M_S2 + 1e-12
 
 
-def test_wrap_angle():
-    from companion.core.mission import wrap_angle
-    for a in (-7.0, -math.pi, -1.0, 0.0, 3.0, math.pi, 10.0):
-        w = wrap_angle(a)
-        assert -math.pi <= w < math.pi and math.isclose(math.cos(w), math.cos(a), abs_tol=1e-12)

@@ -53,13 +53,14 @@ import numpy as np
 
 from companion.core.config import (ConfigError, DEFAULT_AIRFRAME, DEFAULT_CONTROLLER, load_airframe,
                      load_controller)
-from companion.core.control import CONTROLLERS, Setpoint, control_step, make_params, preload
+from companion.core.angles import wrap_pi
+from companion.core.control import Setpoint, control_step, make_params, preload
+from companion.core.controllers import LINK_CONTROLLERS, controller_spec
 from companion.core.certificate import flight_check
 from companion.core.reinit import regressor_input, reported, start_step
 from companion.link.telemetry import TelemetryAssembler, command_controls, sample_interval
 from companion.logs.mcaplog import McapLog
-from companion.core.mission import (load_mission, reference_at, rejoin_duration, rejoin_setpoint,
-                      wrap_angle)
+from companion.core.mission import load_mission, reference_at, rejoin_duration, rejoin_setpoint
 from companion.core.model import IPSI
 from companion.link.signing import (SETUP_SIGNING_ID, StatusReporter, guard_connection, load_key,
                       new_link_id, summary)
@@ -74,7 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="pymavlink connection string (udpout:, udpin:, tcp:, "
                          "serial device:baud such as /dev/ttyAMA0:921600)")
     ap.add_argument("--controller", default="lpv",
-                    help=f"one of {', '.join(c for c in CONTROLLERS if c != 'oracle')}")
+                    help=f"one of {', '.join(LINK_CONTROLLERS)}")
     ap.add_argument("--gains", type=Path, required=True, help="gain file (JSON)")
     ap.add_argument("--mission", type=Path, required=True,
                     help="TOML with [[waypoint]] tables (a scenario file works)")
@@ -129,11 +130,13 @@ class _Setup:
     """What the companion flies with, from the command line and its files."""
 
     def __init__(self, args):
-        if args.controller == "oracle":
-            raise ConfigError("--controller oracle needs the plant's truth: it runs in "
+        try:
+            spec = controller_spec(args.controller)
+        except ValueError as exc:
+            raise ConfigError(f"--controller: {exc}") from None
+        if spec.reads_truth:
+            raise ConfigError(f"--controller {spec.name} needs the plant's truth: it runs in "
                               "process only (lpvftc scenario --transport inproc)")
-        if args.controller not in CONTROLLERS:
-            raise ConfigError(f"--controller: unknown controller '{args.controller}'")
         if not (0.0 <= args.payload_kg < 100.0):
             raise ConfigError(f"--payload-kg {args.payload_kg} is out of range [0, 100) kg")
         self.key = load_key(args.signing_key) if args.signing_key is not None else None
@@ -401,7 +404,7 @@ class _Session:
         if np.all(np.isfinite(p0)) and math.isfinite(x0[IPSI]):
             r_pos, r_vel, r_yaw = reference_at(self.setup.mission, t)
             dur = rejoin_duration(p0, v0, r_pos, r_vel)
-            self.rejoin = (t, dur, p0 - r_pos, v0 - r_vel, wrap_angle(x0[IPSI] - r_yaw))
+            self.rejoin = (t, dur, p0 - r_pos, v0 - r_vel, wrap_pi(x0[IPSI] - r_yaw))
             self.say(f"rejoining the mission from {np.round(p0, 2).tolist()} m, "
                      f"{np.round(v0, 2).tolist()} m/s over {dur:.1f} s", t)
         else:

@@ -49,7 +49,8 @@ import numpy as np
 
 from companion.core.config import (ConfigError, DEFAULT_AIRFRAME, DEFAULT_CONTROLLER,
                                    load_airframe, load_controller)
-from companion.core.control import (CONTROLLERS, Setpoint, control_step, estimate_step,
+from companion.core.controllers import LINK_CONTROLLERS, SPECS_BY_NAME
+from companion.core.control import (Setpoint, control_step, estimate_step,
                                     make_params)
 from companion.core.gainfile import load_gains
 from companion.core.reinit import regressor_input, start_step
@@ -123,12 +124,13 @@ class _Setup:
     def __init__(self, log_path: Path, args):
         own, self.own_notes = own_settings(own_config(log_path))
         controller = args.controller or own.get("controller") or "lpv"
-        if controller == "oracle":
-            raise ConfigError("--controller oracle needs the plant's truth, which a log "
-                              "does not hold")
-        if controller not in CONTROLLERS:
+        spec = SPECS_BY_NAME.get(controller)
+        if spec is not None and spec.reads_truth:
+            raise ConfigError(f"--controller {controller} needs the plant's truth, which a "
+                              "log does not hold")
+        if controller not in LINK_CONTROLLERS:
             raise ConfigError(f"--controller {controller!r}: choose from "
-                              + ", ".join(c for c in CONTROLLERS if c != "oracle"))
+                              + ", ".join(LINK_CONTROLLERS))
         if args.payload_kg is not None and not 0.0 <= args.payload_kg < 100.0:
             raise ConfigError(f"--payload-kg {args.payload_kg:g}: expected 0 <= kg < 100")
         if not 1.0 <= args.control_hz <= 10_000.0:      # NaN fails too

@@ -14,7 +14,8 @@ import os
 from pathlib import Path
 
 from companion.core.config import ConfigError
-from companion.core.control import CONTROLLERS
+from companion.core.controllers import LINK_CONTROLLERS
+from companion.link.framing import frame_length
 from companion.core.gainfile import shipped_gain_files
 
 DEFAULT_GAINS = "scenario2.json"
@@ -53,7 +54,7 @@ def own_settings(own: dict) -> tuple[dict, list[str]]:
     command-line default is used instead)."""
     good: dict = {}
     notes: list[str] = []
-    for key, ok in (("controller", lambda v: v in CONTROLLERS and v != "oracle"),
+    for key, ok in (("controller", lambda v: v in LINK_CONTROLLERS),
                     ("payload_kg", lambda v: finite(v) and 0.0 <= v < 100.0),
                     ("control_hz", lambda v: finite(v) and 1.0 <= v <= 10_000.0),
                     ("gains", lambda v: isinstance(v, str) and v != "" and "\0" not in v)):
@@ -101,20 +102,6 @@ def mcap_bounds(path: Path) -> tuple[float, float] | None:
         return None
 
 
-def _frame_length(buf, i: int) -> int | None:
-    """Bytes of the MAVLink frame whose STX is buf[i] (header, payload, CRC, signature);
-    None when buf[i] is no STX or the header is not all there. The same rule as
-    `companion.link.framing.frame_length` (the project's one parser, from issue 12's
-    reader work), which replaces this once both are in one tree."""
-    if i + 1 >= len(buf):
-        return None
-    if buf[i] == 0xFE:
-        return 8 + buf[i + 1]
-    if buf[i] == 0xFD and i + 2 < len(buf):
-        return 12 + buf[i + 1] + (13 if buf[i + 2] & 1 else 0)
-    return None
-
-
 def _tlog_span(fh) -> float:
     """A tlog's first to last record timestamp, s; 0 when the last record is not whole."""
     first = int.from_bytes(fh.read(8), "big")
@@ -123,7 +110,7 @@ def _tlog_span(fh) -> float:
     tail = fh.read()
     # the last record: [8-byte time][frame] ending exactly at the end
     for p in range(len(tail) - 8 - 8, -1, -1):
-        n = _frame_length(tail, p + 8)
+        n = frame_length(tail, p + 8)
         if n is not None and p + 8 + n == len(tail):
             last = int.from_bytes(tail[p:p + 8], "big")
             if 0 <= last - first <= 10 * 86400 * 1_000_000:

@@ -14,7 +14,6 @@ from pathlib import Path
 
 import numpy as np
 
-from .angles import wrap_pi
 from .config import ConfigError, load_table, read_toml, spec
 
 MAX_TIME_S = 1e6
@@ -73,9 +72,6 @@ REJOIN_SPEED_M_S = 0.4
 REJOIN_ACC_M_S2 = 1.0
 REJOIN_MIN_S = 1.0
 
-
-# The apps import the wrap under this name; it is the one of companion.core.angles.
-wrap_angle = wrap_pi
 
 
 def rejoin_duration(start_pos_m, start_vel_m_s, ref_pos_m, ref_vel_m_s) -> float:
