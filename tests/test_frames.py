@@ -50,7 +50,7 @@ def test_attitude_round_trip(r, p, y):
     back = frames.paper_to_frd_att(*frames.frd_to_paper_att(r, p, y))
     assert back[0] == r and back[1] == p
     assert angle_diff(back[2], y) < 1e-12
-    assert -math.pi < back[2] <= math.pi
+    assert -math.pi <= back[2] < math.pi            # core.angles.wrap_pi: [-pi, pi)
 
 
 @given(rate, rate, rate)
