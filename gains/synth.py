@@ -486,6 +486,24 @@ def synthesize(design: DesignConfig, mode: str,
     say(f"controller LMIs {ctrl.status} in {ctrl.solve_s:.2f} s, "
         f"objective sum trace(W) = {ctrl.objective:.6g}")
 
+    observers, obs_s = _solve_observers(design, vertices, say)
+
+    say(f"grid check: {certificate.GRID_POINTS} points per variable ...")
+    K = np.stack(ctrl.K)
+    points = certificate.grid_points(design.variables, bat, w.nominal_mass_kg)
+    worst = certificate.closed_loop_worst(af, design.variables, bat, K, points)
+    say(f"grid check done: {len(points)} points, worst real part {worst:.4g}")
+
+    doc = _gain_document(design, mode, vertices, ctrl, observers, obs_s, worst)
+    _self_check(doc, design.source)
+    say("certificate re-checked with numpy: all checks pass")
+    return doc
+
+
+def _solve_observers(design: DesignConfig, vertices, say) -> tuple[list, float]:
+    """The observer LMIs (23) per vertex (one solve per distinct state matrix: the
+    design model's A does not depend on the vertex); returns (solutions, solve s)."""
+    af, w = design.airframe.airframe, design.weights
     measured_idx = [STATE_NAMES.index(s) for s in design.observer.measured]
     C = certificate.measurement_matrix(measured_idx)
     say(f"solving observer LMIs ({OBSERVER_FORM}), {len(measured_idx)} measured states ...")
@@ -499,15 +517,15 @@ def synthesize(design: DesignConfig, mode: str,
             obs_s += cache[key].solve_s
         observers.append(cache[key])
     say(f"observer LMIs {observers[0].status} in {obs_s:.2f} s "
-        f"({len(cache)} distinct problem(s) for {nv} vertices)")
+        f"({len(cache)} distinct problem(s) for {len(vertices)} vertices)")
+    return observers, obs_s
 
-    say(f"grid check: {certificate.GRID_POINTS} points per variable ...")
-    K = np.stack(ctrl.K)
-    points = certificate.grid_points(design.variables, bat, w.nominal_mass_kg)
-    worst = certificate.closed_loop_worst(af, design.variables, bat, K, points)
-    say(f"grid check done: {len(points)} points, worst real part {worst:.4g}")
 
-    doc = {
+def _gain_document(design: DesignConfig, mode: str, vertices, ctrl: ControllerSolution,
+                   observers: list, obs_s: float, worst: float) -> dict:
+    """The gain file's document (format "lpvftc-gains/1", companion.core.gainfile)."""
+    af, w = design.airframe.airframe, design.weights
+    return {
         "format": FORMAT,
         "mode": mode,
         "config": {"design_file": design.source, "hash": design.hash,
@@ -533,18 +551,19 @@ def synthesize(design: DesignConfig, mode: str,
                    "objective": ctrl.objective, "cvxpy_version": cp.__version__},
         "check": {"grid_points_per_var": certificate.GRID_POINTS, "worst_real_part": worst},
     }
-    # The same numpy checks `lpvftc verify` runs: a document this returns verifies.
+
+
+def _self_check(doc: dict, source: str) -> None:
+    """The same numpy checks `lpvftc verify` runs: a document synthesize returns verifies."""
     try:
-        gs = parse_document(doc, design.source)
-        rows = certificate.check_document(doc, gs, design.source)
-    except GainFileError as exc:  # pragma: no cover - a bug in the document above
+        gs = parse_document(doc, source)
+        rows = certificate.check_document(doc, gs, source)
+    except GainFileError as exc:  # pragma: no cover - a bug in _gain_document
         raise SynthesisError(f"generated document is malformed: {exc}") from None
     failed = [r for r in rows if not r.ok]
     if failed:
         raise SynthesisError("result fails its own check: " +
                              "; ".join(f"{r.check} ({r.worst})" for r in failed))
-    say("certificate re-checked with numpy: all checks pass")
-    return doc
 
 
 # --------------------------------------------------------------------------- writing

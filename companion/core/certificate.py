@@ -235,11 +235,21 @@ def check_document(doc: dict, gs: GainSet, name: str) -> list[Row]:
 
 
 def _check_document(doc: dict, gs: GainSet, name: str) -> list[Row]:
-    path = gs.path
-    af, bat = airframe_from_doc(doc, path)
-    rows = []
+    """The rows of every check, section by section: file consistency, stability at the
+    vertices and on the grid, the controller certificate, the observer certificate."""
+    af, bat = airframe_from_doc(doc, gs.path)
+    rows: list[Row] = []
+    _consistency_rows(rows, doc, gs, name, af, bat)
+    _stability_rows(rows, gs, name, af, bat)
+    _controller_rows(rows, doc, gs, name, af)
+    _observer_rows(rows, doc, gs, name, af)
+    return rows
 
-    # 1. file consistency
+
+def _consistency_rows(rows: list, doc: dict, gs: GainSet, name: str, af, bat) -> None:
+    """1. The vertices are the polytope's, the input scale the airframe's, the stored
+    hash that of the stored documents."""
+    path = gs.path
     problems = []
     try:
         table = scheduling.vertex_table(gs.variables, bat, gs.nominal_mass_kg)
@@ -257,7 +267,9 @@ def _check_document(doc: dict, gs: GainSet, name: str) -> list[Row]:
     rows.append(Row(name, "file consistency", not problems,
                     "; ".join(problems) if problems else f"{len(table)} vertices", "consistency"))
 
-    # 2. stability at the vertices and on the grid
+
+def _stability_rows(rows: list, gs: GainSet, name: str, af, bat) -> None:
+    """2. The closed loop is Hurwitz at the vertices and on the grid."""
     vpts = [(v.mass_kg, v.eff) for v in gs.vertices]
     worst_v = closed_loop_worst(af, gs.variables, bat, gs.K, vpts)
     rows.append(Row(name, "Hurwitz at vertices", worst_v < 0, f"max Re {_fmt(worst_v)}",
@@ -267,7 +279,11 @@ def _check_document(doc: dict, gs: GainSet, name: str) -> list[Row]:
     rows.append(Row(name, f"Hurwitz on grid {GRID_POINTS}^{len(gs.variables)}", worst_g < 0,
                     f"max Re {_fmt(worst_g)}", "stability"))
 
-    # 3. controller certificate
+
+def _controller_rows(rows: list, doc: dict, gs: GainSet, name: str, af) -> None:
+    """3. The controller certificate: LMIs (43)-(44), X > 0 and W >= X^-1, K = Y X^-1,
+    and one X in common mode."""
+    path = gs.path
     q = as_array(doc["Q"], (model.N_AUG,), path, "Q")
     r = as_array(doc["R"], (4,), path, "R")
     gamma, margin = float(doc["gamma"]), float(doc["margin"])
@@ -299,7 +315,14 @@ def _check_document(doc: dict, gs: GainSet, name: str) -> list[Row]:
         rows.append(Row(name, "common X", worst_c == 0.0, f"rel diff {_fmt(worst_c)}",
                         "controller"))
 
-    # 4. observer certificate
+
+def _observer_rows(rows: list, doc: dict, gs: GainSet, name: str, af) -> None:
+    """4. The observer certificate: LMIs (23) with the disk, T >= I, Ko = T^-1 F and the
+    observer's poles (decay, disk, the Euler step's spectral radius)."""
+    path = gs.path
+    nv = len(gs.vertices)
+    verts = doc["vertices"]
+    margin = float(doc["margin"])
     obs = doc["observer"]
     alpha, radius = float(obs["decay_1_s"]), float(obs["max_eig_1_s"])
     A = model.state_matrix(af)
@@ -331,7 +354,6 @@ def _check_document(doc: dict, gs: GainSet, name: str) -> list[Row]:
                     f"decay {_fmt(decay_min)} >= {_fmt(alpha)}, |eig| {_fmt(mag_max)} <= "
                     f"{_fmt(radius)}, Euler {OBSERVER_DT_S} s rho {_fmt(euler_max)}",
                     "observer"))
-    return rows
 
 
 def resolve_design_file(gain_path: Path, design_file: str) -> Path:

@@ -188,8 +188,8 @@ def _variables(doc: dict, path) -> tuple[SchedVar, ...]:
     return variables
 
 
-def parse_document(doc: dict, path) -> GainSet:
-    """Validate a parsed gain document and build the GainSet (`path` names it in errors)."""
+def _header(doc: dict, path) -> tuple[str, str]:
+    """format, mode and the config section; returns (mode, config hash)."""
     check_keys(doc, TOP_KEYS, path, "top level")
     if doc["format"] != FORMAT:
         raise GainFileError(f"{path}: format is {doc['format']!r}, expected {FORMAT!r}")
@@ -202,16 +202,11 @@ def parse_document(doc: dict, path) -> GainSet:
     for key in ("design_doc", "airframe_doc"):
         if not isinstance(cfg[key], dict):
             raise GainFileError(f"{path}: config.{key}: expected an object")
-    variables = _variables(doc, path)
-    nominal = as_number(doc["nominal_mass_kg"], path, "nominal_mass_kg")
-    scale = as_number(doc["input_scale_pwm"], path, "input_scale_pwm")
-    if nominal <= 0 or scale <= 0:
-        raise GainFileError(f"{path}: nominal_mass_kg and input_scale_pwm must be positive")
-    as_array(doc["Q"], (N_AUG,), path, "Q")
-    as_array(doc["R"], (N_MOTORS,), path, "R")
-    as_number(doc["gamma"], path, "gamma")
-    as_number(doc["margin"], path, "margin")
+    return mode, config_hash_
 
+
+def _observer(doc: dict, path) -> tuple[tuple[str, ...], tuple[int, ...]]:
+    """The observer section; returns (measured state names, their indices)."""
     obs = check_keys(doc["observer"], OBSERVER_KEYS, path, "observer")
     as_string(obs["form"], path, "observer.form")
     measured = obs["measured"]
@@ -220,12 +215,13 @@ def parse_document(doc: dict, path) -> GainSet:
             or len(set(measured)) != len(measured)):
         raise GainFileError(f"{path}: observer.measured: expected distinct state names "
                             f"from {', '.join(STATE_NAMES)}")
-    measured = tuple(measured)
-    measured_idx = tuple(STATE_NAMES.index(s) for s in measured)
-    nm = len(measured)
     as_number(obs["decay_1_s"], path, "observer.decay_1_s")
     as_number(obs["max_eig_1_s"], path, "observer.max_eig_1_s")
+    return tuple(measured), tuple(STATE_NAMES.index(s) for s in measured)
 
+
+def _solver_and_check(doc: dict, path) -> float:
+    """The solver and check sections; returns check.worst_real_part."""
     solver = check_keys(doc["solver"], SOLVER_KEYS, path, "solver")
     for key in ("name", "status", "cvxpy_version"):
         as_string(solver[key], path, f"solver.{key}")
@@ -233,8 +229,11 @@ def parse_document(doc: dict, path) -> GainSet:
         as_number(solver[key], path, f"solver.{key}")
     check = check_keys(doc["check"], CHECK_KEYS, path, "check")
     as_number(check["grid_points_per_var"], path, "check.grid_points_per_var")
-    worst = as_number(check["worst_real_part"], path, "check.worst_real_part")
+    return as_number(check["worst_real_part"], path, "check.worst_real_part")
 
+
+def _vertices(doc: dict, path, variables, nm: int) -> tuple[list, list, list, list]:
+    """The vertices in canonical order; returns (Vertex list, K, Ko, P_obs per vertex)."""
     raw = doc["vertices"]
     n = len(variables)
     if not isinstance(raw, list):
@@ -264,15 +263,34 @@ def parse_document(doc: dict, path) -> GainSet:
         K.append(arrays["K"])
         Ko.append(arrays["Ko"])
         P.append(arrays["P_obs"])
+    return vertices, K, Ko, P
 
-    def stack(mats):
-        arr = np.stack(mats)
-        arr.setflags(write=False)
-        return arr
 
+def _frozen_stack(mats) -> np.ndarray:
+    arr = np.stack(mats)
+    arr.setflags(write=False)
+    return arr
+
+
+def parse_document(doc: dict, path) -> GainSet:
+    """Validate a parsed gain document and build the GainSet (`path` names it in errors).
+    The sections are checked in the file's order, each by its own function."""
+    mode, config_hash_ = _header(doc, path)
+    variables = _variables(doc, path)
+    nominal = as_number(doc["nominal_mass_kg"], path, "nominal_mass_kg")
+    scale = as_number(doc["input_scale_pwm"], path, "input_scale_pwm")
+    if nominal <= 0 or scale <= 0:
+        raise GainFileError(f"{path}: nominal_mass_kg and input_scale_pwm must be positive")
+    as_array(doc["Q"], (N_AUG,), path, "Q")
+    as_array(doc["R"], (N_MOTORS,), path, "R")
+    as_number(doc["gamma"], path, "gamma")
+    as_number(doc["margin"], path, "margin")
+    measured, measured_idx = _observer(doc, path)
+    worst = _solver_and_check(doc, path)
+    vertices, K, Ko, P = _vertices(doc, path, variables, len(measured))
     return GainSet(path=str(path), mode=mode, variables=variables, vertices=vertices,
-                   K=stack(K), Ko=stack(Ko), P_obs=stack(P), measured=measured,
-                   measured_idx=measured_idx, nominal_mass_kg=nominal,
+                   K=_frozen_stack(K), Ko=_frozen_stack(Ko), P_obs=_frozen_stack(P),
+                   measured=measured, measured_idx=measured_idx, nominal_mass_kg=nominal,
                    input_scale_pwm=scale, config_hash=config_hash_, worst_real_part=worst)
 
 
