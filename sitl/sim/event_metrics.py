@@ -13,7 +13,7 @@ end of the run). Per event:
     settle_s           time after the event from which every motor's estimate stays
                        within `tol` of the truth to the end of the window (None if it
                        never does: a fault that recovers is judged on each event alone)
-    false_motors       motors healthy through the window whose estimate left 1 by more
+    false_motors       motors healthy before the event and through its window whose estimate left 1 by more
                        than `band` for longer than `dwell_s` (a false diagnosis)
 
 and over the run: false detections before the first event (rising edges of the
@@ -81,7 +81,7 @@ def per_event(t, l_hat, fault_true, mass_used, mass_true, detected, events, *,
                 entry["detection_delay_s"] = _first(t[win], moved, t0)
         if estimates:
             entry["settle_s"] = _settle(t[win], est[win], true[win], t0, tol)
-            healthy = np.all(true[win] >= 1.0 - 1e-9, axis=0)
+            healthy = np.all(true[win] >= 1.0 - 1e-9, axis=0) & (before >= 1.0 - 1e-9)
             for m in np.nonzero(healthy)[0]:
                 if _longest_run_s(np.abs(est[win][:, m] - 1.0) > band, dt) > dwell_s:
                     entry["false_motors"].append(int(m) + 1)
