@@ -1,0 +1,172 @@
+"""Delay, gain and phase margins of the sampled loop u = K x_a. Pure (numpy, scipy).
+
+The continuous certificates say nothing about what a real link adds: the command
+computed from the sample of t_k acts from t_k + d on, d = the companion's compute time
+plus the link plus the autopilot's scheduler, and the rotors follow it through their
+lag. This module judges a gain on the loop as it is flown:
+
+    plant        x_dot = A x + B u (u held between samples, zero-order hold), optionally
+                 with the motor lag T_dot = omega_m (u - T) between the command and B
+                 (`with_motor_lag`);
+    delay        d = n dt + f, 0 <= f < dt: over period k the input is u_{k-n-1} for
+                 the first f seconds and u_{k-n} for the rest (the modified z-transform),
+                 so x_{k+1} = Phi x_k + Gamma_late u_{k-n-1} + Gamma_now u_{k-n};
+    loop         u_k = K x_k, with a line of the n + 1 commands still in flight.
+
+`delay_margin` is the smallest delay at which the sampled loop loses stability
+(spectral radius >= 1); `loop_margins` breaks the loop at one input channel (a motor,
+or with `mix` a wrench axis: thrust, pitch, roll, yaw) with the others closed and gives
+the classical gain margin (factor) and phase margin (degrees) of that channel.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.linalg import expm
+
+
+def with_motor_lag(A: np.ndarray, B: np.ndarray, omega_m: float):
+    """(A', B') with the rotor states T (one per input) between the command and B:
+    x' = [x; T], x_dot = A x + B T, T_dot = omega_m (u - T)."""
+    n, m = B.shape
+    A2 = np.zeros((n + m, n + m))
+    A2[:n, :n], A2[:n, n:] = A, B
+    A2[n:, n:] = -omega_m * np.eye(m)
+    B2 = np.zeros((n + m, m))
+    B2[n:, :] = omega_m * np.eye(m)
+    return A2, B2
+
+
+def _zoh_parts(A: np.ndarray, B: np.ndarray, t: float):
+    """(e^{A t}, int_0^t e^{A s} ds B) by one matrix exponential."""
+    n, m = B.shape
+    M = np.zeros((n + m, n + m))
+    M[:n, :n], M[:n, n:] = A * t, B * t
+    E = expm(M)
+    return E[:n, :n], E[:n, n:]
+
+
+def delayed_system(A, B, dt: float, delay_s: float):
+    """(F, H, n_line): the sampled plant with its line of commands in flight.
+
+    State xi_k = [x_k; u_{k-1}; ...; u_{k-n-1}] (n_line = n + 1 stored commands), input
+    u_k: xi_{k+1} = F xi_k + H u_k. With delay_s = 0 this is the plain zero-order hold
+    x_{k+1} = Phi x_k + Gamma u_k (n_line = 0).
+    """
+    A, B = np.asarray(A, float), np.asarray(B, float)
+    nx, m = B.shape
+    n_per = int(math.floor(delay_s / dt + 1e-12))
+    f = delay_s - n_per * dt
+    phi, g_now = _zoh_parts(A, B, dt - f)        # the part of the period under u_{k-n}
+    if f > 1e-15:
+        e_f, g_f = _zoh_parts(A, B, f)
+        phi_full = phi @ e_f
+        g_late = phi @ g_f                       # the first f seconds, under u_{k-n-1}
+    else:
+        phi_full, g_late = phi, np.zeros_like(g_now)
+    n_line = n_per + (1 if f > 1e-15 else 0)
+    if n_line == 0:
+        return phi_full, g_now, 0
+    size = nx + m * n_line
+    F = np.zeros((size, size))
+    H = np.zeros((size, m))
+    F[:nx, :nx] = phi_full
+    # u_{k-n} and u_{k-n-1} sit at line slots n-1 and n (slot 0 holds u_{k-1}); with
+    # n = 0 the current command acts directly (through H).
+    def slot(i):
+        return slice(nx + m * i, nx + m * (i + 1))
+    if n_per == 0:
+        H[:nx] += g_now
+    else:
+        F[:nx, slot(n_per - 1)] += g_now
+    if f > 1e-15:
+        F[:nx, slot(n_per)] += g_late
+    H[slot(0)] = np.eye(m)
+    for i in range(1, n_line):
+        F[slot(i), slot(i - 1)] = np.eye(m)
+    return F, H, n_line
+
+
+def closed_loop(A, B, K, dt: float, delay_s: float) -> np.ndarray:
+    """The sampled closed loop xi_{k+1} = (F + H K_xi) xi_k of u_k = K x_k."""
+    F, H, _ = delayed_system(A, B, dt, delay_s)
+    K = np.asarray(K, float)
+    Kx = np.zeros((K.shape[0], F.shape[0]))
+    Kx[:, :K.shape[1]] = K
+    return F + H @ Kx
+
+
+def spectral_radius(M: np.ndarray) -> float:
+    return float(np.max(np.abs(np.linalg.eigvals(M))))
+
+
+def delay_margin(A, B, K, dt: float, max_delay_s: float = 0.2, step_s: float = 1e-3,
+                 tol_s: float = 1e-5) -> float:
+    """Smallest delay (s) at which the sampled loop is no longer stable, scanned from 0
+    in steps of step_s and refined by bisection to tol_s; 0.0 if it is unstable with no
+    delay, math.inf if stable up to max_delay_s."""
+    if spectral_radius(closed_loop(A, B, K, dt, 0.0)) >= 1.0:
+        return 0.0
+    lo, d = 0.0, step_s
+    while d <= max_delay_s + 1e-12:
+        if spectral_radius(closed_loop(A, B, K, dt, d)) >= 1.0:
+            hi = d
+            while hi - lo > tol_s:
+                mid = 0.5 * (lo + hi)
+                if spectral_radius(closed_loop(A, B, K, dt, mid)) >= 1.0:
+                    hi = mid
+                else:
+                    lo = mid
+            return hi
+        lo, d = d, d + step_s
+    return math.inf
+
+
+def damping(A, B, K, dt: float, delay_s: float) -> float:
+    """Smallest damping ratio of the sampled loop's poles (s = ln z / dt); poles on the
+    real axis count as 1, unstable ones as negative."""
+    z = np.linalg.eigvals(closed_loop(A, B, K, dt, delay_s))
+    z = z[np.abs(z) > 1e-12]
+    s = np.log(z.astype(complex)) / dt
+    mag = np.abs(s)
+    zeta = np.where(mag > 1e-12, -s.real / np.maximum(mag, 1e-300), 1.0)
+    return float(np.min(zeta))
+
+
+def loop_margins(A, B, K, dt: float, delay_s: float, channel: int, mix=None,
+                 n_freq: int = 3000) -> tuple[float, float]:
+    """(gain margin factor, phase margin deg) of the loop broken at input `channel`.
+
+    mix (m x m, optional): the channels are w = mix u (for example the wrench of the
+    motor commands), the loop broken at w[channel]; default the inputs themselves.
+    The loop gain is L = -T with T the transfer from the injected channel command to
+    the controller's output for it, the other channels closed; math.inf where L never
+    crosses -180 degrees or unity gain.
+    """
+    K = np.asarray(K, float)
+    B = np.asarray(B, float)
+    if mix is not None:
+        mix = np.asarray(mix, float)
+        B, K = B @ np.linalg.inv(mix), mix @ K
+    F, H, _ = delayed_system(A, B, dt, delay_s)
+    Kx = np.zeros((K.shape[0], F.shape[0]))
+    Kx[:, :K.shape[1]] = K
+    others = [i for i in range(K.shape[0]) if i != channel]
+    Ao = F + H[:, others] @ Kx[others]
+    bo, co = H[:, channel], Kx[channel]
+    w = np.linspace(1e-3, math.pi / dt, n_freq)
+    eye = np.eye(F.shape[0])
+    L = np.array([-(co @ np.linalg.solve(np.exp(1j * wk * dt) * eye - Ao, bo)) for wk in w])
+    mag, ph = np.abs(L), np.unwrap(np.angle(L))
+    gm = pm = math.inf
+    # phase crossings of -180 deg (mod 360) and the unity-gain crossings
+    k180 = np.nonzero(np.diff(np.floor((ph + math.pi) / (2 * math.pi))) != 0)[0]
+    if k180.size:
+        gm = float(min(1.0 / mag[k] for k in k180))
+    k1 = np.nonzero(np.diff(np.sign(mag - 1.0)) != 0)[0]
+    if k1.size:
+        # 180 deg + the angle of L, wrapped to [-180, 180): negative when unstable
+        pm = float(min(math.degrees((ph[k] + 2 * math.pi) % (2 * math.pi) - math.pi)
+                       for k in k1))
+    return gm, pm

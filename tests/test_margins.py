@@ -1,0 +1,62 @@
+"""Sampled-loop margins against analytic cases and a brute-force delayed simulation."""
+import math
+
+import numpy as np
+import pytest
+from scipy.linalg import expm
+
+from companion.core import margins
+from sitl.sim.actuation import Actuator
+
+K_GAIN = 10.0
+A1, B1, K1 = np.array([[0.0]]), np.array([[1.0]]), np.array([[-K_GAIN]])
+
+
+def test_integrator_delay_margin_is_pi_over_2k_less_the_hold():
+    dt = 1e-3
+    d = margins.delay_margin(A1, B1, K1, dt, max_delay_s=0.5, step_s=4e-3)
+    # continuous x' = -k x(t - d) loses stability at d = pi / (2k); the hold adds dt / 2
+    assert d == pytest.approx(math.pi / (2 * K_GAIN) - dt / 2, abs=1.5e-3)
+
+
+def test_integrator_phase_and_gain_margin_with_delay():
+    dt, d = 1e-3, 0.05
+    gm, pm = margins.loop_margins(A1, B1, K1, dt, d, channel=0, n_freq=20000)
+    eff = d + dt / 2
+    # L(s) = k e^{-s d} / s: unity gain at w = k, phase -90 - k d; -180 at w = pi / (2 d)
+    assert pm == pytest.approx(90.0 - math.degrees(K_GAIN * eff), abs=0.5)
+    assert gm == pytest.approx((math.pi / (2 * eff)) / K_GAIN, rel=0.02)
+
+
+def test_delayed_system_matches_a_simulation_through_the_actuation_queue():
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(3, 3)) - 2.0 * np.eye(3)
+    B = rng.normal(size=(3, 2))
+    dt = 0.01
+    for delay in (0.0, 0.004, 0.01, 0.017, 0.03):
+        F, H, n_line = margins.delayed_system(A, B, dt, delay)
+        xi = np.zeros(F.shape[0])
+        x = np.zeros(3)
+        act = Actuator(np.zeros(2), delay)
+        for k in range(12):
+            u = rng.normal(size=2)
+            act.push(k * dt, u)
+            for dur, uu in act.segments(k * dt, (k + 1) * dt):
+                M = np.zeros((5, 5))
+                M[:3, :3], M[:3, 3:] = A * dur, B * dur
+                E = expm(M)
+                x = E[:3, :3] @ x + E[:3, 3:] @ uu
+            xi = F @ xi + H @ u
+            assert np.allclose(xi[:3], x, atol=1e-10), (delay, k)
+
+
+def test_motor_lag_costs_delay_margin_and_a_slower_gain_buys_it_back():
+    dt = 0.01
+    A, B = margins.with_motor_lag(A1, B1, 15.0)
+    K_lag = np.zeros((1, 2))
+    K_lag[0, 0] = -K_GAIN
+    d_lag = margins.delay_margin(A, B, K_lag, dt)
+    assert d_lag < margins.delay_margin(A1, B1, K1, dt)
+    K_slow = K_lag * 0.3
+    assert margins.delay_margin(A, B, K_slow, dt) > d_lag
+    assert margins.damping(A, B, K_slow, dt, 0.0) > margins.damping(A, B, K_lag, dt, 0.0)
