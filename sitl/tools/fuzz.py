@@ -17,24 +17,8 @@ bad_command (negative, > 1, wrong target, wrong group; the vehicle only), time_b
 time_stall, time_forward, duplicate, reorder, flood (10x the normal rate), mavlink1,
 signed (signed frames while signing is off).
 
-Sessions (the shell: sockets, a child process, wall clock; in `sitl.tools.fuzz_session`):
-    `fuzz_companion(...)`: plays the vehicle (HEARTBEAT, LOCAL_POSITION_NED, BATTERY_STATUS,
-        SYS_STATUS, ATTITUDE per 10 ms step, as sitl/vehicle/app.py does), interleaved with
-        hostile datagrams, one step at a time (it waits up to STEP_WAIT_S for the
-        command answering each step). Checks every SET_ACTUATOR_CONTROL_TARGET: finite,
-        controls[0..3] in [0, 1], controls[4..7] = 0, addressed to the vehicle (1, 1).
-    `fuzz_sitl(...)`: plays the companion (HEARTBEAT, and per step the lockstep command
-        time_usec = 1000 * time_boot_ms, from a harness stabiliser), interleaved with
-        hostile datagrams; afterwards reads the vehicle's MCAP /truth (this is a test
-        harness: the applied command is what is checked) for non-finite or out-of-range
-        applied commands, and for commands applied that the companion never sent.
-    Both: crash = the process exits by itself (its stderr tail is kept, and the last
-    datagrams sent, in hex, as a reproducer); stall = no output (command, or telemetry)
-    for more than STALL_S while valid input kept going in. The rejections each process
-    counted come from its /stats record (written at exit, on SIGTERM).
-
-Bounded: `n_hostile` datagrams at most, and `max_wall_s` wall seconds at most.
-Loopback only: every socket binds or sends to 127.0.0.1.
+Sessions against the real processes (sockets, a child process, wall clock) are in
+`sitl.tools.fuzz_session`, which checks what these datagrams must not do.
 """
 from __future__ import annotations
 
@@ -62,8 +46,7 @@ SCENARIO = ROOT / "sitl" / "scenarios" / "scenario2.toml"
 PAYLOAD_KG = 0.2                  # scenario 2: 1.6 kg at take-off, airframe 1.4 kg
 VEHICLE = (1, 1)                  # system, component of the vehicle
 COMPANION = (1, 191)              # system, component of the companion
-CONTROL_HZ = 100
-STEP_MS = 1000 // CONTROL_HZ
+STEP_MS = 10                      # one step of the 100 Hz control loop
 MAX_DATAGRAM = 65507              # largest UDP payload over IPv4
 MAX_FRAME_V2 = 10 + 255 + 2 + 13  # header, payload, CRC, signature
 STALL_S = 1.0                     # no output this long while fed = a stall
@@ -76,7 +59,6 @@ STOP_TIMEOUT_S = 30.0             # SIGTERM to exit, /stats written
 FLOOD_FACTOR = 10                 # flood: 10x the normal datagrams of a step
 REPRO_KEEP = 40                   # datagrams kept as a crash reproducer
 HOSTILE_PER_STEP = 5              # mean hostile datagrams per step
-MSG_ID_COMMAND = 139              # SET_ACTUATOR_CONTROL_TARGET
 HEADER_V2 = 10
 HEADER_V1 = 6
 
@@ -309,46 +291,6 @@ def _companion_message(kind, rng, ctx: VehicleStep):
     raise ValueError(kind)
 
 
-def companion_hostile(kind: str, rng: np.random.Generator, ctx: VehicleStep) -> list[Hostile]:
-    """Hostile datagrams for the companion at step ctx (sent after the step's genuine
-    datagrams, before its command is awaited)."""
-    att = ctx.genuine[-1]
-    if kind == "garbage":
-        return [Hostile(kind, "random", garbage(rng, int(rng.integers(1, 300))), "bad_data")]
-    if kind == "bad_crc":
-        return [Hostile(kind, "attitude", with_bad_crc(
-            pack(_attitude(ctx.t_ms + 1, rng=rng), VEHICLE, ctx.seq), rng), "bad_data")]
-    if kind == "truncated":
-        return [Hostile(kind, "attitude", truncated(
-            pack(_attitude(ctx.t_ms + 1, rng=rng), VEHICLE, ctx.seq), rng), "partial_frame")]
-    if kind == "oversized":
-        return [_oversized(rng, pack(mavlink2.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3),
-                                     VEHICLE, ctx.seq))]
-    if kind == "unknown_msgid":
-        src = VEHICLE if rng.random() < 0.5 else _src_other(rng, VEHICLE)
-        return [Hostile(kind, "unknown id", unknown_frame(rng, src), "other_source")]
-    if kind == "duplicate":
-        return [Hostile(kind, "attitude", att, "attitude_not_increasing")]
-    if kind == "reorder":
-        late = [d for d in ctx.previous if d[0] == mavlink2.PROTOCOL_MARKER_V2]
-        return [Hostile(kind, "previous step", d,
-                        "attitude_not_increasing" if d is ctx.previous[-1] else None)
-                for d in late]
-    if kind == "flood":
-        out = []
-        for i in range(FLOOD_FACTOR * len(ctx.genuine)):
-            d = ctx.genuine[i % len(ctx.genuine)]
-            out.append(Hostile(kind, "copy of the step", d,
-                               "attitude_not_increasing" if d is att else None))
-        return out
-    if kind in ("mavlink1", "signed"):
-        inner = ["wrong_source", "non_finite", "time_back", "time_stall", "battery"][
-            int(rng.integers(0, 5))]
-        return [_repacked(kind, inner, *_companion_message(inner, rng, ctx), rng, ctx)]
-    m, src, expect, sub = _companion_message(kind, rng, ctx)
-    return [Hostile(kind, sub, pack(m, src, ctx.seq), expect)]
-
-
 def _repacked(kind: str, inner: str, m, src, expect, sub: str, rng, ctx) -> Hostile:
     """The message of an `inner` kind sent as MAVLink 1 or signed (kind "mavlink1" or
     "signed", when signing is off), with the rejection the inner kind expects."""
@@ -407,52 +349,94 @@ def _sitl_message(kind, rng, ctx: CommandStep):
     raise ValueError(kind)
 
 
+@dataclass(frozen=True)
+class _Side:
+    """A hostile peer of one process, for the kinds both peers build alike: its own id,
+    the message that bad_crc and truncated corrupt, its HEARTBEAT, the rejection an
+    unknown message id gets, the inner kinds that mavlink1 and signed repack, and the
+    builder of the kinds carried by one well-formed message."""
+    src: tuple[int, int]
+    carrier_sub: str
+    carrier: object            # (rng, ctx) -> message
+    heartbeat: tuple           # MAVLink_heartbeat_message arguments
+    unknown_expect: str
+    repacked: tuple
+    message: object            # (kind, rng, ctx) -> (message, src, expect, sub)
+
+
+_TO_COMPANION = _Side(VEHICLE, "attitude", lambda rng, ctx: _attitude(ctx.t_ms + 1, rng=rng),
+                      (2, 12, 0, 0, 4, 3), "other_source",
+                      ("wrong_source", "non_finite", "time_back", "time_stall", "battery"),
+                      _companion_message)
+_TO_SITL = _Side(COMPANION, "command",
+                 lambda rng, ctx: _command_msg(ctx.t_ms * 1000, [0.0] * 8),
+                 (18, 8, 0, 0, 4, 3), "unknown_id",
+                 ("non_finite", "bad_command", "time_back", "time_forward"), _sitl_message)
+
+
+def _hostile(kind: str, rng: np.random.Generator, ctx, side: _Side) -> list[Hostile]:
+    """The datagrams of a kind that both peers build alike, with `side`'s ids and
+    messages."""
+    if kind == "garbage":
+        return [Hostile(kind, "random", garbage(rng, int(rng.integers(1, 300))), "bad_data")]
+    if kind in ("bad_crc", "truncated"):
+        frame = pack(side.carrier(rng, ctx), side.src, ctx.seq)
+        if kind == "bad_crc":
+            return [Hostile(kind, side.carrier_sub, with_bad_crc(frame, rng), "bad_data")]
+        return [Hostile(kind, side.carrier_sub, truncated(frame, rng), "partial_frame")]
+    if kind == "oversized":
+        hb = mavlink2.MAVLink_heartbeat_message(*side.heartbeat)
+        return [_oversized(rng, pack(hb, side.src, ctx.seq))]
+    if kind == "unknown_msgid":
+        src = side.src if rng.random() < 0.5 else _src_other(rng, side.src)
+        return [Hostile(kind, "unknown id", unknown_frame(rng, src), side.unknown_expect)]
+    if kind in ("mavlink1", "signed"):
+        inner = side.repacked[int(rng.integers(0, len(side.repacked)))]
+        return [_repacked(kind, inner, *side.message(inner, rng, ctx), rng, ctx)]
+    m, src, expect, sub = side.message(kind, rng, ctx)
+    return [Hostile(kind, sub, pack(m, src, ctx.seq), expect)]
+
+
+def companion_hostile(kind: str, rng: np.random.Generator, ctx: VehicleStep) -> list[Hostile]:
+    """Hostile datagrams for the companion at step ctx (sent after the step's genuine
+    datagrams, before its command is awaited)."""
+    att = ctx.genuine[-1]
+    if kind == "duplicate":
+        return [Hostile(kind, "attitude", att, "attitude_not_increasing")]
+    if kind == "reorder":
+        late = [d for d in ctx.previous if d[0] == mavlink2.PROTOCOL_MARKER_V2]
+        return [Hostile(kind, "previous step", d,
+                        "attitude_not_increasing" if d is ctx.previous[-1] else None)
+                for d in late]
+    if kind == "flood":
+        return [Hostile(kind, "copy of the step", d,
+                        "attitude_not_increasing" if d is att else None)
+                for d in (ctx.genuine * FLOOD_FACTOR)]
+    return _hostile(kind, rng, ctx, _TO_COMPANION)
+
+
 def sitl_hostile(kind: str, rng: np.random.Generator, ctx: CommandStep) -> list[Hostile]:
     """Hostile datagrams for the vehicle at step ctx. The fuzzer sends them after the
     genuine command of the step (so those that repeat it are stale), except
     `wrong_source` ones, sent before it: a vehicle that took a command from anyone would
     apply them."""
-    if kind == "garbage":
-        return [Hostile(kind, "random", garbage(rng, int(rng.integers(1, 300))), "bad_data")]
-    if kind == "bad_crc":
-        return [Hostile(kind, "command", with_bad_crc(
-            pack(_command_msg(ctx.t_ms * 1000, [0.0] * 8), COMPANION, ctx.seq), rng),
-            "bad_data")]
-    if kind == "truncated":
-        return [Hostile(kind, "command", truncated(
-            pack(_command_msg(ctx.t_ms * 1000, [0.0] * 8), COMPANION, ctx.seq), rng),
-            "partial_frame")]
-    if kind == "oversized":
-        return [_oversized(rng, pack(mavlink2.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3),
-                                     COMPANION, ctx.seq))]
-    if kind == "unknown_msgid":
-        src = COMPANION if rng.random() < 0.5 else _src_other(rng, COMPANION)
-        return [Hostile(kind, "unknown id", unknown_frame(rng, src), "unknown_id")]
     if kind == "duplicate":
         return [Hostile(kind, "command", ctx.genuine, "other_step")]
     if kind == "reorder":
         return [Hostile(kind, "earlier command", d, "other_step") for d in ctx.previous[-2:]]
-    if kind == "flood":
-        out = []
-        for i in range(FLOOD_FACTOR * 2):
-            r = i % 3
-            if r == 0:
-                out.append(Hostile(kind, "command copy", ctx.genuine, "other_step"))
-            elif r == 1:
-                out.append(Hostile(kind, "heartbeat", pack(
-                    mavlink2.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3), COMPANION,
-                    ctx.seq + i)))
-            else:
-                out.append(Hostile(kind, "timesync request", pack(
-                    mavlink2.MAVLink_timesync_message(0, int(rng.integers(1, 1 << 62))),
-                    COMPANION, ctx.seq + i)))
-        return out
-    if kind in ("mavlink1", "signed"):
-        inner = ["non_finite", "bad_command", "time_back", "time_forward"][
-            int(rng.integers(0, 4))]
-        return [_repacked(kind, inner, *_sitl_message(inner, rng, ctx), rng, ctx)]
-    m, src, expect, sub = _sitl_message(kind, rng, ctx)
-    return [Hostile(kind, sub, pack(m, src, ctx.seq), expect)]
+    if kind != "flood":
+        return _hostile(kind, rng, ctx, _TO_SITL)
+    out = []
+    for i in range(FLOOD_FACTOR * 2):
+        if i % 3 == 0:
+            out.append(Hostile(kind, "command copy", ctx.genuine, "other_step"))
+        elif i % 3 == 1:
+            hb = mavlink2.MAVLink_heartbeat_message(*_TO_SITL.heartbeat)
+            out.append(Hostile(kind, "heartbeat", pack(hb, COMPANION, ctx.seq + i)))
+        else:
+            ts = mavlink2.MAVLink_timesync_message(0, int(rng.integers(1, 1 << 62)))
+            out.append(Hostile(kind, "timesync request", pack(ts, COMPANION, ctx.seq + i)))
+    return out
 
 
 class KindPicker:

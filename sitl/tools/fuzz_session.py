@@ -1,23 +1,28 @@
 """The shell of the wire fuzzer (`sitl.tools.fuzz` holds the pure generators): one fuzz
 session against a real `lpvftc companion` or `lpvftc sitl --lockstep` process, through
-its UDP socket on loopback.
+its UDP socket on loopback only.
 
-    `fuzz_companion(out_dir, n_hostile, seed, ...)`: plays the vehicle, one 10 ms step at
-        a time, hostile datagrams interleaved; checks every command that comes back.
-    `fuzz_sitl(out_dir, n_hostile, seed, ...)`: plays the companion (a harness
-        stabiliser), hostile datagrams interleaved; afterwards checks the vehicle's /truth.
+    `fuzz_companion(...)`: plays the vehicle (HEARTBEAT, LOCAL_POSITION_NED, BATTERY_STATUS,
+        SYS_STATUS, ATTITUDE per 10 ms step, as sitl/vehicle/app.py does), interleaved with
+        hostile datagrams, one step at a time (it waits up to STEP_WAIT_S for the
+        command answering each step). Checks every SET_ACTUATOR_CONTROL_TARGET: finite,
+        controls[0..3] in [0, 1], controls[4..7] = 0, addressed to the vehicle (1, 1).
+    `fuzz_sitl(...)`: plays the companion (HEARTBEAT, and per step the lockstep command
+        time_usec = 1000 * time_boot_ms, from a harness stabiliser), interleaved with
+        hostile datagrams; afterwards reads the vehicle's MCAP /truth (this is a test
+        harness: the applied command is what is checked) for non-finite or out-of-range
+        applied commands, and for commands applied that the companion never sent.
 
-Both return a `fuzz.SessionResult`: crash = the process exited by itself (stderr tail and
-the last datagrams kept as a reproducer), stall = no output for more than STALL_S while
-valid input kept going in, the rejections the process counted (its /stats record).
-Bounded by `n_hostile` datagrams and `max_wall_s` wall seconds.
+Both return a `fuzz.SessionResult`: crash = the process exits by itself (its stderr tail
+is kept, and the last datagrams sent, in hex, as a reproducer); stall = no output
+(command, or telemetry) for more than STALL_S while valid input kept going in. The
+rejections each process counted come from its /stats record (written at exit, on
+SIGTERM). Bounded: `n_hostile` datagrams at most, and `max_wall_s` wall seconds at most.
 """
 from __future__ import annotations
 
 import math
-import signal
 import socket
-import subprocess
 import sys
 import time
 from collections import deque
@@ -30,9 +35,10 @@ from companion.core.mission import load_mission
 from companion.link.frames import paper_state_from_ned
 from companion.logs.mcaplog import read_messages
 
+from .child import Child
 from .fuzz import (COMPANION, COMPANION_COUNTERS, COMPANION_KINDS, GAINS, HOSTILE_PER_STEP,
                    LOCKSTEP_TIMEOUT_S, LOOPBACK, PAYLOAD_KG, RECOVER_MAX_S, RECOVER_STEPS,
-                   REPRO_KEEP, ROOT, SCENARIO, SITL_COUNTERS, SITL_KINDS, STALL_S,
+                   REPRO_KEEP, SCENARIO, SITL_COUNTERS, SITL_KINDS, STALL_S,
                    START_TIMEOUT_S, STEP_MS, STEP_WAIT_S, STOP_TIMEOUT_S, VEHICLE, CommandStep,
                    Hostile, KindPicker, SessionResult, VehicleStep, _batch, _command_msg,
                    _vehicle_step, check_command, companion_hostile, counter_value, mavlink2,
@@ -61,38 +67,6 @@ def _parse_datagram(data: bytes) -> list:
     except Exception:          # a peer's bug must not stop the fuzzer
         return []
     return [m for m in msgs if m.get_type() != "BAD_DATA"]
-
-
-class _Child:
-    """A child process with its stderr in a file; `crashed()` when it exited itself."""
-
-    def __init__(self, argv, err_path: Path):
-        self.err_path = err_path
-        self._err = err_path.open("w")
-        self.p = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL,
-                                  stderr=self._err, start_new_session=True)
-        self.stopped_by_us = False
-
-    def alive(self) -> bool:
-        return self.p.poll() is None
-
-    def stop(self) -> int | None:
-        self.stopped_by_us = self.alive()
-        if self.stopped_by_us:
-            self.p.send_signal(signal.SIGTERM)
-        try:
-            rc = self.p.wait(timeout=STOP_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            self.p.kill()
-            rc = self.p.wait(timeout=STOP_TIMEOUT_S)
-        self._err.close()
-        return rc
-
-    def stderr(self) -> str:
-        try:
-            return self.err_path.read_text(errors="replace")
-        except OSError:
-            return ""
 
 
 def _stats_from(log: Path) -> tuple[dict, bool]:
@@ -131,19 +105,35 @@ class _Sender:
         return sorted({k for t, k in self.recent_kinds if t >= t0 - STALL_S})
 
 
-def _end_session(res, child, sock, sender, t_start: float) -> None:
-    """The end of a fuzz session, whatever happened: stop the process, keep the tail of
-    its stderr, and the last datagrams sent when it crashed or printed a traceback."""
-    res.wall_s = time.monotonic() - t_start
-    res.exit_code = child.stop()
-    sock.close()
-    res.stderr_tail = child.stderr()[-2000:]
-    if res.crashed or "Traceback" in res.stderr_tail:
-        res.crashed = True
-        res.reproducer = list(sender.recent)
+def _fuzz(res: SessionResult, child: Child, sock, sender, start, run, log: Path,
+          counters: dict) -> bool:
+    """One session, whatever happens: start() -> what run(...) needs, or None when the
+    process never talked; at the end stop the process, keep the tail of its stderr (and
+    the last datagrams sent when it crashed or printed a traceback), read its /stats.
+    False when it never talked (then nothing is read)."""
+    t_start = time.monotonic()
+    try:
+        first = start()
+        if first is None:
+            res.crashed = not child.alive()
+            return False
+        run(first)
+        if not child.alive():
+            res.crashed = True
+    finally:
+        res.wall_s = time.monotonic() - t_start
+        res.exit_code = child.stop(STOP_TIMEOUT_S)
+        sock.close()
+        res.stderr_tail = child.stderr()[-2000:]
+        if res.crashed or "Traceback" in res.stderr_tail:
+            res.crashed = True
+            res.reproducer = list(sender.recent)
+    res.stats, res.log_readable = _stats_from(log)
+    res.counted = {key: counter_value(res.stats, path) for key, path in counters.items()}
+    return True
 
 
-def _wait_first_datagram(sock, child: _Child, timeout_s: float):
+def _wait_first_datagram(sock, child: Child, timeout_s: float):
     """The address of the first datagram from the child (its HEARTBEAT), or None."""
     end = time.monotonic() + timeout_s
     sock.settimeout(0.2)
@@ -162,9 +152,7 @@ def _recv_all(sock, deadline: float) -> list:
     sock.settimeout(max(0.0, min(deadline - time.monotonic(), 0.05)) or 0.0001)
     try:
         data, _ = sock.recvfrom(65535)
-    except (socket.timeout, BlockingIOError):
-        return msgs
-    except OSError:
+    except OSError:            # socket.timeout and BlockingIOError among them
         return msgs
     msgs += _parse_datagram(data)
     sock.setblocking(False)
@@ -212,19 +200,35 @@ def _note_stall(res: SessionResult, sender: _Sender, last_out: float, stalled_si
     return stalled_since
 
 
-class _CompanionSession:
-    """The vehicle's side of a companion fuzz: one genuine step plus hostile datagrams,
-    then the wait for the command answering that step."""
+class _Session:
+    """What both sides of a session keep: the socket, the sender, the peer's address,
+    the generator and the kind picker, the sequence number, the previous genuine step."""
 
     def __init__(self, res, sock, sender, addr, rng, per_step: float, kinds):
         self.res, self.sock, self.sender, self.addr, self.rng = res, sock, sender, addr, rng
         self.per_step = per_step
         self.picker = KindPicker(kinds, rng)
+        self.seq = 0
+        self.previous: list = []
+
+    def hostile(self, clock: _Clock, make) -> list[Hostile]:
+        """This step's hostile datagrams (none once the fuzz phase is over)."""
+        n_now = 0 if clock.t_end is not None else int(self.rng.poisson(self.per_step))
+        items = _batch(self.picker, make, n_now, clock.room())
+        clock.sent += len(items)
+        self.seq += len(items)
+        return items
+
+
+class _CompanionSession(_Session):
+    """The vehicle's side of a companion fuzz: one genuine step plus hostile datagrams,
+    then the wait for the command answering that step."""
+
+    def __init__(self, *args):
+        super().__init__(*args)
         self.mission = load_mission(SCENARIO)
         self.genuine_usec: dict = {}        # time_usec of each genuine step -> wall sent
         self.answered_usec: set = set()
-        self.seq = 0
-        self.previous: list = []
 
     def send_step(self, k: int, clock: _Clock) -> int:
         t_ms = 1000 + k * STEP_MS           # the clock starts at 1 s
@@ -235,17 +239,12 @@ class _CompanionSession:
             self.sender.send(d, self.addr)
         self.res.steps += 1
         ctx = VehicleStep(t_ms, genuine, self.previous, self.seq)
-        n_now = 0 if clock.t_end is not None else int(self.rng.poisson(self.per_step))
-        items = _batch(self.picker, lambda kind: companion_hostile(kind, self.rng, ctx),
-                       n_now, clock.room())
-        for it in items:
+        for it in self.hostile(clock, lambda kind: companion_hostile(kind, self.rng, ctx)):
             self.sender.send(it.data, self.addr, it)
-        clock.sent += len(items)
-        self.seq += len(items)
         self.previous = genuine
         return t_ms
 
-    def await_answer(self, t_ms: int, child: _Child) -> tuple[bool, float | None]:
+    def await_answer(self, t_ms: int, child: Child) -> tuple[bool, float | None]:
         """Checks every command arriving within STEP_WAIT_S; (answered, last output)."""
         res = self.res
         deadline = time.monotonic() + STEP_WAIT_S
@@ -271,7 +270,7 @@ class _CompanionSession:
                 break
         return answered, last_out
 
-    def run(self, child: _Child, clock: _Clock) -> None:
+    def run(self, child: Child, clock: _Clock) -> None:
         res = self.res
         hb = pack(mavlink2.MAVLink_heartbeat_message(2, 12, 129, 0, 4, 3), VEHICLE, self.seq)
         self.sender.send(hb, self.addr)
@@ -313,45 +312,33 @@ def fuzz_companion(out_dir: Path, n_hostile: int, seed: int, kinds=COMPANION_KIN
     sock = _udp_socket()
     port = sock.getsockname()[1]
     log = out_dir / f"companion_fuzz_{seed}.mcap"
-    child = _Child([sys.executable, "-m", "companion.cli", "companion", "--connect",
-                    f"udpout:{LOOPBACK}:{port}", "--controller", controller, "--gains",
-                    str(GAINS), "--mission", str(SCENARIO), "--payload-kg", repr(PAYLOAD_KG),
-                    "--log", str(log), "--wait", str(START_TIMEOUT_S)],
-                   out_dir / f"companion_fuzz_{seed}.stderr")
+    child = Child([sys.executable, "-m", "companion.cli", "companion", "--connect",
+                   f"udpout:{LOOPBACK}:{port}", "--controller", controller, "--gains",
+                   str(GAINS), "--mission", str(SCENARIO), "--payload-kg", repr(PAYLOAD_KG),
+                   "--log", str(log), "--wait", str(START_TIMEOUT_S)],
+                  out_dir / f"companion_fuzz_{seed}.stderr", start_new_session=True)
     sender = _Sender(sock, res)
-    t_start = time.monotonic()
-    try:
-        addr = _wait_first_datagram(sock, child, START_TIMEOUT_S)
-        if addr is None:
-            res.crashed = not child.alive()
-            return res
+
+    def run(addr):
         session = _CompanionSession(res, sock, sender, addr, rng, per_step, kinds)
         session.run(child, _Clock(n_hostile, max_wall_s))
-        if not child.alive():
-            res.crashed = True
-    finally:
-        _end_session(res, child, sock, sender, t_start)
-    res.stats, res.log_readable = _stats_from(log)
-    res.counted = {key: counter_value(res.stats, path) for key, path in COMPANION_COUNTERS.items()}
+    _fuzz(res, child, sock, sender, lambda: _wait_first_datagram(sock, child, START_TIMEOUT_S),
+          run, log, COMPANION_COUNTERS)
     return res
 
 
-class _SitlSession:
+class _SitlSession(_Session):
     """The companion's side of a vehicle fuzz: per step, the harness's genuine command
     (wrong-source hostile datagrams before it, the others after), then the wait for the
     next step's telemetry."""
 
-    def __init__(self, res, sock, sender, addr, rng, per_step: float, kinds):
-        self.res, self.sock, self.sender, self.addr, self.rng = res, sock, sender, addr, rng
-        self.per_step = per_step
-        self.picker = KindPicker(kinds, rng)
+    def __init__(self, *args):
+        super().__init__(*args)
         self.af = load_airframe(DEFAULT_AIRFRAME).airframe
         self.mass = self.af.mass_kg + PAYLOAD_KG
         self.hb = mavlink2.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3)
         self.sent: dict[int, list] = {}     # t_ms -> genuine controls
         self.foreign: dict[int, list] = {}  # t_ms -> [controls of wrong-source commands]
-        self.seq = 0
-        self.previous: list = []
         self.pos = None
         self.last_hb = time.monotonic()
         self.stalled_since = None           # start of the current stall, wall
@@ -360,7 +347,7 @@ class _SitlSession:
         self.sender.send(pack(self.hb, COMPANION, self.seq), self.addr)
         self.seq += 1
 
-    def first_attitude(self, child: _Child):
+    def first_attitude(self, child: Child):
         """Heartbeats until the vehicle talks back; its first ATTITUDE, or None."""
         end = time.monotonic() + START_TIMEOUT_S
         while time.monotonic() < end and child.alive():
@@ -381,9 +368,7 @@ class _SitlSession:
         genuine = pack(_command_msg(t_ms * 1000, controls), COMPANION, self.seq)
         self.seq += 1
         ctx = CommandStep(t_ms, controls, genuine, self.previous, self.seq)
-        n_now = 0 if clock.t_end is not None else int(self.rng.poisson(self.per_step))
-        items = _batch(self.picker, lambda kind: sitl_hostile(kind, self.rng, ctx), n_now,
-                       clock.room())
+        items = self.hostile(clock, lambda kind: sitl_hostile(kind, self.rng, ctx))
         for it in (it for it in items if it.kind == "wrong_source"):
             self.sender.send(it.data, self.addr, it)
             m = _parse_datagram(it.data)
@@ -393,8 +378,6 @@ class _SitlSession:
         self.sent[t_ms] = controls[:4]
         for it in (it for it in items if it.kind != "wrong_source"):
             self.sender.send(it.data, self.addr, it)
-        clock.sent += len(items)
-        self.seq += len(items)
         self.previous = (self.previous + [genuine])[-4:]
         self.res.steps += 1
         if time.monotonic() - self.last_hb >= 1.0:
@@ -402,7 +385,7 @@ class _SitlSession:
             self.last_hb = time.monotonic()
         return t_ms, genuine
 
-    def await_next(self, t_ms: int, genuine: bytes, child: _Child, last_out: float,
+    def await_next(self, t_ms: int, genuine: bytes, child: Child, last_out: float,
                    t_wall0: float):
         """The next step's ATTITUDE (or None after 2 STALL_S), keeping LOCAL_POSITION_NED,
         noting stalls, feeding heartbeats and the command again while waiting."""
@@ -424,7 +407,7 @@ class _SitlSession:
                 self.last_hb = now
         return nxt
 
-    def run(self, child: _Child, clock: _Clock, att) -> None:
+    def run(self, child: Child, clock: _Clock, att) -> None:
         res = self.res
         t_wall0 = self.last_hb = time.monotonic()
         last_out = t_wall0 + FIRST_OUTPUT_GRACE_S      # the first step may take start-up work
@@ -463,31 +446,21 @@ def fuzz_sitl(out_dir: Path, n_hostile: int, seed: int, kinds=SITL_KINDS,
         probe.bind((LOOPBACK, 0))
         port = probe.getsockname()[1]
     log = out_dir / f"sitl_fuzz_{seed}.mcap"
-    child = _Child([sys.executable, "-m", "companion.cli", "sitl", "--scenario", "2",
-                    "--lockstep", "--listen", f"udpin:{LOOPBACK}:{port}", "--gcs", "none",
-                    "--duration", "3600", "--log", str(log),
-                    "--lockstep-timeout", repr(LOCKSTEP_TIMEOUT_S),
-                    "--wait-companion", str(START_TIMEOUT_S)],
-                   out_dir / f"sitl_fuzz_{seed}.stderr")
+    child = Child([sys.executable, "-m", "companion.cli", "sitl", "--scenario", "2",
+                   "--lockstep", "--listen", f"udpin:{LOOPBACK}:{port}", "--gcs", "none",
+                   "--duration", "3600", "--log", str(log),
+                   "--lockstep-timeout", repr(LOCKSTEP_TIMEOUT_S),
+                   "--wait-companion", str(START_TIMEOUT_S)],
+                  out_dir / f"sitl_fuzz_{seed}.stderr", start_new_session=True)
     sock = _udp_socket()
     sender = _Sender(sock, res)
     session = _SitlSession(res, sock, sender, (LOOPBACK, port), rng, per_step, kinds)
-    t_start = time.monotonic()
-    try:
-        first = session.first_attitude(child)
-        if first is None:
-            res.crashed = not child.alive()
-            return res
-        session.run(child, _Clock(n_hostile, max_wall_s), first)
-        if not child.alive():
-            res.crashed = True
-    finally:
-        _end_session(res, child, sock, sender, t_start)
-    res.stats, res.log_readable = _stats_from(log)
-    res.counted = {key: counter_value(res.stats, path) for key, path in SITL_COUNTERS.items()}
-    res.answered = counter_value(res.stats, ("commands_accepted",))
-    res.lost = counter_value(res.stats, ("lockstep_timeouts",))
-    _check_truth(res, log, session.af.pwm_max, session.sent, session.foreign)
+    if _fuzz(res, child, sock, sender, lambda: session.first_attitude(child),
+             lambda first: session.run(child, _Clock(n_hostile, max_wall_s), first), log,
+             SITL_COUNTERS):
+        res.answered = counter_value(res.stats, ("commands_accepted",))
+        res.lost = counter_value(res.stats, ("lockstep_timeouts",))
+        _check_truth(res, log, session.af.pwm_max, session.sent, session.foreign)
     return res
 
 

@@ -31,7 +31,8 @@ from companion.core.config import DEFAULT_AIRFRAME, load_airframe
 from sitl.sim import runner
 from sitl.sim.scenario_config import load_scenario
 
-from .common import (GAINS_DIR, ROOT, STEP_SCENARIO, Progress, _recorded, patched,
+from ..child import Child
+from .common import (GAINS_DIR, STEP_SCENARIO, Progress, _recorded, patched,
                      percentiles, ratio, runner_step_functions, scenario_setup)
 
 COMPANION_START_S = 90.0        # wall seconds a companion may take to start (loaded box)
@@ -196,13 +197,12 @@ def latency_trial(veh: BenchVehicle, packets: list[list[bytes]], stamps_usec: li
                               if k in ("p50", "p99", "max")}}
 
 
-class CompanionProcess:
+class CompanionProcess(Child):
     """A real `lpvftc companion` on loopback, flying the bench's vehicle."""
 
     def __init__(self, veh: BenchVehicle, controller: str, workdir: Path, log: bool):
         sc = load_scenario(STEP_SCENARIO)
         af = load_airframe(DEFAULT_AIRFRAME)
-        self.stderr_path = workdir / f"companion_{controller}{'_log' if log else ''}.stderr"
         cmd = [sys.executable, "-m", "companion.cli", "companion", "--connect",
                f"udpout:127.0.0.1:{veh.port}", "--controller", controller, "--gains",
                str(GAINS_DIR / sc.gains), "--mission", str(sc.source), "--payload-kg",
@@ -210,50 +210,25 @@ class CompanionProcess:
                str(sc.control_hz), "--wait", str(COMPANION_START_S)]
         if log:
             cmd += ["--log", str(workdir / f"companion_{controller}_latency.mcap")]
-        self.err = self.stderr_path.open("w")
-        self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=self.err)
-
-    def alive(self) -> bool:
-        return self.proc.poll() is None
+        super().__init__(cmd, workdir / f"companion_{controller}{'_log' if log else ''}.stderr")
 
     def tail(self) -> str:
-        self.err.flush()
-        return " ".join(self.stderr_path.read_text().split())[-300:]
-
-    def stop(self) -> None:
-        _terminate(self.proc)
-        self.err.close()
+        return " ".join(self.stderr().split())[-300:]
 
 
-def _terminate(proc: subprocess.Popen) -> None:
-    """SIGTERM, then SIGKILL after 10 s, a process of the bench's."""
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-
-
-class EchoProcess:
+class EchoProcess(Child):
     """The reference of the loop: a bare UDP echo (sitl.tools.bench.echo) on loopback,
     sending every datagram back to where it came from; veh.peer is set to it."""
 
     def __init__(self, veh: BenchVehicle):
-        self.proc = subprocess.Popen([sys.executable, "-m", "sitl.tools.bench.echo"],
-                                     cwd=ROOT, stdout=subprocess.PIPE,
-                                     stderr=subprocess.DEVNULL, text=True)
+        super().__init__([sys.executable, "-m", "sitl.tools.bench.echo"],
+                         stdout=subprocess.PIPE, text=True)
         ready, _, _ = select.select([self.proc.stdout], [], [], COMPANION_START_S)
         line = self.proc.stdout.readline() if ready else ""
         if not line.strip().isdigit():
             self.stop()
             raise RuntimeError("the UDP echo process did not start")
         veh.peer = ("127.0.0.1", int(line))
-
-    def stop(self) -> None:
-        _terminate(self.proc)
-        self.proc.stdout.close()
 
 
 def _flight_telemetry(number: int, seed: int) -> list:
