@@ -558,10 +558,7 @@ def counter_value(stats: dict, path: tuple) -> int:
     if isinstance(path, (set, frozenset)):
         return sum(counter_value(stats, p) for p in path)
     if isinstance(path, list):
-        for p in path:
-            if _present(stats, p):
-                return counter_value(stats, p)
-        return 0
+        return next((counter_value(stats, p) for p in path if _present(stats, p)), 0)
     v = stats
     for i, k in enumerate(path):
         if not isinstance(v, dict):

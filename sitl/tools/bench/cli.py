@@ -11,7 +11,6 @@ import os
 import subprocess
 import tempfile
 import time
-from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -55,18 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-@dataclass(frozen=True)
-class Options:
-    json: Path
-    quick: bool
-    stages: tuple
-    seeds: int
-    jobs: int
-    tlog: Path
-    miss_tolerance: float
-
-
-def parse_options(argv: list[str]) -> Options:
+def parse_options(argv: list[str]) -> argparse.Namespace:
+    """The options, checked; `stages` (a tuple) and `seeds` with their defaults filled."""
     a = build_parser().parse_args(argv)
     stages = STAGES if a.only is None else tuple(s.strip() for s in a.only.split(",")
                                                  if s.strip())
@@ -78,9 +67,10 @@ def parse_options(argv: list[str]) -> Options:
         stages = tuple(s for s in stages if s != "synth")
         if not stages:
             raise ConfigError("--quick skips the synthesis: nothing left to run")
-    seeds = a.seeds if a.seeds is not None else (3 if a.quick else 20)
-    if not 1 <= seeds <= 1000:
-        raise ConfigError(f"--seeds {seeds} is out of range [1, 1000]")
+    a.stages = stages
+    a.seeds = a.seeds if a.seeds is not None else (3 if a.quick else 20)
+    if not 1 <= a.seeds <= 1000:
+        raise ConfigError(f"--seeds {a.seeds} is out of range [1, 1000]")
     if not 1 <= a.jobs <= 256:
         raise ConfigError(f"--jobs {a.jobs} is out of range [1, 256]")
     if not (math.isfinite(a.miss_tolerance) and 0.0 <= a.miss_tolerance < 0.5):
@@ -93,11 +83,10 @@ def parse_options(argv: list[str]) -> Options:
         raise ConfigError(f"--json {target}: folder {parent} does not exist")
     if not os.access(parent, os.W_OK):
         raise ConfigError(f"--json {target}: folder {parent} is not writable")
-    return Options(json=target, quick=a.quick, stages=stages, seeds=seeds, jobs=a.jobs,
-                   tlog=a.tlog, miss_tolerance=a.miss_tolerance)
+    return a
 
 
-def _run_stages(opt: Options, doc: dict, workdir: Path) -> list[str]:
+def _run_stages(opt: argparse.Namespace, doc: dict, workdir: Path) -> list[str]:
     """Run the chosen stages into `doc`; a stage that fails (a process that does not
     start, a run that fails) is recorded as {"error": ...} and the others still run.
     Returns the names of the failed stages."""

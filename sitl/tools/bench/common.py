@@ -60,15 +60,14 @@ def spread(values) -> dict:
             "min": float(v.min()), "max": float(v.max()), "median": float(np.median(v))}
 
 
-def paired_ratios(num: list, den: list) -> list:
-    """num[i] / den[i] seed by seed; None where either is None or den[i] is 0."""
-    return [None if (a is None or b is None or b == 0.0) else a / b for a, b in zip(num, den)]
-
-
-
 def ratio(num, den):
     """num / den, None where either is None or den is 0 (a figure to its reference)."""
     return None if (num is None or den is None or den == 0.0) else num / den
+
+
+def paired_ratios(num: list, den: list) -> list:
+    """num[i] / den[i] seed by seed (`ratio` of each pair)."""
+    return [ratio(a, b) for a, b in zip(num, den)]
 
 
 def median_ratio(nums: list, dens: list):
@@ -76,8 +75,6 @@ def median_ratio(nums: list, dens: list):
     reference), None when no pair has both."""
     r = [x for x in paired_ratios(nums, dens) if x is not None]
     return float(np.median(r)) if r else None
-
-
 
 
 @functools.lru_cache(maxsize=None)
@@ -158,4 +155,3 @@ def runner_step_functions() -> dict:
     if not found:
         raise RuntimeError("sitl.sim.runner calls no step function of companion.core.control")
     return found
-

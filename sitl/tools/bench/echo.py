@@ -7,27 +7,21 @@ calls cost for one datagram each way.
 """
 from __future__ import annotations
 
+import contextlib
 import signal
 import socket
 import sys
 
 
-def serve(sock: socket.socket) -> None:
-    """Echo every datagram back to its sender, forever."""
-    while True:
-        data, addr = sock.recvfrom(65535)
-        sock.sendto(data, addr)
-
-
 def main() -> int:
     signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(0))
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock, \
+            contextlib.suppress(KeyboardInterrupt):
         sock.bind(("127.0.0.1", 0))
         print(sock.getsockname()[1], flush=True)
-        try:
-            serve(sock)
-        except KeyboardInterrupt:
-            pass
+        while True:
+            data, addr = sock.recvfrom(65535)
+            sock.sendto(data, addr)
     return 0
 
 

@@ -347,10 +347,6 @@ def companion_work(tel: list, n: int, i0: int, hold_ms: int) -> dict:
                for k, v in percentiles(ns).items()}}
 
 
-def _sustained(res: dict, tolerance: float) -> bool:
-    return res["missed"] <= math.floor(tolerance * res["samples"])
-
-
 def _rate_search(out: dict, veh, comp, tel, clock: _Clock, n_rate: int, i_rate: int,
                  tolerance: float, bisections: int, prog: Progress) -> None:
     """Up in rate, doubling while sustained, then bisecting the last step."""
@@ -358,7 +354,7 @@ def _rate_search(out: dict, veh, comp, tel, clock: _Clock, n_rate: int, i_rate: 
         if not comp.alive():
             raise RuntimeError(f"the companion stopped: {comp.tail()}")
         res = _run_trial(veh, tel, clock, n_rate, rate, i_rate)
-        res["sustained"] = _sustained(res, tolerance)
+        res["sustained"] = res["missed"] <= math.floor(tolerance * res["samples"])
         out["search"].append(res)
         prog.step(f"{rate:.0f} Hz: {res['missed']} missed")
         return res

@@ -4,6 +4,7 @@ process (sitl.sim.runner.metrics, as `lpvftc scenario`), over all cores: mean, s
 No speed is judged here (the run walls are kept for information only)."""
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import time
 
@@ -68,15 +69,11 @@ def bench_quality(n_seeds: int, jobs: int) -> dict:
     prog = Progress("quality", len(work))
     results = []
     t0 = time.perf_counter()
-    if jobs > 1:
-        with multiprocessing.get_context("fork").Pool(jobs) as pool:
-            for r in pool.imap_unordered(_quality_job, work):
-                results.append(r)
-                prog.step(f"scenario {r[0]} {r[1]} seed {r[2]}")
-    else:
-        for job in work:
-            results.append(_quality_job(job))
-            prog.step(f"scenario {job[0]} {job[1]} seed {job[2]}")
+    with (multiprocessing.get_context("fork").Pool(jobs) if jobs > 1
+          else contextlib.nullcontext()) as pool:
+        for r in (pool.imap_unordered(_quality_job, work) if pool else map(_quality_job, work)):
+            results.append(r)
+            prog.step(f"scenario {r[0]} {r[1]} seed {r[2]}")
     return {"controllers": list(QUALITY_CONTROLLERS), "metrics": list(QUALITY_METRICS),
             "seeds": seeds, "jobs": jobs, "runs": len(results),
             "wall_s": time.perf_counter() - t0, "std": "sample standard deviation (ddof 1)",

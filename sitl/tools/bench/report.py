@@ -133,9 +133,7 @@ def machine() -> dict:
 def _f(v, digits: int = 3) -> str:
     if v is None:
         return "-"
-    if isinstance(v, bool):
-        return str(v)
-    if isinstance(v, int):
+    if isinstance(v, int):                    # bool among them
         return str(v)
     if v == 0 or 1e-3 <= abs(v) < 1e6:
         return f"{v:.{digits}g}" if abs(v) < 10 ** digits else f"{v:.0f}"
@@ -153,7 +151,6 @@ def _ok(doc: dict, key: str):
     """A stage's figures, or None when it did not run or failed."""
     v = doc.get(key)
     return None if not isinstance(v, dict) or "error" in v else v
-
 
 
 def _header(doc: dict) -> list[str]:
@@ -275,28 +272,22 @@ def _report_replay(rp: dict) -> list[str]:
 def _report_quality(q: dict) -> list[str]:
     out = [f"## quality (in process, seeds {q['seeds'][0]}-{q['seeds'][-1]}: mean ± "
            "std [min, max])", ""]
+    def spread_cell(s, middle: str) -> str:
+        """mean ± std [min, max], or median [min, max]; "-" without values."""
+        if s[middle] is None:
+            return "-"
+        std = f" ± {_f(s['std'], 2)}" if middle == "mean" else ""
+        return f"{_f(s[middle])}{std} [{_f(s['min'])}, {_f(s['max'])}]"
     for n, sc in q["scenarios"].items():
         out += [f"Scenario {n}: {sc['title']}", ""]
-        rows = []
-        for c, v in sc["controllers"].items():
-            cells = [c, v["crashes"]]
-            for k in QUALITY_METRICS:
-                s = v["stats"][k]
-                cells.append("-" if s["mean"] is None else
-                             f"{_f(s['mean'])} ± {_f(s['std'], 2)} "
-                             f"[{_f(s['min'])}, {_f(s['max'])}]")
-            rows.append(cells)
-        out += _table(["controller", "crashes"] + list(QUALITY_METRICS), rows)
-        rows = []
-        for peer, rk in sc["ratios_lpv_to"].items():
-            cells = [f"lpv / {peer}"]
-            for k in QUALITY_METRICS:
-                s = rk[k]
-                cells.append("-" if s["median"] is None else
-                             f"{_f(s['median'])} [{_f(s['min'])}, {_f(s['max'])}]")
-            rows.append(cells)
+        out += _table(["controller", "crashes"] + list(QUALITY_METRICS),
+                      [[c, v["crashes"]] + [spread_cell(v["stats"][k], "mean")
+                                            for k in QUALITY_METRICS]
+                       for c, v in sc["controllers"].items()])
         out += ["Ratios seed by seed, median [min, max]:", ""]
-        out += _table(["ratio"] + list(QUALITY_METRICS), rows)
+        out += _table(["ratio"] + list(QUALITY_METRICS),
+                      [[f"lpv / {peer}"] + [spread_cell(rk[k], "median") for k in QUALITY_METRICS]
+                       for peer, rk in sc["ratios_lpv_to"].items()])
     return out
 
 
