@@ -107,23 +107,18 @@ class Hostile:
 # --------------------------------------------------------------------------- frames
 
 
-def _mav(src: tuple[int, int], seq: int = 0, key: bytes | None = None,
-         link_id: int = 0, ts: int = 0):
+def pack(msg, src: tuple[int, int], seq: int = 0, mavlink1: bool = False,
+         rng: np.random.Generator | None = None) -> bytes:
+    """One frame of `msg` as (system, component) src: MAVLink 2 (signed with a random
+    key, link id and timestamp from `rng` if given) or MAVLink 1."""
     mav = mavlink2.MAVLink(None, srcSystem=src[0], srcComponent=src[1])
     mav.seq = seq % 256
-    if key is not None:
-        mav.signing.secret_key = key
+    if rng is not None:
+        mav.signing.secret_key = rng.integers(0, 256, 32, dtype=np.uint8).tobytes()
         mav.signing.sign_outgoing = True
-        mav.signing.link_id = link_id
-        mav.signing.timestamp = ts
-    return mav
-
-
-def pack(msg, src: tuple[int, int], seq: int = 0, mavlink1: bool = False,
-         key: bytes | None = None, link_id: int = 0, ts: int = 0) -> bytes:
-    """One frame of `msg` as (system, component) src: MAVLink 2 (signed with `key` if
-    given) or MAVLink 1."""
-    return bytes(msg.pack(_mav(src, seq, key, link_id, ts), force_mavlink1=mavlink1))
+        mav.signing.link_id = int(rng.integers(0, 256))
+        mav.signing.timestamp = int(rng.integers(1, 1 << 40))
+    return bytes(msg.pack(mav, force_mavlink1=mavlink1))
 
 
 def declared_length(frame: bytes) -> int:
@@ -228,12 +223,6 @@ def _command_msg(time_usec, controls, target=VEHICLE, group=0):
         time_usec, group, target[0], target[1], list(controls))
 
 
-def _sign_random(rng):
-    key = rng.integers(0, 256, 32, dtype=np.uint8).tobytes()
-    return dict(key=key, link_id=int(rng.integers(0, 256)),
-                ts=int(rng.integers(1, 1 << 40)))
-
-
 # ------------------------------------------------------------- hostile: to the companion
 
 
@@ -294,10 +283,8 @@ def _companion_message(kind, rng, ctx: VehicleStep):
 def _repacked(kind: str, inner: str, m, src, expect, sub: str, rng, ctx) -> Hostile:
     """The message of an `inner` kind sent as MAVLink 1 or signed (kind "mavlink1" or
     "signed", when signing is off), with the rejection the inner kind expects."""
-    if kind == "mavlink1":
-        data = pack(m, src, ctx.seq, mavlink1=True)
-    else:
-        data = pack(m, src, ctx.seq, **_sign_random(rng))
+    data = pack(m, src, ctx.seq, mavlink1=kind == "mavlink1",
+                rng=rng if kind == "signed" else None)
     return Hostile(kind, f"{inner} {sub}", data, expect)
 
 
@@ -325,14 +312,12 @@ def _sitl_message(kind, rng, ctx: CommandStep):
             "non_finite", "command"
     if kind == "bad_command":
         choice = int(rng.integers(0, 4))
-        if choice == 0:
+        if choice < 2:                  # one motor negative, or above one
             vals = list(c[:4])
-            vals[int(rng.integers(0, 4))] = -float(10 ** rng.uniform(-2, 6))
-            return _command_msg(usec, vals + [0.0] * 4), src, "out_of_range", "negative"
-        if choice == 1:
-            vals = list(c[:4])
-            vals[int(rng.integers(0, 4))] = 1.0 + float(10 ** rng.uniform(-2, 6))
-            return _command_msg(usec, vals + [0.0] * 4), src, "out_of_range", "above one"
+            over = float(10 ** rng.uniform(-2, 6))
+            vals[int(rng.integers(0, 4))] = -over if choice == 0 else 1.0 + over
+            return (_command_msg(usec, vals + [0.0] * 4), src, "out_of_range",
+                    ("negative", "above one")[choice])
         if choice == 2:
             target = _src_other(rng, VEHICLE)
             return _command_msg(usec, c, target=target), src, "wrong_target", "wrong target"
@@ -504,13 +489,9 @@ class SessionResult:
     reproducer: list = field(default_factory=list)   # [(kind, sub, hex)] before a crash
     log_readable: bool = False
 
-    @property
-    def total_tried(self) -> int:
-        return sum(self.tried.values())
-
     def as_dict(self) -> dict:
         return {"target": self.target, "kinds": self.kinds, "seed": self.seed,
-                "tried": dict(self.tried), "total_tried": self.total_tried,
+                "tried": dict(self.tried), "total_tried": sum(self.tried.values()),
                 "expected": dict(self.expected), "counted": self.counted,
                 "crashed": self.crashed, "exit_code": self.exit_code,
                 "stalls": self.stalls, "bad_out": self.bad_out[:20],

@@ -211,6 +211,14 @@ class _Session:
         self.seq = 0
         self.previous: list = []
 
+    def going(self, child: Child, clock: _Clock) -> bool:
+        """False once the process has exited by itself (a crash) or the recovery time is
+        over."""
+        if not child.alive():
+            self.res.crashed = True
+            return False
+        return clock.tick()
+
     def hostile(self, clock: _Clock, make) -> list[Hostile]:
         """This step's hostile datagrams (none once the fuzz phase is over)."""
         n_now = 0 if clock.t_end is not None else int(self.rng.poisson(self.per_step))
@@ -278,12 +286,7 @@ class _CompanionSession(_Session):
         last_out = t_wall0 + FIRST_OUTPUT_GRACE_S      # the first answer may take start-up work
         stalled_since = None
         k = drain = 0                       # drain: clean steps answered in a row after
-        while drain < RECOVER_STEPS:
-            if not child.alive():
-                res.crashed = True
-                break
-            if not clock.tick():
-                break
+        while drain < RECOVER_STEPS and self.going(child, clock):
             t_ms = self.send_step(k, clock)
             answered, out_at = self.await_answer(t_ms, child)
             last_out = out_at if out_at is not None else last_out
@@ -412,12 +415,7 @@ class _SitlSession(_Session):
         t_wall0 = self.last_hb = time.monotonic()
         last_out = t_wall0 + FIRST_OUTPUT_GRACE_S      # the first step may take start-up work
         fast = 0                            # clean steps in a row answered at once
-        while fast < RECOVER_STEPS:
-            if not child.alive():
-                res.crashed = True
-                break
-            if not clock.tick():
-                break
+        while fast < RECOVER_STEPS and self.going(child, clock):
             t_step = time.monotonic()
             t_ms, genuine = self.send_step(att, clock, z_target=1.0)
             nxt = self.await_next(t_ms, genuine, child, last_out, t_wall0)

@@ -1,10 +1,6 @@
 """What `lpvftc bench` writes: the machine, the targets judged, the markdown tables and
-the JSON file.
-
-Targets (`TARGETS`, checked by `evaluate_targets`): the control step p50 <= 100 us and
-p99 <= 500 us (lpv); replay of the 100 Hz logs (this project's MCAP and a tlog) at
->= 10,000 samples/s; the loop rate, sim_rtf, lockstep_rtf and synthesis targets of
-issue 6; lpv against every peer on ise_pos_m2s (median of seeds).
+the JSON file. The targets are those of issue 6 (`TARGETS`), and lpv against every peer
+on ise_pos_m2s (median of seeds).
 """
 from __future__ import annotations
 
@@ -202,12 +198,11 @@ def _report_step(cs: dict) -> list[str]:
 def _report_loop(ll: dict) -> list[str]:
     out = ["## loop_latency_us (loopback UDP, real companion process; reference: a bare "
            "UDP echo process)", ""]
+    trials = list(ll["at_100hz"].items()) + [(f"(echo after {k})", r) for k, r
+                                             in ll.get("echo_at_100hz", {}).items()]
     rows = [[k, r["samples"], r["latency_us"]["p50"], r["latency_us"]["p99"],
-             r["latency_us"]["max"], r["late"], r["missing"], r.get("ratio_to_echo_p50"),
-             r.get("ratio_to_echo_p99")] for k, r in ll["at_100hz"].items()]
-    rows += [[f"(echo after {k})", r["samples"], r["latency_us"]["p50"],
-              r["latency_us"]["p99"], r["latency_us"]["max"], r["late"], r["missing"], "", ""]
-             for k, r in ll.get("echo_at_100hz", {}).items()]
+             r["latency_us"]["max"], r["late"], r["missing"], r.get("ratio_to_echo_p50", ""),
+             r.get("ratio_to_echo_p99", "")] for k, r in trials]
     w = ll.get("companion_work_in_process_us")
     if w:
         rows.append(["(lpv work in process, no wake-up)", w["n"], w["p50"], w["p99"],
