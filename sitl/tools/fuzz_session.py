@@ -34,6 +34,7 @@ from companion.core.config import DEFAULT_AIRFRAME, load_airframe
 from companion.core.mission import load_mission
 from companion.link.frames import paper_state_from_ned
 from companion.logs.mcaplog import read_messages
+from sitl.sim.udp_run import free_udp_port
 
 from .child import Child
 from .fuzz import (COMPANION, COMPANION_COUNTERS, COMPANION_KINDS, GAINS, HOSTILE_PER_STEP,
@@ -440,9 +441,7 @@ def fuzz_sitl(out_dir: Path, n_hostile: int, seed: int, kinds=SITL_KINDS,
     out_dir.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
     res = SessionResult("sitl", list(kinds), seed)
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-        probe.bind((LOOPBACK, 0))
-        port = probe.getsockname()[1]
+    port = free_udp_port()
     log = out_dir / f"sitl_fuzz_{seed}.mcap"
     child = Child([sys.executable, "-m", "companion.cli", "sitl", "--scenario", "2",
                    "--lockstep", "--listen", f"udpin:{LOOPBACK}:{port}", "--gcs", "none",

@@ -115,10 +115,9 @@ def machine() -> dict:
             "cores_usable": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
             else os.cpu_count(),
             "platform": platform.platform(), "python": platform.python_version(),
-            "numpy": np.__version__, "scipy": _version("scipy"),
-            "pymavlink": _version("pymavlink"), "mcap": _version("mcap"),
-            "cvxpy": _version("cvxpy"),
-            "osqp": _version("osqp"), "git_commit": _git("rev-parse", "HEAD"),
+            "numpy": np.__version__,
+            **{dist: _version(dist) for dist in ("scipy", "pymavlink", "mcap", "cvxpy", "osqp")},
+            "git_commit": _git("rev-parse", "HEAD"),
             "git_dirty": None if status is None else bool(status),
             "load_avg_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
 
