@@ -35,7 +35,6 @@ QUICK_N = 1500                     # hostile datagrams per process, quick mode
 FULL_N = 12000                     # ... full mode (the issue asks for at least 10,000)
 PROBE_N = 200                      # per known-failing kind
 SCENARIO_TIMEOUT_S = 1200.0
-# Kinds each process is known to fail on (see the report of issue 5): probed alone.
 PROBES: dict = {
     # kind -> why, for kinds a process is known to fail on: probed alone so that the mix
     # still says something. Empty now: the three the first campaign found (one ATTITUDE

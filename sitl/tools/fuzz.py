@@ -291,7 +291,7 @@ def _repacked(kind: str, inner: str, m, src, expect, sub: str, rng, ctx) -> Host
 def _oversized(rng, frame: bytes) -> Hostile:
     n = int(rng.integers(MAX_FRAME_V2 + 1, MAX_DATAGRAM + 1))
     if rng.random() < 0.5:
-        # Over udpframing.MAX_DATAGRAM_BYTES it is dropped whole, unparsed.
+        # Over companion.link.framing.MAX_DATAGRAM_BYTES it is dropped whole, unparsed.
         return Hostile("oversized", "random", garbage(rng, n),
                        "oversized_datagram" if n > MAX_DATAGRAM_BYTES else "bad_data")
     reps = max(n // len(frame), 2)                     # one datagram, many frames
