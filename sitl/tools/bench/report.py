@@ -1,10 +1,6 @@
 """What `lpvftc bench` writes: the machine, the targets judged, the markdown tables and
-the JSON file.
-
-Targets (`TARGETS`, checked by `evaluate_targets`): the control step p50 <= 100 us and
-p99 <= 500 us (lpv); replay of the 100 Hz logs (this project's MCAP and a tlog) at
->= 10,000 samples/s; the loop rate, sim_rtf, lockstep_rtf and synthesis targets of
-issue 6; lpv against every peer on ise_pos_m2s (median of seeds).
+the JSON file. The targets are those of issue 6 (`TARGETS`), and lpv against every peer
+on ise_pos_m2s (median of seeds).
 """
 from __future__ import annotations
 
@@ -119,10 +115,9 @@ def machine() -> dict:
             "cores_usable": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
             else os.cpu_count(),
             "platform": platform.platform(), "python": platform.python_version(),
-            "numpy": np.__version__, "scipy": _version("scipy"),
-            "pymavlink": _version("pymavlink"), "mcap": _version("mcap"),
-            "cvxpy": _version("cvxpy"),
-            "osqp": _version("osqp"), "git_commit": _git("rev-parse", "HEAD"),
+            "numpy": np.__version__,
+            **{dist: _version(dist) for dist in ("scipy", "pymavlink", "mcap", "cvxpy", "osqp")},
+            "git_commit": _git("rev-parse", "HEAD"),
             "git_dirty": None if status is None else bool(status),
             "load_avg_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
 
@@ -133,9 +128,7 @@ def machine() -> dict:
 def _f(v, digits: int = 3) -> str:
     if v is None:
         return "-"
-    if isinstance(v, bool):
-        return str(v)
-    if isinstance(v, int):
+    if isinstance(v, int):                    # bool among them
         return str(v)
     if v == 0 or 1e-3 <= abs(v) < 1e6:
         return f"{v:.{digits}g}" if abs(v) < 10 ** digits else f"{v:.0f}"
@@ -153,7 +146,6 @@ def _ok(doc: dict, key: str):
     """A stage's figures, or None when it did not run or failed."""
     v = doc.get(key)
     return None if not isinstance(v, dict) or "error" in v else v
-
 
 
 def _header(doc: dict) -> list[str]:
@@ -205,12 +197,11 @@ def _report_step(cs: dict) -> list[str]:
 def _report_loop(ll: dict) -> list[str]:
     out = ["## loop_latency_us (loopback UDP, real companion process; reference: a bare "
            "UDP echo process)", ""]
+    trials = list(ll["at_100hz"].items()) + [(f"(echo after {k})", r) for k, r
+                                             in ll.get("echo_at_100hz", {}).items()]
     rows = [[k, r["samples"], r["latency_us"]["p50"], r["latency_us"]["p99"],
-             r["latency_us"]["max"], r["late"], r["missing"], r.get("ratio_to_echo_p50"),
-             r.get("ratio_to_echo_p99")] for k, r in ll["at_100hz"].items()]
-    rows += [[f"(echo after {k})", r["samples"], r["latency_us"]["p50"],
-              r["latency_us"]["p99"], r["latency_us"]["max"], r["late"], r["missing"], "", ""]
-             for k, r in ll.get("echo_at_100hz", {}).items()]
+             r["latency_us"]["max"], r["late"], r["missing"], r.get("ratio_to_echo_p50", ""),
+             r.get("ratio_to_echo_p99", "")] for k, r in trials]
     w = ll.get("companion_work_in_process_us")
     if w:
         rows.append(["(lpv work in process, no wake-up)", w["n"], w["p50"], w["p99"],
@@ -275,28 +266,22 @@ def _report_replay(rp: dict) -> list[str]:
 def _report_quality(q: dict) -> list[str]:
     out = [f"## quality (in process, seeds {q['seeds'][0]}-{q['seeds'][-1]}: mean ± "
            "std [min, max])", ""]
+    def spread_cell(s, middle: str) -> str:
+        """mean ± std [min, max], or median [min, max]; "-" without values."""
+        if s[middle] is None:
+            return "-"
+        std = f" ± {_f(s['std'], 2)}" if middle == "mean" else ""
+        return f"{_f(s[middle])}{std} [{_f(s['min'])}, {_f(s['max'])}]"
     for n, sc in q["scenarios"].items():
         out += [f"Scenario {n}: {sc['title']}", ""]
-        rows = []
-        for c, v in sc["controllers"].items():
-            cells = [c, v["crashes"]]
-            for k in QUALITY_METRICS:
-                s = v["stats"][k]
-                cells.append("-" if s["mean"] is None else
-                             f"{_f(s['mean'])} ± {_f(s['std'], 2)} "
-                             f"[{_f(s['min'])}, {_f(s['max'])}]")
-            rows.append(cells)
-        out += _table(["controller", "crashes"] + list(QUALITY_METRICS), rows)
-        rows = []
-        for peer, rk in sc["ratios_lpv_to"].items():
-            cells = [f"lpv / {peer}"]
-            for k in QUALITY_METRICS:
-                s = rk[k]
-                cells.append("-" if s["median"] is None else
-                             f"{_f(s['median'])} [{_f(s['min'])}, {_f(s['max'])}]")
-            rows.append(cells)
+        out += _table(["controller", "crashes"] + list(QUALITY_METRICS),
+                      [[c, v["crashes"]] + [spread_cell(v["stats"][k], "mean")
+                                            for k in QUALITY_METRICS]
+                       for c, v in sc["controllers"].items()])
         out += ["Ratios seed by seed, median [min, max]:", ""]
-        out += _table(["ratio"] + list(QUALITY_METRICS), rows)
+        out += _table(["ratio"] + list(QUALITY_METRICS),
+                      [[f"lpv / {peer}"] + [spread_cell(rk[k], "median") for k in QUALITY_METRICS]
+                       for peer, rk in sc["ratios_lpv_to"].items()])
     return out
 
 
