@@ -46,7 +46,7 @@ Ko = T^-1 F. The disk bounds the observer poles for its 0.01 s Euler step. The d
 |s| <= r alone does not make I + dt (A - Ko C) Schur (a pole at -alpha + j r would not
 be), so that property is checked after the solve (companion.core.certificate, tests).
 A = model.state_matrix(af) (12x12) does not depend on mass or effectiveness, so the
-observer LMI is the same at every vertex; it is solved once per distinct A.
+observer LMI is the same at every vertex; it is solved once.
 
 Speed: the controller LMIs are solved in independent blocks (solve_controller, decouple):
 with equal effectiveness on all motors the design model splits, in the input basis of the
@@ -78,6 +78,7 @@ from companion.core import model, scheduling
 from companion.core.config import ConfigError, DesignConfig, STATE_NAMES, load_design, read_toml
 from companion.core.gainfile import FORMAT, MODES, GainFileError, parse_document
 from companion.core import certificate
+from companion.core.certificate import xi_blocks as xi
 
 SOLVER = "CLARABEL"
 OBSERVER_FORM = "continuous (23)"
@@ -120,17 +121,6 @@ class ObserverSolution:
 def _sym(M):
     """Explicit symmetric part: cvxpy only accepts << on expressions it sees as symmetric."""
     return (M + M.T) / 2
-
-
-def _xi(A, B, G, X, Y, Qh, Rh, gamma):
-    """Xi_ij of (43) as a cvxpy expression (A, B, G of plant vertex j; X, Y of gain vertex i)."""
-    n, m, w = A.shape[0], B.shape[1], G.shape[1]
-    AXBY = A @ X + B @ Y
-    Z = np.zeros
-    return cp.bmat([[AXBY + AXBY.T, G, Y.T @ Rh, X @ Qh],
-                    [G.T, -gamma * np.eye(w), Z((w, m)), Z((w, n))],
-                    [Rh @ Y, Z((m, w)), -np.eye(m), Z((m, n))],
-                    [Qh @ X, Z((n, w)), Z((n, m)), -np.eye(n)]])
 
 
 def game_riccati(A, B, G, q_diag, r_diag, gamma: float):
@@ -389,9 +379,10 @@ def _block_lmis(bi: int, blk: Block, scaled, T, q, r, s, gamma: float, margin: f
         objective = objective + cp.sum(cp.multiply(cp.diag(Wb[k]), si[st] ** 2))
     for i in range(nv):
         for j in range(i, nv):
-            M = _xi(*sub[j], Xb[0 if nx == 1 else i], Yb[i], Qh, Rh, gamma)
+            # Xi_ij of (43) as a cvxpy expression (plant vertex j, gain vertex i).
+            M = xi(*sub[j], Xb[0 if nx == 1 else i], Yb[i], Qh, Rh, gamma, cp.bmat)
             if j != i:
-                M = M + _xi(*sub[i], Xb[0 if nx == 1 else j], Yb[j], Qh, Rh, gamma)
+                M = M + xi(*sub[i], Xb[0 if nx == 1 else j], Yb[j], Qh, Rh, gamma, cp.bmat)
             cons.append(_sym(M) << -margin_s * np.eye(size))
     return _BlockLmis(Xb, Wb, Yb, cons, objective, size)
 
@@ -486,7 +477,7 @@ def synthesize(design: DesignConfig, mode: str,
     say(f"controller LMIs {ctrl.status} in {ctrl.solve_s:.2f} s, "
         f"objective sum trace(W) = {ctrl.objective:.6g}")
 
-    observers, obs_s = _solve_observers(design, vertices, say)
+    obs = _solve_observer_once(design, nv, say)
 
     say(f"grid check: {certificate.GRID_POINTS} points per variable ...")
     K = np.stack(ctrl.K)
@@ -494,35 +485,28 @@ def synthesize(design: DesignConfig, mode: str,
     worst = certificate.closed_loop_worst(af, design.variables, bat, K, points)
     say(f"grid check done: {len(points)} points, worst real part {worst:.4g}")
 
-    doc = _gain_document(design, mode, vertices, ctrl, observers, obs_s, worst)
+    doc = _gain_document(design, mode, vertices, ctrl, obs, worst)
     _self_check(doc, design.source)
     say("certificate re-checked with numpy: all checks pass")
     return doc
 
 
-def _solve_observers(design: DesignConfig, vertices, say) -> tuple[list, float]:
-    """The observer LMIs (23) per vertex (one solve per distinct state matrix: the
-    design model's A does not depend on the vertex); returns (solutions, solve s)."""
-    af, w = design.airframe.airframe, design.weights
+def _solve_observer_once(design: DesignConfig, n_vertices: int, say) -> ObserverSolution:
+    """The observer LMI (23), solved once: the design model's A does not depend on the
+    vertex (mass and effectiveness enter only B), so one solution serves every vertex."""
     measured_idx = [STATE_NAMES.index(s) for s in design.observer.measured]
     C = certificate.measurement_matrix(measured_idx)
     say(f"solving observer LMIs ({OBSERVER_FORM}), {len(measured_idx)} measured states ...")
-    observers, cache, obs_s = [], {}, 0.0
-    for v in vertices:
-        A = model.state_matrix(af)
-        key = A.tobytes()
-        if key not in cache:
-            cache[key] = solve_observer(A, C, design.observer.decay_1_s,
-                                        design.observer.max_eig_1_s, w.margin)
-            obs_s += cache[key].solve_s
-        observers.append(cache[key])
-    say(f"observer LMIs {observers[0].status} in {obs_s:.2f} s "
-        f"({len(cache)} distinct problem(s) for {len(vertices)} vertices)")
-    return observers, obs_s
+    obs = solve_observer(model.state_matrix(design.airframe.airframe), C,
+                         design.observer.decay_1_s, design.observer.max_eig_1_s,
+                         design.weights.margin)
+    say(f"observer LMIs {obs.status} in {obs.solve_s:.2f} s "
+        f"(1 distinct problem(s) for {n_vertices} vertices)")
+    return obs
 
 
 def _gain_document(design: DesignConfig, mode: str, vertices, ctrl: ControllerSolution,
-                   observers: list, obs_s: float, worst: float) -> dict:
+                   obs: ObserverSolution, worst: float) -> dict:
     """The gain file's document (format "lpvftc-gains/1", companion.core.gainfile)."""
     af, w = design.airframe.airframe, design.weights
     return {
@@ -540,14 +524,13 @@ def _gain_document(design: DesignConfig, mode: str, vertices, ctrl: ControllerSo
             "eff": v.eff.tolist(),
             "K": ctrl.K[i].tolist(), "Y": ctrl.Y[i].tolist(), "X": ctrl.X[i].tolist(),
             "W": ctrl.W[i].tolist(),
-            "Ko": observers[i].Ko.tolist(), "P_obs": observers[i].T.tolist(),
-            "F_obs": observers[i].F.tolist(),
+            "Ko": obs.Ko.tolist(), "P_obs": obs.T.tolist(), "F_obs": obs.F.tolist(),
         } for i, v in enumerate(vertices)],
         "observer": {"form": OBSERVER_FORM, "measured": list(design.observer.measured),
                      "decay_1_s": design.observer.decay_1_s,
                      "max_eig_1_s": design.observer.max_eig_1_s},
         "solver": {"name": SOLVER, "status": ctrl.status,
-                   "controller_solve_s": ctrl.solve_s, "observer_solve_s": obs_s,
+                   "controller_solve_s": ctrl.solve_s, "observer_solve_s": obs.solve_s,
                    "objective": ctrl.objective, "cvxpy_version": cp.__version__},
         "check": {"grid_points_per_var": certificate.GRID_POINTS, "worst_real_part": worst},
     }

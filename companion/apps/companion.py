@@ -142,10 +142,7 @@ class _Setup:
         self.key = load_key(args.signing_key) if args.signing_key is not None else None
         self.af = load_airframe(args.airframe)
         ctrl = load_controller(args.config)
-        self.gains, self.problems = flight_check(args.gains, self.af)
-        if self.problems and not args.force_gains:
-            raise ConfigError(f"{args.gains}: refused: {'; '.join(self.problems)} "
-                              f"(--force-gains flies it anyway)")
+        self.gains, self.problems = flight_check(args.gains, self.af, args.force_gains)
         self.mission = load_mission(args.mission)
         self.dt_nom = 1.0 / args.control_hz
         self.params = make_params(args.controller, self.af, ctrl, self.gains, self.dt_nom,

@@ -144,17 +144,22 @@ def closed_loop_worst(af: Airframe, variables, battery: BatteryMap, K: np.ndarra
     return float(np.linalg.eigvals(Acl).real.max())
 
 
-def xi_matrix(A, B, G, X, Y, q_diag, r_diag, gamma) -> np.ndarray:
-    """Xi of (43) for plant vertex (A, B, G) and gain vertex (X, Y), as printed (defect 9)."""
+def xi_blocks(A, B, G, X, Y, Qh, Rh, gamma, bmat=np.block):
+    """Xi of (43) for plant vertex (A, B, G) and gain vertex (X, Y), as printed (defect 9),
+    with Q^1/2 = Qh and R^1/2 = Rh; `bmat` joins the blocks (np.block here, cvxpy's bmat
+    for the synthesis's variables in gains/synth.py)."""
     n, m, w = A.shape[0], B.shape[1], G.shape[1]
-    Rh = np.diag(np.sqrt(r_diag))
-    Qh = np.diag(np.sqrt(q_diag))
     AXBY = A @ X + B @ Y
     Z = np.zeros
-    return np.block([[AXBY + AXBY.T, G, Y.T @ Rh, X @ Qh],
-                     [G.T, -gamma * np.eye(w), Z((w, m)), Z((w, n))],
-                     [Rh @ Y, Z((m, w)), -np.eye(m), Z((m, n))],
-                     [Qh @ X, Z((n, w)), Z((n, m)), -np.eye(n)]])
+    return bmat([[AXBY + AXBY.T, G, Y.T @ Rh, X @ Qh],
+                 [G.T, -gamma * np.eye(w), Z((w, m)), Z((w, n))],
+                 [Rh @ Y, Z((m, w)), -np.eye(m), Z((m, n))],
+                 [Qh @ X, Z((n, w)), Z((n, m)), -np.eye(n)]])
+
+
+def xi_matrix(A, B, G, X, Y, q_diag, r_diag, gamma) -> np.ndarray:
+    """Xi of (43) with the diagonal weights Q, R of a gain file."""
+    return xi_blocks(A, B, G, X, Y, np.diag(np.sqrt(q_diag)), np.diag(np.sqrt(r_diag)), gamma)
 
 
 def lmi_excess(M: np.ndarray, bound: float) -> float:
@@ -393,13 +398,13 @@ def certify_file(path, *, check_design: bool = True) -> Report:
     return Report(path=name, rows=rows, gains=gs)
 
 
-def flight_check(path, af):
+def flight_check(path, af, force: bool = False):
     """(GainSet, problems): the gain file parsed, and what stands against flying it with
     the airframe `af` (an AirframeConfig): every failed check of its certificate (checks
     1-4; the design-file hash is left out, as design files are not deployed) and an
-    airframe other than the one flown. Raises GainFileError when the file is unreadable.
-    `lpvftc companion` and `lpvftc scenario` refuse a file with problems unless
-    --force-gains."""
+    airframe other than the one flown. Raises GainFileError when the file is unreadable,
+    and ConfigError when it has problems unless `force` (`lpvftc companion` and `lpvftc
+    scenario` --force-gains)."""
     path = Path(path)
     doc = read_gain_document(path)
     gains = parse_document(doc, path)
@@ -407,4 +412,7 @@ def flight_check(path, af):
                 if not r.ok]
     if airframe_from_doc(doc, path) != (af.airframe, af.battery):
         problems.append(f"designed for another airframe than {af.source}")
+    if problems and not force:
+        raise ConfigError(f"{path}: refused: {'; '.join(problems)} "
+                          f"(--force-gains flies it anyway)")
     return gains, problems

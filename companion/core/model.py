@@ -39,9 +39,6 @@ IX, IVX, IY, IVY, IZ, IVZ, IPHI, IP, ITHETA, IQ, IPSI, IR = range(N_STATES)
 TRACKED = (IX, IY, IZ, IPSI)        # S_r C: the outputs with integral action
 DYNAMIC_ROWS = (IVZ, IQ, IP, IR)    # rows of B that carry the input, in wrench order
 
-MOTOR_NAMES = ("rear (1, CW)", "front (2, CW)", "left (3, CCW)", "right (4, CCW)")
-
-
 def mixer(af: Airframe) -> np.ndarray:
     """Mix (4x4): wrench [u_z, u_theta, u_phi, u_psi] = Mix @ thrusts_n, equation (2)."""
     L, cm = af.arm_m, af.cm_m
@@ -142,14 +139,3 @@ def augmented(af: Airframe, mass_kg: float, eff=1.0, *, scaled: bool = True):
     Ga[N_INTEGRALS:, :1] = gravity_vector()
     return Aa, Ba, Ga
 
-
-def design_derivative(af: Airframe, x: np.ndarray, u_pwm: np.ndarray, mass_kg: float,
-                      eff=1.0) -> np.ndarray:
-    """x_dot of the linear design model (7): A x + B(m) L_f u + G g."""
-    return (state_matrix(af) @ x + input_matrix(af, mass_kg, eff) @ u_pwm
-            + gravity_vector()[:, 0] * af.gravity_m_s2)
-
-
-def hover_wrench(af: Airframe, mass_kg: float) -> np.ndarray:
-    """Wrench that holds `mass_kg` at hover: [m g, 0, 0, 0]."""
-    return np.array([mass_kg * af.gravity_m_s2, 0.0, 0.0, 0.0])

@@ -140,11 +140,6 @@ def _target_list(u_c, c: PlantConstants, battery: BatteryMap, truth: Truth) -> l
     return [gain * l * min(max(v, 0.0), hi) for l, v in zip(truth.fault.tolist(), u)]
 
 
-def target_thrust(u_c, af: Airframe, battery: BatteryMap, truth: Truth) -> np.ndarray:
-    """Thrust (4,) in N each motor settles to under the constant command u_c."""
-    return np.array(_target_list(u_c, _constants(af), battery, truth))
-
-
 # --------------------------------------------------------------------------- dynamics
 
 

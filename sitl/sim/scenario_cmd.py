@@ -76,10 +76,7 @@ def _load(args):
     af = load_airframe(args.airframe)
     ctrl = load_controller(args.config)
     gains_path = args.gains or GAINS_DIR / sc.gains
-    gains, problems = flight_check(gains_path, af)
-    if problems and not args.force_gains:
-        raise ConfigError(f"{gains_path}: refused: {'; '.join(problems)} "
-                          f"(--force-gains flies it anyway)")
+    gains, _ = flight_check(gains_path, af, args.force_gains)
     return sc, af, ctrl, gains, gains_path
 
 
@@ -130,7 +127,7 @@ def main(argv: list[str]) -> int:
     if args.blackout:
         if args.transport != "udp":
             raise ConfigError("--blackout needs --transport udp")
-        from sitl.vehicle.app import parse_blackout     # ConfigError on a malformed window
+        from sitl.vehicle.options import parse_blackout     # ConfigError on a malformed window
         for b in args.blackout:
             parse_blackout(b)
     sc, af, ctrl, gains, gains_path = _load(args)   # validate before forking

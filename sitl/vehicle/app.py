@@ -98,21 +98,16 @@ import sys
 
 from companion.core.config import ConfigError
 from companion.logs.mcaplog import McapLog
-from sitl.sim.sensing import VOLTAGE_NOISE_STD_V  # noqa: F401 (a test pins it)
 
-# Names other code imports from sitl.vehicle.app, re-exported from where they now live.
-from .commands import (APPLIED_SOURCES, COMPONENT_ID, CONTROL_TOL, FALLBACK,  # noqa: F401
-                       REJECT_REASONS, STABILISE, STATUS_DISARMED, STATUS_LOST,
-                       STATUS_REGAINED, SYSTEM_ID, FallbackGains, fallback_pwm,
-                       in_blackout, parse_command)
-from .link import POLL_MAX_S, UDP_CLIENT_TIMEOUT_S, open_link  # noqa: F401
-from .loop import (COMPANION_LOST_WALL_S, RESYNC_BEHIND_S, STATUS_COMPLETE,  # noqa: F401
-                   Vehicle, _Stop)
-from .options import (PROG, Options, build_parser, check_link, parse_blackout,  # noqa: F401
-                      parse_options)
-from .telemetry import (BATTERY_HZ, INT16_MAX, PAYLOAD_NAME, PAYLOAD_REPEATS,  # noqa: F401
-                        SLOW_HZ, Telemetry, applied_report, due, payload_announcements,
-                        step_time_s, telemetry, time_boot_ms)
+# Re-exported for the tests and sitl/tools, which import them from here.
+from .commands import (FALLBACK, STATUS_DISARMED, STATUS_LOST, STATUS_REGAINED,  # noqa: F401
+                       fallback_pwm, in_blackout, parse_command)
+from .link import open_link
+from .loop import STATUS_COMPLETE, Vehicle, _Stop  # noqa: F401
+from .options import PROG, parse_blackout, parse_options  # noqa: F401
+from .telemetry import (INT16_MAX, PAYLOAD_NAME, applied_report, due,  # noqa: F401
+                        payload_announcements, telemetry)
+
 
 def main(argv=None) -> int:
     """`lpvftc sitl [options]`: 0 done or stopped by a signal, 2 bad input."""

@@ -7,7 +7,7 @@ Shell part, `CommandLaw` (a part of sitl.vehicle.loop.Vehicle): a command accept
 the link (`_command`: lockstep matching by time_usec, real-time arrival times), a valid
 command taking effect (`_valid_command`), and the hold -> stabilise -> failsafe ->
 disarm sequence of the offboard-loss failsafe (`_update_failsafe`), which sets the
-command of the period (self.applied) and its source (APPLIED_SOURCES):
+command of the period (self.applied) and its source:
   the last valid command held as it was for --hold-timeout s of sim time ("hold");
   then `fallback_pwm` at the altitude it had ("stabilise");
   with no valid command for --offboard-timeout s: the same law descending at 0.3 m/s,
@@ -35,7 +35,6 @@ STATUS_REGAINED = "offboard regained"
 STATUS_DISARMED = "failsafe: landed, disarmed"
 REJECT_REASONS = ("malformed", "wrong_target", "wrong_group", "non_finite", "out_of_range",
                   "wrong_source")
-APPLIED_SOURCES = ("companion", "hold", "stabilise", "failsafe")
 
 
 def parse_command(fields, pwm_max: float):

@@ -15,7 +15,6 @@ import select
 import socket
 import sys
 import time
-from collections import Counter
 
 from pymavlink import mavutil
 
@@ -133,15 +132,6 @@ class LinkIO:
             self._command(msg)
         else:
             self.ignored[kind] += 1
-
-    def signing_rejected(self) -> dict:
-        """Rejections by kind: the companion link's as they are, the GCS link's as
-        'gcs <kind>'."""
-        out: Counter = Counter()
-        for name, guard in self.guards.items():
-            for kind, n in guard.counts.items():
-                out[kind if name == "companion" else f"{name} {kind}"] += n
-        return out
 
     def rejections(self) -> dict:
         """Every rejection count by group and kind: {group: {kind: n}}."""
