@@ -36,13 +36,17 @@ MODES = ("paper", "common")
 
 TOP_KEYS = ("format", "mode", "config", "variables", "nominal_mass_kg", "input_scale_pwm",
             "Q", "R", "gamma", "margin", "vertices", "observer", "solver", "check")
-CONFIG_KEYS = ("design_file", "hash", "design_doc", "airframe_doc")
 VARIABLE_KEYS = ("name", "kind", "lo", "hi", "motors")
 VERTEX_KEYS = ("bits", "values", "mass_kg", "eff", "K", "Y", "X", "W", "Ko", "P_obs", "F_obs")
-OBSERVER_KEYS = ("form", "measured", "decay_1_s", "max_eig_1_s")
-SOLVER_KEYS = ("name", "status", "controller_solve_s", "observer_solve_s", "objective",
-               "cvxpy_version")
-CHECK_KEYS = ("grid_points_per_var", "worst_real_part")
+# The sections of plain values: every key and the kind of its value (`_section`);
+# observer.measured (list) is checked by `_observer`.
+SECTION_KINDS = {
+    "config": {"design_file": str, "hash": str, "design_doc": dict, "airframe_doc": dict},
+    "observer": {"form": str, "measured": list, "decay_1_s": float, "max_eig_1_s": float},
+    "solver": {"name": str, "status": str, "controller_solve_s": float,
+               "observer_solve_s": float, "objective": float, "cvxpy_version": str},
+    "check": {"grid_points_per_var": float, "worst_real_part": float},
+}
 
 
 class GainFileError(ConfigError):
@@ -188,6 +192,20 @@ def _variables(doc: dict, path) -> tuple[SchedVar, ...]:
     return variables
 
 
+def _section(doc: dict, name: str, path) -> dict:
+    """doc[name] holds exactly the keys of SECTION_KINDS[name], each of its kind."""
+    table = check_keys(doc[name], tuple(SECTION_KINDS[name]), path, name)
+    for key, kind in SECTION_KINDS[name].items():
+        where = f"{name}.{key}"
+        if kind is str:
+            as_string(table[key], path, where)
+        elif kind is float:
+            as_number(table[key], path, where)
+        elif kind is dict and not isinstance(table[key], dict):
+            raise GainFileError(f"{path}: {where}: expected an object")
+    return table
+
+
 def _header(doc: dict, path) -> tuple[str, str]:
     """format, mode and the config section; returns (mode, config hash)."""
     check_keys(doc, TOP_KEYS, path, "top level")
@@ -196,40 +214,18 @@ def _header(doc: dict, path) -> tuple[str, str]:
     mode = doc["mode"]
     if mode not in MODES:
         raise GainFileError(f"{path}: mode is {mode!r}, expected one of {', '.join(MODES)}")
-    cfg = check_keys(doc["config"], CONFIG_KEYS, path, "config")
-    config_hash_ = as_string(cfg["hash"], path, "config.hash")
-    as_string(cfg["design_file"], path, "config.design_file")
-    for key in ("design_doc", "airframe_doc"):
-        if not isinstance(cfg[key], dict):
-            raise GainFileError(f"{path}: config.{key}: expected an object")
-    return mode, config_hash_
+    return mode, _section(doc, "config", path)["hash"]
 
 
 def _observer(doc: dict, path) -> tuple[tuple[str, ...], tuple[int, ...]]:
     """The observer section; returns (measured state names, their indices)."""
-    obs = check_keys(doc["observer"], OBSERVER_KEYS, path, "observer")
-    as_string(obs["form"], path, "observer.form")
-    measured = obs["measured"]
+    measured = _section(doc, "observer", path)["measured"]
     if (not isinstance(measured, list) or not measured
             or any(not isinstance(s, str) or s not in STATE_NAMES for s in measured)
             or len(set(measured)) != len(measured)):
         raise GainFileError(f"{path}: observer.measured: expected distinct state names "
                             f"from {', '.join(STATE_NAMES)}")
-    as_number(obs["decay_1_s"], path, "observer.decay_1_s")
-    as_number(obs["max_eig_1_s"], path, "observer.max_eig_1_s")
     return tuple(measured), tuple(STATE_NAMES.index(s) for s in measured)
-
-
-def _solver_and_check(doc: dict, path) -> float:
-    """The solver and check sections; returns check.worst_real_part."""
-    solver = check_keys(doc["solver"], SOLVER_KEYS, path, "solver")
-    for key in ("name", "status", "cvxpy_version"):
-        as_string(solver[key], path, f"solver.{key}")
-    for key in ("controller_solve_s", "observer_solve_s", "objective"):
-        as_number(solver[key], path, f"solver.{key}")
-    check = check_keys(doc["check"], CHECK_KEYS, path, "check")
-    as_number(check["grid_points_per_var"], path, "check.grid_points_per_var")
-    return as_number(check["worst_real_part"], path, "check.worst_real_part")
 
 
 def _vertices(doc: dict, path, variables, nm: int) -> tuple[list, list, list, list]:
@@ -286,7 +282,8 @@ def parse_document(doc: dict, path) -> GainSet:
     as_number(doc["gamma"], path, "gamma")
     as_number(doc["margin"], path, "margin")
     measured, measured_idx = _observer(doc, path)
-    worst = _solver_and_check(doc, path)
+    _section(doc, "solver", path)
+    worst = float(_section(doc, "check", path)["worst_real_part"])
     vertices, K, Ko, P = _vertices(doc, path, variables, len(measured))
     return GainSet(path=str(path), mode=mode, variables=variables, vertices=vertices,
                    K=_frozen_stack(K), Ko=_frozen_stack(Ko), P_obs=_frozen_stack(P),
