@@ -14,71 +14,64 @@ STYLE = {"baseline": "tab:red", "voltage-comp": "tab:orange", "lpv": "tab:blue",
          "lpv-nosm": "tab:cyan", "oracle": "tab:green"}
 
 
-def _vline(ax, sc):
-    ax.axvline(sc.t_fault_s, color="0.6", lw=0.8, ls=":")
+def _figure(sc, rows, figsize, draw, title: str, path: Path, ncol: int | None = 3) -> Path:
+    """One figure of stacked panels sharing t: `draw(axis, row)` fills each panel, then
+    the fault time, a grid, the legend on the first panel."""
+    fig, axes = plt.subplots(len(rows), 1, figsize=figsize, sharex=True)
+    for axis, row in zip(axes, rows):
+        draw(axis, row)
+        axis.axvline(sc.t_fault_s, color="0.6", lw=0.8, ls=":")
+        axis.grid(alpha=0.3)
+    axes[0].legend(fontsize=8, **({} if ncol is None else {"ncol": ncol}))
+    axes[-1].set_xlabel("t [s]")
+    fig.suptitle(f"Scenario {sc.number}: {title}")
+    return _save(fig, path)
+
+
+def _runs(axis, logs: dict, column, lw: float) -> None:
+    """One line per controller: column(log) against log.t_s."""
+    for name, log in logs.items():
+        axis.plot(log.t_s, column(log), color=STYLE.get(name), lw=lw, label=name)
 
 
 def figures(sc, logs: dict, out: Path) -> list[Path]:
-    paths = []
-    # Position: x, y, z against the reference.
-    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
-    for i, (axis, label) in enumerate(zip(axes, ("x [m]", "y [m]", "z [m]"))):
-        first = next(iter(logs.values()))
+    first = next(iter(logs.values()))
+
+    def position(axis, i):          # x, y, z against the reference
         axis.plot(first.t_s, first.ref_pos[:, i], "k--", lw=1, label="reference")
-        for name, log in logs.items():
-            axis.plot(log.t_s, log.x_true[:, 2 * i], color=STYLE.get(name), lw=1.1, label=name)
-        axis.set_ylabel(label)
-        _vline(axis, sc)
-        axis.grid(alpha=0.3)
-    axes[0].legend(fontsize=8, ncol=3)
-    axes[-1].set_xlabel("t [s]")
-    fig.suptitle(f"Scenario {sc.number}: position (paper frame, z up)")
-    paths.append(_save(fig, out / "position.png"))
+        _runs(axis, logs, lambda log: log.x_true[:, 2 * i], 1.1)
+        axis.set_ylabel(("x [m]", "y [m]", "z [m]")[i])
 
-    # Attitude.
-    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
-    for axis, idx, label in zip(axes, (6, 8, 10), ("phi [rad]", "theta [rad]", "psi [rad]")):
-        for name, log in logs.items():
-            axis.plot(log.t_s, log.x_true[:, idx], color=STYLE.get(name), lw=1.0, label=name)
+    def attitude(axis, row):
+        idx, label = row
+        _runs(axis, logs, lambda log: log.x_true[:, idx], 1.0)
         axis.set_ylabel(label)
-        _vline(axis, sc)
-        axis.grid(alpha=0.3)
-    axes[0].legend(fontsize=8, ncol=3)
-    axes[-1].set_xlabel("t [s]")
-    fig.suptitle(f"Scenario {sc.number}: attitude")
-    paths.append(_save(fig, out / "attitude.png"))
 
-    # PWM per motor.
-    fig, axes = plt.subplots(4, 1, figsize=(8, 8), sharex=True)
-    for m, axis in enumerate(axes):
-        for name, log in logs.items():
-            axis.plot(log.t_s, log.u_pwm[:, m], color=STYLE.get(name), lw=0.8, label=name)
+    def pwm(axis, m):
+        _runs(axis, logs, lambda log: log.u_pwm[:, m], 0.8)
         axis.set_ylabel(f"PWM {m + 1}")
         axis.set_ylim(-0.002, 0.052)
-        _vline(axis, sc)
-        axis.grid(alpha=0.3)
-    axes[0].legend(fontsize=8, ncol=3)
-    axes[-1].set_xlabel("t [s]")
-    fig.suptitle(f"Scenario {sc.number}: motor commands")
-    paths.append(_save(fig, out / "pwm.png"))
+
+    paths = [
+        _figure(sc, range(3), (8, 7), position, "position (paper frame, z up)",
+                out / "position.png"),
+        _figure(sc, ((6, "phi [rad]"), (8, "theta [rad]"), (10, "psi [rad]")), (8, 7),
+                attitude, "attitude", out / "attitude.png"),
+        _figure(sc, range(4), (8, 8), pwm, "motor commands", out / "pwm.png")]
 
     # Fault estimates against the truth.
     est = {n: lg for n, lg in logs.items() if not np.all(np.isnan(lg.l_hat))}
     if est:
-        fig, axes = plt.subplots(4, 1, figsize=(8, 8), sharex=True)
-        for m, axis in enumerate(axes):
-            first = next(iter(est.values()))
-            axis.plot(first.t_s, first.fault_true[:, m], "k--", lw=1, label="true")
-            for name, log in est.items():
-                axis.plot(log.t_s, log.l_hat[:, m], color=STYLE.get(name), lw=1.0, label=name)
+        first_est = next(iter(est.values()))
+
+        def fault(axis, m):
+            axis.plot(first_est.t_s, first_est.fault_true[:, m], "k--", lw=1, label="true")
+            _runs(axis, est, lambda log: log.l_hat[:, m], 1.0)
             axis.set_ylabel(f"l_{m + 1}")
             axis.set_ylim(0.3, 1.1)
-            _vline(axis, sc)
-            axis.grid(alpha=0.3)
-        axes[0].legend(fontsize=8)
-        axes[-1].set_xlabel("t [s]")
-        fig.suptitle(f"Scenario {sc.number}: loss-of-effectiveness estimates")
-        paths.append(_save(fig, out / "fault_estimate.png"))
+
+        paths.append(_figure(sc, range(4), (8, 8), fault, "loss-of-effectiveness estimates",
+                             out / "fault_estimate.png", ncol=None))
     return paths
 
 
