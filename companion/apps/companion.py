@@ -62,8 +62,8 @@ from companion.link.telemetry import TelemetryAssembler, command_controls, sampl
 from companion.logs.mcaplog import McapLog
 from companion.core.mission import load_mission, reference_at, rejoin_duration, rejoin_setpoint
 from companion.core.model import IPSI
-from companion.link.signing import (SETUP_SIGNING_ID, StatusReporter, guard_connection, load_key,
-                      new_link_id, summary)
+from companion.link.signing import (SETUP_SIGNING_ID, StatusReporter, add_key_option,
+                                    guard_connection, load_key_option, new_link_id, summary)
 from companion.link.framing import align_datagrams
 
 COMPONENT_ID = 191          # MAV_COMP_ID_ONBOARD_COMPUTER
@@ -97,9 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="exit when the vehicle says 'scenario complete' (SITL runs)")
     ap.add_argument("--max-runtime", type=float, default=0.0,
                     help="exit after this many wall seconds (0: run until stopped)")
-    ap.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
-                    help="MAVLink 2 signing: 32 raw bytes or 64 hex characters, mode 600; "
-                         "sign everything sent, drop unsigned or badly signed input")
+    add_key_option(ap)
     ap.add_argument("--force-gains", action="store_true",
                     help="fly a gain file whose certificate fails (see lpvftc verify) or "
                          "that was designed for another airframe; a warning is logged")
@@ -139,7 +137,7 @@ class _Setup:
                               "process only (lpvftc scenario --transport inproc)")
         if not (0.0 <= args.payload_kg < 100.0):
             raise ConfigError(f"--payload-kg {args.payload_kg} is out of range [0, 100) kg")
-        self.key = load_key(args.signing_key) if args.signing_key is not None else None
+        self.key = load_key_option(args.signing_key)
         self.af = load_airframe(args.airframe)
         ctrl = load_controller(args.config)
         self.gains, self.problems = flight_check(args.gains, self.af, args.force_gains)

@@ -140,10 +140,13 @@ def read_toml(path: Path) -> dict:
         raise ConfigError(f"{path}: too large to read") from None
 
 
-def _sections(doc: dict, path: Path, names: tuple[str, ...]) -> None:
-    unknown = sorted(set(doc) - set(names))
+def check_sections(doc: dict, path: Path, names: tuple[str, ...],
+                   optional: tuple[str, ...] = ()) -> None:
+    """The file holds every section of `names`, may hold those of `optional`, no other."""
+    allowed = names + optional
+    unknown = sorted(set(doc) - set(allowed))
     if unknown:
-        raise ConfigError(f"{path}: unknown section [{unknown[0]}] (allowed: {', '.join(names)})")
+        raise ConfigError(f"{path}: unknown section [{unknown[0]}] (allowed: {', '.join(allowed)})")
     missing = [n for n in names if n not in doc]
     if missing:
         raise ConfigError(f"{path}: missing section [{missing[0]}]")
@@ -208,7 +211,7 @@ class AirframeConfig:
 def load_airframe(path: Path = DEFAULT_AIRFRAME) -> AirframeConfig:
     path = Path(path)
     doc = read_toml(path)
-    _sections(doc, path, ("airframe", "battery"))
+    check_sections(doc, path, ("airframe", "battery"))
     return AirframeConfig(
         airframe=load_table(Airframe, doc["airframe"], f"{path}: airframe"),
         battery=load_table(BatteryMap, doc["battery"], f"{path}: battery"),
@@ -296,7 +299,7 @@ def load_controller(path: Path = DEFAULT_CONTROLLER) -> ControllerConfig:
     doc = read_toml(path)
     names = ("estimator", "detection", "switching", "state_estimator", "voltage",
              "voltage_comp", "allocation")
-    _sections(doc, path, names)
+    check_sections(doc, path, names)
     kinds = (EstimatorTuning, DetectionTuning, SwitchTuning, StateEstimatorTuning,
              VoltageTuning, VoltageCompTuning, AllocationTuning)
     parts = {n: load_table(k, doc[n], f"{path}: {n}") for n, k in zip(names, kinds)}
@@ -354,7 +357,7 @@ def load_design(path: Path, airframe_path: Path | None = None) -> DesignConfig:
     """Load a synthesis config. Its hash covers the design file and the airframe file."""
     path = Path(path)
     doc = read_toml(path)
-    _sections(doc, path, ("polytope", "design", "observer"))
+    check_sections(doc, path, ("polytope", "design", "observer"))
     poly = doc["polytope"]
     if not isinstance(poly, dict) or set(poly) != {"variable"} or not isinstance(poly["variable"], list):
         raise ConfigError(f"{path}: polytope: expected one or more [[polytope.variable]] tables")

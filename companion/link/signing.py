@@ -129,6 +129,18 @@ def load_key(path: Path) -> bytes:
     return parse_key(data, name)
 
 
+def add_key_option(ap) -> None:
+    """The --signing-key option of both processes (an argparse parser)."""
+    ap.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
+                    help="MAVLink 2 signing: 32 raw bytes or 64 hex characters, mode 600; "
+                         "sign everything sent, drop unsigned or badly signed input")
+
+
+def load_key_option(path: Path | None) -> bytes | None:
+    """The key of --signing-key, or None when it is not given."""
+    return None if path is None else load_key(path)
+
+
 def ticks_from_unix(unix_s: float) -> int:
     """Signing timestamp (10 us ticks since 2015-01-01 UTC) of a Unix time in s."""
     return max(int((unix_s - EPOCH_2015_UNIX_S) * TICKS_PER_S), 0)
@@ -266,20 +278,39 @@ def summary(counts: Mapping[str, int]) -> str:
     return ", ".join(f"{k} {n}" for k, n in counts.items() if n) or "none"
 
 
-class RejectionReporter:
-    """A status line at most every `every_s` seconds, and only when something was
-    rejected since the previous line. Time is passed in (monotonic s). `label` opens
-    the line ("signing: rejected 3 messages since the last report (unsigned 3);
-    total 3")."""
+class _Throttled:
+    """A report at most every `every_s` seconds (monotonic time passed in), and only
+    when some count grew since the previous one (`_report` returns None otherwise);
+    `flush` at exit tells what is left, whatever the time."""
+
+    def __init__(self, start_s: float, every_s: float = REPORT_EVERY_S):
+        self.every_s = every_s
+        self._last_s = start_s - every_s          # the first rejection is told at once
+
+    def due(self, now_s: float) -> bool:
+        """Whether `poll` may report now (so the caller can skip gathering counts)."""
+        return now_s - self._last_s >= self.every_s
+
+    def poll(self, counts, now_s: float):
+        """The report to tell now, or None."""
+        return self._report(counts, now_s) if self.due(now_s) else None
+
+    def flush(self, counts, now_s: float):
+        """At exit: a last report for anything not told yet, regardless of time."""
+        return self._report(counts, now_s)
+
+
+class RejectionReporter(_Throttled):
+    """The status line of one set of counts {kind: n}. `label` opens the line
+    ("signing: rejected 3 messages since the last report (unsigned 3); total 3")."""
 
     def __init__(self, start_s: float, every_s: float = REPORT_EVERY_S,
                  label: str = "signing"):
-        self.every_s = every_s
+        super().__init__(start_s, every_s)
         self.label = label
-        self._last_s = start_s - every_s          # the first rejection is told at once
         self._reported: Counter = Counter()
 
-    def _line(self, counts: Mapping[str, int], now_s: float) -> str | None:
+    def _report(self, counts: Mapping[str, int], now_s: float) -> str | None:
         new = Counter({k: int(n) - self._reported[k] for k, n in counts.items()})
         n_new = sum(v for v in new.values() if v > 0)
         if n_new == 0:
@@ -289,20 +320,6 @@ class RejectionReporter:
         return (f"{self.label}: rejected {n_new} messages since the last report "
                 f"({summary(+new)}); total {sum(self._reported.values())}")
 
-    def due(self, now_s: float) -> bool:
-        """Whether `poll` may print now (so the caller can skip gathering counts)."""
-        return now_s - self._last_s >= self.every_s
-
-    def poll(self, counts: Mapping[str, int], now_s: float) -> str | None:
-        """The line to print now, or None."""
-        if not self.due(now_s):
-            return None
-        return self._line(counts, now_s)
-
-    def flush(self, counts: Mapping[str, int], now_s: float) -> str | None:
-        """At exit: a last line for anything not reported yet, regardless of time."""
-        return self._line(counts, now_s)
-
 
 class StatusReport(NamedTuple):
     """What StatusReporter tells: `line` for stderr, `parts` {group: text} for /events."""
@@ -310,26 +327,20 @@ class StatusReport(NamedTuple):
     parts: dict
 
 
-class StatusReporter:
+class StatusReporter(_Throttled):
     """The periodic status line of a process over every kind of rejection it counts,
     in groups: {group: {kind: count}} (e.g. "telemetry", "signing", "commands").
 
-    Same rule as RejectionReporter: at most every `every_s` seconds (monotonic time
-    passed in), only when some count grew since the last line, and a last line at exit
-    (`flush`) for anything not told yet. The line lists the new rejections and then the
-    totals of ALL groups by kind, each group as "<group>: rejected N (kind n, ...)":
+    The line lists the new rejections and then the totals of ALL groups by kind, each
+    group as "<group>: rejected N (kind n, ...)":
         rejected 3 since the last report (signing unsigned 2, telemetry bad data 1);
         totals: signing: rejected 2 (unsigned 2) | telemetry: rejected 1 (bad data 1)
     (one line). `parts` of the returned report holds, for each group with new
     rejections, its own text, for a per-group /events record."""
 
     def __init__(self, start_s: float, every_s: float = REPORT_EVERY_S):
-        self.every_s = every_s
-        self._last_s = start_s - every_s          # the first rejection is told at once
+        super().__init__(start_s, every_s)
         self._reported: dict[tuple[str, str], int] = {}
-
-    def due(self, now_s: float) -> bool:
-        return now_s - self._last_s >= self.every_s
 
     def _report(self, groups: Mapping[str, Mapping[str, int]], now_s: float
                 ) -> StatusReport | None:
@@ -353,16 +364,3 @@ class StatusReporter:
         line = (f"rejected {sum(new.values())} since the last report ({told}); "
                 f"totals: " + " | ".join(totals))
         return StatusReport(line, parts)
-
-    def poll(self, groups: Mapping[str, Mapping[str, int]], now_s: float
-             ) -> StatusReport | None:
-        """The report to tell now, or None."""
-        if not self.due(now_s):
-            return None
-        return self._report(groups, now_s)
-
-    def flush(self, groups: Mapping[str, Mapping[str, int]], now_s: float
-              ) -> StatusReport | None:
-        """At exit: a last report for anything not told yet, regardless of time."""
-        return self._report(groups, now_s)
-

@@ -32,15 +32,13 @@ import numpy as np
 
 from companion.core import mission
 from companion.core.mission import Waypoint
-from companion.core.config import (STATE_NAMES, ConfigError, config_hash, load_table, read_toml,
-                              spec)
+from companion.core.config import (STATE_NAMES, ConfigError, check_sections, config_hash,
+                                   load_table, read_toml, spec)
 
 from .plant import Truth
 
 SCENARIO_DIR = Path(__file__).resolve().parents[1] / "scenarios"
 MAX_DURATION_S = 3600.0
-_SECTIONS_REQUIRED = ("scenario", "noise", "battery", "waypoint")
-_SECTIONS_OPTIONAL = ("fault", "payload")
 
 
 @dataclass(frozen=True)
@@ -181,13 +179,8 @@ def load_scenario(path_or_number) -> Scenario:
     else:
         path = Path(path_or_number)
     doc = read_toml(path)
-    allowed = _SECTIONS_REQUIRED + _SECTIONS_OPTIONAL
-    unknown = sorted(set(doc) - set(allowed))
-    if unknown:
-        raise ConfigError(f"{path}: unknown section [{unknown[0]}] (allowed: {', '.join(allowed)})")
-    for name in ("scenario", "noise", "battery"):
-        if name not in doc:
-            raise ConfigError(f"{path}: missing section [{name}]")
+    # [[waypoint]] is required too: _array says so in its own words.
+    check_sections(doc, path, ("scenario", "noise", "battery"), ("waypoint", "fault", "payload"))
     header = load_table(ScenarioHeader, doc["scenario"], f"{path}: scenario")
     noise = load_table(NoiseConfig, doc["noise"], f"{path}: noise")
     battery = load_table(BatteryProfile, doc["battery"], f"{path}: battery")

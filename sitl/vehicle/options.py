@@ -12,7 +12,7 @@ from pathlib import Path
 
 from companion.core.config import (DEFAULT_AIRFRAME, AirframeConfig, ConfigError,
                                    load_airframe)
-from companion.link.signing import load_key
+from companion.link.signing import add_key_option, load_key_option
 from sitl.sim.scenario_config import Scenario, load_scenario
 
 PROG = "lpvftc sitl"
@@ -52,9 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="sim seconds (default: the scenario's)")
     ap.add_argument("--wait-companion", type=float, default=30.0,
                     help="lockstep: wall seconds to wait for the companion's HEARTBEAT")
-    ap.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
-                    help="MAVLink 2 signing: 32 raw bytes or 64 hex characters, mode 600; "
-                         "sign everything sent, drop unsigned or badly signed input")
+    add_key_option(ap)
     ap.add_argument("--companion-id", type=int, nargs=2, default=(1, 191),
                     metavar=("SYS", "COMP"),
                     help="MAVLink system and component id of the companion: commands from "
@@ -118,7 +116,7 @@ class Options:
 def parse_options(argv) -> Options:
     """Parse and validate the command line; raises ConfigError with a one-line message."""
     a = build_parser().parse_args(argv)
-    key = load_key(a.signing_key) if a.signing_key is not None else None
+    key = load_key_option(a.signing_key)
     sc = load_scenario(int(a.scenario) if a.scenario.isdigit() else Path(a.scenario))
     af = load_airframe(a.airframe)
     if a.seed < 0:
