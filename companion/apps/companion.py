@@ -28,16 +28,11 @@ Units of the shell: `_setup` (arguments, files, the controller's parameters), `_
 (the link), `_Session.run` (the loop), `_Session._receive` (one message),
 `_Session._sample` (one step's I/O), `_Session.close` (shutdown: status, /stats).
 
-With --signing-key FILE (see `signing`) it signs everything it sends (a random link id
-per process, timestamps from the wall clock) and drops every message from the link that
-is unsigned, wrongly signed, replayed or too far in the future, counting them by kind
-(/stats "signing_rejected"). SETUP_SIGNING is never acted on nor logged (it carries a key).
-
-Rejections: the telemetry assembler's (by kind, bad data included), messages from other
-sources (other system, other component) and signing's (by kind) are told in one stderr
-status line at most every 10 s while there are new ones, and at exit
-(`signing.StatusReporter`), with one /events record per group with new rejections;
-/stats holds them at exit as "rejections" {group: {kind: n}}.
+With --signing-key FILE (see `signing`) it signs everything it sends and drops every
+message from the link that fails the guard, counted by kind (/stats "signing_rejected").
+SETUP_SIGNING is never acted on nor logged (it carries a key). Rejections (the telemetry
+assembler's, other sources', framing's, signing's) are told as the vehicle tells its
+own (`signing.StatusReporter`: stderr, /events, /stats "rejections").
 """
 from __future__ import annotations
 

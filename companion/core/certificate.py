@@ -27,17 +27,8 @@ polytope, its weights and its certificate), never from the solver; section in br
    still ties the stored hash to the stored documents).
 
 `check_document` (checks 1-4) is a pure function of the parsed document; `certify_file`
-is the thin shell that reads the files.
-
-Example, at the companion's start-up (GainFileError is a ConfigError):
-
-    from .certificate import certify_file
-    from .config import ConfigError
-
-    report = certify_file("gains/scenario2.json")   # raises GainFileError if unreadable
-    if not report.ok and not force_gains:
-        raise ConfigError(report.reason)   # "gains/x.json: certificate fails: K = Y X^-1 ..."
-    gains = report.gains                   # the parsed GainSet, no second read needed
+(every check, `lpvftc verify`) and `flight_check` (what stands against flying a file, at
+the companion's and the scenario's start) are the thin shells that read the files.
 """
 from __future__ import annotations
 

@@ -4,59 +4,31 @@ The companion talks to this process as it would to an autopilot: it receives noi
 telemetry and sends per-motor commands. The truth (faults, mass, voltage) stays here.
 
 Where it lives (sitl/vehicle/): this module is the command's entry (`main`); options.py
-the command line (`parse_options` -> `Options`); telemetry.py what is sent (pure
-`telemetry`, `payload_announcements`, `applied_report`, and the sending);
+the command line (`parse_options` -> `Options`); telemetry.py what is sent each step and
+in which order (pure `telemetry`, `payload_announcements`, `applied_report`);
 commands.py command intake and the hold / stabilise / failsafe law (pure
 `parse_command`, `fallback_pwm`); link.py the links and receiving; loop.py the clock,
 the periods and the log (`Vehicle`). The measurement is sitl.sim.sensing.sense, the
-same as the in-process runner's.
+same as the in-process runner's; the frame change is companion.link.frames'.
 
 State: the plant state s (16,) of `sitl.sim.plant` (paper frame, SI units), the held motor
     command (PWM, [0, pwm_max]), the offboard-loss failsafe mode and the counters.
-Inputs (wire): SET_ACTUATOR_CONTROL_TARGET (motors 1..4 as controls[0..3], normalized
-    to [0, 1]: PWM = controls[i] * pwm_max), TIMESYNC requests, HEARTBEAT; on the
-    companion link only from the companion's ids (--companion-id, default 1/191): a
-    command from any other id is refused ("wrong_source") and nothing from another id
-    counts as a sign of life.
-Outputs (wire), each control period k, t_k = k / control_hz s, time_boot_ms =
-    round(1000 t_k), in this order:
-      LOCAL_POSITION_NED (noisy, NED, m and m/s);
-      BATTERY_STATUS and SYS_STATUS at 10 Hz (pack voltage in mV);
-      SYSTEM_TIME and HEARTBEAT at 1 Hz (sim time);
-      NAMED_VALUE_FLOAT "payload_kg" = announced total mass - airframe mass, for every
-        announced payload event in (t_{k-1}, t_k], repeated in the next 4 periods;
-      ACTUATOR_CONTROL_TARGET: the command actually applied to the motors over the
-        period (t_{k-1}, t_k] that just ended (see "Applied command" below);
-      ATTITUDE (noisy, FRD in NED, rad and rad/s) LAST: the end of step k's telemetry.
-    The same telemetry goes to the ground station link (--gcs).
+Inputs (wire): SET_ACTUATOR_CONTROL_TARGET (PWM = controls[i] * pwm_max, motors 1..4),
+    TIMESYNC requests, HEARTBEAT; on the companion link only from the companion's ids
+    (--companion-id, default 1/191): a command from any other id is refused
+    ("wrong_source") and nothing from another id counts as a sign of life.
+Outputs (wire): each control period k, t_k = k / control_hz s, time_boot_ms =
+    round(1000 t_k), the telemetry of telemetry.py on both links, ATTITUDE last; the
+    MCAP log (topics /truth, /measurement, /applied, /events, /stats, log time = sim time).
 Parameters: the scenario (sitl/scenarios/*.toml), the airframe (companion/config/
-    airframe.toml), and the options of `build_parser`.
-
-Frames: the measurement is taken in the paper frame (sitl.sim.sensing.sense) and
-converted once, by companion.link.frames.ned_from_paper_state. Unmeasured states go out as NaN.
+    airframe.toml), and the options of `options.build_parser`.
 
 Clocks: with --lockstep the plant waits for the command answering each step (matched
 by time_usec == 1000 * time_boot_ms of the step) for at most --lockstep-timeout wall
 seconds, then holds the last valid command: same seed and same commands give the same
 truth. Without it the plant advances one control period every 1 / (control_hz * speed)
-wall seconds and a command takes effect at the physics substep it arrives in.
-
-Applied command: what an autopilot's own actuator-output log holds, not ground truth.
-    ACTUATOR_CONTROL_TARGET group_mlx 0, time_usec = 1000 * time_boot_ms of step k,
-    controls[0..3] = motors 1..4 as PWM / pwm_max in [0, 1], controls[4..7] = 0: the
-    companion's command, the command held after a lost or late one, or the failsafe's
-    (zeros once disarmed). When the command changed within the period (without
-    lockstep a command takes effect at the physics substep it arrives in, and the
-    failsafe may end mid-period) it is the time-weighted mean over the period's physics
-    substeps, which is what drives the regression of a first-order model over the
-    period; otherwise it is that command exactly. Step 0 reports the command held
-    before it (the initial hover trim). The MCAP log holds the same as "/applied":
-    {t_s = t_k, u_pwm (4), controls (4, in [0, 1]), source}, source "companion" (a
-    command of the companion took effect in the period), "hold" (the previous command
-    held: none arrived, or before the first), "stabilise" (no command for the hold
-    timeout: the vehicle's own law at its altitude) or "failsafe" (the fallback
-    descending, or disarmed);
-    with several in one period, the last one's.
+wall seconds and a command takes effect at the physics substep it arrives in (then the
+applied command reported is the period's time-weighted mean, `applied_report`).
 
 Link blackout (--link-blackout T0:DURATION, sim seconds, repeatable; fault injection for
 tests): for steps with T0 <= t_k < T0 + DURATION nothing is sent on the companion link
@@ -68,29 +40,17 @@ wall time as in flight and its stale-telemetry timeout (wall time) acts as it wo
 the blackout itself falls on the same steps in every run (sitl.tools.netem's blackouts are
 in wall time since the proxy started, which in lockstep falls on arbitrary sim times).
 
-Offboard-loss failsafe (armed by the first valid command, as PX4 arms its offboard-loss
-check only once offboard has been engaged): the last valid command is held as it was
-for --hold-timeout s (0.1) of sim time; then the vehicle stabilises itself with its own
-fallback law (`fallback_pwm` at the altitude it had: level, brake the horizontal
-velocity, the collective of the last command), since a raw motor command held open
-loop tilts it further every period; with no valid command for --offboard-timeout s
-(0.5) the failsafe proper: the same law descending at 0.3 m/s, then disarm on the
-ground. A valid command while still armed leaves either.
+Offboard-loss failsafe: see commands.py (armed by the first valid command, as PX4 arms
+its offboard-loss check only once offboard has been engaged).
 
-Signing (--signing-key FILE, see companion.link.signing): every packet sent on both links is
-signed (one random link id per process, timestamps from the wall clock); every message
-received on either link that is unsigned, wrongly signed, replayed or too far in the
-future is dropped before it is looked at (it does not count as a sign of life either),
-and counted by kind and link (/stats "signing_rejected", "gcs_signing_rejected"; a
-stderr status line at most every 10 s while there are new rejections). SETUP_SIGNING is
-never acted on nor forwarded, signed or not ("setup_signing_refused").
-
-The shell (sockets, clocks, signals and the MCAP log: topics /truth, /measurement,
-/applied, /events, /stats, log time = sim time) counts rejections (invalid commands by
-reason, bad data per link, signing by kind and link); a stderr status line lists them
-all at most every 10 s while there are new ones, and again at exit
-(`companion.link.signing.StatusReporter`), with one /events record per group with new
-rejections; /stats holds them at exit as "rejections" {group: {kind: n}}.
+Signing (--signing-key FILE, see companion.link.signing): every packet sent on both links
+is signed; every message received on either link that fails the guard is dropped before
+it is looked at (no sign of life either), counted by kind and link (/stats
+"signing_rejected", "gcs_signing_rejected"). SETUP_SIGNING is never acted on nor
+forwarded ("setup_signing_refused"). Every rejection (commands by reason, bad data per
+link, signing by kind and link) is told in one stderr status line at most every 10 s
+while there are new ones, and at exit (`companion.link.signing.StatusReporter`), with
+one /events record per group; /stats holds them as "rejections" {group: {kind: n}}.
 """
 from __future__ import annotations
 

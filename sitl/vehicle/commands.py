@@ -7,7 +7,8 @@ Shell part, `CommandLaw` (a part of sitl.vehicle.loop.Vehicle): a command accept
 the link (`_command`: lockstep matching by time_usec, real-time arrival times), a valid
 command taking effect (`_valid_command`), and the hold -> stabilise -> failsafe ->
 disarm sequence of the offboard-loss failsafe (`_update_failsafe`), which sets the
-command of the period (self.applied) and its source:
+command of the period (self.applied) and its source (logged in /applied; "companion"
+when a command of the companion took effect in the period):
   the last valid command held as it was for --hold-timeout s of sim time ("hold");
   then `fallback_pwm` at the altitude it had ("stabilise");
   with no valid command for --offboard-timeout s: the same law descending at 0.3 m/s,
