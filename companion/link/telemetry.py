@@ -68,6 +68,14 @@ def sample_interval(t_s: float, last_t_s: float) -> float | None:
     return dt
 
 
+def _floats3(a, b, c) -> tuple:
+    """Three wire values as float64 (numpy's conversion); Python floats, what every
+    source gives, as they are, without building an array."""
+    if type(a) is float and type(b) is float and type(c) is float:
+        return a, b, c
+    return tuple(np.array([a, b, c], dtype=float).tolist())
+
+
 @dataclass
 class TelemetryAssembler:
     """Keeps the latest value of each input; `on_message` returns a Measurement when a
@@ -98,19 +106,12 @@ class TelemetryAssembler:
     def on_message(self, mtype: str, m) -> Measurement | None:
         counts = self.counts
         counts[mtype] = counts.get(mtype, 0) + 1
-        # The hot types first. Values are taken as float64 (numpy's conversion; Python
-        # floats, what every source gives, as they are, without building arrays).
+        # The hot types first; values as float64 (_floats3).
         if mtype == "ATTITUDE":
             return self._attitude(m)
         if mtype == "LOCAL_POSITION_NED":
-            x, y, z = m.x, m.y, m.z
-            if type(x) is not float or type(y) is not float or type(z) is not float:
-                x, y, z = np.array([x, y, z], dtype=float).tolist()
-            self.pos_ned = (x, y, z)
-            x, y, z = m.vx, m.vy, m.vz
-            if type(x) is not float or type(y) is not float or type(z) is not float:
-                x, y, z = np.array([x, y, z], dtype=float).tolist()
-            self.vel_ned = (x, y, z)
+            self.pos_ned = _floats3(m.x, m.y, m.z)
+            self.vel_ned = _floats3(m.vx, m.vy, m.vz)
             self.pos_t_s = m.time_boot_ms / 1000.0
         elif mtype == "ACTUATOR_CONTROL_TARGET":
             self._applied(m)
@@ -168,12 +169,8 @@ class TelemetryAssembler:
             vn, ve, vd = self.vel_ned
         else:
             n = e = d = vn = ve = vd = math.nan
-        r, p, y = m.roll, m.pitch, m.yaw
-        if type(r) is not float or type(p) is not float or type(y) is not float:
-            r, p, y = np.array([r, p, y], dtype=float).tolist()
-        wr, wp, wy = m.rollspeed, m.pitchspeed, m.yawspeed
-        if type(wr) is not float or type(wp) is not float or type(wy) is not float:
-            wr, wp, wy = np.array([wr, wp, wy], dtype=float).tolist()
+        r, p, y = _floats3(m.roll, m.pitch, m.yaw)
+        wr, wp, wy = _floats3(m.rollspeed, m.pitchspeed, m.yawspeed)
         # frames.paper_state_from_ned of these values (its float path, bit for bit)
         x = frames.paper_state_from_ned_floats(n, e, d, vn, ve, vd, r, p, y, wr, wp, wy)
         meas = frozen_new(Measurement, {

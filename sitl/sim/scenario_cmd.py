@@ -6,6 +6,7 @@ the manner of the paper's Figs. 4-16 (when matplotlib is installed).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import json
 import multiprocessing
@@ -86,13 +87,8 @@ def _one(job):
     t0 = time.perf_counter()
     if args.transport == "udp":
         from .udp_run import run_udp
-        link = []
-        if args.loss:
-            link += ["--loss", repr(args.loss)]
-        if args.delay_ms:
-            link += ["--delay-ms", repr(args.delay_ms)]
-        if args.jitter_ms:
-            link += ["--jitter-ms", repr(args.jitter_ms)]
+        link = [a for opt, v in (("--loss", args.loss), ("--delay-ms", args.delay_ms),
+                                 ("--jitter-ms", args.jitter_ms)) if v for a in (opt, repr(v))]
         sim_blackouts = []
         for b in args.blackout:
             if args.speed:
@@ -124,12 +120,10 @@ def main(argv: list[str]) -> int:
         if truth:
             raise ConfigError(f"--controller {truth[0]} needs the plant's truth: use "
                               "--transport inproc")
-    if args.blackout:
-        if args.transport != "udp":
-            raise ConfigError("--blackout needs --transport udp")
-        from sitl.vehicle.options import parse_blackout     # ConfigError on a malformed window
+    if args.blackout:       # (sitl.vehicle sets MAVLINK20: imported only when needed)
+        from sitl.vehicle.options import parse_blackout
         for b in args.blackout:
-            parse_blackout(b)
+            parse_blackout(b)                   # ConfigError on a malformed window
     sc, af, ctrl, gains, gains_path = _load(args)   # validate before forking
     try:
         args.out.mkdir(parents=True, exist_ok=True)
@@ -141,15 +135,11 @@ def main(argv: list[str]) -> int:
     print(f"scenario {sc.number}: {sc.title}; controllers {', '.join(names)}; seed {args.seed}",
           file=sys.stderr)
     results = []
+    parallel = args.jobs > 1 and len(jobs) > 1
     try:
-        if args.jobs > 1 and len(jobs) > 1:
-            with multiprocessing.get_context("fork").Pool(min(args.jobs, len(jobs))) as pool:
-                for r in pool.imap(_one, jobs):
-                    print(f"  {r[0]:13s} done in {r[2]:.1f} s", file=sys.stderr)
-                    results.append(r)
-        else:
-            for j in jobs:
-                r = _one(j)
+        with (multiprocessing.get_context("fork").Pool(min(args.jobs, len(jobs))) if parallel
+              else contextlib.nullcontext()) as pool:
+            for r in (pool.imap(_one, jobs) if parallel else map(_one, jobs)):
                 print(f"  {r[0]:13s} done in {r[2]:.1f} s", file=sys.stderr)
                 results.append(r)
     except RuntimeError as exc:            # a udp run's processes failed: say why, once

@@ -154,17 +154,12 @@ def log_from_mcap(sc, controller: str, sitl_log: Path, comp_log: Path,
                 rows.append(np.full(width, default) if width else default)
             else:
                 rows.append(np.array([np.nan if x is None else x for x in v], dtype=float)
-                            if width else (np.nan if v is None else v))
+                            if width else v)
         return np.array(rows, dtype=float)
 
     x_true = col("x_paper", 12)
     ref = col("ref_pos_m", 3)
-    crashed, reason = False, ""
-    for k in range(n):
-        reason = runner.crash_reason(x_true[k], ref[k])
-        if reason:
-            crashed = True
-            break
+    reason = next((r for r in map(runner.crash_reason, x_true, ref) if r), "")
     l_hat = (ecol("l_hat", 4) if controller_spec(controller).estimates_faults
              else np.full((n, 4), np.nan))
     detected = ecol("detected", None, 0.0)
@@ -177,4 +172,4 @@ def log_from_mcap(sc, controller: str, sitl_log: Path, comp_log: Path,
         eff_used=ecol("eff_used", 4), mass_used=ecol("mass_kg", None),
         eff_v=ecol("eff_v", None), detected=detected > 0.5,
         saturated=np.any((pwm <= 1e-12) | (pwm >= pwm_max - 1e-12), axis=1),
-        crashed=crashed, crash_reason=reason, t_detect_s=t_detect)
+        crashed=bool(reason), crash_reason=reason, t_detect_s=t_detect)
