@@ -218,15 +218,11 @@ class _Session:
         return groups
 
     def status(self, final: bool) -> None:
-        now = time.monotonic()
-        rep = (self.reporter.flush(self.rejections(), now) if final
-               else self.reporter.poll(self.rejections(), now))
-        if rep is not None:
-            print(f"lpvftc companion: {rep.line}", file=sys.stderr)
+        def event(group, text):
             if self.log:
-                for group, text in rep.parts.items():
-                    self.log.log("/events", self.t_log,
-                                 {"t_s": self.t_log, "kind": group, "text": text})
+                self.log.log("/events", self.t_log, {"t_s": self.t_log, "kind": group,
+                                                     "text": text})
+        self.reporter.tell(self.rejections, time.monotonic(), final, "lpvftc companion", event)
 
     def start(self) -> None:
         """The first records: /config (what replay needs to rebuild the same
@@ -262,8 +258,7 @@ class _Session:
             return False
         if now >= self.next_status_check:
             self.next_status_check = now + STATUS_CHECK_S
-            if self.reporter.due(now):
-                self.status(final=False)
+            self.status(final=False)
         return True
 
     def run(self) -> None:

@@ -49,6 +49,7 @@ import hmac
 import os
 import secrets
 import stat
+import sys
 import time
 from collections import Counter
 from pathlib import Path
@@ -364,3 +365,16 @@ class StatusReporter(_Throttled):
         line = (f"rejected {sum(new.values())} since the last report ({told}); "
                 f"totals: " + " | ".join(totals))
         return StatusReport(line, parts)
+
+    def tell(self, groups: Callable[[], Mapping[str, Mapping[str, int]]], now_s: float,
+             final: bool, prog: str, event: Callable[[str, str], None]) -> None:
+        """The shells' status line: the report due now (at exit, `final`, whatever is
+        left) printed as "prog: line" on stderr, each group's text handed to
+        event(group, text) for /events. `groups` is called only when a report is due."""
+        if not final and not self.due(now_s):
+            return
+        rep = self._report(groups(), now_s)
+        if rep is not None:
+            print(f"{prog}: {rep.line}", file=sys.stderr, flush=True)
+            for group, text in rep.parts.items():
+                event(group, text)

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import select
 import socket
-import sys
 import time
 
 from pymavlink import mavutil
@@ -147,13 +146,5 @@ class LinkIO:
         return groups
 
     def _report_status(self, final: bool) -> None:
-        now = time.monotonic()
-        if not final and not self.reporter.due(now):
-            return
-        groups = self.rejections()
-        rep = self.reporter.flush(groups, now) if final else self.reporter.poll(groups, now)
-        if rep is not None:
-            print(f"{PROG}: {rep.line}", file=sys.stderr, flush=True)
-            for group, text in rep.parts.items():
-                self._event(self.t, group, text)
-
+        self.reporter.tell(self.rejections, time.monotonic(), final, PROG,
+                           lambda group, text: self._event(self.t, group, text))
