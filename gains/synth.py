@@ -552,10 +552,6 @@ def _self_check(doc: dict, source: str) -> None:
 # --------------------------------------------------------------------------- writing
 
 
-def _is_number(x) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool)
-
-
 def _encode(obj, indent: int) -> str:
     """JSON with one matrix row per line (numbers as repr, so they round-trip exactly)."""
     pad, inner = " " * indent, " " * (indent + 2)
@@ -565,8 +561,7 @@ def _encode(obj, indent: int) -> str:
         items = [f"{inner}{json.dumps(str(k))}: {_encode(v, indent + 2)}" for k, v in obj.items()]
         return "{\n" + ",\n".join(items) + "\n" + pad + "}"
     if isinstance(obj, (list, tuple)):
-        if all(_is_number(x) or isinstance(x, str) or x is None or isinstance(x, bool)
-               for x in obj):
+        if all(x is None or isinstance(x, (int, float, str)) for x in obj):   # bool is int
             return "[" + ", ".join(_encode(x, 0) for x in obj) + "]"
         return "[\n" + ",\n".join(inner + _encode(x, indent + 2) for x in obj) + "\n" + pad + "]"
     if isinstance(obj, float) and not math.isfinite(obj):

@@ -285,9 +285,8 @@ def _controller_rows(rows: list, doc: dict, gs: GainSet, name: str, af) -> None:
     gamma, margin = float(doc["gamma"]), float(doc["margin"])
     nv = len(gs.vertices)
     verts = doc["vertices"]
-    X = [as_array(verts[i]["X"], (16, 16), path, f"vertices[{i}].X") for i in range(nv)]
-    Y = [as_array(verts[i]["Y"], (4, 16), path, f"vertices[{i}].Y") for i in range(nv)]
-    W = [as_array(verts[i]["W"], (16, 16), path, f"vertices[{i}].W") for i in range(nv)]
+    X, Y, W = ([as_array(verts[i][k], shape, path, f"vertices[{i}].{k}") for i in range(nv)]
+               for k, shape in (("X", (16, 16)), ("Y", (4, 16)), ("W", (16, 16))))
     plants = [model.augmented(af, v.mass_kg, v.eff, scaled=True) for v in gs.vertices]
     worst_lmi = controller_lmi_worst(plants, X, Y, q, r, gamma, margin)
     rows.append(Row(name, "controller LMIs (43)-(44)", worst_lmi <= LMI_TOL,

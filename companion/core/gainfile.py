@@ -65,29 +65,25 @@ def read_gain_document(path) -> dict:
     """Read and JSON-parse a gain file and check its format tag (no other validation)."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        doc = json.loads(path.read_text(encoding="utf-8"), parse_constant=_reject_constant)
     except FileNotFoundError:
         raise GainFileError(f"{path}: no such file") from None
     except IsADirectoryError:
         raise GainFileError(f"{path}: is a directory, expected a gain file") from None
     except PermissionError:
         raise GainFileError(f"{path}: permission denied") from None
-    except UnicodeDecodeError:
+    except UnicodeDecodeError:          # (a ValueError: before it)
         raise GainFileError(f"{path}: not a UTF-8 text file") from None
     except MemoryError:
         raise GainFileError(f"{path}: too large to read") from None
     except OSError as exc:
         raise GainFileError(f"{path}: cannot read ({exc.strerror})") from None
-    try:
-        doc = json.loads(text, parse_constant=_reject_constant)
-    except json.JSONDecodeError as exc:
+    except json.JSONDecodeError as exc:     # (a ValueError: before it)
         raise GainFileError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno} "
                             f"column {exc.colno})") from None
     except RecursionError:
         raise GainFileError(f"{path}: not valid JSON (nested too deeply)") from None
-    except MemoryError:
-        raise GainFileError(f"{path}: too large to read") from None
-    except ValueError as exc:
+    except ValueError as exc:           # a non-finite constant (_reject_constant)
         raise GainFileError(f"{path}: {exc}") from None
     if not isinstance(doc, dict):
         raise GainFileError(f"{path}: expected a JSON object at top level, "

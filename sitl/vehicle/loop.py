@@ -92,8 +92,7 @@ class Vehicle(TelemetrySender, LinkIO, CommandLaw):
             except ValueError as exc:
                 raise ConfigError(f"{self.sc.source}: cannot start hovering: {exc}") from None
         self.applied = self.cmd.copy()
-        self.applied_source = "hold"              # of self.applied: companion, hold,
-                                                  # stabilise or failsafe
+        self.applied_source = "hold"              # or companion, stabilise, failsafe
         self.segments: list = []                  # this period: (substeps, pwm, source)
         self.blacked = False                      # the companion link is dead this step
         self.blackout_wall0 = 0.0                 # lockstep: wall time and step at the
