@@ -19,7 +19,7 @@ import numpy as np
 from pymavlink import mavutil
 
 from companion.link.battery import wire_battery
-from companion.link.frames import ned_from_paper_state
+from companion.link.frames import ned_from_paper_state_floats
 from sitl.sim.scenario_config import Scenario, announcements
 
 BATTERY_HZ = 10                   # BATTERY_STATUS and SYS_STATUS rate, sim time
@@ -87,14 +87,13 @@ def telemetry(y_paper, voltage_v: float, k: int, sc: Scenario,
               airframe_mass_kg: float) -> Telemetry:
     """Wire values of step k from the noisy paper-frame measurement y_paper (12,) and
     the noisy pack voltage (V). Pure."""
-    pos, vel, att, rates = ned_from_paper_state(np.asarray(y_paper, dtype=float))
+    # frames.ned_from_paper_state as Python floats (the same bits, tests/test_frames.py)
+    pos, vel, att, rates = ned_from_paper_state_floats(np.asarray(y_paper, dtype=float).tolist())
     hz = sc.control_hz
     v_mv, cells = wire_battery(voltage_v)
     return Telemetry(
         time_boot_ms=time_boot_ms(step_time_s(k, hz)),
-        pos_ned_m=tuple(float(v) for v in pos), vel_ned_m_s=tuple(float(v) for v in vel),
-        att_frd_rad=tuple(float(v) for v in att),
-        rates_frd_rad_s=tuple(float(v) for v in rates),
+        pos_ned_m=pos, vel_ned_m_s=vel, att_frd_rad=att, rates_frd_rad_s=rates,
         voltage_mv=v_mv, cells_mv=cells,
         battery_due=due(k, hz, BATTERY_HZ), slow_due=due(k, hz, SLOW_HZ),
         payloads=payload_announcements(sc, k, airframe_mass_kg))
