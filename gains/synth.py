@@ -583,8 +583,7 @@ def write_gain_file(path, doc: dict) -> None:
     except ValueError:
         pass
     doc["config"] = cfg
-    text = _encode(doc, 0) + "\n"
-    path.write_text(text, encoding="utf-8")
+    path.write_text(_encode(doc, 0) + "\n", encoding="utf-8")
 
 
 # --------------------------------------------------------------------------- CLI

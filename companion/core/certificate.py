@@ -266,14 +266,12 @@ def _consistency_rows(rows: list, doc: dict, gs: GainSet, name: str, af, bat) ->
 
 def _stability_rows(rows: list, gs: GainSet, name: str, af, bat) -> None:
     """2. The closed loop is Hurwitz at the vertices and on the grid."""
-    vpts = [(v.mass_kg, v.eff) for v in gs.vertices]
-    worst_v = closed_loop_worst(af, gs.variables, bat, gs.K, vpts)
-    rows.append(Row(name, "Hurwitz at vertices", worst_v < 0, f"max Re {_fmt(worst_v)}",
-                    "stability"))
-    gpts = grid_points(gs.variables, bat, gs.nominal_mass_kg)
-    worst_g = closed_loop_worst(af, gs.variables, bat, gs.K, gpts)
-    rows.append(Row(name, f"Hurwitz on grid {GRID_POINTS}^{len(gs.variables)}", worst_g < 0,
-                    f"max Re {_fmt(worst_g)}", "stability"))
+    for check, points in (
+            ("Hurwitz at vertices", [(v.mass_kg, v.eff) for v in gs.vertices]),
+            (f"Hurwitz on grid {GRID_POINTS}^{len(gs.variables)}",
+             grid_points(gs.variables, bat, gs.nominal_mass_kg))):
+        worst = closed_loop_worst(af, gs.variables, bat, gs.K, points)
+        rows.append(Row(name, check, worst < 0, f"max Re {_fmt(worst)}", "stability"))
 
 
 def _controller_rows(rows: list, doc: dict, gs: GainSet, name: str, af) -> None:

@@ -168,6 +168,14 @@ class Vehicle(TelemetrySender, LinkIO, CommandLaw):
         if self.applied_source == "companion":
             self.applied_source = "hold"
 
+    def _poll_until(self, deadline: float, done=lambda: False) -> None:
+        """Serve the links until the wall-clock deadline, done() or a signal."""
+        while not done() and not self.stop.flag:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0.0:
+                return
+            self.poll(min(remaining, POLL_MAX_S))
+
     def _period_blackout_lockstep(self) -> None:
         """Lockstep, companion link dead: one period of wall time per step (no command
         can come), serving the GCS link meanwhile."""
@@ -175,12 +183,7 @@ class Vehicle(TelemetrySender, LinkIO, CommandLaw):
             self.blackout_wall0 = time.monotonic()
             self.blackout_start_k = self.k
         self.blackout_last_k = self.k
-        deadline = self.blackout_wall0 + (self.k - self.blackout_start_k + 1) * self.dt
-        while not self.stop.flag:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0.0:
-                break
-            self.poll(min(remaining, POLL_MAX_S))
+        self._poll_until(self.blackout_wall0 + (self.k - self.blackout_start_k + 1) * self.dt)
         self._update_failsafe(self.t)
         self._integrate(self.n_sub)
 
@@ -192,12 +195,8 @@ class Vehicle(TelemetrySender, LinkIO, CommandLaw):
         self.step_cmd = None
         now = time.monotonic()
         lost = now - self.last_companion_rx > COMPANION_LOST_WALL_S
-        end = now + (0.0 if lost else self.opt.lockstep_timeout_s)
-        while self.step_cmd is None and not self.stop.flag:
-            remaining = end - time.monotonic()
-            if remaining <= 0.0:
-                break
-            self.poll(min(remaining, POLL_MAX_S))
+        self._poll_until(now + (0.0 if lost else self.opt.lockstep_timeout_s),
+                         lambda: self.step_cmd is not None)
         if lost:
             self.poll(0.0)
         self.expect_usec = None
