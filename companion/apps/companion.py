@@ -28,16 +28,11 @@ Units of the shell: `_setup` (arguments, files, the controller's parameters), `_
 (the link), `_Session.run` (the loop), `_Session._receive` (one message),
 `_Session._sample` (one step's I/O), `_Session.close` (shutdown: status, /stats).
 
-With --signing-key FILE (see `signing`) it signs everything it sends (a random link id
-per process, timestamps from the wall clock) and drops every message from the link that
-is unsigned, wrongly signed, replayed or too far in the future, counting them by kind
-(/stats "signing_rejected"). SETUP_SIGNING is never acted on nor logged (it carries a key).
-
-Rejections: the telemetry assembler's (by kind, bad data included), messages from other
-sources (other system, other component) and signing's (by kind) are told in one stderr
-status line at most every 10 s while there are new ones, and at exit
-(`signing.StatusReporter`), with one /events record per group with new rejections;
-/stats holds them at exit as "rejections" {group: {kind: n}}.
+With --signing-key FILE (see `signing`) it signs everything it sends and drops every
+message from the link that fails the guard, counted by kind (/stats "signing_rejected").
+SETUP_SIGNING is never acted on nor logged (it carries a key). Rejections (the telemetry
+assembler's, other sources', framing's, signing's) are told as the vehicle tells its
+own (`signing.StatusReporter`: stderr, /events, /stats "rejections").
 """
 from __future__ import annotations
 
@@ -62,8 +57,8 @@ from companion.link.telemetry import TelemetryAssembler, command_controls, sampl
 from companion.logs.mcaplog import McapLog
 from companion.core.mission import load_mission, reference_at, rejoin_duration, rejoin_setpoint
 from companion.core.model import IPSI
-from companion.link.signing import (SETUP_SIGNING_ID, StatusReporter, guard_connection, load_key,
-                      new_link_id, summary)
+from companion.link.signing import (SETUP_SIGNING_ID, StatusReporter, add_key_option,
+                                    guard_connection, load_key_option, new_link_id, summary)
 from companion.link.framing import align_datagrams
 
 COMPONENT_ID = 191          # MAV_COMP_ID_ONBOARD_COMPUTER
@@ -97,9 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="exit when the vehicle says 'scenario complete' (SITL runs)")
     ap.add_argument("--max-runtime", type=float, default=0.0,
                     help="exit after this many wall seconds (0: run until stopped)")
-    ap.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
-                    help="MAVLink 2 signing: 32 raw bytes or 64 hex characters, mode 600; "
-                         "sign everything sent, drop unsigned or badly signed input")
+    add_key_option(ap)
     ap.add_argument("--force-gains", action="store_true",
                     help="fly a gain file whose certificate fails (see lpvftc verify) or "
                          "that was designed for another airframe; a warning is logged")
@@ -139,13 +132,10 @@ class _Setup:
                               "process only (lpvftc scenario --transport inproc)")
         if not (0.0 <= args.payload_kg < 100.0):
             raise ConfigError(f"--payload-kg {args.payload_kg} is out of range [0, 100) kg")
-        self.key = load_key(args.signing_key) if args.signing_key is not None else None
+        self.key = load_key_option(args.signing_key)
         self.af = load_airframe(args.airframe)
         ctrl = load_controller(args.config)
-        self.gains, self.problems = flight_check(args.gains, self.af)
-        if self.problems and not args.force_gains:
-            raise ConfigError(f"{args.gains}: refused: {'; '.join(self.problems)} "
-                              f"(--force-gains flies it anyway)")
+        self.gains, self.problems = flight_check(args.gains, self.af, args.force_gains)
         self.mission = load_mission(args.mission)
         self.dt_nom = 1.0 / args.control_hz
         self.params = make_params(args.controller, self.af, ctrl, self.gains, self.dt_nom,
@@ -228,15 +218,11 @@ class _Session:
         return groups
 
     def status(self, final: bool) -> None:
-        now = time.monotonic()
-        rep = (self.reporter.flush(self.rejections(), now) if final
-               else self.reporter.poll(self.rejections(), now))
-        if rep is not None:
-            print(f"lpvftc companion: {rep.line}", file=sys.stderr)
+        def event(group, text):
             if self.log:
-                for group, text in rep.parts.items():
-                    self.log.log("/events", self.t_log,
-                                 {"t_s": self.t_log, "kind": group, "text": text})
+                self.log.log("/events", self.t_log, {"t_s": self.t_log, "kind": group,
+                                                     "text": text})
+        self.reporter.tell(self.rejections, time.monotonic(), final, "lpvftc companion", event)
 
     def start(self) -> None:
         """The first records: /config (what replay needs to rebuild the same
@@ -272,8 +258,7 @@ class _Session:
             return False
         if now >= self.next_status_check:
             self.next_status_check = now + STATUS_CHECK_S
-            if self.reporter.due(now):
-                self.status(final=False)
+            self.status(final=False)
         return True
 
     def run(self) -> None:

@@ -27,17 +27,8 @@ polytope, its weights and its certificate), never from the solver; section in br
    still ties the stored hash to the stored documents).
 
 `check_document` (checks 1-4) is a pure function of the parsed document; `certify_file`
-is the thin shell that reads the files.
-
-Example, at the companion's start-up (GainFileError is a ConfigError):
-
-    from .certificate import certify_file
-    from .config import ConfigError
-
-    report = certify_file("gains/scenario2.json")   # raises GainFileError if unreadable
-    if not report.ok and not force_gains:
-        raise ConfigError(report.reason)   # "gains/x.json: certificate fails: K = Y X^-1 ..."
-    gains = report.gains                   # the parsed GainSet, no second read needed
+(every check, `lpvftc verify`) and `flight_check` (what stands against flying a file, at
+the companion's and the scenario's start) are the thin shells that read the files.
 """
 from __future__ import annotations
 
@@ -144,17 +135,22 @@ def closed_loop_worst(af: Airframe, variables, battery: BatteryMap, K: np.ndarra
     return float(np.linalg.eigvals(Acl).real.max())
 
 
-def xi_matrix(A, B, G, X, Y, q_diag, r_diag, gamma) -> np.ndarray:
-    """Xi of (43) for plant vertex (A, B, G) and gain vertex (X, Y), as printed (defect 9)."""
+def xi_blocks(A, B, G, X, Y, Qh, Rh, gamma, bmat=np.block):
+    """Xi of (43) for plant vertex (A, B, G) and gain vertex (X, Y), as printed (defect 9),
+    with Q^1/2 = Qh and R^1/2 = Rh; `bmat` joins the blocks (np.block here, cvxpy's bmat
+    for the synthesis's variables in gains/synth.py)."""
     n, m, w = A.shape[0], B.shape[1], G.shape[1]
-    Rh = np.diag(np.sqrt(r_diag))
-    Qh = np.diag(np.sqrt(q_diag))
     AXBY = A @ X + B @ Y
     Z = np.zeros
-    return np.block([[AXBY + AXBY.T, G, Y.T @ Rh, X @ Qh],
-                     [G.T, -gamma * np.eye(w), Z((w, m)), Z((w, n))],
-                     [Rh @ Y, Z((m, w)), -np.eye(m), Z((m, n))],
-                     [Qh @ X, Z((n, w)), Z((n, m)), -np.eye(n)]])
+    return bmat([[AXBY + AXBY.T, G, Y.T @ Rh, X @ Qh],
+                 [G.T, -gamma * np.eye(w), Z((w, m)), Z((w, n))],
+                 [Rh @ Y, Z((m, w)), -np.eye(m), Z((m, n))],
+                 [Qh @ X, Z((n, w)), Z((n, m)), -np.eye(n)]])
+
+
+def xi_matrix(A, B, G, X, Y, q_diag, r_diag, gamma) -> np.ndarray:
+    """Xi of (43) with the diagonal weights Q, R of a gain file."""
+    return xi_blocks(A, B, G, X, Y, np.diag(np.sqrt(q_diag)), np.diag(np.sqrt(r_diag)), gamma)
 
 
 def lmi_excess(M: np.ndarray, bound: float) -> float:
@@ -270,14 +266,12 @@ def _consistency_rows(rows: list, doc: dict, gs: GainSet, name: str, af, bat) ->
 
 def _stability_rows(rows: list, gs: GainSet, name: str, af, bat) -> None:
     """2. The closed loop is Hurwitz at the vertices and on the grid."""
-    vpts = [(v.mass_kg, v.eff) for v in gs.vertices]
-    worst_v = closed_loop_worst(af, gs.variables, bat, gs.K, vpts)
-    rows.append(Row(name, "Hurwitz at vertices", worst_v < 0, f"max Re {_fmt(worst_v)}",
-                    "stability"))
-    gpts = grid_points(gs.variables, bat, gs.nominal_mass_kg)
-    worst_g = closed_loop_worst(af, gs.variables, bat, gs.K, gpts)
-    rows.append(Row(name, f"Hurwitz on grid {GRID_POINTS}^{len(gs.variables)}", worst_g < 0,
-                    f"max Re {_fmt(worst_g)}", "stability"))
+    for check, points in (
+            ("Hurwitz at vertices", [(v.mass_kg, v.eff) for v in gs.vertices]),
+            (f"Hurwitz on grid {GRID_POINTS}^{len(gs.variables)}",
+             grid_points(gs.variables, bat, gs.nominal_mass_kg))):
+        worst = closed_loop_worst(af, gs.variables, bat, gs.K, points)
+        rows.append(Row(name, check, worst < 0, f"max Re {_fmt(worst)}", "stability"))
 
 
 def _controller_rows(rows: list, doc: dict, gs: GainSet, name: str, af) -> None:
@@ -289,9 +283,8 @@ def _controller_rows(rows: list, doc: dict, gs: GainSet, name: str, af) -> None:
     gamma, margin = float(doc["gamma"]), float(doc["margin"])
     nv = len(gs.vertices)
     verts = doc["vertices"]
-    X = [as_array(verts[i]["X"], (16, 16), path, f"vertices[{i}].X") for i in range(nv)]
-    Y = [as_array(verts[i]["Y"], (4, 16), path, f"vertices[{i}].Y") for i in range(nv)]
-    W = [as_array(verts[i]["W"], (16, 16), path, f"vertices[{i}].W") for i in range(nv)]
+    X, Y, W = ([as_array(verts[i][k], shape, path, f"vertices[{i}].{k}") for i in range(nv)]
+               for k, shape in (("X", (16, 16)), ("Y", (4, 16)), ("W", (16, 16))))
     plants = [model.augmented(af, v.mass_kg, v.eff, scaled=True) for v in gs.vertices]
     worst_lmi = controller_lmi_worst(plants, X, Y, q, r, gamma, margin)
     rows.append(Row(name, "controller LMIs (43)-(44)", worst_lmi <= LMI_TOL,
@@ -393,13 +386,13 @@ def certify_file(path, *, check_design: bool = True) -> Report:
     return Report(path=name, rows=rows, gains=gs)
 
 
-def flight_check(path, af):
+def flight_check(path, af, force: bool = False):
     """(GainSet, problems): the gain file parsed, and what stands against flying it with
     the airframe `af` (an AirframeConfig): every failed check of its certificate (checks
     1-4; the design-file hash is left out, as design files are not deployed) and an
-    airframe other than the one flown. Raises GainFileError when the file is unreadable.
-    `lpvftc companion` and `lpvftc scenario` refuse a file with problems unless
-    --force-gains."""
+    airframe other than the one flown. Raises GainFileError when the file is unreadable,
+    and ConfigError when it has problems unless `force` (`lpvftc companion` and `lpvftc
+    scenario` --force-gains)."""
     path = Path(path)
     doc = read_gain_document(path)
     gains = parse_document(doc, path)
@@ -407,4 +400,7 @@ def flight_check(path, af):
                 if not r.ok]
     if airframe_from_doc(doc, path) != (af.airframe, af.battery):
         problems.append(f"designed for another airframe than {af.source}")
+    if problems and not force:
+        raise ConfigError(f"{path}: refused: {'; '.join(problems)} "
+                          f"(--force-gains flies it anyway)")
     return gains, problems

@@ -13,9 +13,7 @@ from __future__ import annotations
 
 import select
 import socket
-import sys
 import time
-from collections import Counter
 
 from pymavlink import mavutil
 
@@ -134,15 +132,6 @@ class LinkIO:
         else:
             self.ignored[kind] += 1
 
-    def signing_rejected(self) -> dict:
-        """Rejections by kind: the companion link's as they are, the GCS link's as
-        'gcs <kind>'."""
-        out: Counter = Counter()
-        for name, guard in self.guards.items():
-            for kind, n in guard.counts.items():
-                out[kind if name == "companion" else f"{name} {kind}"] += n
-        return out
-
     def rejections(self) -> dict:
         """Every rejection count by group and kind: {group: {kind: n}}."""
         groups = {"commands": dict(self.rejected),
@@ -157,13 +146,5 @@ class LinkIO:
         return groups
 
     def _report_status(self, final: bool) -> None:
-        now = time.monotonic()
-        if not final and not self.reporter.due(now):
-            return
-        groups = self.rejections()
-        rep = self.reporter.flush(groups, now) if final else self.reporter.poll(groups, now)
-        if rep is not None:
-            print(f"{PROG}: {rep.line}", file=sys.stderr, flush=True)
-            for group, text in rep.parts.items():
-                self._event(self.t, group, text)
-
+        self.reporter.tell(self.rejections, time.monotonic(), final, PROG,
+                           lambda group, text: self._event(self.t, group, text))
