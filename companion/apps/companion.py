@@ -136,7 +136,7 @@ class _Setup:
         self.af = load_airframe(args.airframe)
         ctrl = load_controller(args.config)
         self.gains, self.problems = flight_check(args.gains, self.af, args.force_gains)
-        self.mission = load_mission(args.mission)
+        self.mission = load_mission(args.mission, self.af.limits)
         self.dt_nom = 1.0 / args.control_hz
         self.params = make_params(args.controller, self.af, ctrl, self.gains, self.dt_nom,
                                   self.af.airframe.mass_kg + args.payload_kg)

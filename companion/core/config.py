@@ -206,16 +206,38 @@ class AirframeConfig:
     battery: BatteryMap
     source: str
     doc: dict
+    limits: "FlightLimits" = None        # the [limits] table, or DEFAULT_FLIGHT_LIMITS
+
+    def __post_init__(self):
+        if self.limits is None:
+            object.__setattr__(self, "limits", DEFAULT_FLIGHT_LIMITS)
+
+
+@dataclass(frozen=True)
+class FlightLimits:
+    """The optional [limits] table of an airframe file: what a mission may ask of the
+    vehicle (companion.core.mission.check_feasible)."""
+    max_speed_m_s: float = spec("m/s", 0.01, 100.0, doc="reference speed of a segment")
+    max_accel_m_s2: float = spec("m/s^2", 0.01, 100.0,
+                                 doc="reference speed change at a waypoint over half "
+                                     "the shorter segment beside it")
+
+
+# About half of what the paper's airframe can do: its thrust lifts 1.75x its own weight
+# (a lateral acceleration of up to about 14 m/s^2, 7 m/s^2 upward).
+DEFAULT_FLIGHT_LIMITS = FlightLimits(max_speed_m_s=5.0, max_accel_m_s2=3.0)
 
 
 def load_airframe(path: Path = DEFAULT_AIRFRAME) -> AirframeConfig:
     path = Path(path)
     doc = read_toml(path)
-    check_sections(doc, path, ("airframe", "battery"))
+    check_sections(doc, path, ("airframe", "battery"), ("limits",))
+    limits = (load_table(FlightLimits, doc["limits"], f"{path}: limits") if "limits" in doc
+              else DEFAULT_FLIGHT_LIMITS)
     return AirframeConfig(
         airframe=load_table(Airframe, doc["airframe"], f"{path}: airframe"),
         battery=load_table(BatteryMap, doc["battery"], f"{path}: battery"),
-        source=str(path), doc=doc)
+        source=str(path), doc=doc, limits=limits)
 
 
 # --------------------------------------------------------------------------- controller
