@@ -529,8 +529,9 @@ def _schedule(s: ControllerState, e: Estimate, p: ControllerParams):
     d = p.derived
     mu_list, outside = _weights_fast(d, e.eff_sched, e.mass_kg)
     mu = np.array(mu_list)
-    K = (mu @ d.K_rows).reshape(d.K_shape)                # scheduling.interpolate
-    G_sched = (p.km_mix_v * (mu @ p.vertex_eff)) @ K      # Km pwm_max Mix diag(l) K
+    # ndarray.dot rather than @: the same BLAS products, at half the call overhead
+    K = mu.dot(d.K_rows).reshape(d.K_shape)               # scheduling.interpolate
+    G_sched = (p.km_mix_v * mu.dot(p.vertex_eff)).dot(K)  # Km pwm_max Mix diag(l) K
     if not e.detected:
         return mu, outside, K, G_sched, 1.0, s.D0
     D0 = s.D0
@@ -594,7 +595,7 @@ def _command(s: ControllerState, e: Estimate, meas: Measurement, sp: Setpoint,
     eps_list = eps.tolist()
     x_a = np.array(eps_list + x_err)
     trim_mass = mass_used if cfg.switching.trim_feedforward else p.gains.nominal_mass_kg
-    w = G @ x_a
+    w = G.dot(x_a)
     w[0] += trim_mass * a.gravity_m_s2
     u, saturated = allocation.allocate_pwm(p.km_mix, eff_used, w, pwm_max, p.alloc_weight)
     vc_ratio = s.vc_ratio
@@ -608,8 +609,9 @@ def _command(s: ControllerState, e: Estimate, meas: Measurement, sp: Setpoint,
 
     # Integral states: eps_dot = y_ref - S_r C x, frozen while saturated (anti-windup).
     if not (cfg.switching.antiwindup and saturated):
-        e_int = (p0 - xh[0], p1 - xh[2], p2 - xh[4], wrap_pi(yaw - xh[IPSI]))  # model.TRACKED
-        eps = np.array([ei + dt_s * de for ei, de in zip(eps_list, e_int)])
+        e0, e1, e2, e3 = eps_list                     # e_int: model.TRACKED
+        eps = np.array((e0 + dt_s * (p0 - xh[0]), e1 + dt_s * (p1 - xh[2]),
+                        e2 + dt_s * (p2 - xh[4]), e3 + dt_s * wrap_pi(yaw - xh[IPSI])))
 
     out = frozen_new(StepOutput, {
         "u_pwm": u, "x_hat": x_hat, "voltage_v": v_filt, "eff_v": e.eff_v,

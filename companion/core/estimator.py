@@ -425,7 +425,7 @@ def _observer_fast(p: EstimatorParams, s: EstimatorState, y: np.ndarray, y_compl
         if y_complete:
             # as the one product x_obs + dt [A, -Ko, S] [x_obs; e_x; B l + k], at the
             # nominal period [I + dt A, -dt Ko, dt S] [x_obs; e_x; B l + k]
-            z = np.concatenate((x_obs0, innov, (bk0, bk1, bk2, bk3)))
+            z = np.concatenate((x_obs0, innov, np.array((bk0, bk1, bk2, bk3))))
             x_obs = p.obs_step.dot(z) if dt_s is None else x_obs0 + dt * p.obs_rate.dot(z)
         else:
             # in the equation's order, so that an infinite measurement (the largest float

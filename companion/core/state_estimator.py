@@ -176,8 +176,9 @@ def step_steady(p: KFParams, x: np.ndarray, bu_dyn, y: np.ndarray) -> np.ndarray
         x- = F x + Gd B u + Gd G g,   x+ = x- + K_ss (y - x-),
     written as the one product it is, with L = I - K_ss:
         x+ = L F x + L Gd[:, DYNAMIC_ROWS] bu_dyn + K_ss y + L Gd G g
-    (the same sums in another order: the rounding differs in the last bits)."""
-    return p.steady_W.dot(np.concatenate((x, bu_dyn, y))) + p.steady_c
+    (the same sums in another order: the rounding differs in the last bits). bu_dyn
+    is made an array first: np.concatenate converts a tuple at twice the cost."""
+    return p.steady_W.dot(np.concatenate((x, np.array(bu_dyn), y))) + p.steady_c
 
 
 def step(p: KFParams, x: np.ndarray, P: np.ndarray, B: np.ndarray, u_pwm: np.ndarray,
