@@ -211,7 +211,7 @@ def make_params(kind: str | ControllerSpec, af: AirframeConfig, cfg: ControllerC
         announced_mass_kg=announced_mass_kg,
         kf=kf,
         est=estimator.make_params(a, cfg.estimator, dt_s, announced_mass_kg, A, Ko_full, P_obs),
-        km_mix=a.km_n * mixer(a), km_mix_v=km_mix_v, vertex_eff=vertex_eff,
+        km_mix=km_mix, km_mix_v=km_mix_v, vertex_eff=vertex_eff,
         K_b=K_b, G_b=(km_mix_v * l_b[None, :]) @ K_b,
         eff_range=(eff_lo, 1.0), mass_range=(min(masses + [a.mass_kg]), max(masses) * 1.5),
         alloc_weight=np.asarray(cfg.allocation.wrench_weight, dtype=float), derived=derived)

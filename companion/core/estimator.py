@@ -270,8 +270,9 @@ def update_fast(p: EstimatorParams, s: EstimatorState, x_hat: np.ndarray, y: np.
     q, f, kn, k_f, x_f, yr = _regression_fast(p, s, x_hat, x_prev, u_mean_pwm, eff_v, mass_kg,
                                              alpha, dt)
     w, m, nv = _moments_fast(p, s, f, yr, use_vertical, beta)
-    x_obs, innov = _observer_fast(p, s, y, y_complete, q, kn, dt, dt_s)
-    (l0, l1, l2, l3), nrm = _adaptive_law_fast(p, s, m, nv, q, w, innov, dt, sliding)
+    l_prev = s.l_hat.tolist()
+    x_obs, innov = _observer_fast(p, s, y, y_complete, q, kn, l_prev, dt, dt_s)
+    (l0, l1, l2, l3), nrm = _adaptive_law_fast(p, m, nv, q, w, innov, l_prev, dt, sliding)
     f00, f01, f02, f03 = f[:4]
     m00, m01, m02, m03, m11, m12, m13, m22, m23, m33 = m
     n0, n1, n2, n3 = nv
@@ -400,13 +401,13 @@ def _moments_fast(p: EstimatorParams, s: EstimatorState, f: tuple, yr: tuple,
 
 
 def _observer_fast(p: EstimatorParams, s: EstimatorState, y: np.ndarray, y_complete: bool,
-                   q: tuple, kn: tuple, dt: float, dt_s: float | None):
-    """(x_obs+, e_x) of `update_fast`: the observer (16)-(17)."""
+                   q: tuple, kn: tuple, l_prev: list, dt: float, dt_s: float | None):
+    """(x_obs+, e_x) of `update_fast`: the observer (16)-(17), l_prev = s.l_hat."""
     q00, q01, q02, q03, q10, q11, q12, q13, q20, q21, q22, q23, q30, q31, q32, q33 = q
     kn0, kn1, kn2, kn3 = kn
     # Observer (16)-(17), Euler step; e_x on the measured components only.
     x_obs0 = s.x_obs
-    l0, l1, l2, l3 = s.l_hat.tolist()
+    l0, l1, l2, l3 = l_prev
     if y_complete:
         innov = x_obs0 - y
     else:
@@ -443,16 +444,16 @@ def _observer_fast(p: EstimatorParams, s: EstimatorState, y: np.ndarray, y_compl
     return x_obs, innov
 
 
-def _adaptive_law_fast(p: EstimatorParams, s: EstimatorState, m: tuple, nv: tuple, q: tuple,
-                       w: tuple, innov: np.ndarray, dt: float, sliding: bool):
-    """((l0, l1, l2, l3), ||M l - N||) of `update_fast`: the adaptive law (28)-(29) and
-    the projection onto [eff_min, 1]."""
+def _adaptive_law_fast(p: EstimatorParams, m: tuple, nv: tuple, q: tuple, w: tuple,
+                       innov: np.ndarray, l_prev: list, dt: float, sliding: bool):
+    """((l0, l1, l2, l3), ||M l - N||) of `update_fast`: the adaptive law (28)-(29) from
+    l_prev = s.l_hat and the projection onto [eff_min, 1]."""
     t = p.tuning
     m00, m01, m02, m03, m11, m12, m13, m22, m23, m33 = m
     n0, n1, n2, n3 = nv
     q00, q01, q02, q03, q10, q11, q12, q13, q20, q21, q22, q23, q30, q31, q32, q33 = q
     w0, w1, w2, w3 = w
-    l0, l1, l2, l3 = s.l_hat.tolist()
+    l0, l1, l2, l3 = l_prev
     # Adaptive law (28)-(29), semi-implicit. Both terms of R(t) are M c (M l - N) with
     # c = Omega_f2 + Omega_f1 / ||M l - N||; c is frozen at the previous residual (with a
     # boundary layer, so that near zero the finite-time term turns linear instead of
@@ -507,12 +508,6 @@ def _adaptive_law_fast(p: EstimatorParams, s: EstimatorState, m: tuple, nv: tupl
     l2 = 1.0 if l2 > 1.0 else (lo if lo > l2 else l2)
     l3 = 1.0 if l3 > 1.0 else (lo if lo > l3 else l3)
     return (l0, l1, l2, l3), nrm
-
-
-def known_prev_full(known: np.ndarray) -> np.ndarray:
-    out = np.zeros(12)
-    out[_ROWS] = known
-    return out
 
 
 def divergence(p: EstimatorParams, s: EstimatorState, residual: float) -> str:
