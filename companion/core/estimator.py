@@ -271,8 +271,8 @@ def update_fast(p: EstimatorParams, s: EstimatorState, x_hat: np.ndarray, y: np.
                                              alpha, dt)
     w, m, nv = _moments_fast(p, s, f, yr, use_vertical, beta)
     l_prev = s.l_hat.tolist()
-    x_obs, innov = _observer_fast(p, s, y, y_complete, q, kn, l_prev, dt, dt_s)
-    (l0, l1, l2, l3), nrm = _adaptive_law_fast(p, m, nv, q, w, innov, l_prev, dt, sliding)
+    x_obs, obs_term = _observer_fast(p, s, y, y_complete, q, kn, w, l_prev, dt, dt_s)
+    (l0, l1, l2, l3), nrm = _adaptive_law_fast(p, m, nv, obs_term, l_prev, dt, sliding)
     f00, f01, f02, f03 = f[:4]
     m00, m01, m02, m03, m11, m12, m13, m22, m23, m33 = m
     n0, n1, n2, n3 = nv
@@ -401,8 +401,11 @@ def _moments_fast(p: EstimatorParams, s: EstimatorState, f: tuple, yr: tuple,
 
 
 def _observer_fast(p: EstimatorParams, s: EstimatorState, y: np.ndarray, y_complete: bool,
-                   q: tuple, kn: tuple, l_prev: list, dt: float, dt_s: float | None):
-    """(x_obs+, e_x) of `update_fast`: the observer (16)-(17), l_prev = s.l_hat."""
+                   q: tuple, kn: tuple, w: tuple, l_prev: list, dt: float, dt_s: float | None):
+    """(x_obs+, observer term) of `update_fast`: the observer (16)-(17) at l_prev =
+    s.l_hat, and the adaptive law's observer term dt Gamma w_o Phi_x^T P e_x (4 floats;
+    None when w_o = 0), Phi_x = the weighted Phi_{k-1} (row weights w) on the rows
+    vz, q, p, r."""
     q00, q01, q02, q03, q10, q11, q12, q13, q20, q21, q22, q23, q30, q31, q32, q33 = q
     kn0, kn1, kn2, kn3 = kn
     # Observer (16)-(17), Euler step; e_x on the measured components only.
@@ -441,18 +444,27 @@ def _observer_fast(p: EstimatorParams, s: EstimatorState, y: np.ndarray, y_compl
         # A sample gap longer than the Euler step the observer gains were checked for:
         # restart the observer on the measurement rather than integrate unstably.
         x_obs = np.where(np.isnan(y), x_obs0, y)
-    return x_obs, innov
+    t = p.tuning
+    if not t.observer_weight > 0.0:
+        return x_obs, None
+    pe0, pe1, pe2, pe3 = p.P_obs_rows.dot(innov).tolist()
+    hw = dt * t.gamma * t.observer_weight
+    w0, w1, w2, w3 = w
+    pe0, pe1, pe2, pe3 = w0 * pe0, w1 * pe1, w2 * pe2, w3 * pe3
+    return x_obs, (hw * (q00 * pe0 + q10 * pe1 + q20 * pe2 + q30 * pe3),
+                   hw * (q01 * pe0 + q11 * pe1 + q21 * pe2 + q31 * pe3),
+                   hw * (q02 * pe0 + q12 * pe1 + q22 * pe2 + q32 * pe3),
+                   hw * (q03 * pe0 + q13 * pe1 + q23 * pe2 + q33 * pe3))
 
 
-def _adaptive_law_fast(p: EstimatorParams, m: tuple, nv: tuple, q: tuple, w: tuple,
-                       innov: np.ndarray, l_prev: list, dt: float, sliding: bool):
+def _adaptive_law_fast(p: EstimatorParams, m: tuple, nv: tuple, obs_term: tuple | None,
+                       l_prev: list, dt: float, sliding: bool):
     """((l0, l1, l2, l3), ||M l - N||) of `update_fast`: the adaptive law (28)-(29) from
-    l_prev = s.l_hat and the projection onto [eff_min, 1]."""
+    l_prev = s.l_hat, with the observer term of `_observer_fast`, and the projection
+    onto [eff_min, 1]."""
     t = p.tuning
     m00, m01, m02, m03, m11, m12, m13, m22, m23, m33 = m
     n0, n1, n2, n3 = nv
-    q00, q01, q02, q03, q10, q11, q12, q13, q20, q21, q22, q23, q30, q31, q32, q33 = q
-    w0, w1, w2, w3 = w
     l0, l1, l2, l3 = l_prev
     # Adaptive law (28)-(29), semi-implicit. Both terms of R(t) are M c (M l - N) with
     # c = Omega_f2 + Omega_f1 / ||M l - N||; c is frozen at the previous residual (with a
@@ -487,15 +499,12 @@ def _adaptive_law_fast(p: EstimatorParams, m: tuple, nv: tuple, q: tuple, w: tup
     rh1 = l1 + hc * (m01 * n0 + m11 * n1 + m12 * n2 + m13 * n3)
     rh2 = l2 + hc * (m02 * n0 + m12 * n1 + m22 * n2 + m23 * n3)
     rh3 = l3 + hc * (m03 * n0 + m13 * n1 + m23 * n2 + m33 * n3)
-    if t.observer_weight > 0.0:
-        # - dt Gamma w_o Phi_x^T P e_x, Phi_x = the weighted Phi_{k-1} on the rows vz, q, p, r
-        pe0, pe1, pe2, pe3 = p.P_obs_rows.dot(innov).tolist()
-        hw = h * t.observer_weight
-        pe0, pe1, pe2, pe3 = w0 * pe0, w1 * pe1, w2 * pe2, w3 * pe3
-        rh0 -= hw * (q00 * pe0 + q10 * pe1 + q20 * pe2 + q30 * pe3)
-        rh1 -= hw * (q01 * pe0 + q11 * pe1 + q21 * pe2 + q31 * pe3)
-        rh2 -= hw * (q02 * pe0 + q12 * pe1 + q22 * pe2 + q32 * pe3)
-        rh3 -= hw * (q03 * pe0 + q13 * pe1 + q23 * pe2 + q33 * pe3)
+    if obs_term is not None:                  # - dt Gamma w_o Phi_x^T P e_x
+        o0, o1, o2, o3 = obs_term
+        rh0 -= o0
+        rh1 -= o1
+        rh2 -= o2
+        rh3 -= o3
     x = _solve_spd(s00, s01, s02, s03, s11, s12, s13, s22, s23, s33, rh0, rh1, rh2, rh3)
     if x is None:
         x = solve_spd((s00, s01, s02, s03, s01, s11, s12, s13,
