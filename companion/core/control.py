@@ -237,7 +237,11 @@ def _weights_fast(d: Derived, eff: list[float], mass_kg: float) -> tuple[list[fl
             tj = (e / len(motors) - lo) / span
         outside = outside or tj < -1e-12 or tj > 1.0 + 1e-12
         tj = 1.0 if tj > 1.0 else (0.0 if 0.0 > tj else tj)      # np.clip(t, 0, 1)
-        mu = [w * f for w in mu for f in (1.0 - tj, tj)]
+        t0 = 1.0 - tj
+        nxt = []            # [w * f for w in mu for f in (1 - tj, tj)], without its frame
+        for w in mu:
+            nxt += (w * t0, w * tj)
+        mu = nxt
     return mu, outside
 
 
@@ -541,8 +545,17 @@ def _schedule(s: ControllerState, e: Estimate, p: ControllerParams):
     return mu, outside, K, G_sched + D0 * switch_factor, switch_factor, D0
 
 
+def _clip_pwm(u, pwm_max: float) -> tuple:
+    """np.clip(u, 0, pwm_max) of 4 floats, that is min(max(u, 0), pwm_max), NaN kept."""
+    u0, u1, u2, u3 = u
+    return (pwm_max if u0 > pwm_max else (0.0 if 0.0 > u0 else u0),
+            pwm_max if u1 > pwm_max else (0.0 if 0.0 > u1 else u1),
+            pwm_max if u2 > pwm_max else (0.0 if 0.0 > u2 else u2),
+            pwm_max if u3 > pwm_max else (0.0 if 0.0 > u3 else u3))
+
+
 def _voltage_comp(s: ControllerState, e: Estimate, meas: Measurement, p: ControllerParams,
-                  dt_s: float, u: list, saturated: bool) -> tuple[list, bool, float]:
+                  dt_s: float, u: list, saturated: bool) -> tuple[tuple, bool, float]:
     """(u, saturated, vc_ratio): ArduPilot's voltage compensation, the command divided
     by lift_max of the filtered voltage ratio (MOT_BAT_VOLT_MAX/MIN, MOT_THST_EXPO)."""
     cfg = p.cfg
@@ -553,7 +566,7 @@ def _voltage_comp(s: ControllerState, e: Estimate, meas: Measurement, p: Control
     lift = voltage.lift_max(cfg.voltage_comp, vc_ratio)
     u = [v / lift for v in u]
     saturated = saturated or any(v > pwm_max for v in u)
-    u = [pwm_max if v > pwm_max else (0.0 if 0.0 > v else v) for v in u]   # np.clip
+    u = _clip_pwm(u, pwm_max)
     return u, saturated, vc_ratio
 
 
@@ -604,8 +617,7 @@ def _command(s: ControllerState, e: Estimate, meas: Measurement, sp: Setpoint,
     # The command that leaves is finite and inside [0, pwm_max], whatever came in.
     if not all(map(math.isfinite, u)):
         u = [a.hover_pwm(trim_mass)] * N_MOTORS
-    # np.clip(u, 0, pwm_max), that is min(max(u, 0), pwm_max) (u is finite here)
-    u = np.array([pwm_max if v > pwm_max else (0.0 if 0.0 > v else v) for v in u])
+    u = np.array(_clip_pwm(u, pwm_max))
 
     # Integral states: eps_dot = y_ref - S_r C x, frozen while saturated (anti-windup).
     if not (cfg.switching.antiwindup and saturated):
