@@ -211,7 +211,7 @@ def make_params(kind: str | ControllerSpec, af: AirframeConfig, cfg: ControllerC
         announced_mass_kg=announced_mass_kg,
         kf=kf,
         est=estimator.make_params(a, cfg.estimator, dt_s, announced_mass_kg, A, Ko_full, P_obs),
-        km_mix=a.km_n * mixer(a), km_mix_v=km_mix_v, vertex_eff=vertex_eff,
+        km_mix=km_mix, km_mix_v=km_mix_v, vertex_eff=vertex_eff,
         K_b=K_b, G_b=(km_mix_v * l_b[None, :]) @ K_b,
         eff_range=(eff_lo, 1.0), mass_range=(min(masses + [a.mass_kg]), max(masses) * 1.5),
         alloc_weight=np.asarray(cfg.allocation.wrench_weight, dtype=float), derived=derived)
@@ -237,7 +237,11 @@ def _weights_fast(d: Derived, eff: list[float], mass_kg: float) -> tuple[list[fl
             tj = (e / len(motors) - lo) / span
         outside = outside or tj < -1e-12 or tj > 1.0 + 1e-12
         tj = 1.0 if tj > 1.0 else (0.0 if 0.0 > tj else tj)      # np.clip(t, 0, 1)
-        mu = [w * f for w in mu for f in (1.0 - tj, tj)]
+        t0 = 1.0 - tj
+        nxt = []            # [w * f for w in mu for f in (1 - tj, tj)], without its frame
+        for w in mu:
+            nxt += (w * t0, w * tj)
+        mu = nxt
     return mu, outside
 
 
@@ -529,8 +533,9 @@ def _schedule(s: ControllerState, e: Estimate, p: ControllerParams):
     d = p.derived
     mu_list, outside = _weights_fast(d, e.eff_sched, e.mass_kg)
     mu = np.array(mu_list)
-    K = (mu @ d.K_rows).reshape(d.K_shape)                # scheduling.interpolate
-    G_sched = (p.km_mix_v * (mu @ p.vertex_eff)) @ K      # Km pwm_max Mix diag(l) K
+    # ndarray.dot rather than @: the same BLAS products, at half the call overhead
+    K = mu.dot(d.K_rows).reshape(d.K_shape)               # scheduling.interpolate
+    G_sched = (p.km_mix_v * mu.dot(p.vertex_eff)).dot(K)  # Km pwm_max Mix diag(l) K
     if not e.detected:
         return mu, outside, K, G_sched, 1.0, s.D0
     D0 = s.D0
@@ -540,8 +545,17 @@ def _schedule(s: ControllerState, e: Estimate, p: ControllerParams):
     return mu, outside, K, G_sched + D0 * switch_factor, switch_factor, D0
 
 
+def _clip_pwm(u, pwm_max: float) -> tuple:
+    """np.clip(u, 0, pwm_max) of 4 floats, that is min(max(u, 0), pwm_max), NaN kept."""
+    u0, u1, u2, u3 = u
+    return (pwm_max if u0 > pwm_max else (0.0 if 0.0 > u0 else u0),
+            pwm_max if u1 > pwm_max else (0.0 if 0.0 > u1 else u1),
+            pwm_max if u2 > pwm_max else (0.0 if 0.0 > u2 else u2),
+            pwm_max if u3 > pwm_max else (0.0 if 0.0 > u3 else u3))
+
+
 def _voltage_comp(s: ControllerState, e: Estimate, meas: Measurement, p: ControllerParams,
-                  dt_s: float, u: list, saturated: bool) -> tuple[list, bool, float]:
+                  dt_s: float, u: list, saturated: bool) -> tuple[tuple, bool, float]:
     """(u, saturated, vc_ratio): ArduPilot's voltage compensation, the command divided
     by lift_max of the filtered voltage ratio (MOT_BAT_VOLT_MAX/MIN, MOT_THST_EXPO)."""
     cfg = p.cfg
@@ -552,7 +566,7 @@ def _voltage_comp(s: ControllerState, e: Estimate, meas: Measurement, p: Control
     lift = voltage.lift_max(cfg.voltage_comp, vc_ratio)
     u = [v / lift for v in u]
     saturated = saturated or any(v > pwm_max for v in u)
-    u = [pwm_max if v > pwm_max else (0.0 if 0.0 > v else v) for v in u]   # np.clip
+    u = _clip_pwm(u, pwm_max)
     return u, saturated, vc_ratio
 
 
@@ -594,7 +608,7 @@ def _command(s: ControllerState, e: Estimate, meas: Measurement, sp: Setpoint,
     eps_list = eps.tolist()
     x_a = np.array(eps_list + x_err)
     trim_mass = mass_used if cfg.switching.trim_feedforward else p.gains.nominal_mass_kg
-    w = G @ x_a
+    w = G.dot(x_a)
     w[0] += trim_mass * a.gravity_m_s2
     u, saturated = allocation.allocate_pwm(p.km_mix, eff_used, w, pwm_max, p.alloc_weight)
     vc_ratio = s.vc_ratio
@@ -603,13 +617,13 @@ def _command(s: ControllerState, e: Estimate, meas: Measurement, sp: Setpoint,
     # The command that leaves is finite and inside [0, pwm_max], whatever came in.
     if not all(map(math.isfinite, u)):
         u = [a.hover_pwm(trim_mass)] * N_MOTORS
-    # np.clip(u, 0, pwm_max), that is min(max(u, 0), pwm_max) (u is finite here)
-    u = np.array([pwm_max if v > pwm_max else (0.0 if 0.0 > v else v) for v in u])
+    u = np.array(_clip_pwm(u, pwm_max))
 
     # Integral states: eps_dot = y_ref - S_r C x, frozen while saturated (anti-windup).
     if not (cfg.switching.antiwindup and saturated):
-        e_int = (p0 - xh[0], p1 - xh[2], p2 - xh[4], wrap_pi(yaw - xh[IPSI]))  # model.TRACKED
-        eps = np.array([ei + dt_s * de for ei, de in zip(eps_list, e_int)])
+        e0, e1, e2, e3 = eps_list                     # e_int: model.TRACKED
+        eps = np.array((e0 + dt_s * (p0 - xh[0]), e1 + dt_s * (p1 - xh[2]),
+                        e2 + dt_s * (p2 - xh[4]), e3 + dt_s * wrap_pi(yaw - xh[IPSI])))
 
     out = frozen_new(StepOutput, {
         "u_pwm": u, "x_hat": x_hat, "voltage_v": v_filt, "eff_v": e.eff_v,
