@@ -49,7 +49,7 @@ import numpy as np
 from companion.core.config import (ConfigError, DEFAULT_AIRFRAME, DEFAULT_CONTROLLER, load_airframe,
                      load_controller)
 from companion.core.angles import wrap_pi
-from companion.core.control import Setpoint, control_step, make_params, preload
+from companion.core.control import Setpoint, announcement, control_step, make_params, preload
 from companion.core.controllers import LINK_CONTROLLERS, controller_spec
 from companion.core.certificate import flight_check
 from companion.core.reinit import regressor_input, reported, start_step
@@ -140,6 +140,9 @@ class _Setup:
         self.dt_nom = 1.0 / args.control_hz
         self.params = make_params(args.controller, self.af, ctrl, self.gains, self.dt_nom,
                                   self.af.airframe.mass_kg + args.payload_kg)
+        _, refused = announcement(self.params, math.nan, args.payload_kg)
+        if refused:
+            raise ConfigError(f"--payload-kg: {refused}")
         preload()      # the solvers some steps need, imported now rather than mid-flight
 
 
@@ -186,7 +189,7 @@ class _Session:
         self.stale = False
         self.rejoin = None         # (t0, duration, e0, de0, e_yaw0) after a re-init (mission.py)
         self.t_log = 0.0
-        self.steps = self.reinits = self.applied_matched = 0
+        self.steps = self.reinits = self.applied_matched = self.gated = 0
         self.other_sources = {"other system": 0, "other component": 0}
         self.seen_vehicle = False
         self.exit_code = 0
@@ -367,6 +370,13 @@ class _Session:
             if out.estimator_reset:
                 log.log("/events", t, {"t_s": t, "kind": "estimator_reset",
                                        "text": out.estimator_reset})
+            if out.gated_fields:
+                log.log("/events", t, {"t_s": t, "kind": "innovation_gate",
+                                       "text": f"{out.gated_fields} measured field(s) "
+                                               "refused by the innovation gate"})
+        self.gated += out.gated_fields
+        if out.announcement_refused:
+            self.say(out.announcement_refused, t)
 
     def _reinit_events(self, meas, carry, applied) -> None:
         """A re-initialisation that kept the state before it (`carry`): counted, logged
@@ -401,7 +411,8 @@ class _Session:
         log, guard, asm = self.log, self.guard, self.asm
         if log:
             self.flush_pending()
-            stats = {"steps": self.steps, "received": asm.counts, "rejected": asm.rejected,
+            stats = {"steps": self.steps, "gated": self.gated, "received": asm.counts,
+                     "rejected": asm.rejected,
                      "other_sources": sum(self.other_sources.values()),
                      "rejections": self.rejections(), "reinits": self.reinits,
                      "timeline_resets": asm.timeline_resets,

@@ -280,6 +280,12 @@ class StateEstimatorTuning:
     accel_noise_m_s2: float = spec("m/s^2", 1e-6, 100.0, doc="process noise, translation")
     ang_accel_noise_rad_s2: float = spec("rad/s^2", 1e-6, 1000.0, doc="process noise, rotation")
     meas_noise_std: tuple[float, ...] = spec("m, m/s, rad, rad/s", 1e-6, 10.0, n=12)
+    gate_sigma: float = spec("1", 1.0, 1e6, doc="innovation gate: standard deviations "
+                             "of the predicted measurement beyond which a field is refused")
+    gate_floor: tuple[float, ...] = spec("m, m/s, rad, rad/s", 0.0, 1e6, n=12,
+                                         doc="innovation gate: smallest refused innovation")
+    gate_reinit_samples: int = spec("samples", 1, 100000, doc="consecutive refusals of a "
+                                    "field after which its state restarts from it")
 
 
 @dataclass(frozen=True)

@@ -145,6 +145,7 @@ class ControllerState:
     G_prev: np.ndarray | None
     D0: np.ndarray | None
     steps: int
+    gate_run: np.ndarray          # (12,) innovation-gate refusals in a row, per field
 
 
 @dataclass(frozen=True)
@@ -169,6 +170,8 @@ class StepOutput:
     saturated: bool
     estimator_reset: str          # reason, '' when none this step
     rejected_fields: int          # measurement fields refused as implausible this step
+    gated_fields: int             # fields refused by the innovation gate this step
+    announcement_refused: str     # why this step's payload announcement was refused, or ''
 
 
 def make_params(kind: str | ControllerSpec, af: AirframeConfig, cfg: ControllerConfig, gains,
@@ -282,7 +285,8 @@ def initial_state(p: ControllerParams, meas: Measurement,
         eff_model=np.ones(N_MOTORS), mass_model=mass,
         v_filt=math.nan if carry is None else carry.v_filt, vc_ratio=math.nan,
         est=est, mass_announced=mass, suspect_since=np.full(N_MOTORS, math.nan),
-        t_detect=t_detect, G_prev=None, D0=None, steps=0)
+        t_detect=t_detect, G_prev=None, D0=None, steps=0,
+        gate_run=np.zeros(N_STATES, dtype=int))
 
 
 def _input_accel(d: Derived, mass_kg: float, eff: list, u: list) -> tuple:
@@ -313,6 +317,8 @@ class Estimate(NamedTuple):
     t_detect: float
     estimator_reset: str
     rejected_fields: int
+    gated_fields: int
+    announcement_refused: str
     # for the command part and the next step
     t_s: float
     P: np.ndarray                 # (12,12) Kalman covariance
@@ -325,6 +331,7 @@ class Estimate(NamedTuple):
     eff_sched: list | None        # (4,) effectiveness of the gain schedule (floats)
     eff_model: np.ndarray         # (4,) effectiveness the command is allocated with
     v_valid: bool                 # this sample carried a valid voltage
+    gate_run: np.ndarray          # (12,) innovation-gate refusals in a row, per field
 
 
 _new_tuple = tuple.__new__     # Estimate(*fields) without its __new__'s argument handling
@@ -465,24 +472,29 @@ def _estimate(s: ControllerState, meas: Measurement, p: ControllerParams, dt_s: 
     # 1. Motor-lag model of what the rotors did over the last period (command u_prev).
     u_last, inputs_known, lag, lag_mean = _motor_lag(s, p, dt_s, u_applied, first)
 
-    # 2. State estimate (Kalman filter on the design model with the believed B).
+    # 2. State estimate (Kalman filter on the design model with the believed B), behind
+    # the innovation gate.
+    gate_run, gated = s.gate_run, 0
     if first:
         x_hat, P = (y.copy() if complete else np.where(np.isnan(y), s.x_hat, y)), s.P
     else:
         bu = _input_accel(p.derived, s.mass_model, s.eff_model.tolist(), lag_mean)
+        y, complete, gate_run, gated, restart = _gate(s, p, y, complete, bu, dt_model)
         if dt_model is None and complete:
             x_hat, P = state_estimator.step_steady(p.kf, s.x_hat, bu, y), p.kf.P_ss
         else:
             x_hat, P = state_estimator.step_bu(p.kf, s.x_hat, s.P, bu, y, dt_model,
                                                _kf_matrices(p, dt_model))
+        if restart is not None:
+            x_hat = np.where(restart, y, x_hat)
 
     # 3. Voltage: validated, filtered, mapped to effectiveness.
     v_filt, v_valid, eff_v, eff_v_out = _voltage(s, meas, p, dt_s)
 
-    # 4. Payload announcements.
-    mass_announced = s.mass_announced
-    if math.isfinite(meas.payload_kg) and 0.0 <= meas.payload_kg < 100.0:
-        mass_announced = a.mass_kg + meas.payload_kg
+    # 4. Payload announcements, checked against the airframe and the gains.
+    mass_announced, refused = s.mass_announced, ""
+    if math.isfinite(meas.payload_kg):
+        mass_announced, refused = announcement(p, s.mass_announced, meas.payload_kg)
 
     # 5. Fault and mass estimation (16)-(17), (25)-(29).
     est = s.est
@@ -517,9 +529,52 @@ def _estimate(s: ControllerState, meas: Measurement, p: ControllerParams, dt_s: 
     eff_used, eff_sched, mass_used, mass_source = _belief(p, eff_v, l_list, detected,
                                                           mass_announced, mass_est, oracle)
     return _new_tuple(Estimate, (x_hat, v_filt, eff_v, eff_v_out, l_hat, eff_used, mass_used,
-                                 mass_source, mass_est, detected, t_detect, reset, rejected, t,
-                                 P, x_est, lag, u_last, est, mass_announced, suspect_since,
-                                 eff_sched, eff_used, v_valid))
+                                 mass_source, mass_est, detected, t_detect, reset, rejected,
+                                 gated, refused, t, P, x_est, lag, u_last, est, mass_announced,
+                                 suspect_since, eff_sched, eff_used, v_valid, gate_run))
+
+
+def _gate(s: ControllerState, p: ControllerParams, y: np.ndarray, complete: bool, bu,
+          dt_model: float | None):
+    """The innovation gate of step 2 (state_estimator.gate) on the screened measurement:
+    (y with the refused fields NaN, complete, gate_run, refused count, the fields to
+    restart from the measurement or None). The yaw innovation is wrapped."""
+    kf = p.kf
+    if dt_model is None:
+        F, Gd, g_d = kf.F, kf.Gd, kf.g_d
+        sd = kf.gate_sd if s.P is kf.P_ss else \
+            state_estimator.innovation_sd(F, s.P, kf.Q, kf.R_diag)
+    else:
+        F, Gd, Q, g_d = _kf_matrices(p, dt_model)
+        sd = state_estimator.innovation_sd(F, s.P, Q, kf.R_diag)
+    innov = y - state_estimator.predict(F, Gd, g_d, s.x_hat, bu)
+    if math.isfinite(innov[IPSI]):
+        innov[IPSI] = wrap_pi(innov[IPSI])
+    refuse, restart, run = state_estimator.gate(innov, sd, p.cfg.state_estimator, s.gate_run)
+    n = int(np.count_nonzero(refuse))
+    if n:
+        y, complete = np.where(refuse, np.nan, y), False
+    return y, complete, run, n, (restart if restart.any() else None)
+
+
+def announcement(p: ControllerParams, mass_now: float, payload_kg: float) -> tuple[float, str]:
+    """(announced total mass, refusal): a payload announcement is taken unless the
+    total is negative, beyond what the airframe lifts at full thrust (N Km pwm_max / g)
+    or outside the gains' mass range (their vertices'); refused, the mass stays."""
+    a = p.af.airframe
+    total = a.mass_kg + payload_kg
+    lift = N_MOTORS * a.km_n * a.pwm_max / a.gravity_m_s2
+    masses = [v.mass_kg for v in p.gains.vertices]
+    lo, hi = min(masses), max(masses)
+    if not payload_kg >= 0.0:
+        why = "a payload cannot be negative"
+    elif total > lift:
+        why = f"{total:.3g} kg is beyond the {lift:.3g} kg the airframe lifts"
+    elif not lo - 1e-9 <= total <= hi + 1e-9:
+        why = f"{total:.3g} kg is outside the gains' mass range [{lo:g}, {hi:g}] kg"
+    else:
+        return total, ""
+    return mass_now, f"payload announcement {payload_kg:g} kg refused: {why}"
 
 
 def _schedule(s: ControllerState, e: Estimate, p: ControllerParams):
@@ -631,13 +686,14 @@ def _command(s: ControllerState, e: Estimate, meas: Measurement, sp: Setpoint,
         "mass_kg": mass_used, "mass_source": e.mass_source, "mass_est_kg": e.mass_est_kg,
         "mu": mu, "sched_outside": outside, "K": K, "G": G, "switch_factor": switch_factor,
         "detected": detected, "t_detect": t_detect, "saturated": saturated,
-        "estimator_reset": e.estimator_reset, "rejected_fields": e.rejected_fields})
+        "estimator_reset": e.estimator_reset, "rejected_fields": e.rejected_fields,
+        "gated_fields": e.gated_fields, "announcement_refused": e.announcement_refused})
     new = frozen_new(ControllerState, {
         "t_s": t, "x_hat": x_hat, "x_est": e.x_est, "P": e.P, "eps": eps, "u_prev": u,
         "lag": e.lag, "eff_model": e.eff_model, "mass_model": mass_used, "v_filt": v_filt,
         "vc_ratio": vc_ratio, "est": e.est, "mass_announced": mass_announced,
         "suspect_since": e.suspect_since, "t_detect": t_detect, "G_prev": G, "D0": D0,
-        "steps": s.steps + 1})
+        "steps": s.steps + 1, "gate_run": e.gate_run})
     return out, new
 
 
@@ -707,5 +763,6 @@ def estimate_step(s: ControllerState, meas: Measurement, p: ControllerParams, dt
         "u_prev": np.array(e.u_last), "lag": e.lag, "eff_model": e.eff_model,
         "mass_model": e.mass_kg, "v_filt": e.voltage_v, "vc_ratio": s.vc_ratio,
         "est": e.est, "mass_announced": e.mass_announced, "suspect_since": e.suspect_since,
-        "t_detect": e.t_detect, "G_prev": s.G_prev, "D0": s.D0, "steps": s.steps + 1})
+        "t_detect": e.t_detect, "G_prev": s.G_prev, "D0": s.D0, "steps": s.steps + 1,
+        "gate_run": e.gate_run})
     return e, new

@@ -32,7 +32,7 @@ from . import allocation, estimator, model, scheduling, state_estimator, voltage
 from .angles import wrap_pi
 from .config import N_MOTORS
 from .control import (MEAS_LIMIT, ControllerParams, ControllerState, Measurement,
-                      OracleTruth, Setpoint, StepOutput, _weights)
+                      OracleTruth, Setpoint, StepOutput, _weights, announcement)
 from .model import IPSI, N_INTEGRALS, TRACKED
 
 
@@ -56,22 +56,33 @@ def _estimate_plain(s: ControllerState, meas: Measurement, p: ControllerParams,
         e = math.exp(-a.omega_m_rad_s * dt_s)
         lag = u_last + (s.lag - u_last) * e
         lag_mean = u_last + (s.lag - u_last) * ((1.0 - e) / (a.omega_m_rad_s * dt_s))
-    # 2. Kalman filter
+    # 2. Kalman filter behind the innovation gate
+    gate_run, gated = s.gate_run, 0
     if first:
         x_hat, P = np.where(np.isnan(y), s.x_hat, y), s.P
     else:
         B = model.input_matrix(a, s.mass_model, s.eff_model)
+        F, Gd, Q, g_d = state_estimator.matrices(p.kf, dt_s)
+        innov = y - (F @ s.x_hat + Gd @ (B @ lag_mean) + g_d)
+        if math.isfinite(innov[IPSI]):
+            innov[IPSI] = wrap_pi(innov[IPSI])
+        sd = state_estimator.innovation_sd(F, s.P, Q, p.kf.R_diag)
+        refuse, restart, gate_run = state_estimator.gate(innov, sd, cfg.state_estimator,
+                                                         s.gate_run)
+        gated = int(np.count_nonzero(refuse))
+        y = np.where(refuse, np.nan, y)
         x_hat, P = state_estimator.step_plain(p.kf, s.x_hat, s.P, B, lag_mean, y, dt_model)
+        x_hat = np.where(restart, y, x_hat)
     # 3. voltage
     v_valid = voltage.valid(cfg.voltage, meas.voltage_v)
     v_filt = voltage.lowpass(s.v_filt, meas.voltage_v, cfg.voltage.lpf_tau_s, dt_s) \
         if v_valid else s.v_filt
     eff_v, eff_v_out = voltage.effectiveness(p.af.battery, v_filt, *p.eff_range) \
         if math.isfinite(v_filt) else (1.0, False)
-    # 4. payload announcements
-    mass_announced = s.mass_announced
-    if math.isfinite(meas.payload_kg) and 0.0 <= meas.payload_kg < 100.0:
-        mass_announced = a.mass_kg + meas.payload_kg
+    # 4. payload announcements, checked against the airframe and the gains
+    mass_announced, refused = s.mass_announced, ""
+    if math.isfinite(meas.payload_kg):
+        mass_announced, refused = announcement(p, s.mass_announced, meas.payload_kg)
     # 5. fault and mass estimation (16)-(17), (25)-(29)
     est, reset, mass_est = s.est, "", math.nan
     use_vertical = math.isfinite(mass_announced)
@@ -92,7 +103,8 @@ def _estimate_plain(s: ControllerState, meas: Measurement, p: ControllerParams,
         x_hat=x_hat, P=P, lag=lag, v_filt=v_filt, v_valid=v_valid, eff_v=eff_v,
         eff_v_out=eff_v_out, mass_announced=mass_announced, est=est, reset=reset,
         mass_est=mass_est, l_hat=l_hat, x_est=x_est, suspect_since=suspect_since,
-        t_detect=t_detect, detected=math.isfinite(t_detect), rejected=rejected, t=meas.t_s)
+        t_detect=t_detect, detected=math.isfinite(t_detect), rejected=rejected, gated=gated,
+        refused=refused, gate_run=gate_run, t=meas.t_s)
 
 
 def _detect_plain(s, p: ControllerParams, t: float, l_hat: np.ndarray, estimating: bool,
@@ -197,10 +209,11 @@ def control_step_plain(s: ControllerState, meas: Measurement, sp: Setpoint,
         l_hat=e.l_hat, eff_used=eff_used, mass_kg=mass_used, mass_source=mass_source,
         mass_est_kg=e.mass_est, mu=mu, sched_outside=outside, K=K, G=G,
         switch_factor=switch_factor, detected=e.detected, t_detect=e.t_detect,
-        saturated=saturated, estimator_reset=e.reset, rejected_fields=e.rejected)
+        saturated=saturated, estimator_reset=e.reset, rejected_fields=e.rejected,
+        gated_fields=e.gated, announcement_refused=e.refused)
     new = ControllerState(
         t_s=e.t, x_hat=e.x_hat, x_est=e.x_est, P=e.P, eps=eps, u_prev=u, lag=e.lag,
         eff_model=eff_used, mass_model=mass_used, v_filt=e.v_filt, vc_ratio=vc_ratio,
         est=e.est, mass_announced=e.mass_announced, suspect_since=e.suspect_since,
-        t_detect=e.t_detect, G_prev=G, D0=D0, steps=s.steps + 1)
+        t_detect=e.t_detect, G_prev=G, D0=D0, steps=s.steps + 1, gate_run=e.gate_run)
     return out, new

@@ -37,6 +37,8 @@ class KFParams:
     # The steady-state step as one product (`step_steady`), I - K_ss = L:
     steady_W: np.ndarray       # (12, 28) [L F, L Gd[:, DYNAMIC_ROWS], K_ss], read only
     steady_c: np.ndarray       # (12,) L Gd G g, read only
+    gate_sd: np.ndarray        # (12,) std of the predicted measurement in steady state,
+                               # sqrt(diag(F P_ss F^T + Q) + R), read only (`innovation_sd`)
 
 
 def matrices(p: KFParams, dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -161,8 +163,45 @@ def make_params(A: np.ndarray, gravity_m_s2: float, tuning: StateEstimatorTuning
     steady_W.flags.writeable = False
     steady_c = L @ (Gd @ G_g)
     steady_c.flags.writeable = False
+    gate_sd = innovation_sd(F, P_ss, Q, R_diag)
+    gate_sd.flags.writeable = False
     return KFParams(F=F, Gd=Gd, Q=Q, R_diag=R_diag, g_d=Gd @ G_g, A=A, q_cont=q, G_g=G_g,
-                    dt_s=dt_s, K_ss=K_ss, P_ss=P_ss, steady_W=steady_W, steady_c=steady_c)
+                    dt_s=dt_s, K_ss=K_ss, P_ss=P_ss, steady_W=steady_W, steady_c=steady_c,
+                    gate_sd=gate_sd)
+
+
+# --------------------------------------------------------------------------- innovation gate
+
+
+def innovation_sd(F: np.ndarray, P: np.ndarray, Q: np.ndarray, R_diag: np.ndarray) -> np.ndarray:
+    """Standard deviation of each field of the next measurement as the filter predicts
+    it (H = I): sqrt(diag(F P F^T + Q) + R), P the posterior covariance now."""
+    return np.sqrt(np.einsum("ij,jk,ik->i", F, P, F) + np.diag(Q) + R_diag)
+
+
+def predict(F: np.ndarray, Gd: np.ndarray, g_d: np.ndarray, x: np.ndarray, bu_dyn) -> np.ndarray:
+    """The filter's prediction x- = F x + Gd[:, DYNAMIC_ROWS] bu_dyn + Gd G g."""
+    return F.dot(x) + Gd[:, list(DYNAMIC_ROWS)].dot(np.array(bu_dyn)) + g_d
+
+
+def gate(innovation: np.ndarray, sd: np.ndarray, tuning: StateEstimatorTuning,
+         run: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The innovation gate on one measurement: (refuse, restart, run), bool and int (12,).
+
+    A field is out when |innovation| exceeds both gate_sigma * sd and gate_floor (NaN,
+    an unmeasured field, is never out). An out field is refused unless it has been out
+    gate_reinit_samples - 1 times in a row before: then it restarts its state from the
+    measurement (`restart`), as after a restart, and its count starts again. `run` counts
+    the refusals in a row per field; a field inside the gate sets it to 0, an unmeasured
+    one leaves it."""
+    limit = np.maximum(tuning.gate_sigma * sd, np.asarray(tuning.gate_floor))
+    with np.errstate(invalid="ignore"):
+        out = np.abs(innovation) > limit
+        inside = np.abs(innovation) <= limit
+    restart = out & (run + 1 >= tuning.gate_reinit_samples)
+    refuse = out & ~restart
+    new_run = np.where(refuse, run + 1, np.where(inside | restart, 0, run))
+    return refuse, restart, new_run
 
 
 def initial_covariance(p: KFParams) -> np.ndarray:
