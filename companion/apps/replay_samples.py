@@ -45,16 +45,15 @@ def samples(records, pwm_max: float, tally: Tally) -> Iterator[tuple]:
     applied = Applied([math.nan] * 4, False)   # the log's last command or motor outputs
     restarted = False
     reinit_at = None            # the sample at which the live companion re-initialised
-    for rec in records:
-        kind = rec.kind
+    for t_s, _, kind, data in records:
         if kind == "MOTORS":
-            applied = Applied([float(v) * pwm_max for v in rec.data.norm], True)
+            applied = Applied([float(v) * pwm_max for v in data.norm], True)
             continue
         if kind == "COMMAND":
-            applied = Applied([float(v) for v in rec.data.u_pwm], False)
+            applied = Applied([float(v) for v in data.u_pwm], False)
             continue
         if kind == "REINIT":
-            reinit_at = rec.data.t_s
+            reinit_at = data.t_s
             continue
         if kind == "RESTART":
             tally.restarts += 1
@@ -63,7 +62,7 @@ def samples(records, pwm_max: float, tally: Tally) -> Iterator[tuple]:
             on_message = asm.on_message
             restarted = True
             continue
-        meas = on_message(kind, rec.data)
+        meas = on_message(kind, data)
         if meas is None:
             continue
         # The vehicle's report of the command it applied over the period ending at this
@@ -73,9 +72,9 @@ def samples(records, pwm_max: float, tally: Tally) -> Iterator[tuple]:
         reinit = reinit_at is not None and meas.t_s == reinit_at
         if report is not None:
             tally.reports_matched += 1
-            yield float(rec.t_s), meas, reported(report, pwm_max), restarted, reinit
+            yield float(t_s), meas, reported(report, pwm_max), restarted, reinit
         else:
-            yield float(rec.t_s), meas, applied, restarted, reinit
+            yield float(t_s), meas, applied, restarted, reinit
         restarted = False
         reinit_at = None
     tally.take(asm)

@@ -29,7 +29,7 @@ import numpy as np
 
 from companion.link.battery import pack_voltage_v, sys_status_voltage_v
 
-from .records import (KIND_FIELDS, Record, SourceStats, bump, make_record, normalise_pwm,
+from .records import (KIND_FIELDS, Record, SourceStats, bump, normalise_pwm,
                       normalise_pwm_ints, text, voltage_out_of_range)
 
 RESTART_MIN_JUMP_MS = 1000      # time_boot_ms going back by more than this = restart
@@ -188,7 +188,7 @@ class MavlinkHandler:
                 else:
                     raw = b(vals)
                     self.stats.has_motor_outputs = True
-                    rec = make_record(t_s, self.vehicle, "MOTORS", SimpleNamespace(
+                    rec = Record(t_s, self.vehicle, "MOTORS", SimpleNamespace(
                         norm=normalise_pwm_ints(raw, self.pwm_range_us), raw=raw))
             else:
                 rec = self._convert(t_s, mtype, SimpleNamespace(**dict(zip(a, vals))))
@@ -227,7 +227,7 @@ class MavlinkHandler:
             d[key] = text(d[key])
         elif mtype == "ACTUATOR_CONTROL_TARGET":
             d["controls"] = list(d["controls"])
-        return make_record(t_s, self.vehicle, mtype, SimpleNamespace(**d))
+        return Record(t_s, self.vehicle, mtype, SimpleNamespace(**d))
 
     def _convert(self, t_s: float, mtype: str, m: Any) -> Record | None:
         if mtype in self.pass_through:

@@ -44,7 +44,7 @@ from .mavlink_handler import MAV_PASS_THROUGH, MavlinkHandler
 from companion.link.battery import battery_voltages_mv
 
 from .records import (Clock, DamageLog, LogError, Record, SourceStats,
-                      make_record, none_to_nan, voltage_out_of_range)
+                      none_to_nan, voltage_out_of_range)
 
 FORMAT = "mcap"
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -251,15 +251,15 @@ def _sitl_measurement(t_s: float, vehicle, d: dict, stats: SourceStats) -> list[
     # Payload announcements sent with this step, ahead of the ATTITUDE that ends the
     # step, as on the wire.
     payload = d.get("payload_kg")
-    out = [make_record(t_s, vehicle, "NAMED_VALUE_FLOAT",
+    out = [Record(t_s, vehicle, "NAMED_VALUE_FLOAT",
                        SimpleNamespace(name="payload_kg", value=float(p)))
            for p in payload if p is not None] if payload else []
     out += [
-        make_record(t_s, vehicle, "LOCAL_POSITION_NED", SimpleNamespace(
+        Record(t_s, vehicle, "LOCAL_POSITION_NED", SimpleNamespace(
             time_boot_ms=tb, x=pos[0], y=pos[1], z=pos[2], vx=vel[0], vy=vel[1], vz=vel[2])),
-        make_record(t_s, vehicle, "BATTERY_STATUS", SimpleNamespace(
+        Record(t_s, vehicle, "BATTERY_STATUS", SimpleNamespace(
             voltages=battery_voltages_mv(v))),
-        make_record(t_s, vehicle, "ATTITUDE", SimpleNamespace(
+        Record(t_s, vehicle, "ATTITUDE", SimpleNamespace(
             time_boot_ms=tb, roll=att[0], pitch=att[1], yaw=att[2], rollspeed=rates[0],
             pitchspeed=rates[1], yawspeed=rates[2]))]
     return out
@@ -270,7 +270,7 @@ def _command(t_s: float, vehicle, d: dict) -> Record:
     if len(u) != 4:
         raise ValueError("u_pwm: expected 4 values")
     tu = d["time_usec"]
-    return make_record(t_s, vehicle, "COMMAND",
+    return Record(t_s, vehicle, "COMMAND",
                        SimpleNamespace(u_pwm=u, time_usec=math.nan if tu is None else tu))
 
 
@@ -350,13 +350,13 @@ class _McapRecords:
                     or not math.isfinite(tr):
                 st.ignored[topic] = st.ignored.get(topic, 0) + 1
                 return []
-            return [make_record(t, vehicle, "REINIT", SimpleNamespace(t_s=float(tr)))]
+            return [Record(t, vehicle, "REINIT", SimpleNamespace(t_s=float(tr)))]
         if what == SITL_MEASUREMENT:
             recs = _sitl_measurement(t, vehicle, d, st)
         else:                                       # SITL_APPLIED: the vehicle's outputs
             norm = tuple(_nan_list(d["controls"], 4))
             raw = tuple(_nan_list(d["u_pwm"], 4))
-            recs = [make_record(t, vehicle, "MOTORS", SimpleNamespace(norm=norm, raw=raw))]
+            recs = [Record(t, vehicle, "MOTORS", SimpleNamespace(norm=norm, raw=raw))]
             st.has_motor_outputs = True
         self.sitl_topics.add(what)
         return recs

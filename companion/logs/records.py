@@ -63,8 +63,7 @@ class LogError(ConfigError):
     """A log file is missing, unreadable or not a MCAP, tlog or ULog file (one line)."""
 
 
-@dataclass(frozen=True)
-class Record:
+class Record(NamedTuple):
     t_s: float                  # log time, s, non-decreasing over the stream
     src: tuple[int, int]        # (system, component) of the sender
     kind: str                   # one of KINDS
@@ -123,18 +122,6 @@ class SourceStats:
         if self.messages_lost:
             lines.append("lost: " + fmt(self.messages_lost))
         return "\n".join(lines)
-
-
-_new_object = object.__new__
-_set_attribute = object.__setattr__
-
-
-def make_record(t_s: float, src: tuple[int, int], kind: str, data: SimpleNamespace) -> Record:
-    """Record(t_s, src, kind, data), without the frozen dataclass __init__ (it sets each
-    field through object.__setattr__: most of the cost of a record)."""
-    r = _new_object(Record)
-    _set_attribute(r, "__dict__", {"t_s": t_s, "src": src, "kind": kind, "data": data})
-    return r
 
 
 def bump(d: dict[str, int], key: str, n: int = 1) -> None:
