@@ -281,7 +281,7 @@ def replay(log_path: Path, args, estimate_only: bool = True, reader: str = "auto
     return summary, (collect.rows() if collect is not None else [])
 
 
-def _lost(log_path: Path, stats, tally: Tally, run: _Run) -> tuple[int, list]:
+def _lost(log_path: Path, stats, run: _Run) -> tuple[int, list]:
     """Samples lost and their spans (`replay_lost`), from the sample line, the log's end
     by its summary (MCAP) and the stretches the reader reports damaged (its stats'
     `damage`, where the reader has it)."""
@@ -293,7 +293,7 @@ def _summary(log_path: Path, args, setup: _Setup, stats, tally: Tally, run: _Run
     eff = np.array(run.effs)
     reports_matched = tally.reports_matched
     has_outputs = bool(stats.has_motor_outputs) or reports_matched > 0
-    lost, spans = _lost(log_path, stats, tally, run)
+    lost, spans = _lost(log_path, stats, run)
     summary = {
         "log": str(log_path), "format": stats.format,
         "duration_s": float(stats.duration_s), "samples": len(run.effs),

@@ -77,48 +77,45 @@ class MavlinkHandler:
         self._gps_synth_first_t: float | None = None
         self._bad_fields = 0
 
-    # one message -> 0..2 records
-    def handle(self, t_s: float, src: tuple[int, int], mtype: str, msg: Any) -> list[Record]:
-        st = self.stats
-        if src != self.vehicle:
-            bump(st.other_sources, f"{src[0]}/{src[1]}")
-            bump(st.ignored, mtype)
-            return []
+    def handle(self, t_s: float, mtype: str, msg: Any) -> list[Record]:
+        """The 0..2 records of a message of the vehicle (a pymavlink message, a
+        namespace): a RESTART first when its time_boot_ms went back, then its record."""
         try:
-            out: list[Record] = []
             tb = getattr(msg, "time_boot_ms", None)
-            if isinstance(tb, (int, float)) and math.isfinite(tb):
-                r = self.time_boot(t_s, mtype, tb)
-                if r is not None:
-                    out.append(r)
+            restart = (self.time_boot(t_s, mtype, tb)
+                       if isinstance(tb, (int, float)) and math.isfinite(tb) else None)
             rec = self._convert(t_s, mtype, msg)
         except (AttributeError, TypeError, ValueError, IndexError):
             # a message that lacks a field or holds the wrong type (an MCAP dict written
             # by something else): counted as bad, skipped
-            st.messages_bad += 1
-            self._bad_fields += 1
-            return []
+            return self._bad()
+        return self._counted(mtype, restart, rec)
+
+    def _bad(self) -> list:
+        self.stats.messages_bad += 1
+        self._bad_fields += 1
+        return []
+
+    def _counted(self, mtype: str, restart: Record | None, rec: Record | None
+                 ) -> list[Record]:
+        """The records of a converted message, counted as used (or as ignored when it
+        gives no record of its own)."""
+        st = self.stats
         if rec is None:
             bump(st.ignored, mtype)
-        else:
-            bump(st.messages_used, mtype)
-            out.append(rec)
-        return out
+            return [] if restart is None else [restart]
+        used = st.messages_used
+        used[mtype] = used.get(mtype, 0) + 1
+        return [rec] if restart is None else [restart, rec]
 
     def time_boot(self, t_s: float, mtype: str, tb: float) -> Record | None:
         """The restart rule for a message of type mtype stamped time_boot_ms = tb: the
-        RESTART record to emit before it, or None."""
+        RESTART record to emit before it, or None (no jump back, or one already
+        announced for this restart)."""
         prev = self._boot.get(mtype)
         if prev is None or tb >= prev[0] - RESTART_MIN_JUMP_MS or prev[1] < self._epoch:
             self._boot[mtype] = (tb, self._epoch)
             return None
-        return self._restart(t_s, mtype, tb)
-
-    def _restart(self, t_s: float, mtype: str, tb: float) -> Record | None:
-        prev = self._boot.get(mtype)
-        self._boot[mtype] = (tb, self._epoch)
-        if prev is None or tb >= prev[0] - RESTART_MIN_JUMP_MS or prev[1] < self._epoch:
-            return None          # no jump back, or one already announced for this restart
         self._epoch += 1
         self._boot[mtype] = (tb, self._epoch)
         self.stats.restarts += 1
@@ -133,7 +130,7 @@ class MavlinkHandler:
         without a namespace of every field (a missing field is a bad message)."""
         fields = self.pass_fields.get(mtype)
         if fields is None:
-            return self.handle(t_s, self.vehicle, mtype, SimpleNamespace(**d))
+            return self.handle(t_s, mtype, SimpleNamespace(**d))
         restart = None
         try:
             tb = d.get("time_boot_ms")
@@ -144,12 +141,8 @@ class MavlinkHandler:
             rec = self._pass(t_s, mtype, d if len(d) == len(fields) and tuple(d) == fields
                              else {f: d[f] for f in fields})
         except (KeyError, AttributeError, TypeError, ValueError, IndexError):
-            self.stats.messages_bad += 1
-            self._bad_fields += 1
-            return []
-        used = self.stats.messages_used
-        used[mtype] = used.get(mtype, 0) + 1
-        return [rec] if restart is None else [restart, rec]
+            return self._bad()
+        return self._counted(mtype, restart, rec)
 
     def value_spec(self, mtype: str, fieldnames) -> tuple:
         """How `handle_values` converts a message of type mtype given as the tuple of its
@@ -172,14 +165,9 @@ class MavlinkHandler:
         """`handle` for a message of the vehicle given as the tuple of its values in
         pymavlink's fieldnames order (the tlog reader's own decode), `spec` = its
         `value_spec`: the same records and counts, without a message object."""
-        st = self.stats
         tb_i, how, a, b = spec
         try:
-            out: list[Record] = []
-            if tb_i is not None:
-                r = self.time_boot(t_s, mtype, vals[tb_i])
-                if r is not None:
-                    out.append(r)
+            restart = None if tb_i is None else self.time_boot(t_s, mtype, vals[tb_i])
             if how == "pass":
                 rec = self._pass(t_s, mtype, dict(zip(a, vals if b is None else b(vals))))
             elif how == "servo":
@@ -193,16 +181,8 @@ class MavlinkHandler:
             else:
                 rec = self._convert(t_s, mtype, SimpleNamespace(**dict(zip(a, vals))))
         except (AttributeError, TypeError, ValueError, IndexError):
-            st.messages_bad += 1
-            self._bad_fields += 1
-            return []
-        if rec is None:
-            bump(st.ignored, mtype)
-        else:
-            used = st.messages_used
-            used[mtype] = used.get(mtype, 0) + 1
-            out.append(rec)
-        return out
+            return self._bad()
+        return self._counted(mtype, restart, rec)
 
     def _pass(self, t_s: float, mtype: str, d: dict) -> Record:
         """The Record of a PASS_THROUGH message from the dict of its KIND_FIELDS."""

@@ -316,18 +316,13 @@ class _McapRecords:
     def message(self, t: float, topic: str, what: str, payload: bytes) -> list[Record]:
         st = self.stats
         try:
-            try:
-                d = orjson.loads(payload)
-            except orjson.JSONDecodeError:          # NaN, Infinity: see `loads`
-                d = json.loads(payload)
+            d = loads(payload)
             if type(d) is not dict:
                 raise ValueError("not a JSON object")
             if what and what[0] != "/":             # /mavlink/<TYPE>
                 if b"null" in payload:              # JSON null back to NaN
                     for k, v in d.items():
-                        if v is None:
-                            d[k] = math.nan
-                        elif type(v) is list:
+                        if v is None or type(v) is list:
                             d[k] = none_to_nan(v)
                 return self.handler.handle_dict(t, what, d)
             recs = self._own(t, topic, what, d)

@@ -147,6 +147,12 @@ def _format_module(path: Path):
     raise LogError(f"{path}: not a MCAP, tlog or ULog file")
 
 
+def detect_format(path: Path) -> str:
+    """The format of a log file from its content: "mcap", "ulog" or "tlog"; LogError
+    if it is none of them (or missing, a directory, unreadable, empty)."""
+    return _format_module(Path(path)).FORMAT
+
+
 def open_log(path, *, vehicle: tuple[int, int] | None = None,
              pwm_range_us: tuple[float, float] = (1000.0, 2000.0),
              motor_map: tuple[int, int, int, int] = (1, 2, 3, 4),
@@ -177,5 +183,5 @@ def read_all(path, **kwargs) -> tuple[list[Record], SourceStats]:
 
 
 __all__ = ["FORMATS", "KINDS", "KIND_FIELDS", "Damage", "LogError", "Record", "SourceStats",
-           "euler_zyx_from_quat",
+           "detect_format", "euler_zyx_from_quat",
            "normalise_pwm", "open_log", "read_all"]

@@ -474,7 +474,7 @@ class _TlogRecords:
                         yield r
                 ignored[mtype] = ignored.get(mtype, 0) + 1
             else:
-                yield from handler.handle(t, src, mtype, msg)
+                yield from handler.handle(t, mtype, msg)
 
     def finish(self) -> None:
         st, notes = self.stats, self.stats.notes
