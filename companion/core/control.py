@@ -145,7 +145,8 @@ class ControllerState:
     G_prev: np.ndarray | None
     D0: np.ndarray | None
     steps: int
-    gate_run: np.ndarray          # (12,) innovation-gate refusals in a row, per field
+    gate_run: np.ndarray | None   # (12,) innovation-gate refusals in a row per field;
+                                  # None while no field has a refusal pending
 
 
 @dataclass(frozen=True)
@@ -285,8 +286,7 @@ def initial_state(p: ControllerParams, meas: Measurement,
         eff_model=np.ones(N_MOTORS), mass_model=mass,
         v_filt=math.nan if carry is None else carry.v_filt, vc_ratio=math.nan,
         est=est, mass_announced=mass, suspect_since=np.full(N_MOTORS, math.nan),
-        t_detect=t_detect, G_prev=None, D0=None, steps=0,
-        gate_run=np.zeros(N_STATES, dtype=int))
+        t_detect=t_detect, G_prev=None, D0=None, steps=0, gate_run=None)
 
 
 def _input_accel(d: Derived, mass_kg: float, eff: list, u: list) -> tuple:
@@ -331,7 +331,8 @@ class Estimate(NamedTuple):
     eff_sched: list | None        # (4,) effectiveness of the gain schedule (floats)
     eff_model: np.ndarray         # (4,) effectiveness the command is allocated with
     v_valid: bool                 # this sample carried a valid voltage
-    gate_run: np.ndarray          # (12,) innovation-gate refusals in a row, per field
+    gate_run: np.ndarray | None   # (12,) innovation-gate refusals in a row per field;
+                                  # None while no field has a refusal pending
 
 
 _new_tuple = tuple.__new__     # Estimate(*fields) without its __new__'s argument handling
@@ -479,14 +480,7 @@ def _estimate(s: ControllerState, meas: Measurement, p: ControllerParams, dt_s: 
         x_hat, P = (y.copy() if complete else np.where(np.isnan(y), s.x_hat, y)), s.P
     else:
         bu = _input_accel(p.derived, s.mass_model, s.eff_model.tolist(), lag_mean)
-        y, complete, gate_run, gated, restart = _gate(s, p, y, complete, bu, dt_model)
-        if dt_model is None and complete:
-            x_hat, P = state_estimator.step_steady(p.kf, s.x_hat, bu, y), p.kf.P_ss
-        else:
-            x_hat, P = state_estimator.step_bu(p.kf, s.x_hat, s.P, bu, y, dt_model,
-                                               _kf_matrices(p, dt_model))
-        if restart is not None:
-            x_hat = np.where(restart, y, x_hat)
+        x_hat, P, y, complete, gate_run, gated = _kalman(s, p, y, complete, bu, dt_model)
 
     # 3. Voltage: validated, filtered, mapped to effectiveness.
     v_filt, v_valid, eff_v, eff_v_out = _voltage(s, meas, p, dt_s)
@@ -534,22 +528,52 @@ def _estimate(s: ControllerState, meas: Measurement, p: ControllerParams, dt_s: 
                                  suspect_since, eff_sched, eff_used, v_valid, gate_run))
 
 
+def _kalman(s: ControllerState, p: ControllerParams, y: np.ndarray, complete: bool, bu,
+            dt_model: float | None):
+    """Step 2, the Kalman filter behind the innovation gate: (x_hat, P, y as used,
+    complete, gate_run, refused). The common case (nominal period, every field
+    measured, steady covariance, no refusal pending, sum_i |innovation_i| / limit_i <= 1,
+    which puts every field inside the gate) is the steady step x+ = x- + K_ss (y - x-);
+    anything else goes through `_gate` (the exact test, the yaw wrapped) and the full
+    recursion. A yaw innovation beyond pi fails the sum when the yaw bound is below pi,
+    and is inside the gate once wrapped otherwise."""
+    kf = p.kf
+    if dt_model is None and complete and s.gate_run is None and s.P is kf.P_ss:
+        x_minus = state_estimator.predict_steady(kf, s.x_hat, bu)
+        innov = y - x_minus
+        if np.abs(innov).dot(kf.gate_inv_limit) <= 1.0:
+            return x_minus + kf.K_ss.dot(innov), kf.P_ss, y, True, None, 0
+    y, complete, run, n, restart = _gate(s, p, y, complete, bu, dt_model)
+    if dt_model is None and complete:
+        x_hat, P = state_estimator.step_steady(kf, s.x_hat, bu, y), kf.P_ss
+    else:
+        x_hat, P = state_estimator.step_bu(kf, s.x_hat, s.P, bu, y, dt_model,
+                                           _kf_matrices(p, dt_model))
+    if restart is not None:
+        x_hat = np.where(restart, y, x_hat)
+    return x_hat, P, y, complete, run, n
+
+
 def _gate(s: ControllerState, p: ControllerParams, y: np.ndarray, complete: bool, bu,
           dt_model: float | None):
     """The innovation gate of step 2 (state_estimator.gate) on the screened measurement:
     (y with the refused fields NaN, complete, gate_run, refused count, the fields to
-    restart from the measurement or None). The yaw innovation is wrapped."""
+    restart from the measurement or None; gate_run None when no refusal is pending). The
+    yaw innovation is wrapped."""
     kf = p.kf
-    if dt_model is None:
-        F, Gd, g_d = kf.F, kf.Gd, kf.g_d
-        sd = kf.gate_sd if s.P is kf.P_ss else \
-            state_estimator.innovation_sd(F, s.P, kf.Q, kf.R_diag)
+    if dt_model is None and s.P is kf.P_ss:
+        innov = y - state_estimator.predict_steady(kf, s.x_hat, bu)
+        sd = kf.gate_sd
+    elif dt_model is None:
+        innov = y - state_estimator.predict(kf.F, kf.Gd, kf.g_d, s.x_hat, bu)
+        sd = state_estimator.innovation_sd(kf.F, s.P, kf.Q, kf.R_diag)
     else:
         F, Gd, Q, g_d = _kf_matrices(p, dt_model)
+        innov = y - state_estimator.predict(F, Gd, g_d, s.x_hat, bu)
         sd = state_estimator.innovation_sd(F, s.P, Q, kf.R_diag)
-    innov = y - state_estimator.predict(F, Gd, g_d, s.x_hat, bu)
-    if math.isfinite(innov[IPSI]):
-        innov[IPSI] = wrap_pi(innov[IPSI])
+    d = innov[IPSI]
+    if d > math.pi or d < -math.pi:
+        innov[IPSI] = wrap_pi(d)
     refuse, restart, run = state_estimator.gate(innov, sd, p.cfg.state_estimator, s.gate_run)
     n = int(np.count_nonzero(refuse))
     if n:

@@ -34,11 +34,12 @@ class KFParams:
     dt_s: float        # nominal period
     K_ss: np.ndarray   # (12,12) steady-state gain, every state measured, nominal period
     P_ss: np.ndarray   # (12,12) steady-state posterior covariance
-    # The steady-state step as one product (`step_steady`), I - K_ss = L:
-    steady_W: np.ndarray       # (12, 28) [L F, L Gd[:, DYNAMIC_ROWS], K_ss], read only
-    steady_c: np.ndarray       # (12,) L Gd G g, read only
     gate_sd: np.ndarray        # (12,) std of the predicted measurement in steady state,
                                # sqrt(diag(F P_ss F^T + Q) + R), read only (`innovation_sd`)
+    gate_limit: np.ndarray     # (12,) the gate's bound in steady state (`gate`), read only
+    gate_inv_limit: np.ndarray # (12,) 1 / gate_limit: sum |innovation_i| / limit_i <= 1
+                               # puts every field inside the gate (one product to check)
+    pred_W: np.ndarray         # (12, 16) [F, Gd[:, DYNAMIC_ROWS]]: x- = pred_W [x; bu] + g_d
 
 
 def matrices(p: KFParams, dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -158,16 +159,16 @@ def make_params(A: np.ndarray, gravity_m_s2: float, tuning: StateEstimatorTuning
     R = np.diag(R_diag)
     P_prior, K_ss = _steady_state(F, Q, R, tuning, dt_s)
     P_ss = (np.eye(n) - K_ss) @ P_prior
-    L = np.eye(n) - K_ss
-    steady_W = np.hstack([L @ F, L @ Gd[:, list(DYNAMIC_ROWS)], K_ss])
-    steady_W.flags.writeable = False
-    steady_c = L @ (Gd @ G_g)
-    steady_c.flags.writeable = False
     gate_sd = innovation_sd(F, P_ss, Q, R_diag)
-    gate_sd.flags.writeable = False
+    gate_limit = gate_bound(gate_sd, tuning)
+    pred_W = np.hstack([F, Gd[:, list(DYNAMIC_ROWS)]])
+    gate_inv_limit = 1.0 / gate_limit
+    for m in (gate_sd, gate_limit, gate_inv_limit, pred_W):
+        m.flags.writeable = False
     return KFParams(F=F, Gd=Gd, Q=Q, R_diag=R_diag, g_d=Gd @ G_g, A=A, q_cont=q, G_g=G_g,
-                    dt_s=dt_s, K_ss=K_ss, P_ss=P_ss, steady_W=steady_W, steady_c=steady_c,
-                    gate_sd=gate_sd)
+                    dt_s=dt_s, K_ss=K_ss, P_ss=P_ss,
+                    gate_sd=gate_sd, gate_limit=gate_limit, gate_inv_limit=gate_inv_limit,
+                    pred_W=pred_W)
 
 
 # --------------------------------------------------------------------------- innovation gate
@@ -184,6 +185,11 @@ def predict(F: np.ndarray, Gd: np.ndarray, g_d: np.ndarray, x: np.ndarray, bu_dy
     return F.dot(x) + Gd[:, list(DYNAMIC_ROWS)].dot(np.array(bu_dyn)) + g_d
 
 
+def gate_bound(sd: np.ndarray, tuning: StateEstimatorTuning) -> np.ndarray:
+    """The gate's bound per field: the larger of gate_sigma * sd and gate_floor."""
+    return np.maximum(tuning.gate_sigma * sd, np.asarray(tuning.gate_floor, dtype=float))
+
+
 def gate(innovation: np.ndarray, sd: np.ndarray, tuning: StateEstimatorTuning,
          run: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The innovation gate on one measurement: (refuse, restart, run), bool and int (12,).
@@ -192,32 +198,36 @@ def gate(innovation: np.ndarray, sd: np.ndarray, tuning: StateEstimatorTuning,
     an unmeasured field, is never out). An out field is refused unless it has been out
     gate_reinit_samples - 1 times in a row before: then it restarts its state from the
     measurement (`restart`), as after a restart, and its count starts again. `run` counts
-    the refusals in a row per field; a field inside the gate sets it to 0, an unmeasured
-    one leaves it."""
-    limit = np.maximum(tuning.gate_sigma * sd, np.asarray(tuning.gate_floor))
-    with np.errstate(invalid="ignore"):
-        out = np.abs(innovation) > limit
-        inside = np.abs(innovation) <= limit
+    the refusals in a row per field (None: none); a field inside the gate sets it to 0,
+    an unmeasured one leaves it; the run returned is None when every count is 0."""
+    limit = gate_bound(sd, tuning)
+    out = np.abs(innovation) > limit           # NaN compares False, without a warning
+    inside = np.abs(innovation) <= limit
+    run = np.zeros(len(innovation), dtype=int) if run is None else run
     restart = out & (run + 1 >= tuning.gate_reinit_samples)
     refuse = out & ~restart
     new_run = np.where(refuse, run + 1, np.where(inside | restart, 0, run))
-    return refuse, restart, new_run
+    return refuse, restart, (new_run if new_run.any() else None)
 
 
 def initial_covariance(p: KFParams) -> np.ndarray:
     return np.diag(p.R_diag * 100.0)
 
 
+def predict_steady(p: KFParams, x: np.ndarray, bu_dyn) -> np.ndarray:
+    """The prediction at the nominal period, x- = F x + Gd B u + Gd G g, given bu_dyn (4)
+    = B u on the rows vz, q, p, r (DYNAMIC_ROWS; B is zero elsewhere), as one product
+    with pred_W = [F, Gd[:, DYNAMIC_ROWS]] (bu_dyn made an array first: np.concatenate
+    converts a tuple at twice the cost)."""
+    return p.pred_W.dot(np.concatenate((x, np.array(bu_dyn)))) + p.g_d
+
+
 def step_steady(p: KFParams, x: np.ndarray, bu_dyn, y: np.ndarray) -> np.ndarray:
-    """The steady-state step of `step` (nominal period, every state measured), given
-    bu_dyn (4) = B u on the rows vz, q, p, r (DYNAMIC_ROWS; B is zero elsewhere).
+    """The steady-state step of `step` (nominal period, every state measured):
     filterpy's predict_steadystate and update_steadystate with H = I,
-        x- = F x + Gd B u + Gd G g,   x+ = x- + K_ss (y - x-),
-    written as the one product it is, with L = I - K_ss:
-        x+ = L F x + L Gd[:, DYNAMIC_ROWS] bu_dyn + K_ss y + L Gd G g
-    (the same sums in another order: the rounding differs in the last bits). bu_dyn
-    is made an array first: np.concatenate converts a tuple at twice the cost."""
-    return p.steady_W.dot(np.concatenate((x, np.array(bu_dyn), y))) + p.steady_c
+        x- = F x + Gd B u + Gd G g,   x+ = x- + K_ss (y - x-)."""
+    x_minus = predict_steady(p, x, bu_dyn)
+    return x_minus + p.K_ss.dot(y - x_minus)
 
 
 def step(p: KFParams, x: np.ndarray, P: np.ndarray, B: np.ndarray, u_pwm: np.ndarray,
