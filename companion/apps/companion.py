@@ -37,6 +37,7 @@ own (`signing.StatusReporter`: stderr, /events, /stats "rejections").
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import os
 import signal
@@ -190,6 +191,7 @@ class _Session:
         self.rejoin = None         # (t0, duration, e0, de0, e_yaw0) after a re-init (mission.py)
         self.t_log = 0.0
         self.steps = self.reinits = self.applied_matched = self.gated = 0
+        self.dropped_old = 0         # samples superseded unanswered (_newest)
         self.other_sources = {"other system": 0, "other component": 0}
         self.seen_vehicle = False
         self.exit_code = 0
@@ -282,10 +284,34 @@ class _Session:
             if msg is None:
                 continue
             meas = self._receive(msg)
+            if meas is not None and meas is not _STOP:
+                meas = self._newest(meas)
             if meas is _STOP:
                 break
             if meas is not None:
                 self._sample(meas)
+
+    def _newest(self, meas):
+        """The newest sample already received: every message queued behind `meas` is
+        taken in (logged, assembled), and a sample it completes replaces the older one,
+        which is dropped unanswered (counted): after a stall the companion answers only
+        the newest sample, never a burst of old ones. A payload announcement of a
+        dropped sample moves on to the newest. _STOP if the vehicle said complete."""
+        conn, guard = self.conn, self.guard
+        while True:
+            msg = conn.recv_match(blocking=False)
+            if msg is None:
+                return meas
+            if guard is not None and guard.screen(msg):
+                continue
+            newer = self._receive(msg)
+            if newer is _STOP:
+                return _STOP
+            if newer is not None:
+                self.dropped_old += 1
+                if math.isfinite(meas.payload_kg) and not math.isfinite(newer.payload_kg):
+                    newer = dataclasses.replace(newer, payload_kg=meas.payload_kg)
+                meas = newer
 
     def _receive(self, msg):
         """One message: filtered, counted, queued for the log; the Measurement it
@@ -411,7 +437,8 @@ class _Session:
         log, guard, asm = self.log, self.guard, self.asm
         if log:
             self.flush_pending()
-            stats = {"steps": self.steps, "gated": self.gated, "received": asm.counts,
+            stats = {"steps": self.steps, "gated": self.gated,
+                     "dropped_old_samples": self.dropped_old, "received": asm.counts,
                      "rejected": asm.rejected,
                      "other_sources": sum(self.other_sources.values()),
                      "rejections": self.rejections(), "reinits": self.reinits,
@@ -433,7 +460,8 @@ class _Session:
                   if guard is not None else "")
         return (f"lpvftc companion: {self.steps} steps, rejected "
                 f"{sum(self.asm.rejected.values())}, other sources "
-                f"{sum(self.other_sources.values())}{signed}")
+                f"{sum(self.other_sources.values())}{signed}, old samples dropped "
+                f"{self.dropped_old}, fields gated {self.gated}")
 
 
 _STOP = object()      # _Session._receive: the vehicle said the scenario is complete

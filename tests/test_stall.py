@@ -1,0 +1,62 @@
+"""Issue 14: after a stall the companion answers only the newest sample.
+
+The real chain at speed 1 (lpvftc sitl and lpvftc companion, two processes, loopback
+UDP through the relay of test_chain); the companion is stopped (SIGSTOP) for 2 s while
+the vehicle keeps sending, then continued. Timed by what it waits for.
+"""
+import signal
+import subprocess
+import time
+
+from companion.logs.mcaplog import read_messages
+from sitl.sim.udp_run import free_udp_port
+from test_chain import GAINS2, PY, SCEN2, _Relay
+
+STALL_S = 2.0
+PERIOD_US = 10_000
+
+
+def test_a_stalled_companion_answers_the_newest_sample_not_the_backlog(tmp_path):
+    port = free_udp_port()
+    comp_log = tmp_path / "comp.mcap"
+    relay = _Relay(port)
+    errs = [open(tmp_path / n, "w") for n in ("sitl.err", "comp.err")]
+    comp = subprocess.Popen([PY, "-m", "companion.cli", "companion", "--connect",
+                             f"udpout:127.0.0.1:{relay.port}", "--controller", "lpv", "--gains",
+                             str(GAINS2), "--mission", str(SCEN2), "--payload-kg", "0.2",
+                             "--wait", "600", "--stale-timeout", "10", "--log", str(comp_log)],
+                            stdout=subprocess.DEVNULL, stderr=errs[1])
+    sitl = None
+    try:
+        up = relay.wait(lambda: relay.from_companion > 0)
+        sitl = subprocess.Popen([PY, "-m", "companion.cli", "sitl", "--scenario", "2",
+                                 "--listen", f"udpin:127.0.0.1:{port}", "--gcs", "none",
+                                 "--speed", "1.0", "--duration", "600"],
+                                stdout=subprocess.DEVNULL, stderr=errs[0])
+        flying = up and relay.wait(lambda: len(relay.commands) >= 200)
+        comp.send_signal(signal.SIGSTOP)
+        time.sleep(STALL_S)
+        with relay.lock:
+            v_resume_us = relay.vehicle_ms * 1000      # the vehicle's clock as the stall ends
+            n_before = len(relay.commands)
+        comp.send_signal(signal.SIGCONT)
+        resumed = flying and relay.wait(lambda: len(relay.commands) >= n_before + 100)
+        comp.send_signal(signal.SIGINT)
+        comp.wait(timeout=60)
+    finally:
+        for p in (sitl, comp):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait(timeout=30)
+        relay.close()
+        for f in errs:
+            f.close()
+    report = "".join((tmp_path / n).read_text()[-1500:] for n in ("sitl.err", "comp.err"))
+    assert up and flying and resumed, report
+    after = [usec for _, usec in relay.commands[n_before:]]
+    # answers to samples taken more than two periods before the stall ended: the backlog
+    old = [u for u in after if u < v_resume_us - 2 * PERIOD_US]
+    assert len(old) <= 1, (len(old), v_resume_us, after[:5])
+    stats = [m for t, _, m in read_messages(comp_log) if t == "/stats"]
+    # the backlog the socket kept (the kernel drops the rest) was taken in, not answered
+    assert stats and stats[-1]["dropped_old_samples"] >= 20, stats
