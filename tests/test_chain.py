@@ -363,8 +363,9 @@ def test_reinit_rule_continues_carries_or_starts_from_scratch(airframe_cfg, cont
     # Given a state after a few steps with a fault estimate, when the next sample comes
     # in time, late (a gap), after the shell's own reason (a stale link), or earlier (a
     # restart), then the one rule of the companion and of replay (core.reinit) goes on
-    # with the same state and the sample interval, carries the fault estimate and the
-    # announced mass into a new state at the nominal interval, or starts from scratch.
+    # with the same state and the sample interval, or carries the fault estimate and the
+    # announced mass into a new state at the nominal interval (a restart too: a new time
+    # line of the same vehicle); only the first sample starts from scratch.
     import dataclasses
     from companion.core.reinit import NOT_KNOWN, reported, start_step
     from companion.link.telemetry import sample_interval
@@ -391,9 +392,9 @@ def test_reinit_rule_continues_carries_or_starts_from_scratch(airframe_cfg, cont
                                [0.3 * pwm] * 4)
     np.testing.assert_allclose(at(2.5).state.lag, p.af.airframe.hover_pwm(1.234))
     back = at(0.5)
-    assert back.new and not back.carried
-    np.testing.assert_array_equal(back.state.est.l_hat, np.ones(4))
-    assert back.state.mass_announced == p.announced_mass_kg
+    assert back.new and back.carried and back.state.steps == 0
+    np.testing.assert_array_equal(back.state.est.l_hat, faulty)
+    assert back.state.mass_announced == 1.234
 
 
 def test_applied_command_rule_says_what_a_step_regresses_on():
@@ -418,15 +419,17 @@ def test_applied_command_rule_says_what_a_step_regresses_on():
 @pytest.mark.parametrize("restart", [False, True])
 def test_companion_notices_stale_telemetry_and_recovers(tmp_path, restart):
     """A scripted vehicle: heartbeat and telemetry, a 0.8 s silence, telemetry again: on
-    the same time line (a link gap: the controller state is re-initialised keeping what
-    still holds, and rejoins), or from time 0 (the vehicle restarted: from scratch)."""
+    the same time line (a link gap), or from time 0 (the vehicle's clock restarted: a
+    new time line): either way the controller state is re-initialised keeping what
+    still holds and rejoins; after the restart the mission clock goes on, never from
+    its t = 0."""
     port = free_udp_port()
     veh = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=1,
                                      source_component=1, dialect="common")
     comp = _companion(port, tmp_path / "c.mcap", "--stale-timeout", "0.3")
     got = {"before": 0, "during": 0, "after": 0}
     phase = "before"
-    t_ms = 0
+    t_ms, rebooted = 0, False
     try:
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline and veh.recv_match(type="HEARTBEAT", blocking=True,
@@ -438,8 +441,8 @@ def test_companion_notices_stale_telemetry_and_recovers(tmp_path, restart):
         while time.monotonic() - start < 3.0:
             el = time.monotonic() - start
             phase = "before" if el < 1.0 else ("during" if el < 1.8 else "after")
-            if restart and phase == "after" and t_ms > 500:
-                t_ms = 0                 # rebooted: its clock starts again
+            if restart and phase == "after" and not rebooted:
+                t_ms, rebooted = 0, True     # rebooted once: its clock starts again
             if phase != "during":
                 t_ms += 10
                 veh.mav.local_position_ned_send(t_ms, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0)
@@ -465,10 +468,17 @@ def test_companion_notices_stale_telemetry_and_recovers(tmp_path, restart):
     events = [m for t, _, m in read_messages(tmp_path / "c.mcap") if t == "/events"]
     reinits = [e for e in events if e["kind"] == "reinit"]
     rejoins = [e for e in events if "rejoining" in e["text"]]
+    assert len(reinits) == 1 and len(rejoins) == 1
+    lines = [e for e in events if "new time line" in e["text"]]
+    assert len(lines) == (1 if restart else 0)
     if restart:
-        assert reinits == [] and rejoins == []      # nothing carried over a reboot
-    else:
-        assert len(reinits) == 1 and len(rejoins) == 1
+        # SCEN2 holds (0, 0, 1) until its 2 s, then moves. The new clock runs about 1.2 s,
+        # so the reference moves after the restart only if the mission clock went on.
+        cmds = [m for t, _, m in read_messages(tmp_path / "c.mcap") if t == "/command"]
+        k = next(i for i in range(1, len(cmds)) if cmds[i]["t_s"] < cmds[i - 1]["t_s"])
+        after = cmds[k:]
+        assert max(m["t_s"] for m in after) < 2.0
+        assert any(m["ref_pos_m"][0] > 1e-3 for m in after), [m["ref_pos_m"] for m in after[-3:]]
 
 
 # --------------------------------------------------------------------------- blackouts

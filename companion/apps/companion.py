@@ -186,6 +186,7 @@ class _Session:
         self.state = None
         self.asm = TelemetryAssembler()
         self.last_t = math.nan
+        self.mission_dt = 0.0        # mission time = vehicle time + mission_dt (new time lines)
         self.last_rx_wall = time.monotonic()
         self.stale = False
         self.rejoin = None         # (t0, duration, e0, de0, e_yaw0) after a re-init (mission.py)
@@ -364,18 +365,21 @@ class _Session:
         before = self.state
         start = start_step(before, meas, self.last_t, sample_interval(t, self.last_t),
                            self.setup.params, self.setup.dt_nom, resumed, applied)
+        if start.new and before is not None and t <= self.last_t:
+            self._new_time_line(t)
+        mt = t + self.mission_dt            # mission time
         if start.new:
             if start.carried:
-                self._reinit_events(meas, before, applied)
+                self._reinit_events(meas, before, applied, mt)
             else:
                 self.rejoin = None          # from scratch: nothing to rejoin
         self.last_t = t
-        pos, vel, yaw = reference_at(self.setup.mission, t)
+        pos, vel, yaw = reference_at(self.setup.mission, mt)
         if self.rejoin is not None:
-            if t >= self.rejoin[0] + self.rejoin[1]:
+            if mt >= self.rejoin[0] + self.rejoin[1]:
                 self.rejoin = None
             else:
-                pos, vel, yaw = rejoin_setpoint((pos, vel, yaw), self.rejoin, t)
+                pos, vel, yaw = rejoin_setpoint((pos, vel, yaw), self.rejoin, mt)
         u_applied = regressor_input(applied)
         out, self.state = control_step(start.state, meas, Setpoint(pos, vel, yaw),
                                        self.setup.params, start.dt_s, u_applied=u_applied)
@@ -404,11 +408,19 @@ class _Session:
         if out.announcement_refused:
             self.say(out.announcement_refused, t)
 
-    def _reinit_events(self, meas, carry, applied) -> None:
+    def _new_time_line(self, t: float) -> None:
+        """The vehicle's clock went back (a wrap of time_boot_ms, a reset): the mission
+        clock goes on from where it was, one period later, never from its t = 0."""
+        mt = self.last_t + self.mission_dt + self.setup.dt_nom
+        self.mission_dt = mt - t
+        self.say(f"vehicle clock went back ({self.last_t:.3f} s -> {t:.3f} s): a new time "
+                 f"line, the mission goes on at {mt:.3f} s", t)
+
+    def _reinit_events(self, meas, carry, applied, mt: float) -> None:
         """A re-initialisation that kept the state before it (`carry`): counted, logged
-        ("reinit", which replay follows) and the mission rejoined from where the vehicle
-        is: the failsafe let it drift, and a step in the tracking error with the
-        integrators at zero saturates the motors."""
+        ("reinit", which replay follows) and the mission rejoined, at mission time mt,
+        from where the vehicle is: the failsafe let it drift, and a step in the tracking
+        error with the integrators at zero saturates the motors."""
         t = meas.t_s
         self.reinits += 1
         if self.log:
@@ -423,9 +435,9 @@ class _Session:
         p0 = np.array([x0[0], x0[2], x0[4]], dtype=float)
         v0 = np.nan_to_num(np.array([x0[1], x0[3], x0[5]], dtype=float))
         if np.all(np.isfinite(p0)) and math.isfinite(x0[IPSI]):
-            r_pos, r_vel, r_yaw = reference_at(self.setup.mission, t)
+            r_pos, r_vel, r_yaw = reference_at(self.setup.mission, mt)
             dur = rejoin_duration(p0, v0, r_pos, r_vel)
-            self.rejoin = (t, dur, p0 - r_pos, v0 - r_vel, wrap_pi(x0[IPSI] - r_yaw))
+            self.rejoin = (mt, dur, p0 - r_pos, v0 - r_vel, wrap_pi(x0[IPSI] - r_yaw))
             self.say(f"rejoining the mission from {np.round(p0, 2).tolist()} m, "
                      f"{np.round(v0, 2).tolist()} m/s over {dur:.1f} s", t)
         else:

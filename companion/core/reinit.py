@@ -14,9 +14,11 @@ what still holds from before.
 
 Rule: the state starts again at the first sample, after a gap in the sample time line
 (`link.telemetry.sample_interval`: time going back, or over MAX_SAMPLE_GAP_S) and when
-the shell says so. Going forward it carries the state from before
+the shell says so. It carries the state from before
 (`control.initial_state(..., carry=...)`: the announced mass, the fault estimate and the
-detection); time going back (the vehicle restarted) starts from scratch. The motor-lag
+detection) whichever way the time line went: a vehicle clock that wraps (time_boot_ms
+at 2^32 ms) or goes back is a new time line of the same vehicle, not a new vehicle
+(the shell keeps its mission clock going and rejoins, companion.apps.companion). The motor-lag
 model starts from the applied command when the vehicle reported it (not from a command
 of our own, which the failsafe may have overridden), else from the hover trim.
 """
@@ -89,6 +91,6 @@ def start_step(state: ControllerState | None, meas: Measurement, last_t_s: float
     (`link.telemetry.sample_interval`), None where that rule says start again."""
     if state is not None and dt_s is not None and not again:
         return Start(state, dt_s, False, False)
-    carry = state if state is not None and meas.t_s > last_t_s else None
+    carry = state
     new = initial_state(p, meas, carry=carry, u_applied=lag_start(applied))
     return Start(new, dt_nom_s, True, carry is not None)
