@@ -18,7 +18,9 @@ by (seed, MISMATCH_STREAM), so the measurement noise of a seed is the same with 
 without mismatch and every controller flies the same vehicle for the same seed.
 
 `nominal` (the scenario key [plant] nominal = true, or `--nominal-plant`) flies the
-controller's own model: no draw, the map battery, no delay, as the paper's figures.
+controller's own model: no draw; its other keys default to NOMINAL_PLANT's (the map
+battery, no delay, as the paper's figures) and, when given, are honoured (a nominal
+plant with a delay of 20 ms is `--nominal-plant --plant-delay-ms 20`).
 """
 from __future__ import annotations
 
@@ -55,14 +57,16 @@ NOMINAL_PLANT = replace(DEFAULT_PLANT, nominal=True, battery="map", delay_ms=0.0
 
 
 def load_plant(table, where: str) -> PlantConfig:
-    """[plant] (with an optional [plant.battery]) over the defaults; None: the defaults."""
+    """[plant] (with an optional [plant.battery_pack]) over the defaults (NOMINAL_PLANT's
+    when the table says nominal = true, else DEFAULT_PLANT's); None: DEFAULT_PLANT."""
     if table is None:
         return DEFAULT_PLANT
     if not isinstance(table, dict):
         raise ConfigError(f"{where}: expected a table, got {type(table).__name__}")
     table = dict(table)
     pack_table = table.pop("battery_pack", None)
-    top = {k: v for k, v in asdict(DEFAULT_PLANT).items() if k != "pack"}
+    base = NOMINAL_PLANT if table.get("nominal") is True else DEFAULT_PLANT
+    top = {k: v for k, v in asdict(base).items() if k != "pack"}
     cfg = load_table(PlantConfig, {**top, **table}, where)
     if pack_table is not None:
         if not isinstance(pack_table, dict):
@@ -86,10 +90,12 @@ class TruePlant:
 
 
 def draw(af: Airframe, cfg: PlantConfig, seed: int) -> TruePlant:
-    """The vehicle flown with `seed`: the nominal one if cfg.nominal, else each factor
-    drawn uniformly within its tolerance (the same for every controller)."""
+    """The vehicle flown with `seed`: the nominal airframe if cfg.nominal, else each
+    factor drawn uniformly within its tolerance (the same for every controller); the
+    battery and the delay are cfg's either way."""
     if cfg.nominal:
-        return TruePlant(af, (1.0,) * N_MOTORS, 0.0, 0.0, False, cfg.pack)
+        return TruePlant(af, (1.0,) * N_MOTORS, 0.0, cfg.delay_ms * 1e-3,
+                         cfg.battery == "physics", cfg.pack)
     rng = np.random.default_rng([int(seed), MISMATCH_STREAM])
 
     def f(tol, n=None):

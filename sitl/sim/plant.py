@@ -18,8 +18,9 @@ Parameters: `companion.core.config.Airframe` (Table 3 plus the assumed drag K1..
     pack voltage in V). The plant is the only place these true values are read.
 
 Equations:
-    motor lag (3):  u_i_dot = omega_m (Km * eff_batt * l_i * sat(u_ci) - u_i)
-                    eff_batt = BatteryMap.eff(voltage) clamped to [0, 1]
+    motor lag (3):  u_i_dot = omega_m (Km * km_scale_i * eff_batt * l_i * sat(u_ci) - u_i)
+                    eff_batt = Truth.thrust_scale (a pack with physics) or
+                               BatteryMap.eff(voltage) clamped to [0, 1] (the map)
     wrench (2):     [u_z, u_theta, u_phi, u_psi] = companion.core.model.mixer(af) @ [u_1..u_4]
     dynamics (1):   x''     = ((sin psi sin phi + cos psi sin theta cos phi) u_z - K1 vx) / m
                     y''     = ((sin psi sin theta cos phi - cos psi sin phi) u_z - K2 vy) / m
@@ -60,13 +61,20 @@ _IZ, _IVZ = 4, 5
 class Truth:
     """True plant parameters at one instant (never visible to the controller).
 
-    fault     (4,) per-motor effectiveness l_i in [0, 1] (1 healthy, 0 failed), float64;
-    mass_kg   true total mass, kg (> 0);
-    voltage_v true pack voltage, V (> 0).
+    fault        (4,) per-motor effectiveness l_i in [0, 1] (1 healthy, 0 failed), float64;
+    mass_kg      true total mass, kg (> 0);
+    voltage_v    true pack voltage, V (> 0);
+    km_scale     (4,) each motor's thrust coefficient over the airframe's km_n (the
+                 vehicle's own motors, sitl.sim.mismatch; ones for the nominal plant);
+    thrust_scale the pack's factor on every commanded thrust, (V / v_ref)^2 of
+                 sitl.sim.battery_pack; None: the airframe's map at voltage_v, clamped to
+                 [0, 1] (`battery_eff`, the paper's setting).
     """
     fault: np.ndarray
     mass_kg: float
     voltage_v: float
+    km_scale: tuple = (1.0,) * N_MOTORS
+    thrust_scale: float | None = None
 
     def __post_init__(self):
         fault = np.array(self.fault, dtype=float).reshape(-1)
@@ -78,8 +86,15 @@ class Truth:
             raise ValueError(f"Truth.mass_kg must be positive, got {self.mass_kg}")
         if not (math.isfinite(self.voltage_v) and self.voltage_v > 0.0):
             raise ValueError(f"Truth.voltage_v must be positive, got {self.voltage_v}")
+        km = tuple(float(k) for k in self.km_scale)
+        if len(km) != N_MOTORS or not all(math.isfinite(k) and k > 0.0 for k in km):
+            raise ValueError(f"Truth.km_scale: expected {N_MOTORS} positive values, got {km}")
+        ts = self.thrust_scale
+        if ts is not None and not (math.isfinite(ts) and ts >= 0.0):
+            raise ValueError(f"Truth.thrust_scale must be None or >= 0, got {ts}")
         fault.flags.writeable = False
         object.__setattr__(self, "fault", fault)
+        object.__setattr__(self, "km_scale", km)
         object.__setattr__(self, "mass_kg", float(self.mass_kg))
         object.__setattr__(self, "voltage_v", float(self.voltage_v))
 
@@ -128,16 +143,26 @@ def battery_eff(battery: BatteryMap, voltage_v: float) -> float:
     return min(max(battery.eff(voltage_v), 0.0), 1.0)
 
 
+def thrust_scale(battery: BatteryMap, truth: Truth) -> float:
+    """The battery's factor on every commanded thrust: the pack's own (V / v_ref)^2 when
+    the truth carries one, else the airframe's map at the true voltage (`battery_eff`)."""
+    if truth.thrust_scale is not None:
+        return truth.thrust_scale
+    return battery_eff(battery, truth.voltage_v)
+
+
 def _target_list(u_c, c: PlantConstants, battery: BatteryMap, truth: Truth) -> list:
-    """Steady-state thrust of each motor, Km eff_batt l_i sat(u_ci), in N (list of 4)."""
+    """Steady-state thrust of each motor, Km km_scale_i eff_batt l_i sat(u_ci), in N
+    (list of 4). With km_scale_i = 1 the product is the nominal Km eff_batt exactly."""
     u = [float(v) for v in u_c]
     if len(u) != N_MOTORS:
         raise ValueError(f"u_c: expected {N_MOTORS} PWM commands, got {len(u)}")
     if not all(math.isfinite(v) for v in u):
         raise ValueError(f"u_c: PWM commands must be finite, got {u}")
-    gain = c.km * battery_eff(battery, truth.voltage_v)
+    eff = thrust_scale(battery, truth)
     hi = c.pwm_max
-    return [gain * l * min(max(v, 0.0), hi) for l, v in zip(truth.fault.tolist(), u)]
+    return [c.km * k * eff * l * min(max(v, 0.0), hi)
+            for k, l, v in zip(truth.km_scale, truth.fault.tolist(), u)]
 
 
 # --------------------------------------------------------------------------- dynamics
@@ -294,7 +319,7 @@ def hover_pwm(af: Airframe, battery: BatteryMap, truth: Truth) -> np.ndarray:
     """
     c = _constants(af)
     thrust = truth.mass_kg * c.g / N_MOTORS
-    eff = c.km * battery_eff(battery, truth.voltage_v) * truth.fault
+    eff = c.km * np.asarray(truth.km_scale) * thrust_scale(battery, truth) * truth.fault
     if np.any(eff <= 0.0):
         raise ValueError(f"no hover trim: motor effectiveness {eff / c.km} has a zero")
     pwm = thrust / eff

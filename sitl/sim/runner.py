@@ -5,7 +5,9 @@ The loop is the same as over MAVLink, without the wire: each control period the 
 is measured (noise from a seeded Generator), the measurement and any payload
 announcement go to `companion.core.control.control_step`, and its command is held over the
 period while the plant integrates at the physics rate. The truth (fault, mass, voltage)
-is read here only to drive the plant, to feed the `oracle` controller and to score.
+is read here only to feed the `oracle` controller and to score; the vehicle itself (its
+mismatch, pack, actuation delay and failure judge) is `sitl.sim.flight.Flight`, the
+same object the MAVLink vehicle flies.
 """
 from __future__ import annotations
 
@@ -17,14 +19,14 @@ import numpy as np
 from companion.core.config import STATE_NAMES, AirframeConfig, ControllerConfig
 from companion.core.control import (Measurement, OracleTruth, Setpoint, control_step,
                                     initial_state, make_params)
-from . import plant
-from .scenario_config import Scenario, announcements, reference_at, truth_at
+from . import failure
+from .event_metrics import per_event
+from .flight import Flight
+from .scenario_config import Scenario, announcements, events, reference_at
 from .sensing import sense
 
 CONV_TOL = 0.03                 # an estimate has converged within this of the truth
 FINAL_WINDOW_S = 5.0            # z_final_err_m averages over the last 5 s
-CRASH_ANGLE_RAD = 1.2           # |roll| or |pitch| beyond this is a loss of control
-CRASH_POS_ERR_M = 10.0          # position error beyond this is a fly-away
 
 
 @dataclass(frozen=True)
@@ -46,41 +48,36 @@ class RunLog:
     eff_v: np.ndarray        # (n,)
     detected: np.ndarray     # (n,) bool
     saturated: np.ndarray    # (n,) bool
-    crashed: bool
-    crash_reason: str
+    crashed: bool            # the run failed (sitl.sim.failure); kept under this name
+    crash_reason: str        # the failure's name ('' while it survived)
     t_detect_s: float
+    t_fail_s: float          # when the failure was seen (end of its period), NaN if none
+    detect_band: float       # the companion's detection band and dwell (controller
+    detect_dwell_s: float    # config [detection]), for the per-event metrics
 
 
 def run(sc: Scenario, controller: str, seed: int, af: AirframeConfig, ctrl: ControllerConfig,
         gains) -> RunLog:
-    """Fly scenario `sc` with `controller`; the same seed gives the same noise for every
-    controller (the runs are paired)."""
+    """Fly scenario `sc` with `controller`; the same seed gives the same noise and the
+    same vehicle (sitl.sim.flight) for every controller (the runs are paired)."""
     rng = np.random.default_rng(seed)
-    a, battery = af.airframe, af.battery
+    a = af.airframe
     dt = 1.0 / sc.control_hz
-    n_sub = max(1, int(round(sc.physics_hz / sc.control_hz)))
     n = int(round(sc.duration_s * sc.control_hz)) + 1
     measured_idx = [STATE_NAMES.index(name) for name in sc.noise.measured]
     noise_std = np.asarray(sc.noise.std, dtype=float)
-
-    truth = truth_at(sc, 0.0)
-    pos0 = np.asarray(sc.initial_pos_m, dtype=float)
-    if sc.start_on_ground:
-        s = np.zeros(plant.N_PLANT)
-        s[0], s[2], s[4] = pos0[0], pos0[1], 0.0
-    else:
-        s = plant.hover_state(a, battery, truth, pos_m=pos0)
+    flight = Flight(sc, af, seed)
     params = make_params(controller, af, ctrl, gains, dt, sc.announced_mass_kg)
 
     cols = {k: [] for k in ("t", "x", "xh", "rp", "ry", "u", "f", "m", "v", "l", "e", "mu",
                             "ev", "det", "sat")}
     cs = None
-    crashed, reason = False, ""
     t_detect = math.nan
     for k in range(n):
         t = k * dt
-        truth = truth_at(sc, t)
-        y, v_meas = sense(s, truth.voltage_v, rng, noise_std, measured_idx)
+        truth = flight.begin_period(t)
+        s = flight.s
+        y, v_meas = sense(s, flight.voltage_v, rng, noise_std, measured_idx)
         ann = announcements(sc, t - dt, t) if k > 0 else []
         payload = ann[-1][1] - a.mass_kg if ann else math.nan
         meas = Measurement(t_s=t, x=y, voltage_v=v_meas, payload_kg=payload)
@@ -108,12 +105,7 @@ def run(sc: Scenario, controller: str, seed: int, af: AirframeConfig, ctrl: Cont
         cols["det"].append(out.detected)
         cols["sat"].append(bool(np.any(out.u_pwm <= 1e-12) or
                                 np.any(out.u_pwm >= a.pwm_max - 1e-12)))
-
-        s_before = s
-        s = plant.advance(s, out.u_pwm, dt, n_sub, a, battery, truth)
-        reason = _crash(s_before, s, pos_ref)
-        if reason:
-            crashed = True
+        if flight.period(out.u_pwm, pos_ref):
             break
 
     m = np.array(cols["m"])
@@ -124,29 +116,17 @@ def run(sc: Scenario, controller: str, seed: int, af: AirframeConfig, ctrl: Cont
         fault_true=np.array(cols["f"]), mass_true=m[:, 0], voltage_true=np.array(cols["v"]),
         l_hat=np.array(cols["l"]), eff_used=np.array(cols["e"]), mass_used=m[:, 1],
         eff_v=np.array(cols["ev"]), detected=np.array(cols["det"]),
-        saturated=np.array(cols["sat"]), crashed=crashed, crash_reason=reason,
-        t_detect_s=t_detect)
-
-
-def _crash(s_before: np.ndarray, s: np.ndarray, pos_ref) -> str:
-    if plant.impact(s_before, s):
-        return "hard touchdown"
-    return crash_reason(s[:12], np.asarray(pos_ref, dtype=float))
-
-
-def crash_reason(x: np.ndarray, ref_pos: np.ndarray) -> str:
-    """Why the 12-state x (paper frame) counts as a loss of control, or ''."""
-    if not np.all(np.isfinite(x)):
-        return "non-finite plant state"
-    if max(abs(x[6]), abs(x[8])) > CRASH_ANGLE_RAD:
-        return "attitude beyond 1.2 rad"
-    if np.linalg.norm(x[[0, 2, 4]] - ref_pos) > CRASH_POS_ERR_M:
-        return "position error beyond 10 m"
-    return ""
+        saturated=np.array(cols["sat"]), crashed=bool(flight.failure),
+        crash_reason=flight.failure, t_detect_s=t_detect, t_fail_s=flight.t_fail_s,
+        detect_band=ctrl.detection.band, detect_dwell_s=ctrl.detection.dwell_s)
 
 
 def metrics(sc: Scenario, log: RunLog) -> dict:
-    """The per-controller entry of metrics.json. Fields that do not apply are None."""
+    """The per-controller entry of metrics.json. Fields that do not apply are None.
+
+    A failed run (sitl.sim.failure) says which failure and when; its position ISE holds
+    the squared error of its last period from the failure to the horizon (the end of
+    the last period a surviving run flies), so stopping early never scores better."""
     t = log.t_s
     pos = log.x_true[:, [0, 2, 4]]
     err = pos - log.ref_pos
@@ -154,19 +134,31 @@ def metrics(sc: Scenario, log: RunLog) -> dict:
     dt = 1.0 / sc.control_hz
     start = sc.t_fault_s  # "fault" or, for metrics_from = "takeoff", the take-off time
     from_start = t >= start - 1e-9
+    ise = float(np.sum(np.sum(err[from_start] ** 2, axis=1)) * dt) if from_start.any() else None
+    if log.crashed and t.size:
+        held = failure.held_error_ise(float(np.sum(err[-1] ** 2)), max(log.t_fail_s, start),
+                                      sc.duration_s + dt)
+        ise = (ise or 0.0) + held
+    ev = per_event(t, log.l_hat, log.fault_true, log.mass_used, log.mass_true, log.detected,
+                   events(sc), band=log.detect_band, dwell_s=log.detect_dwell_s, tol=CONV_TOL)
     out = {
+        "failed": log.crashed,
+        "failure": ({"name": log.crash_reason, "t_s": round(float(log.t_fail_s), 6)}
+                    if log.crashed else None),
         "crashed": log.crashed,
         "crash_reason": log.crash_reason or None,
         "z_max_dev_after_fault_m": _maybe(np.max(np.abs(err[after, 2])) if after.any() else None),
         "xy_max_dev_after_fault_m": _maybe(np.max(np.linalg.norm(err[after, :2], axis=1))
                                            if after.any() else None),
-        "ise_pos_m2s": _maybe(float(np.sum(np.sum(err[from_start] ** 2, axis=1)) * dt)
-                              if from_start.any() else None),
+        "ise_pos_m2s": ise,
         "z_final_err_m": None,
         "pwm_sat_frac": float(np.mean(log.saturated)),
         "detection_delay_s": None,
         "fdd": {"true": [float(v) for v in log.fault_true[-1]], "est_final": None,
                 "t_conv_s": None},
+        "events": ev["events"],
+        "false_detections_before_events": ev["false_detections_before_events"],
+        "rms_est_err": ev["rms_est_err"],
     }
     final = t >= t[-1] - FINAL_WINDOW_S + 1e-9
     if not log.crashed and t[-1] >= FINAL_WINDOW_S:
@@ -175,7 +167,9 @@ def metrics(sc: Scenario, log: RunLog) -> dict:
         out["detection_delay_s"] = float(log.t_detect_s - sc.faults[0].t_s)
     if not np.all(np.isnan(log.l_hat)):
         out["fdd"]["est_final"] = [float(v) for v in log.l_hat[-1]]
-        out["fdd"]["t_conv_s"] = convergence_time(t, log.l_hat, log.fault_true, sc.t_fault_s)
+        if sc.faults:       # no fault happened: nothing to converge to
+            out["fdd"]["t_conv_s"] = convergence_time(t, log.l_hat, log.fault_true,
+                                                      sc.t_fault_s)
     return out
 
 

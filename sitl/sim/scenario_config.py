@@ -15,6 +15,11 @@ z up) and SI units. Sections:
                  says whether the companion is told
     [[waypoint]] one or more, increasing t_s: pos_m, yaw_rad; the reference is the
                  piecewise-linear interpolation, held before the first and after the last
+    [plant]      optional: the vehicle that flies (sitl.sim.mismatch.PlantConfig, each key
+                 over DEFAULT_PLANT, the pack in a sub-table [plant.battery_pack]); without
+                 it the default mismatched plant flies
+    [failure]    optional: the failure judge's limits (sitl.sim.failure.FailureLimits,
+                 each key over DEFAULT_LIMITS)
 
 Every key is required and range-checked (companion.core.config.spec / load_table); a bad,
 unknown or missing key raises ConfigError naming the file, the key, its unit and range.
@@ -25,7 +30,7 @@ Schedule functions (all pure): `truth_at(sc, t)` -> sitl.sim.plant.Truth, `volta
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +40,8 @@ from companion.core.mission import Waypoint
 from companion.core.config import (STATE_NAMES, ConfigError, check_sections, config_hash,
                                    load_table, read_toml, spec)
 
+from . import mismatch
+from .failure import DEFAULT_LIMITS, FailureLimits
 from .plant import Truth
 
 SCENARIO_DIR = Path(__file__).resolve().parents[1] / "scenarios"
@@ -107,6 +114,8 @@ class Scenario(ScenarioHeader):
     faults: tuple[FaultEvent, ...]
     payloads: tuple[PayloadEvent, ...]
     waypoints: tuple[Waypoint, ...]
+    plant: mismatch.PlantConfig     # the vehicle that flies ([plant], else DEFAULT_PLANT)
+    failure: FailureLimits          # the failure judge ([failure], else DEFAULT_LIMITS)
     source: str     # file it was loaded from
     hash: str       # companion.core.config.config_hash of the parsed file
 
@@ -168,6 +177,33 @@ def _validate(sc: Scenario, path: Path) -> None:
                                   f"[0, duration_s = {sc.duration_s}]")
 
 
+def _load_failure(table, path: Path) -> FailureLimits:
+    """[failure] over DEFAULT_LIMITS (absent: the defaults)."""
+    if table is None:
+        return DEFAULT_LIMITS
+    if not isinstance(table, dict):
+        raise ConfigError(f"{path}: failure: expected a table")
+    return load_table(FailureLimits, {**asdict(DEFAULT_LIMITS), **table}, f"{path}: failure")
+
+
+def with_plant(sc: Scenario, nominal: bool | None = None,
+               delay_ms: float | None = None) -> Scenario:
+    """sc with its plant changed: nominal=True flies mismatch.NOMINAL_PLANT (the
+    controller's own model, the map battery, no delay), False the scenario's own plant
+    made non-nominal; delay_ms (after nominal) sets the sample-to-actuation delay.
+    None leaves a setting as it is."""
+    plant = sc.plant
+    if nominal is True:
+        plant = replace(mismatch.NOMINAL_PLANT, pack=plant.pack)
+    elif nominal is False and plant.nominal:
+        plant = replace(plant, nominal=False)
+    if delay_ms is not None:
+        if not 0.0 <= float(delay_ms) <= 1000.0:
+            raise ConfigError(f"plant delay {delay_ms} [ms] is out of range [0, 1000]")
+        plant = replace(plant, delay_ms=float(delay_ms))
+    return replace(sc, plant=plant)
+
+
 def load_scenario(path_or_number) -> Scenario:
     """Load and validate a scenario file; an int N loads sitl/scenarios/scenarioN.toml."""
     if isinstance(path_or_number, bool):
@@ -180,7 +216,8 @@ def load_scenario(path_or_number) -> Scenario:
         path = Path(path_or_number)
     doc = read_toml(path)
     # [[waypoint]] is required too: _array says so in its own words.
-    check_sections(doc, path, ("scenario", "noise", "battery"), ("waypoint", "fault", "payload"))
+    check_sections(doc, path, ("scenario", "noise", "battery"),
+                   ("waypoint", "fault", "payload", "plant", "failure"))
     header = load_table(ScenarioHeader, doc["scenario"], f"{path}: scenario")
     noise = load_table(NoiseConfig, doc["noise"], f"{path}: noise")
     battery = load_table(BatteryProfile, doc["battery"], f"{path}: battery")
@@ -192,6 +229,8 @@ def load_scenario(path_or_number) -> Scenario:
     sc = Scenario(**{f.name: getattr(header, f.name) for f in fields(ScenarioHeader)},
                   noise=noise, battery=battery, faults=tables["fault"],
                   payloads=tables["payload"], waypoints=tables["waypoint"],
+                  plant=mismatch.load_plant(doc.get("plant"), f"{path}: plant"),
+                  failure=_load_failure(doc.get("failure"), path),
                   source=str(path), hash=config_hash(doc))
     _validate(sc, path)
     return sc
