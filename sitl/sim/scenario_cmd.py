@@ -22,7 +22,7 @@ from companion.core.config import (ConfigError, DEFAULT_AIRFRAME, DEFAULT_CONTRO
 from companion.core.controllers import ALL_CONTROLLERS, CONTROLLERS, controller_spec
 from companion.core.certificate import flight_check
 from . import runner
-from .scenario_config import load_scenario
+from .scenario_config import load_scenario, with_plant
 
 GAINS_DIR = Path(__file__).resolve().parents[2] / "gains"
 
@@ -54,6 +54,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--config", type=Path, default=DEFAULT_CONTROLLER,
                     help="controller tuning TOML")
     ap.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    ap.add_argument("--nominal-plant", action="store_true",
+                    help="fly the controller's own model (no mismatch, the map battery, no "
+                         "delay): the paper's setting; default: the scenario's [plant]")
+    ap.add_argument("--plant-delay-ms", type=float, default=None, metavar="MS",
+                    help="delay from sample to actuation in the plant, ms (default: the "
+                         "scenario's; over udp the vehicle applies it)")
     link = ap.add_argument_group("udp link impairments (a loopback proxy between the processes)")
     link.add_argument("--loss", type=float, default=0.0, help="packet loss probability")
     link.add_argument("--delay-ms", type=float, default=0.0)
@@ -74,11 +80,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _load(args):
     sc = load_scenario(int(args.number) if args.number.isdigit() else Path(args.number))
+    sc = with_plant(sc, nominal=True if args.nominal_plant else None,
+                    delay_ms=args.plant_delay_ms)
     af = load_airframe(args.airframe)
     ctrl = load_controller(args.config)
     gains_path = args.gains or GAINS_DIR / sc.gains
     gains, _ = flight_check(gains_path, af, args.force_gains)
     return sc, af, ctrl, gains, gains_path
+
+
+def plant_args(nominal: bool, delay_ms: float | None) -> list[str]:
+    """The vehicle's options that fly the same plant as in process."""
+    return ((["--nominal-plant"] if nominal else [])
+            + ([] if delay_ms is None else ["--plant-delay-ms", repr(float(delay_ms))]))
 
 
 def _one(job):
@@ -99,7 +113,8 @@ def _one(job):
         log, _ = run_udp(sc, args.number, name, args.seed, args.out, gains_path,
                          args.airframe, args.config, link=link or None, speed=args.speed,
                          lockstep_timeout_s=timeout, blackouts=sim_blackouts,
-                         companion_args=["--force-gains"] if args.force_gains else None)
+                         companion_args=["--force-gains"] if args.force_gains else None,
+                         sitl_args=plant_args(args.nominal_plant, args.plant_delay_ms))
     else:
         log = runner.run(sc, name, args.seed, af, ctrl, gains)
     return name, log, time.perf_counter() - t0
@@ -150,7 +165,7 @@ def main(argv: list[str]) -> int:
         "scenario": sc.number, "title": sc.title, "seed": args.seed, "transport": args.transport,
         "duration_s": sc.duration_s, "t_fault_s": sc.t_fault_s,
         "metrics_from": sc.metrics_from, "gains": str(gains_path.name),
-        "gain_mode": gains.mode, "wall_s": round(time.perf_counter() - t0, 2),
+        "gain_mode": gains.mode, "plant": plant_summary(sc), "wall_s": round(time.perf_counter() - t0, 2),
         "runs": {name: runner.metrics(sc, logs[name]) for name in names},
         "run_wall_s": {name: round(w, 2) for name, _, w in results},
     }
@@ -168,15 +183,22 @@ def main(argv: list[str]) -> int:
     return 0
 
 
+def plant_summary(sc) -> dict:
+    """What flew: nominal or mismatched, the battery kind and the delay."""
+    p = sc.plant
+    return {"nominal": p.nominal, "battery": p.battery, "delay_ms": p.delay_ms}
+
+
 def format_table(doc: dict) -> str:
     cols = ("z_max_dev_after_fault_m", "xy_max_dev_after_fault_m", "ise_pos_m2s",
             "z_final_err_m", "pwm_sat_frac")
-    head = f"{'controller':13s} {'crash':5s} " + " ".join(f"{c[:18]:>18s}" for c in cols) + \
+    head = f"{'controller':13s} {'failure':15s} " + " ".join(f"{c[:18]:>18s}" for c in cols) + \
         f" {'t_conv_s':>9s} {'detect_s':>9s}"
     lines = [f"scenario {doc['scenario']} seed {doc['seed']} ({doc['transport']})", head]
     for name, r in doc["runs"].items():
         vals = " ".join(f"{_fmt(r[c]):>18s}" for c in cols)
-        lines.append(f"{name:13s} {str(r['crashed'])[:5]:5s} {vals} "
+        fail = r["failure"]["name"] if r["failure"] else "-"
+        lines.append(f"{name:13s} {fail[:15]:15s} {vals} "
                      f"{_fmt(r['fdd']['t_conv_s']):>9s} {_fmt(r['detection_delay_s']):>9s}")
     return "\n".join(lines)
 

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from companion.core.controllers import controller_spec
-from companion.core.config import load_airframe
+from companion.core.config import load_airframe, load_controller
 from companion.logs.mcaplog import read_messages
 from . import runner
 
@@ -55,15 +55,16 @@ def lockstep_stale_args(speed, link, blackouts) -> list[str]:
 def run_udp(sc, scenario_arg: str, controller: str, seed: int, out: Path, gains_path: Path,
             airframe: Path, config: Path, link: list[str] | None = None,
             speed: float | None = None, lockstep_timeout_s: float = 0.5,
-            blackouts: list[str] | None = None, companion_args: list[str] | None = None
-            ) -> tuple[runner.RunLog, dict]:
+            blackouts: list[str] | None = None, companion_args: list[str] | None = None,
+            sitl_args: list[str] | None = None) -> tuple[runner.RunLog, dict]:
     """Fly one controller over UDP; returns (RunLog, info with paths and wall time).
 
     link: arguments for `sitl.tools.netem` (loss, jitter, wall-time blackouts) to put a lossy
     proxy between the two processes; speed: real time at that factor instead of
     lockstep; blackouts: "T0:DURATION" windows of sim time in which the vehicle's
     companion link is dead (`lpvftc sitl --link-blackout`); companion_args: more
-    options for `lpvftc companion`."""
+    options for `lpvftc companion`; sitl_args: more options for `lpvftc sitl` (the
+    plant: --nominal-plant, --plant-delay-ms)."""
     port = free_udp_port()
     comp_port = port
     proxy = None
@@ -85,6 +86,7 @@ def run_udp(sc, scenario_arg: str, controller: str, seed: int, out: Path, gains_
                  ["--lockstep", "--lockstep-timeout", repr(lockstep_timeout_s)])
     for b in blackouts or ():
         sitl_cmd += ["--link-blackout", b]
+    sitl_cmd += list(sitl_args or ())
     comp_cmd = [py, "-m", "companion.cli", "companion", "--connect",
                 f"udpout:127.0.0.1:{comp_port}", "--controller", controller, "--gains",
                 str(gains_path), "--mission", str(sc.source), "--payload-kg",
@@ -116,15 +118,24 @@ def run_udp(sc, scenario_arg: str, controller: str, seed: int, out: Path, gains_
         raise RuntimeError(f"udp run of {controller} failed (sitl {rc_sitl}, companion "
                            f"{rc_comp}): {err.strip()}")
     log = log_from_mcap(sc, controller, sitl_log, comp_log,
-                        load_airframe(airframe).airframe.pwm_max)
+                        load_airframe(airframe).airframe.pwm_max,
+                        load_controller(config).detection)
     return log, {"wall_s": wall, "sim_s": float(log.t_s[-1]) if log.t_s.size else 0.0,
                  "sitl_log": sitl_log.name, "companion_log": comp_log.name}
 
 
 def log_from_mcap(sc, controller: str, sitl_log: Path, comp_log: Path,
-                  pwm_max: float) -> runner.RunLog:
-    """Rebuild the in-process RunLog from the vehicle's truth and the companion's log."""
-    truth = [m for topic, _, m in read_messages(sitl_log) if topic == "/truth"]
+                  pwm_max: float, detection) -> runner.RunLog:
+    """Rebuild the in-process RunLog from the vehicle's truth and the companion's log.
+
+    The failure is the vehicle's own judgement (its /events record of kind "failure",
+    sitl.sim.flight); the log is cut after the period it happened in, as in process."""
+    sitl_msgs = list(read_messages(sitl_log))
+    fail = next((m for topic, _, m in sitl_msgs
+                 if topic == "/events" and m["kind"] == "failure"), None)
+    t_fail = math.nan if fail is None else float(fail["t_s"])
+    truth = [m for topic, _, m in sitl_msgs if topic == "/truth"
+             and not m["t_s"] > t_fail - 0.5 / sc.control_hz]
     est_list = sorted((round(m["t_s"], 6), i, m) for i, (topic, _, m)
                       in enumerate(read_messages(comp_log)) if topic == "/estimate")
     n = len(truth)
@@ -159,7 +170,6 @@ def log_from_mcap(sc, controller: str, sitl_log: Path, comp_log: Path,
 
     x_true = col("x_paper", 12)
     ref = col("ref_pos_m", 3)
-    reason = next((r for r in map(runner.crash_reason, x_true, ref) if r), "")
     l_hat = (ecol("l_hat", 4) if controller_spec(controller).estimates_faults
              else np.full((n, 4), np.nan))
     detected = ecol("detected", None, 0.0)
@@ -172,4 +182,6 @@ def log_from_mcap(sc, controller: str, sitl_log: Path, comp_log: Path,
         eff_used=ecol("eff_used", 4), mass_used=ecol("mass_kg", None),
         eff_v=ecol("eff_v", None), detected=detected > 0.5,
         saturated=np.any((pwm <= 1e-12) | (pwm >= pwm_max - 1e-12), axis=1),
-        crashed=bool(reason), crash_reason=reason, t_detect_s=t_detect)
+        crashed=fail is not None, crash_reason="" if fail is None else fail["text"],
+        t_detect_s=t_detect, t_fail_s=t_fail, detect_band=detection.band,
+        detect_dwell_s=detection.dwell_s)

@@ -19,11 +19,12 @@ from collections import Counter
 import numpy as np
 from pymavlink import mavutil
 
-from companion.core.config import N_MOTORS, N_STATES, ConfigError
+from companion.core.config import N_MOTORS, N_STATES
 from companion.link.signing import StatusReporter, guard_connection, new_link_id
 from companion.logs.mcaplog import McapLog
 from sitl.sim import plant
-from sitl.sim.scenario_config import events, reference_at, truth_at
+from sitl.sim.flight import Flight
+from sitl.sim.scenario_config import events, reference_at
 from sitl.sim.sensing import sense
 
 from .commands import REJECT_REASONS, CommandLaw, in_blackout
@@ -67,8 +68,7 @@ class Vehicle(TelemetrySender, LinkIO, CommandLaw):
     def __init__(self, opt: Options, companion, gcs, log: McapLog | None, stop: _Stop):
         self.opt = opt
         self.sc = opt.sc
-        self.af = opt.af.airframe
-        self.battery = opt.af.battery
+        self.af = opt.af.airframe                 # the nominal airframe (its fallback law)
         self.links = [("companion", companion)] + ([("gcs", gcs)] if gcs is not None else [])
         self.log = log
         self.stop = stop
@@ -78,19 +78,11 @@ class Vehicle(TelemetrySender, LinkIO, CommandLaw):
         self.n_sub = self.sc.n_sub
         self.noise_std = np.asarray(self.sc.noise.std, dtype=float)
         self.measured_idx = list(self.sc.noise.measured_idx)
-        truth0 = truth_at(self.sc, 0.0)
-        pos0 = np.asarray(self.sc.initial_pos_m, dtype=float)
-        if self.sc.start_on_ground:
-            self.s = np.zeros(plant.N_PLANT)
-            self.s[0], self.s[2] = pos0[0], pos0[1]
-            self.cmd = np.zeros(N_MOTORS)
-        else:
-            self.s = plant.hover_state(self.af, self.battery, truth0, pos_m=pos0)
-            # Before the first command the vehicle holds its initial hover trim.
-            try:
-                self.cmd = plant.hover_pwm(self.af, self.battery, truth0)
-            except ValueError as exc:
-                raise ConfigError(f"{self.sc.source}: cannot start hovering: {exc}") from None
+        # The vehicle that flies (its mismatch, pack, actuation delay and failure judge):
+        # the same object as the in-process runner's (sitl.sim.flight).
+        self.flight = Flight(self.sc, opt.af, opt.seed)
+        # Before the first command the vehicle holds its hover trim (zero on the ground).
+        self.cmd = self.flight.u_initial.copy()
         self.applied = self.cmd.copy()
         self.applied_source = "hold"              # or companion, stabilise, failsafe
         self.segments: list = []                  # this period: (substeps, pwm, source)
@@ -107,7 +99,6 @@ class Vehicle(TelemetrySender, LinkIO, CommandLaw):
         self.fs_t0 = 0.0
         self.k = 0
         self.t = 0.0
-        self.truth = truth0
         self.tick_wall = time.monotonic()
         self.companion_seen = False
         self.last_companion_rx = time.monotonic()
@@ -134,6 +125,20 @@ class Vehicle(TelemetrySender, LinkIO, CommandLaw):
         self.reporter = StatusReporter(time.monotonic())
         self.next_status_check = 0.0
 
+    @property
+    def s(self) -> np.ndarray:
+        """The plant state (16,), the flight's."""
+        return self.flight.s
+
+    @s.setter
+    def s(self, value) -> None:
+        self.flight.s = value
+
+    @property
+    def truth(self) -> plant.Truth:
+        """The truth of the present period (the flight's)."""
+        return self.flight.truth
+
     # ------------------------------------------------------------------ logging
 
     def _log(self, topic: str, t_s: float, msg: dict) -> None:
@@ -156,8 +161,9 @@ class Vehicle(TelemetrySender, LinkIO, CommandLaw):
         self.segments.append((n, self.applied, self.applied_source))
         if self.disarmed:
             return
-        self.s = plant.advance(self.s, self.applied, n * self.dt / self.n_sub, n, self.af,
-                               self.battery, self.truth)
+        f = self.flight
+        f.push(self.t + f.done * self.dt / self.n_sub, self.applied)
+        f.integrate(n)
 
     # ------------------------------------------------------------------ periods
 
@@ -262,8 +268,8 @@ class Vehicle(TelemetrySender, LinkIO, CommandLaw):
             if self.stop.flag:
                 break
             self.k, self.t = k, step_time_s(k, self.hz)
-            self.truth = truth_at(self.sc, self.t)
-            y, v_meas = sense(self.s, self.truth.voltage_v, self.rng, self.noise_std,
+            self.flight.begin_period(self.t)
+            y, v_meas = sense(self.s, self.flight.voltage_v, self.rng, self.noise_std,
                               self.measured_idx)
             self._scenario_events(self.t)
             self.tick_wall = time.monotonic()
@@ -289,6 +295,7 @@ class Vehicle(TelemetrySender, LinkIO, CommandLaw):
             if plant.impact(s_before, self.s):
                 self.count["impacts"] += 1
                 self._event(self.t, "impact", "hard touchdown")
+            self._judge()
             step_records = self._step_records(s_before, y, v_meas, tel.payloads)
             self.count["steps"] += 1
         for topic, rec in step_records:
@@ -302,6 +309,14 @@ class Vehicle(TelemetrySender, LinkIO, CommandLaw):
                     time.sleep(0.005)
         wall = time.monotonic() - wall0
         return self._finish(wall, completed)
+
+    def _judge(self) -> None:
+        """The failure judge on the period just flown; the first failure is logged as an
+        /events record of kind "failure" (its time the end of the period), once."""
+        had = self.flight.failure
+        name = self.flight.end_period(reference_at(self.sc, self.t)[0])
+        if name and not had:
+            self._event(self.flight.t_fail_s, "failure", name)
 
     def _step_records(self, s_k, y, v_meas, payloads=()) -> list:
         """The /truth and /measurement records of the step just flown, as (topic, record),

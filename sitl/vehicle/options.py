@@ -13,7 +13,7 @@ from pathlib import Path
 from companion.core.config import (DEFAULT_AIRFRAME, AirframeConfig, ConfigError,
                                    load_airframe)
 from companion.link.signing import add_key_option, load_key_option
-from sitl.sim.scenario_config import Scenario, load_scenario
+from sitl.sim.scenario_config import Scenario, load_scenario, with_plant
 
 PROG = "lpvftc sitl"
 _LINK_RE = re.compile(r"^(udpin|udpout):([^:\s]+):(\d{1,5})$")
@@ -28,7 +28,13 @@ def build_parser() -> argparse.ArgumentParser:
     ap = _ArgParser(prog=PROG, description="The nonlinear plant as a MAVLink 2 vehicle "
                     "(system 1, component 1).")
     ap.add_argument("--scenario", default="2", help="scenario number 1..3 or a TOML file")
-    ap.add_argument("--seed", type=int, default=1, help="measurement-noise seed")
+    ap.add_argument("--seed", type=int, default=1,
+                    help="seed of the measurement noise and of the vehicle's mismatch")
+    ap.add_argument("--nominal-plant", action="store_true",
+                    help="fly the controller's own model (no mismatch, the map battery, no "
+                         "delay), as the paper's figures; default: the scenario's [plant]")
+    ap.add_argument("--plant-delay-ms", type=float, default=None, metavar="MS",
+                    help="delay from sample to actuation, ms (default: the scenario's)")
     ap.add_argument("--listen", default="udpin:127.0.0.1:14540",
                     help="companion link, udpin:HOST:PORT or udpout:HOST:PORT")
     ap.add_argument("--gcs", default="udpout:127.0.0.1:14550",
@@ -118,6 +124,7 @@ def parse_options(argv) -> Options:
     a = build_parser().parse_args(argv)
     key = load_key_option(a.signing_key)
     sc = load_scenario(int(a.scenario) if a.scenario.isdigit() else Path(a.scenario))
+    sc = with_plant(sc, nominal=True if a.nominal_plant else None, delay_ms=a.plant_delay_ms)
     af = load_airframe(a.airframe)
     if a.seed < 0:
         raise ConfigError(f"--seed = {a.seed} must be >= 0")
