@@ -83,8 +83,8 @@ def test_sliding_term_speeds_up_convergence(airframe_cfg, controller_cfg, lqr_ga
 def test_estimator_converges_on_nonlinear_plant_without_noise(airframe_cfg, controller_cfg,
                                                              lqr_gains):
     from sitl.sim import runner
-    from sitl.sim.scenario_config import load_scenario
-    sc = load_scenario(1)
+    from sitl.sim.scenario_config import load_scenario, with_plant
+    sc = with_plant(load_scenario(1), nominal=True)     # the truth is the model's here
     sc = dataclasses.replace(sc, noise=dataclasses.replace(sc.noise, std=(0.0,) * 12),
                              duration_s=16.0)
     log = runner.run(sc, "lpv", 1, airframe_cfg, controller_cfg, lqr_gains(1))

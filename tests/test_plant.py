@@ -333,9 +333,10 @@ def test_runner_measures_as_sense_does(monkeypatch):
     from companion.core import config as cfg
     from companion.core.gainfile import load_gains
     from sitl.sim import runner
-    from sitl.sim.scenario_config import load_scenario, truth_at
+    from sitl.sim.scenario_config import load_scenario, truth_at, with_plant
     from sitl.sim.sensing import sense
-    sc = dataclasses.replace(load_scenario(3), duration_s=0.3)
+    # The map battery (nominal plant): the voltage read is the scripted one.
+    sc = with_plant(dataclasses.replace(load_scenario(3), duration_s=0.3), nominal=True)
     before, made = [], []
     real_measure, real_meas = plant.measure, runner.Measurement
 

@@ -1,5 +1,6 @@
 """The paper's three scenarios in process with the shipped gain files (seed 1):
-the claims of issue 2 that a run can check."""
+the claims of issue 2 that a run can check. They are claims about the paper's setting,
+so they fly the nominal plant (the controller's own model, `with_plant(sc, nominal=True)`)."""
 from __future__ import annotations
 
 import json
@@ -10,7 +11,7 @@ import pytest
 
 from companion.core.gainfile import load_gains
 from sitl.sim import runner
-from sitl.sim.scenario_config import load_scenario
+from sitl.sim.scenario_config import load_scenario, with_plant
 from conftest import ROOT
 
 CONTROLLERS = ("baseline", "voltage-comp", "lpv", "oracle")
@@ -20,7 +21,7 @@ CONTROLLERS = ("baseline", "voltage-comp", "lpv", "oracle")
 def results(airframe_cfg, controller_cfg):
     out = {}
     for n in (1, 2, 3):
-        sc = load_scenario(n)
+        sc = with_plant(load_scenario(n), nominal=True)
         gains = load_gains(ROOT / "gains" / sc.gains)
         out[n] = {c: runner.metrics(sc, runner.run(sc, c, 1, airframe_cfg, controller_cfg, gains))
                   for c in CONTROLLERS}
@@ -73,10 +74,12 @@ def test_scenario_command_writes_metrics(tmp_path):
     assert doc["scenario"] == 1 and doc["seed"] == 3 and doc["transport"] == "inproc"
     assert set(doc["runs"]) == {"baseline", "lpv"}
     for r in doc["runs"].values():
-        assert {"crashed", "z_max_dev_after_fault_m", "xy_max_dev_after_fault_m", "ise_pos_m2s",
+        assert {"failed", "failure", "events", "rms_est_err", "crashed", "z_max_dev_after_fault_m", "xy_max_dev_after_fault_m", "ise_pos_m2s",
                 "z_final_err_m", "pwm_sat_frac", "fdd"} <= set(r)
         assert {"true", "est_final", "t_conv_s"} <= set(r["fdd"])
     assert doc["runs"]["baseline"]["fdd"]["est_final"] is None
+    assert doc["runs"]["baseline"]["rms_est_err"] is None
+    assert doc["plant"] == {"nominal": False, "battery": "physics", "delay_ms": 5.0}
     assert len(doc["runs"]["lpv"]["fdd"]["est_final"]) == 4
     header = (out / "timeseries_lpv.csv").read_text().splitlines()[0]
     assert header.startswith("t_s,") and "l_hat_1" in header
