@@ -362,8 +362,9 @@ def test_realtime_telemetry_heartbeat_battery_timesync_and_gcs(sitl):
     # starts whenever its process is up, when the test has found it and collected what
     # it waits for (or the flight ended), then the vehicle is stopped by a signal: the
     # waiting is counted from what is waited for, not from the process start, so a
-    # loaded machine only makes it later.
-    v = sitl("--speed", "1", "--duration", "10")
+    # loaded machine only makes it later. The nominal plant: the map battery reads the
+    # scenario's 12.5 V (the physics pack would read its loaded voltage).
+    v = sitl("--speed", "1", "--duration", "10", "--nominal-plant")
     peer = Peer(f"udpout:127.0.0.1:{v.port}")
     gcs = Peer(f"udpin:127.0.0.1:{v.gcs_port}")
     sent_ts = 123456789
@@ -483,10 +484,12 @@ def _attitudes(msgs):
 
 
 def test_lockstep_same_seed_same_commands_same_stream(sitl):
+    # The nominal plant (the same vehicle for every seed), then seed 6's own mismatched one.
     streams, truths = [], []
-    for seed in (5, 5, 6):
+    for seed, plant_args in ((5, ["--nominal-plant"]), (5, ["--nominal-plant"]),
+                             (6, ["--nominal-plant"]), (6, [])):
         v = sitl("--lockstep", "--lockstep-timeout", "3", "--duration", "0.8",
-                 "--seed", str(seed), gcs=False)
+                 "--seed", str(seed), *plant_args, gcs=False)
         peer = Peer(f"udpout:127.0.0.1:{v.port}")
         try:
             msgs = fly(peer, _pattern)
@@ -500,6 +503,7 @@ def test_lockstep_same_seed_same_commands_same_stream(sitl):
     assert streams[0] == streams[1] and truths[0] == truths[1]
     assert streams[0] != streams[2]              # another seed, other noise
     assert truths[0] == truths[2]                # but the same truth: noise is not fed back
+    assert truths[3] != truths[2]                # seed 6's vehicle is not the model
 
 
 @pytest.mark.parametrize("axis", ["pitch", "roll"])
@@ -514,7 +518,9 @@ def test_motor_signs_across_the_wire(sitl, axis):
         c[1], c[0] = HOVER_16 + d, HOVER_16 - d
     else:
         c[2], c[3] = HOVER_16 + d, HOVER_16 - d
-    v = sitl("--lockstep", "--lockstep-timeout", "3", "--duration", "0.5", gcs=False)
+    # The nominal plant: on a mismatched one the nominal hover trim is not level.
+    v = sitl("--lockstep", "--lockstep-timeout", "3", "--duration", "0.5", "--nominal-plant",
+             gcs=False)
     peer = Peer(f"udpout:127.0.0.1:{v.port}")
     try:
         msgs = fly(peer, lambda k, m: [{"controls": c}])
@@ -565,6 +571,9 @@ announced = true
 t_s = 0.0
 pos_m = [0.0, 0.0, 1.0]
 yaw_rad = 0.0
+
+[plant]
+nominal = true          # the scenario's own masses fly (no mass mismatch)
 """
 
 
@@ -601,7 +610,8 @@ def test_invalid_commands_are_rejected_and_the_last_valid_one_held(sitl):
            15: {"controls": [HOVER_16 * 0.5] * 4, "src": (2, COMPANION_COMP)}}
     last_valid = [HOVER_16 * 0.99] * 4
 
-    v = sitl("--lockstep", "--lockstep-timeout", "0.1", "--duration", "0.4", gcs=False)
+    v = sitl("--lockstep", "--lockstep-timeout", "0.1", "--duration", "0.4", "--nominal-plant",
+             gcs=False)
     peer = Peer(f"udpout:127.0.0.1:{v.port}")
 
     def respond(k, m):
@@ -649,7 +659,7 @@ def test_failsafe_on_loss_and_regain_in_lockstep(sitl):
     def respond(k, m):
         return None if 30 <= k < 61 else [{"controls": [HOVER_16] * 4}]
     v = sitl("--lockstep", "--lockstep-timeout", "0.03", "--offboard-timeout", "0.2",
-             "--duration", "0.8", gcs=False)
+             "--duration", "0.8", "--nominal-plant", gcs=False)
     peer = Peer(f"udpout:127.0.0.1:{v.port}")
     try:
         msgs = fly(peer, respond)

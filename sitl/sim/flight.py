@@ -116,18 +116,16 @@ class Flight:
         t0 = self.t + self.done * h
         j = 0
         cum = 0.0
-        for dur, u in self.actuator.segments(t0, t0 + n * h):
+        segments = self.actuator.segments(t0, t0 + n * h)
+        for i, (dur, u) in enumerate(segments):
             cum += dur
-            j_end = min(n, int(round(cum / h)))
+            j_end = n if i == len(segments) - 1 else min(n, int(round(cum / h)))
             m = j_end - j
             if m > 0:
                 # One whole period is advanced over exactly dt (the pre-delay runner did).
                 span = self.dt if m == self.n_sub else m * self.dt / self.n_sub
                 self.s = plant.advance(self.s, u, span, m, self.af, self.battery, self.truth)
             j = j_end
-        if j < n:           # rounding left the end of the interval: the last command
-            self.s = plant.advance(self.s, self.actuator.u_now, (n - j) * self.dt / self.n_sub,
-                                   n - j, self.af, self.battery, self.truth)
         self.done += n
 
     def end_period(self, ref_pos) -> str:
