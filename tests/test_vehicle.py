@@ -860,3 +860,51 @@ def test_link_blackout_silences_the_companion_link_only(sitl):
     assert [round(r["t_s"] * 100) for r in truth if r["failsafe"]] == list(range(29, 40))
     ev = [e["text"] for e in v.records("/events") if e["kind"] == "failsafe"]
     assert ev == [vehicle.STATUS_LOST, vehicle.STATUS_REGAINED]
+
+
+FAILING_SCENARIO = PAYLOAD_SCENARIO.replace('title = "short payload test"',
+                                            'title = "motor 1 lost at 0.1 s"').replace(
+    "duration_s = 0.5", "duration_s = 0.6").replace("t_fault_s = 0.2", "t_fault_s = 0.1").replace(
+    """[[payload]]
+t_s = 0.2
+mass_kg = 1.5
+announced = true""", """[[fault]]
+t_s = 0.1
+eff = [0.0, 1.0, 1.0, 1.0]""")
+
+
+def test_the_vehicle_judges_a_failure_once_and_udp_metrics_report_it(sitl, tmp_path):
+    # Motor 1 (rear, clockwise) lost under the open-loop hover trim: the yaw torque of
+    # the other three, Cm m g / 4 = 3.9 N m on Iz = 0.04 kg m^2, spins the vehicle past
+    # 20 rad/s within some 0.25 s. Its judge (sitl.sim.flight) logs one failure;
+    # udp_run's metrics take it and cut the log there, as in process.
+    from companion.core.config import load_controller
+    from companion.logs.mcaplog import McapLog
+    from sitl.sim import runner, udp_run
+    f = tmp_path / "failing.toml"
+    f.write_text(FAILING_SCENARIO)
+    v = sitl("--lockstep", "--lockstep-timeout", "3", "--scenario", str(f), gcs=False)
+    peer = Peer(f"udpout:127.0.0.1:{v.port}")
+    try:
+        fly(peer, lambda k, m: [{"controls": [HOVER_16] * 4}])
+        assert v.wait() == 0
+    finally:
+        peer.close()
+    failures = [e for e in v.records("/events") if e["kind"] == "failure"]
+    assert [e["text"] for e in failures] == ["spin"]
+    t_fail = failures[0]["t_s"]
+    truth = v.records("/truth")
+    assert truth[-1]["t_s"] > t_fail                  # the vehicle flies on: judged once
+    rows = [r for r in truth if r["t_s"] < t_fail - 1e-9]
+    # The period that failed ends at t_fail: the yaw rate crossed 20 rad/s within it.
+    r_end = next(r for r in truth if r["t_s"] >= t_fail - 1e-9)["x_paper"][11]
+    assert abs(rows[-1]["x_paper"][11]) <= 20.0 < abs(r_end)
+    comp = tmp_path / "companion.mcap"
+    McapLog(comp).close()                             # a companion that logged nothing
+    sc = load_scenario(f)
+    log = udp_run.log_from_mcap(sc, "baseline", v.log, comp, PWM_MAX,
+                                load_controller().detection)
+    m = runner.metrics(sc, log)
+    assert m["failed"] and m["crashed"] and m["failure"] == {"name": "spin", "t_s": t_fail}
+    assert log.t_s[-1] == pytest.approx(t_fail - 0.01) and len(log.t_s) == len(rows)
+
