@@ -158,12 +158,16 @@ def _metrics(out):
 
 @pytest.fixture(scope="module")
 def udp_and_inproc(tmp_path_factory):
+    # The nominal plant: the transports are compared in the paper's setting. (On the
+    # mismatched plant the pack's voltage moves with the load, and the wire carries it
+    # at 10 Hz in mV where the in-process loop passes every step's reading.)
     out = {}
     for transport in ("udp", "inproc"):
         d = tmp_path_factory.mktemp(transport)
         res = subprocess.run([PY, "-m", "companion.cli", "scenario", "1", "--transport", transport,
                               "--controller", "baseline,lpv", "--seed", "1", "--out", str(d),
-                              "--no-plots"], capture_output=True, text=True, timeout=600)
+                              "--no-plots", "--nominal-plant"],
+                             capture_output=True, text=True, timeout=600)
         assert res.returncode == 0, res.stderr[-2000:]
         out[transport] = (d, _metrics(d))
     return out
@@ -485,9 +489,12 @@ H10_MAX = 4.0 / 27.0          # max of the Hermite basis h10 on [0, 1] (companio
 
 
 def _scenario_run(out, *extra):
+    # The nominal plant: these runs judge the link and the companion against the
+    # paper's setting (the fault estimate ends on the fault, the vehicle's own truth).
     res = subprocess.run([PY, "-m", "companion.cli", "scenario", "2", "--transport", "udp",
                           "--controller", "lpv", "--seed", "3", "--out", str(out),
-                          "--no-plots", *extra], capture_output=True, text=True, timeout=600)
+                          "--no-plots", "--nominal-plant", *extra],
+                         capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-2000:]
     sitl = list(read_messages(out / "sitl_lpv.mcap"))
     comp = list(read_messages(out / "companion_lpv.mcap"))
@@ -638,7 +645,8 @@ def test_lossy_link_the_companion_uses_what_the_vehicle_applied(tmp_path):
         out = tmp_path / name
         res = subprocess.run([PY, "-m", "companion.cli", "scenario", str(scen), "--transport",
                               "udp", "--controller", "lpv", "--seed", "1", "--out", str(out),
-                              "--no-plots", *extra], capture_output=True, text=True, timeout=600)
+                              "--no-plots", "--nominal-plant", *extra],
+                             capture_output=True, text=True, timeout=600)
         assert res.returncode == 0, res.stderr[-2000:]
         runs[name] = out
     lossy = runs["lossy"]
