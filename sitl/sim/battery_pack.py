@@ -38,7 +38,7 @@ _SOC = np.linspace(0.0, 1.0, len(OCV_CELL_V))
 
 @dataclass(frozen=True)
 class PackConfig:
-    """The [plant.battery] table of a scenario (defaults in DEFAULT_PACK)."""
+    """The [plant.battery_pack] table of a scenario (defaults in DEFAULT_PACK)."""
     cells: int = spec("-", 1, 14, doc="cells in series")
     capacity_mah: float = spec("mAh", 10.0, 1e6)
     r_int_ohm: float = spec("ohm", 0.0, 10.0, doc="internal resistance of the pack")

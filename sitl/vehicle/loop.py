@@ -1,14 +1,18 @@
 """The vehicle's clock and loop: `Vehicle`, one instance per run.
 
-Each control period k (t_k = k / control_hz): the truth of the scenario at t_k, the
+Each control period k (t_k = k / control_hz): the period begun on the vehicle that
+flies (sitl.sim.flight.Flight, the in-process runner's object: its mismatch, pack,
+actuation delay and failure judge; the truth at t_k, the pack's loaded voltage), the
 sensing step (sitl.sim.sensing.sense: the plant measured with the seeded Generator),
 the telemetry of step k sent (telemetry.TelemetrySender), the records of step k - 1
 logged, then the period flown: in lockstep waiting for the command answering step k
 (`_period_lockstep`, or one period of wall time per step in a blackout), in real time
 one period of wall time per step with each command taking effect at the physics
 substep it arrives in (`_period_realtime`); the plant integrates the command of the
-period (commands.CommandLaw._update_failsafe decides it). The MCAP log gets /truth,
-/measurement, /applied, /events and /stats (log time = sim time).
+period (commands.CommandLaw._update_failsafe decides it) through the flight's
+actuation delay, and the flight judges the period (its first failure: one /events
+record of kind "failure"). The MCAP log gets /truth, /measurement, /applied, /events
+and /stats (log time = sim time).
 """
 from __future__ import annotations
 
