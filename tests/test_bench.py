@@ -17,6 +17,7 @@ import pytest
 
 from conftest import ROOT
 from sitl.tools import bench
+from sitl.tools.bench import cases as bench_cases
 
 BENCH_TIMEOUT_S = 1200          # the quick run takes about a minute; a loaded box more
 WALL_S = 20.0                   # longest wait for a socket answer
@@ -205,38 +206,48 @@ def test_rtf_ratios_to_the_bare_plant(quick):
 
 
 def test_quality_statistics_recomputed_from_per_seed_values(quick):
-    doc, _ = quick
+    """Survival counts, the survivors' statistics and the paired ratios, each recomputed
+    from the per-seed values and survival flags the JSON holds."""
+    doc, stdout = quick
     q = doc["quality"]
     assert q["seeds"] == [1, 2, 3]
-    assert set(q["scenarios"]) == {"1", "2", "3"}
-    assert q["runs"] == 3 * 3 * len(bench.QUALITY_CONTROLLERS)
-    for n, sc in q["scenarios"].items():
-        assert set(sc["controllers"]) == set(bench.QUALITY_CONTROLLERS), n
-        for c, v in sc["controllers"].items():
-            for k in bench.QUALITY_METRICS:
-                vals = v["per_seed"][k]
-                assert len(vals) == 3, (n, c, k)
-                got = [x for x in vals if x is not None]
-                s = v["stats"][k]
-                assert s["n"] == len(got) and s["n_none"] == 3 - len(got)
+    keys = [c.key for c in bench_cases.quality_cases(quick=True)]
+    assert list(q["cases"]) == keys
+    assert q["runs"] == 3 * len(keys) * len(bench.QUALITY_CONTROLLERS)
+    assert {c["plant"] for c in q["cases"].values()} == {"mismatched", "nominal"}
+    for key, case in q["cases"].items():
+        assert set(case["controllers"]) == set(bench.QUALITY_CONTROLLERS), key
+        for c, v in case["controllers"].items():
+            alive = v["survived_per_seed"]
+            assert len(alive) == 3 and v["survival"]["survived"] == sum(alive)
+            assert sum(v["survival"]["failures"].values()) == 3 - sum(alive)
+            for k in bench.SCALAR_METRICS:
+                got = [x for x, ok in zip(v["per_seed"][k], alive) if ok and x is not None]
+                s = v["stats_survivors"][k]
+                assert s["n"] == len(got), (key, c, k)
                 if got:
                     assert close(s["mean"], float(np.mean(got)))
                     assert close(s["std"], float(np.std(got, ddof=1)) if len(got) > 1 else 0.0)
                     assert s["min"] == min(got) and s["max"] == max(got)
-        # the headline metrics exist for every controller that flies
-        for c in bench.QUALITY_CONTROLLERS:
-            assert sc["controllers"][c]["stats"]["ise_pos_m2s"]["n"] == 3
-        lpv = sc["controllers"]["lpv"]["per_seed"]
+        lpv = case["controllers"]["lpv"]
         for peer in bench.PEERS:
-            peer_vals = sc["controllers"][peer]["per_seed"]
-            for k in bench.QUALITY_METRICS:
-                r = sc["ratios_lpv_to"][peer][k]
-                want = [None if (a is None or b is None or b == 0.0) else a / b
-                        for a, b in zip(lpv[k], peer_vals[k])]
-                assert all(close(x, y) for x, y in zip(r["per_seed"], want)), (n, peer, k)
+            pv = case["controllers"][peer]
+            both = [a and b for a, b in zip(lpv["survived_per_seed"], pv["survived_per_seed"])]
+            assert case["ratios_lpv_to"][peer]["survival"]["both"] == sum(both)
+            for k in bench.RATIO_METRICS:
+                r = case["ratios_lpv_to"][peer][k]
+                want = [None if (not ok or a is None or b is None or b == 0.0) else a / b
+                        for a, b, ok in zip(lpv["per_seed"][k], pv["per_seed"][k], both)]
+                assert all(close(x, y) for x, y in zip(r["per_seed"], want)), (key, peer, k)
                 ok = [x for x in want if x is not None]
+                assert r["pairs"] == len(ok)
                 assert close(r["median"], float(np.median(ok)) if ok else None)
-                assert close(r["lpv_lower_frac"], sum(1 for x in ok if x < 1.0) / 3)
+        assert f"### {key}:" in stdout
+    d = q["delay_survival"]
+    assert list(d) == ["2"] and d["2"]["delays_ms"] == list(bench_cases.QUICK_DELAYS_MS)
+    for v in d["2"]["controllers"].values():
+        assert [r["delay_ms"] for r in v["per_delay"]] == d["2"]["delays_ms"]
+        assert all(r["total"] == len(d["2"]["seeds"]) for r in v["per_delay"])
 
 
 def test_targets_recomputed(quick):
@@ -244,7 +255,8 @@ def test_targets_recomputed(quick):
     names = {t["target"] for t in doc["targets"]}
     assert "control_step_us p50 (lpv)" in names and "sustained loop rate" in names
     assert not any(t["target"].startswith("synth_s") for t in doc["targets"])     # skipped
-    assert sum(1 for t in doc["targets"] if "ise_pos_m2s" in t["target"]) == 9
+    paper = [k for k, c in doc["quality"]["cases"].items() if c["source"] in ("1", "2", "3")]
+    assert sum(1 for t in doc["targets"] if "ise_pos_m2s" in t["target"]) == 3 * len(paper)
     for t in doc["targets"]:
         value = bench._dig(doc, tuple(t["figure"].split(".")))
         assert close(t["value"], value), t["target"]

@@ -16,7 +16,10 @@ Stages (`--only` picks some; all by default), one module each:
 - synth (synth.py): wall time of the gain synthesis (not --quick).
 - replay (replay.py): samples/s of `lpvftc replay` on a 100 Hz MCAP and a 100 Hz tlog
   (target >= 10,000); reference: pymavlink's / mcap's own parse of the same log.
-- quality (quality.py): scenarios 1-3 over seeds, every controller, lpv/peer ratios.
+- quality (quality.py, cases.py, tables.py, quality_report.py): the paper's scenarios on
+  the mismatched and the nominal plant and the fault library, over seeds, every
+  controller: survival first, statistics over survivors, per-event figures, lpv/peer
+  ratios paired by seed where both survived, the oracle check, survival against delay.
 Then the targets are checked (report.py: pass or miss, and by how much).
 
 Output: markdown tables on stdout, progress on stderr, every figure and the machine in
@@ -30,6 +33,7 @@ from .cli import main  # noqa: F401
 from .common import (QUALITY_CONTROLLERS, STAGES, paired_ratios, percentiles,  # noqa: F401
                      spread)
 from .loop import RATE_START_HZ  # noqa: F401
-from .quality import PEERS, QUALITY_METRICS  # noqa: F401
+from .quality import PEERS  # noqa: F401
+from .tables import RATIO_METRICS, SCALAR_METRICS  # noqa: F401
 from .report import TARGETS, _dig, check_target, evaluate_targets, write_json  # noqa: F401
 from .step import PARTS  # noqa: F401

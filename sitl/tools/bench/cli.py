@@ -39,11 +39,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--json", type=Path, required=True, metavar="FILE",
                     help="write every figure here (JSON)")
     ap.add_argument("--quick", action="store_true",
-                    help="reduced: fewer steps and samples, 3 seeds, no synthesis")
+                    help="reduced: fewer steps and samples, 3 seeds, fewer quality cases and "
+                         "delays, no synthesis")
     ap.add_argument("--only", default=None,
                     help=f"comma-separated stages out of {', '.join(STAGES)}")
     ap.add_argument("--seeds", type=int, default=None,
-                    help="quality seeds per scenario (default 20, 3 with --quick)")
+                    help="quality seeds per case (default 20, 3 with --quick)")
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
                     help="processes for the quality campaign (default: all cores)")
     ap.add_argument("--tlog", type=Path, default=DEFAULT_TLOG,
@@ -109,7 +110,7 @@ def _run_stages(opt: argparse.Namespace, doc: dict, workdir: Path) -> list[str]:
          lambda: bench_lockstep_rtf(["lpv"] if opt.quick else ["lpv", "baseline"], workdir)),
         ("synth", "synth_s", bench_synth),
         ("replay", "replay_rate", replay),
-        ("quality", "quality", lambda: bench_quality(opt.seeds, opt.jobs)),
+        ("quality", "quality", lambda: bench_quality(opt.seeds, opt.jobs, opt.quick)),
     )
     failed = []
     for stage, key, run in table:

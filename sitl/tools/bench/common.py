@@ -77,6 +77,25 @@ def median_ratio(nums: list, dens: list):
     return float(np.median(r)) if r else None
 
 
+def fmt(v, digits: int = 3) -> str:
+    """A number for a markdown table: 3 significant digits, "-" for None."""
+    if v is None:
+        return "-"
+    if isinstance(v, int):                    # bool among them
+        return str(v)
+    if v == 0 or 1e-3 <= abs(v) < 1e6:
+        return f"{v:.{digits}g}" if abs(v) < 10 ** digits else f"{v:.0f}"
+    return f"{v:.{digits}g}"
+
+
+def md_table(head: list[str], rows: list[list]) -> list[str]:
+    """A markdown table (numbers through fmt), and a blank line."""
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
+    lines += ["| " + " | ".join(fmt(c) if not isinstance(c, str) else c for c in r) + " |"
+              for r in rows]
+    return lines + [""]
+
+
 @functools.lru_cache(maxsize=None)
 def scenario_setup(number: int):
     """(scenario, airframe config, controller config, gains) of a shipped scenario."""

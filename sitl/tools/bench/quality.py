@@ -1,7 +1,13 @@
-"""Stage quality: scenarios 1-3, seeds 1..N, baseline, voltage-comp, lpv and oracle in
-process (sitl.sim.runner.metrics, as `lpvftc scenario`), over all cores: mean, std
-(ddof 1), min, max per metric, and the ratio of lpv to each peer seed by seed.
-No speed is judged here (the run walls are kept for information only)."""
+"""Stage quality: every case of cases.py (the paper's three on the mismatched and the
+nominal plant, the fault library on the mismatched plant), seeds 1..N, every controller
+of companion.core.controllers.ALL_CONTROLLERS, in process (sitl.sim.runner.run and
+.metrics, as `lpvftc scenario`), over `jobs` processes; then the delay-survival grid.
+
+Output (tables.py builds the tables): per case, per controller survival, statistics over
+the surviving runs, per-event figures; lpv / peer ratios paired by seed over the seeds
+where both survived; the oracle check. Per delay scenario, survival per delay.
+No speed is judged here (the run walls are kept for information only).
+"""
 from __future__ import annotations
 
 import contextlib
@@ -12,70 +18,87 @@ import numpy as np
 
 from sitl.sim import runner
 
-from .common import QUALITY_CONTROLLERS, Progress, paired_ratios, scenario_setup, spread
+from . import tables
+from .cases import DELAY_SEEDS, QUICK_DELAY_SEEDS, Case, case_setup, delay_cases, \
+    quality_cases
+from .common import QUALITY_CONTROLLERS, Progress
 
-QUALITY_SCENARIOS = (1, 2, 3)
-QUALITY_METRICS = ("z_max_dev_after_fault_m", "ise_pos_m2s", "z_final_err_m", "t_conv_s",
-                   "detection_delay_s")
-PEERS = tuple(c for c in QUALITY_CONTROLLERS if c != "lpv")     # lpv is compared with each
+PEERS = tuple(c for c in QUALITY_CONTROLLERS if c != tables.LEAD)   # lpv against each
 
 
 def _quality_job(job: tuple) -> tuple:
-    number, controller, seed = job
-    sc, af, ctrl, gains = scenario_setup(number)
+    case, controller, seed = job
+    sc, af, ctrl, gains = case_setup(case)
     t0 = time.perf_counter()
     log = runner.run(sc, controller, seed, af, ctrl, gains)
     wall = time.perf_counter() - t0
-    m = runner.metrics(sc, log)
-    values = {k: m[k] for k in QUALITY_METRICS if k in m}
-    values["t_conv_s"] = m["fdd"]["t_conv_s"]
-    values["crashed"] = m["crashed"]
-    return number, controller, seed, values, wall
+    return case, controller, seed, tables.run_values(runner.metrics(sc, log)), wall
 
 
-def summarise_quality(results: list[tuple], seeds: list[int]) -> dict:
-    """Per scenario: per controller the per-seed values (in the order of `seeds`) and
-    their spread; the lpv/peer ratios seed by seed and their spread."""
-    by = {(n, c, s): v for n, c, s, v, _ in results}
-    walls = {}
-    for n, c, _, _, w in results:
-        walls.setdefault((n, c), []).append(w)
-    out = {}
-    for n in sorted({r[0] for r in results}):
-        sc, _, _, _ = scenario_setup(n)
-        ctrls = {}
-        for c in QUALITY_CONTROLLERS:
-            per_seed = {k: [by[(n, c, s)][k] for s in seeds] for k in QUALITY_METRICS}
-            ctrls[c] = {"per_seed": per_seed,
-                        "crashes": sum(1 for s in seeds if by[(n, c, s)]["crashed"]),
-                        "stats": {k: spread(v) for k, v in per_seed.items()},
-                        "run_wall_s_median": float(np.median(walls[(n, c)]))}
-        ratios = {}
-        for peer in PEERS:
-            ratios[peer] = {}
-            for k in QUALITY_METRICS:
-                r = paired_ratios(ctrls["lpv"]["per_seed"][k], ctrls[peer]["per_seed"][k])
-                ratios[peer][k] = {"per_seed": r, **spread(r),
-                                   "lpv_lower_frac": (sum(1 for x in r if x is not None
-                                                          and x < 1.0) / len(r))}
-        out[str(n)] = {"title": sc.title, "seeds": list(seeds), "controllers": ctrls,
-                       "ratios_lpv_to": ratios}
-    return out
-
-
-def bench_quality(n_seeds: int, jobs: int) -> dict:
-    seeds = list(range(1, n_seeds + 1))
-    work = [(n, c, s) for n in QUALITY_SCENARIOS for s in seeds for c in QUALITY_CONTROLLERS]
-    prog = Progress("quality", len(work))
+def fly(work: list[tuple], jobs: int, label: str) -> list[tuple]:
+    """Run every (case, controller, seed) of `work`, over `jobs` processes (fork)."""
+    prog = Progress(label, len(work))
     results = []
-    t0 = time.perf_counter()
     with (multiprocessing.get_context("fork").Pool(jobs) if jobs > 1
           else contextlib.nullcontext()) as pool:
         for r in (pool.imap_unordered(_quality_job, work) if pool else map(_quality_job, work)):
             results.append(r)
-            prog.step(f"scenario {r[0]} {r[1]} seed {r[2]}")
-    return {"controllers": list(QUALITY_CONTROLLERS), "metrics": list(QUALITY_METRICS),
+            prog.step(f"{r[0].key} {r[1]} seed {r[2]}")
+    return results
+
+
+def summarise_cases(results: list[tuple], cases: list[Case], controllers: list[str],
+                    seeds: list[int]) -> dict:
+    """Per case key: its plant, title and tables.case_summary, with the median run wall."""
+    out = {}
+    for case in cases:
+        by = {(c, s): v for k, c, s, v, _ in results if k == case}
+        walls = {c: [w for k, cc, _, _, w in results if k == case and cc == c]
+                 for c in controllers}
+        sc = case_setup(case)[0]
+        summary = tables.case_summary(by, controllers, seeds)
+        for c in controllers:
+            summary["controllers"][c]["run_wall_s_median"] = float(np.median(walls[c]))
+        out[case.key] = {"title": sc.title, "source": str(case.source),
+                         "plant": "nominal" if case.nominal else "mismatched", **summary}
+    return out
+
+
+def summarise_delays(results: list[tuple], cases: list[Case], controllers: list[str],
+                     seeds: list[int]) -> dict:
+    """Per scenario number: tables.delay_summary over its delay cases."""
+    out = {}
+    for number in dict.fromkeys(c.source for c in cases):
+        mine = [c for c in cases if c.source == number]
+        by = {(c, k.delay_ms, s): v for k, c, s, v, _ in results if k in mine}
+        out[str(number)] = {"title": case_setup(mine[0])[0].title,
+                            "delays_ms": [k.delay_ms for k in mine], "seeds": list(seeds),
+                            "controllers": tables.delay_summary(
+                                by, controllers, [k.delay_ms for k in mine], seeds)}
+    return out
+
+
+def bench_quality(n_seeds: int, jobs: int, quick: bool = False) -> dict:
+    controllers = list(QUALITY_CONTROLLERS)
+    seeds = list(range(1, n_seeds + 1))
+    cases = quality_cases(quick)
+    d_cases = delay_cases(quick)
+    d_seeds = list(range(1, (QUICK_DELAY_SEEDS if quick else DELAY_SEEDS) + 1))
+    t0 = time.perf_counter()
+    results = fly([(k, c, s) for k in cases for s in seeds for c in controllers], jobs,
+                  "quality")
+    wall_cases = time.perf_counter() - t0
+    d_results = fly([(k, c, s) for k in d_cases for s in d_seeds for c in controllers], jobs,
+                    "quality delay")
+    return {"controllers": controllers, "lead": tables.LEAD, "peers": list(PEERS),
+            "metrics": list(tables.SCALAR_METRICS),
+            "ratio_metrics": list(tables.RATIO_METRICS),
+            "event_metrics": list(tables.EVENT_METRICS),
             "seeds": seeds, "jobs": jobs, "runs": len(results),
-            "wall_s": time.perf_counter() - t0, "std": "sample standard deviation (ddof 1)",
-            "ratio": "lpv / peer on the same seed, then median and spread of the ratios",
-            "scenarios": summarise_quality(results, seeds)}
+            "wall_s": wall_cases, "delay_runs": len(d_results),
+            "delay_wall_s": time.perf_counter() - t0 - wall_cases,
+            "std": "sample standard deviation (ddof 1)",
+            "statistics": "over the surviving runs only",
+            "ratio": "lpv / peer on the same seed, over the seeds where both survived",
+            "cases": summarise_cases(results, cases, controllers, seeds),
+            "delay_survival": summarise_delays(d_results, d_cases, controllers, d_seeds)}

@@ -1,6 +1,9 @@
 """What `lpvftc bench` writes: the machine, the targets judged, the markdown tables and
-the JSON file. The targets are those of issue 6 (`TARGETS`), and lpv against every peer
-on ise_pos_m2s (median of seeds).
+the JSON file. The targets are those of issue 6 (`TARGETS`), and lpv against the peers
+on ise_pos_m2s in the paper's scenarios (median over the seeds where both survived).
+
+`python -m sitl.tools.bench.regen BENCH.json` prints the markdown of a written JSON
+again (as `lpvftc bench` printed it), for BENCHMARKS.md.
 """
 from __future__ import annotations
 
@@ -18,8 +21,8 @@ import numpy as np
 
 from companion.core.config import ConfigError
 
-from .common import ROOT
-from .quality import QUALITY_METRICS
+from .common import ROOT, fmt as _f, md_table as _table
+from .quality_report import report_quality
 from .step import PARTS
 
 # Targets: (name, JSON path, op, limit, unit)
@@ -44,6 +47,7 @@ TARGETS = (
                                            "samples_per_s"), ">=", 10000.0, "samples/s"),
 )
 ORACLE_RATIO_MAX = 1.25          # lpv within 25 % of the oracle on ise_pos_m2s
+PAPER_SOURCES = ("1", "2", "3")  # quality cases of the paper's scenarios (both plants)
 
 
 def check_target(value, op: str, limit: float) -> dict:
@@ -71,12 +75,17 @@ def evaluate_targets(doc: dict) -> list[dict]:
             continue
         rows.append({"target": name, "figure": ".".join(path), "op": op, "limit": limit,
                      "unit": unit, **check_target(_dig(doc, path), op, limit)})
-    for n, sc in doc.get("quality", {}).get("scenarios", {}).items():
+    for key, case in (_dig(doc, ("quality", "cases")) or {}).items():
+        if case["source"] not in PAPER_SOURCES:
+            continue                            # the targets are the paper's scenarios
         for peer, op, limit in (("baseline", "<", 1.0), ("voltage-comp", "<", 1.0),
                                 ("oracle", "<=", ORACLE_RATIO_MAX)):
-            r = sc["ratios_lpv_to"][peer]["ise_pos_m2s"]
-            rows.append({"target": f"scenario {n}: lpv/{peer} ise_pos_m2s (median of seeds)",
-                         "figure": f"quality.scenarios.{n}.ratios_lpv_to.{peer}.ise_pos_m2s"
+            if peer not in case["ratios_lpv_to"]:
+                continue                            # a peer the stage did not fly
+            r = case["ratios_lpv_to"][peer]["ise_pos_m2s"]
+            rows.append({"target": f"{key}: lpv/{peer} ise_pos_m2s (median over seeds both "
+                                   "survived)",
+                         "figure": f"quality.cases.{key}.ratios_lpv_to.{peer}.ise_pos_m2s"
                                    ".median", "op": op, "limit": limit, "unit": "ratio",
                          **check_target(r["median"], op, limit)})
     return rows
@@ -123,23 +132,6 @@ def machine() -> dict:
 
 
 # --------------------------------------------------------------------------- report
-
-
-def _f(v, digits: int = 3) -> str:
-    if v is None:
-        return "-"
-    if isinstance(v, int):                    # bool among them
-        return str(v)
-    if v == 0 or 1e-3 <= abs(v) < 1e6:
-        return f"{v:.{digits}g}" if abs(v) < 10 ** digits else f"{v:.0f}"
-    return f"{v:.{digits}g}"
-
-
-def _table(head: list[str], rows: list[list]) -> list[str]:
-    lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
-    lines += ["| " + " | ".join(_f(c) if not isinstance(c, str) else c for c in r) + " |"
-              for r in rows]
-    return lines + [""]
 
 
 def _ok(doc: dict, key: str):
@@ -263,34 +255,12 @@ def _report_replay(rp: dict) -> list[str]:
                          "library parse samples/s", "samples/s / library's"], rows)
 
 
-def _report_quality(q: dict) -> list[str]:
-    out = [f"## quality (in process, seeds {q['seeds'][0]}-{q['seeds'][-1]}: mean ± "
-           "std [min, max])", ""]
-    def spread_cell(s, middle: str) -> str:
-        """mean ± std [min, max], or median [min, max]; "-" without values."""
-        if s[middle] is None:
-            return "-"
-        std = f" ± {_f(s['std'], 2)}" if middle == "mean" else ""
-        return f"{_f(s[middle])}{std} [{_f(s['min'])}, {_f(s['max'])}]"
-    for n, sc in q["scenarios"].items():
-        out += [f"Scenario {n}: {sc['title']}", ""]
-        out += _table(["controller", "crashes"] + list(QUALITY_METRICS),
-                      [[c, v["crashes"]] + [spread_cell(v["stats"][k], "mean")
-                                            for k in QUALITY_METRICS]
-                       for c, v in sc["controllers"].items()])
-        out += ["Ratios seed by seed, median [min, max]:", ""]
-        out += _table(["ratio"] + list(QUALITY_METRICS),
-                      [[f"lpv / {peer}"] + [spread_cell(rk[k], "median") for k in QUALITY_METRICS]
-                       for peer, rk in sc["ratios_lpv_to"].items()])
-    return out
-
-
 def format_report(doc: dict) -> str:
     """The tables of a bench document, in markdown."""
     out = _header(doc)
     sections = ((("control_step_us",), _report_step), (("loop_latency_us",), _report_loop),
                 (("sim_rtf", "lockstep_rtf"), None), (("synth_s",), _report_synth),
-                (("replay_rate",), _report_replay), (("quality",), _report_quality))
+                (("replay_rate",), _report_replay), (("quality",), report_quality))
     for keys, fn in sections:
         if fn is None:
             out += _report_rtf(_ok(doc, keys[0]), _ok(doc, keys[1]))
@@ -342,3 +312,4 @@ def write_json(path: Path, doc: dict) -> None:
             fh.write(text)
         raise ConfigError(f"--json {path}: cannot write ({exc.strerror or exc}); "
                           f"the results are in {keep}") from None
+
