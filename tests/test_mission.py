@@ -82,3 +82,15 @@ def test_default_limits_are_within_what_the_airframe_can_do():
     lift_ratio = 4 * af.km_n * af.pwm_max / (af.mass_kg * af.gravity_m_s2)
     # the upward acceleration the thrust margin gives bounds the acceleration limit
     assert DEFAULT_FLIGHT_LIMITS.max_accel_m_s2 < (lift_ratio - 1.0) * af.gravity_m_s2
+
+
+def test_lpvftc_scenario_refuses_an_infeasible_waypoint_in_one_line(tmp_path):
+    text = (SCENARIO_DIR / "scenario2.toml").read_text().replace(
+        "pos_m = [1.0, 1.0, 1.5]", "pos_m = [100.0, 1.0, 1.5]")
+    path = tmp_path / "fast.toml"
+    path.write_text(text)
+    res = subprocess.run([sys.executable, "-m", "companion.cli", "scenario", str(path),
+                          "--controller", "baseline", "--out", str(tmp_path / "o"), "--no-plots"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 2 and len(lines) == 1 and "max_speed_m_s" in lines[0], res.stderr

@@ -21,6 +21,8 @@ from companion.core.config import (ConfigError, DEFAULT_AIRFRAME, DEFAULT_CONTRO
                               load_airframe, load_controller)
 from companion.core.controllers import ALL_CONTROLLERS, CONTROLLERS, controller_spec
 from companion.core.certificate import flight_check
+from companion.core.mission import check_feasible
+
 from . import runner
 from .scenario_config import load_scenario, with_plant
 
@@ -83,6 +85,7 @@ def _load(args):
     sc = with_plant(sc, nominal=True if args.nominal_plant else None,
                     delay_ms=args.plant_delay_ms)
     af = load_airframe(args.airframe)
+    check_feasible(sc.waypoints, af.limits, sc.source)   # ConfigError: one line, exit 2
     ctrl = load_controller(args.config)
     gains_path = args.gains or GAINS_DIR / sc.gains
     gains, _ = flight_check(gains_path, af, args.force_gains)
