@@ -613,14 +613,25 @@ def test_mcap_altered_in_the_middle_says_where_samples_were_lost(live_run, tmp_p
     # the damage (the samples of the uncut log missing from the replay fall in it), the
     # count is the samples missing, stderr says it in a line per span and a total, and
     # --strict makes the exit status 1 with the outputs written.
+    # The noise goes into the Chunk record nearest the middle (a record of another kind
+    # there, a MessageIndex, is not read in order and would lose nothing).
     import random
+    import struct
     src = live_run / "companion_lpv.mcap"
     data = src.read_bytes()
     rng = random.Random(12)
-    i = len(data) // 2
+    chunks, pos = [], 8                       # records after the 8-byte magic
+    while pos + 9 <= len(data) - 8:
+        op, n = data[pos], struct.unpack_from("<Q", data, pos + 1)[0]
+        if op == 0x06:                        # Chunk
+            chunks.append((pos + 9, n))
+        pos += 9 + n
+    start, n = min(chunks, key=lambda c: abs(c[0] + c[1] // 2 - len(data) // 2))
+    width = min(4096, n - 200)
+    i = start + 100
     bad = tmp_path / "altered.mcap"
-    bad.write_bytes(data[:i] + bytes(rng.randrange(256) for _ in range(4096))
-                    + data[i + 4096:])
+    bad.write_bytes(data[:i] + bytes(rng.randrange(256) for _ in range(width))
+                    + data[i + width:])
     res, s = _replay_cli(bad, tmp_path / "r")
     assert res.returncode == 0, res.stderr
     res_strict, s_strict = _replay_cli(bad, tmp_path / "strict", "--strict")
