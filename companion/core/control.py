@@ -539,10 +539,9 @@ def _kalman(s: ControllerState, p: ControllerParams, y: np.ndarray, complete: bo
     and is inside the gate once wrapped otherwise."""
     kf = p.kf
     if dt_model is None and complete and s.gate_run is None and s.P is kf.P_ss:
-        x_minus = state_estimator.predict_steady(kf, s.x_hat, bu)
-        innov = y - x_minus
-        if np.abs(innov).dot(kf.gate_inv_limit) <= 1.0:
-            return x_minus + kf.K_ss.dot(innov), kf.P_ss, y, True, None, 0
+        x_hat = state_estimator.step_steady_screened(kf, s.x_hat, bu, y)
+        if x_hat is not None:
+            return x_hat, kf.P_ss, y, True, None, 0
     y, complete, run, n, restart = _gate(s, p, y, complete, bu, dt_model)
     if dt_model is None and complete:
         x_hat, P = state_estimator.step_steady(kf, s.x_hat, bu, y), kf.P_ss

@@ -222,6 +222,17 @@ def predict_steady(p: KFParams, x: np.ndarray, bu_dyn) -> np.ndarray:
     return p.pred_W.dot(np.concatenate((x, np.array(bu_dyn)))) + p.g_d
 
 
+def step_steady_screened(p: KFParams, x: np.ndarray, bu_dyn, y: np.ndarray):
+    """`step_steady` when every innovation is well inside the innovation gate: x+ (12,),
+    or None when sum_i |y_i - x-_i| / gate_limit_i > 1 (then `gate` decides field by
+    field). A sum of at most 1 puts every field inside its own bound."""
+    x_minus = predict_steady(p, x, bu_dyn)
+    innov = y - x_minus
+    if np.abs(innov).dot(p.gate_inv_limit) > 1.0:
+        return None
+    return x_minus + p.K_ss.dot(innov)
+
+
 def step_steady(p: KFParams, x: np.ndarray, bu_dyn, y: np.ndarray) -> np.ndarray:
     """The steady-state step of `step` (nominal period, every state measured):
     filterpy's predict_steadystate and update_steadystate with H = I,

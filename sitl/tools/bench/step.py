@@ -20,7 +20,7 @@ from .common import (STEP_SCENARIO, Progress, _recorded, _timed, patched, percen
                      ratio, runner_step_functions, scenario_setup)
 
 STEP_CONTROLLERS = ("lpv", "baseline")             # lpv and its reference
-PART_PROBES = (("state_estimate", state_estimator, "step_steady"),
+PART_PROBES = (("state_estimate", state_estimator, "step_steady_screened"),
                ("fault_estimate", estimator, "update_fast"),
                ("weights", control, "_weights_fast"),
                ("allocation", allocation, "allocate_pwm"))
