@@ -142,6 +142,21 @@ def game_riccati(A, B, G, q_diag, r_diag, gamma: float):
     return P
 
 
+def baseline_lqr(design: DesignConfig) -> dict:
+    """The "baseline" section: the Riccati (LQR) gain of the design weights at the
+    healthy vertex (effectiveness 1 on every motor) and the nominal mass, in the scaled
+    input the LMIs use: with P the stabilising solution of
+    A_a'P + P A_a - P B_a R^-1 B_a' P + Q = 0, K_b = -R^-1 B_a' P (v = K_b x_a)."""
+    af, w = design.airframe.airframe, design.weights
+    eff = np.ones(model.N_AUG - model.N_STATES)
+    Aa, Ba, _ = model.augmented(af, w.nominal_mass_kg, eff, scaled=True)
+    R = np.diag(w.r_diag)
+    P = scipy.linalg.solve_continuous_are(Aa, Ba, np.diag(w.q_diag), R)
+    K = -np.linalg.solve(R, Ba.T @ P)
+    return {"K": K.tolist(), "kind": "lqr",
+            "vertex": {"mass_kg": w.nominal_mass_kg, "eff": eff.tolist()}}
+
+
 def min_gamma(A, B, G, q_diag, r_diag) -> float:
     """Smallest gamma (to 1 %) for which game_riccati has a solution at this vertex."""
     lo, hi = 1e-6, 1e12
@@ -526,6 +541,7 @@ def _gain_document(design: DesignConfig, mode: str, vertices, ctrl: ControllerSo
             "W": ctrl.W[i].tolist(),
             "Ko": obs.Ko.tolist(), "P_obs": obs.T.tolist(), "F_obs": obs.F.tolist(),
         } for i, v in enumerate(vertices)],
+        "baseline": baseline_lqr(design),
         "observer": {"form": OBSERVER_FORM, "measured": list(design.observer.measured),
                      "decay_1_s": design.observer.decay_1_s,
                      "max_eig_1_s": design.observer.max_eig_1_s},

@@ -35,13 +35,22 @@ def test_the_names_come_from_the_table():
         controller_spec("pid")
 
 
+_OK = dict(scheduled=True, schedules_gain=True, smooth_switching=True, estimates_faults=True,
+           sliding_mode=True, reads_truth=False)
+
+
 @pytest.mark.parametrize("flags", [
-    dict(scheduled=False, estimates_faults=False, sliding_mode=True, reads_truth=False),
-    dict(scheduled=False, estimates_faults=False, sliding_mode=False, reads_truth=True),
-    dict(scheduled=True, estimates_faults=True, sliding_mode=True, reads_truth=True),
-    dict(scheduled=False, estimates_faults=True, sliding_mode=False, reads_truth=False),
+    dict(scheduled=False, schedules_gain=False, smooth_switching=False,
+         estimates_faults=False, sliding_mode=True, reads_truth=False),
+    dict(scheduled=False, schedules_gain=False, smooth_switching=False,
+         estimates_faults=False, sliding_mode=False, reads_truth=True),
+    dict(_OK, reads_truth=True),
+    dict(_OK, scheduled=False, schedules_gain=False, smooth_switching=False),
+    dict(_OK, scheduled=False),                     # a gain schedule without a belief
+    dict(_OK, schedules_gain=False),                # (50) without a gain schedule
 ])
 def test_inconsistent_rows_are_refused(flags):
+    ControllerSpec("ok", "", voltage_comp=False, **_OK)
     with pytest.raises(ValueError):
         ControllerSpec("x", "", voltage_comp=False, **flags)
 
@@ -106,7 +115,7 @@ def test_a_new_row_flies_without_other_code(airframe_cfg, controller_cfg, lqr_ga
     # estimator, with ArduPilot's compensation) is one ControllerSpec: it flies, its
     # fast and plain steps agree, and it allocates on the voltage-derived effectiveness.
     spec = ControllerSpec("lpv-voltage", "voltage and mass only", scheduled=True,
-                          estimates_faults=False, sliding_mode=False, reads_truth=False,
+                          schedules_gain=True, smooth_switching=True, estimates_faults=False, sliding_mode=False, reads_truth=False,
                           voltage_comp=True)
     p = make_params(spec, airframe_cfg, controller_cfg, lqr_gains(3), DT, 1.4)
     fast = _fly(p, airframe_cfg.airframe, steps=120)

@@ -146,7 +146,27 @@ def _string_entry(doc):
     doc["vertices"][1]["P_obs"][3][3] = "1.0"
 
 
+def _no_baseline(doc):
+    del doc["baseline"]
+
+
+def _baseline_short(doc):
+    doc["baseline"]["K"] = doc["baseline"]["K"][:3]
+
+
+def _baseline_kind(doc):
+    doc["baseline"]["kind"] = "lmi"
+
+
+def _baseline_nan(doc):
+    doc["baseline"]["K"][0][0] = float("nan")
+
+
 @pytest.mark.parametrize("change, words", [
+    (_no_baseline, "re-run lpvftc synth"),
+    (_baseline_short, "baseline.K: shape"),
+    (_baseline_kind, "baseline.kind"),
+    (_baseline_nan, "non-finite"),
     (_drop_vertex, "2**1"),
     (_swap_vertices, "canonical vertex order"),
     (_nan_in_K, "non-finite"),
@@ -340,3 +360,28 @@ def test_synth_cli_reports_progress(built, capsys, tmp_path):
     assert json.loads(out.read_text())["config"]["design_file"] == str(design)
     assert load_gains(out).mode == "paper"
     assert verify.main([str(out)]) == 0
+
+
+def test_baseline_is_the_lqr_of_the_design(copy):
+    # Given a freshly synthesised file, its baseline is the Riccati gain of its weights
+    # at the healthy vertex and nominal mass (the verify rows say so); another gain
+    # (the healthy LMI vertex gain, which also stabilises) fails the LQR row only.
+    rows = rows_by_check(copy)
+    assert rows["baseline Hurwitz"].ok and rows["baseline = LQR(Q, R)"].ok
+    gs = load_gains(copy)
+    assert gs.baseline_point[0] == 1.4 and np.array_equal(gs.baseline_point[1], np.ones(4))
+
+    def lmi_gain(doc):
+        doc["baseline"]["K"] = doc["vertices"][1]["K"]
+    edit(copy, lmi_gain)
+    rows = rows_by_check(copy)
+    assert rows["baseline Hurwitz"].ok and not rows["baseline = LQR(Q, R)"].ok
+    assert verify.main([str(copy)]) == 1
+
+
+def test_destabilising_baseline_fails_verify(copy):
+    def flip(doc):
+        doc["baseline"]["K"] = (-np.array(doc["baseline"]["K"])).tolist()
+    edit(copy, flip)
+    rows = rows_by_check(copy)
+    assert not rows["baseline Hurwitz"].ok and not rows["baseline = LQR(Q, R)"].ok

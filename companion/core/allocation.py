@@ -1,7 +1,8 @@
 """Effectiveness-aware allocation of a wrench demand to the four motors.
 
 Input: wrench demand w (4,) [u_z N, u_theta N.m, u_phi N.m, u_psi N.m], per-motor
-effectiveness eff (4,) in (0, 1], the airframe. Output: PWM commands in [0, pwm_max].
+effectiveness eff (4,) in [0, 1] (a motor at 0 makes the exact system singular: the box
+least squares below allocates it), the airframe. Output: PWM commands in [0, pwm_max].
 Unsaturated case: the exact solution of  Km Mix diag(eff) u = w  (Mix is invertible).
 When that solution leaves [0, pwm_max], the box-constrained weighted least squares
     min_u || W (Km Mix diag(eff) u - w) ||^2   s.t. 0 <= u <= pwm_max
@@ -70,6 +71,8 @@ def allocate_pwm(km_mix: np.ndarray, eff: np.ndarray, w: np.ndarray, pwm_max: fl
     """(u_pwm as 4 floats, saturated) of `allocate`, without the produced wrench; eff and
     w float64 arrays (4,)."""
     E = km_mix * eff
+    if not eff.all():                    # a motor at effectiveness 0: E is singular
+        return box_least_squares(E, w, pwm_max, weight).tolist(), True
     u = solve_list(E, w)
     u1, u2, u3, u4 = u
     if (0.0 <= u1 <= pwm_max and 0.0 <= u2 <= pwm_max and 0.0 <= u3 <= pwm_max
@@ -127,7 +130,8 @@ def allocate_plain(km_mix: np.ndarray, eff: np.ndarray, w: np.ndarray, pwm_max: 
     import scipy.sparse as sp
     eff, w = np.asarray(eff, dtype=float), np.asarray(w, dtype=float)
     E = km_mix * eff[None, :]
-    u = np.linalg.solve(E, w)
+    # a motor at effectiveness 0 makes E singular: straight to the least squares
+    u = np.linalg.solve(E, w) if np.all(eff != 0.0) else np.full(N_MOTORS, np.nan)
     if np.all(u >= 0.0) and np.all(u <= pwm_max) and np.all(np.isfinite(u)):
         return u, False
     Es = np.diag(weight) @ E * pwm_max          # v = u / pwm_max for conditioning

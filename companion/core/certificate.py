@@ -18,15 +18,18 @@ polytope, its weights and its certificate), never from the solver; section in br
 3. [controller] every LMI (43)-(44) rebuilt from X_i, Y_i, Q, R, gamma is <= -margin I
    (up to LMI_TOL relative to its norm), X_i > 0, W_i >= X_i^-1, K_i = Y_i X_i^-1, and in
    mode "common" all X_i equal;
-4. [observer] the continuous-time LMI (23) with decay alpha and the disk LMI rebuilt from
+4. [baseline] the fixed gain K_b of the kinds that do not schedule it: A_a + B_a K_b
+   Hurwitz at the point it was designed for, and K_b equal (to BASELINE_TOL) to the
+   Riccati (LQR) gain of the stored Q, R re-computed there with scipy;
+5. [observer] the continuous-time LMI (23) with decay alpha and the disk LMI rebuilt from
    P_obs = T and F_obs, T >= I, Ko = T^-1 F, and the observer poles (decay >= alpha,
    |lambda| <= radius, Euler step OBSERVER_DT_S Schur);
-5. [hash] the design file named in the gain file (relative to the gain file's folder)
+6. [hash] the design file named in the gain file (relative to the gain file's folder)
    still hashes to the stored hash. This one reads a second file; `certify_file(...,
    check_design=False)` leaves it out where the design files are not deployed (check 1
    still ties the stored hash to the stored documents).
 
-`check_document` (checks 1-4) is a pure function of the parsed document; `certify_file`
+`check_document` (checks 1-5) is a pure function of the parsed document; `certify_file`
 (every check, `lpvftc verify`) and `flight_check` (what stands against flying a file, at
 the companion's and the scenario's start) are the thin shells that read the files.
 """
@@ -47,8 +50,9 @@ LMI_TOL = 1e-7              # LMI max eigenvalue allowed above its bound, relati
 EQ_TOL = 1e-8               # relative error allowed on K = Y X^-1 and Ko = T^-1 F
 OBSERVER_DT_S = 0.01        # Euler step the companion integrates the observer with
 POLE_TOL = 1e-6             # relative slack on the observer pole bounds
+BASELINE_TOL = 1e-6         # relative error allowed between K_b and the re-computed LQR
 
-SECTIONS = ("consistency", "stability", "controller", "observer", "hash")
+SECTIONS = ("consistency", "stability", "controller", "baseline", "observer", "hash")
 
 
 @dataclass(frozen=True)
@@ -215,8 +219,8 @@ _NUMERIC_ERRORS = (np.linalg.LinAlgError, ValueError, ZeroDivisionError, Floatin
 
 
 def check_document(doc: dict, gs: GainSet, name: str) -> list[Row]:
-    """Checks 1-4 on a parsed gain document (`gs = parse_document(doc, path)`), one Row
-    each, named `name` in the file column. Pure: check 5 needs the file system
+    """Checks 1-5 on a parsed gain document (`gs = parse_document(doc, path)`), one Row
+    each, named `name` in the file column. Pure: check 6 needs the file system
     (hash_row). Raises GainFileError when the document cannot be rebuilt at all; numbers
     the checks cannot evaluate give one failed row "certificate evaluation"."""
     try:
@@ -238,8 +242,31 @@ def _check_document(doc: dict, gs: GainSet, name: str) -> list[Row]:
     _consistency_rows(rows, doc, gs, name, af, bat)
     _stability_rows(rows, gs, name, af, bat)
     _controller_rows(rows, doc, gs, name, af)
+    _baseline_rows(rows, doc, gs, name, af)
     _observer_rows(rows, doc, gs, name, af)
     return rows
+
+
+def lqr_gain(Aa: np.ndarray, Ba: np.ndarray, q_diag, r_diag) -> np.ndarray:
+    """K = -R^-1 B' P, P the stabilising solution of A'P + P A - P B R^-1 B' P + Q = 0
+    (scipy, imported here: the companion's start-up check is the only other caller)."""
+    import scipy.linalg
+    R = np.diag(np.asarray(r_diag, dtype=float))
+    P = scipy.linalg.solve_continuous_are(Aa, Ba, np.diag(np.asarray(q_diag, dtype=float)), R)
+    return -np.linalg.solve(R, Ba.T @ P)
+
+
+def _baseline_rows(rows: list, doc: dict, gs: GainSet, name: str, af) -> None:
+    """4. The baseline gain: stable where it was designed, and the LQR of the weights."""
+    mass, eff = gs.baseline_point
+    Aa, Ba, _ = model.augmented(af, mass, eff, scaled=True)
+    worst = float(np.linalg.eigvals(Aa + Ba @ gs.K_baseline).real.max())
+    rows.append(Row(name, "baseline Hurwitz", worst < 0, f"max Re {_fmt(worst)}", "baseline"))
+    q = as_array(doc["Q"], (model.N_AUG,), gs.path, "Q")
+    r = as_array(doc["R"], (4,), gs.path, "R")
+    err = rel_err(gs.K_baseline, lqr_gain(Aa, Ba, q, r))
+    rows.append(Row(name, "baseline = LQR(Q, R)", err <= BASELINE_TOL, f"rel err {_fmt(err)}",
+                    "baseline"))
 
 
 def _consistency_rows(rows: list, doc: dict, gs: GainSet, name: str, af, bat) -> None:
@@ -359,7 +386,7 @@ def resolve_design_file(gain_path: Path, design_file: str) -> Path:
 
 
 def hash_row(gain_path: Path, design_file: str, stored_hash: str, name: str) -> Row:
-    """Check 5: the design file named in the gain file still hashes to the stored hash."""
+    """Check 6: the design file named in the gain file still hashes to the stored hash."""
     design_path = resolve_design_file(gain_path, design_file)
     try:
         current = load_design(design_path).hash
@@ -372,7 +399,7 @@ def hash_row(gain_path: Path, design_file: str, stored_hash: str, name: str) -> 
 
 
 def certify_file(path, *, check_design: bool = True) -> Report:
-    """Read one gain file and run every check on it (check 5 only with `check_design`).
+    """Read one gain file and run every check on it (check 6 only with `check_design`).
 
     Raises GainFileError (one line naming the file) when the file cannot be read or is
     malformed; a readable file whose certificate fails gives a Report with ok False."""
@@ -389,7 +416,7 @@ def certify_file(path, *, check_design: bool = True) -> Report:
 def flight_check(path, af, force: bool = False):
     """(GainSet, problems): the gain file parsed, and what stands against flying it with
     the airframe `af` (an AirframeConfig): every failed check of its certificate (checks
-    1-4; the design-file hash is left out, as design files are not deployed) and an
+    1-5; the design-file hash is left out, as design files are not deployed) and an
     airframe other than the one flown. Raises GainFileError when the file is unreadable,
     and ConfigError when it has problems unless `force` (`lpvftc companion` and `lpvftc
     scenario` --force-gains)."""

@@ -186,11 +186,9 @@ def make_params(kind: str | ControllerSpec, af: AirframeConfig, cfg: ControllerC
     vertex_eff = np.array([v.eff for v in gains.vertices])
     masses = [v.mass_kg for v in gains.vertices]
     eff_lo = min(float(vertex_eff.min()), cfg.estimator.eff_min)
-    mu_b, _ = _weights(gains, af, np.ones(N_MOTORS), announced_mass_kg)
-    K_b = scheduling.interpolate(mu_b, gains.K)
+    K_b, l_b = baseline_gain(gains, af)
     km_mix = a.km_n * mixer(a)
     km_mix_v = a.km_n * a.pwm_max * mixer(a)
-    l_b = scheduling.interpolate(mu_b, vertex_eff)
     kf = state_estimator.make_params(A, a.gravity_m_s2, cfg.state_estimator, dt_s)
     sched = []
     for v in gains.variables:
@@ -215,6 +213,16 @@ def make_params(kind: str | ControllerSpec, af: AirframeConfig, cfg: ControllerC
         K_b=K_b, G_b=(km_mix_v * l_b[None, :]) @ K_b,
         eff_range=(eff_lo, 1.0), mass_range=(min(masses + [a.mass_kg]), max(masses) * 1.5),
         alloc_weight=np.asarray(cfg.allocation.wrench_weight, dtype=float), derived=derived)
+
+
+def baseline_gain(gains, af: AirframeConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(K_b (4, 16), eff (4,) it was designed at): the gain file's LQR baseline; for a
+    GainSet built in memory without one, the healthy vertex gain at the nominal mass."""
+    if gains.K_baseline is not None:
+        return gains.K_baseline, np.asarray(gains.baseline_point[1], dtype=float)
+    mu, _ = _weights(gains, af, np.ones(N_MOTORS), gains.nominal_mass_kg)
+    return (scheduling.interpolate(mu, gains.K),
+            scheduling.interpolate(mu, np.array([v.eff for v in gains.vertices])))
 
 
 def _weights(gains, af: AirframeConfig, eff: np.ndarray, mass_kg: float):
@@ -330,6 +338,8 @@ class Estimate(NamedTuple):
 _new_tuple = tuple.__new__     # Estimate(*fields) without its __new__'s argument handling
 _NOT_SUSPECT = np.full(N_MOTORS, math.nan)      # suspect_since while no motor is suspect
 _NOT_SUSPECT.flags.writeable = False
+_NO_SWITCH = np.zeros((N_MOTORS, N_STATES + N_INTEGRALS))   # D0 of a kind without (50)
+_NO_SWITCH.flags.writeable = False
 
 
 def _screen(meas: Measurement) -> tuple[np.ndarray, bool, int]:
@@ -436,8 +446,7 @@ def _belief(p: ControllerParams, eff_v: float, l_hat: list, detected: bool,
     if not p.spec.scheduled:
         return np.ones(N_MOTORS), None, p.announced_mass_kg, "announced"
     if p.spec.reads_truth:
-        eff_b, _ = voltage.effectiveness(p.af.battery, oracle.voltage_v, *p.eff_range)
-        eff_used = np.clip(eff_b * oracle.fault, p.eff_range[0], 1.0)
+        eff_used = true_effectiveness(p, oracle)
         return eff_used, eff_used.tolist(), oracle.mass_kg, "truth"
     # The allocation, the trim and the state estimator use the estimate at every step;
     # the gain schedule takes it once a fault is detected.
@@ -451,6 +460,15 @@ def _belief(p: ControllerParams, eff_v: float, l_hat: list, detected: bool,
     else:
         mass_used, mass_source = p.gains.nominal_mass_kg, "nominal"
     return np.array(eff_list), eff_sched, mass_used, mass_source
+
+
+def true_effectiveness(p: ControllerParams, oracle: OracleTruth) -> np.ndarray:
+    """The plant's effectiveness per motor from its truth, unclipped by the estimator's
+    [eff_min, 1]: the battery's (the airframe's map at the true voltage, within the
+    physical [0, 1]) times the true fault. A motor at 0 is allocated by the box least
+    squares (allocation.allocate_pwm)."""
+    eff_b, _ = voltage.effectiveness(p.af.battery, oracle.voltage_v, 0.0, 1.0)
+    return eff_b * np.asarray(oracle.fault, dtype=float)
 
 
 def _estimate(s: ControllerState, meas: Measurement, p: ControllerParams, dt_s: float,
@@ -527,8 +545,9 @@ def _schedule(s: ControllerState, e: Estimate, p: ControllerParams):
     scheduling point, K(delta) = sum_i mu_i K_i (51)-(54) with its wrench gain
     G = Km pwm_max Mix diag(l_delta) K, and the smooth switching (50) from the gain in
     use at the detection instant, G(t) = G_sched + (G(t0) - G_sched(t0)) e^{-tau (t-t0)}.
-    A kind that is not scheduled flies K_b."""
-    if not p.spec.scheduled:
+    A kind that does not schedule the gain flies K_b; one without smooth switching
+    takes the scheduled gain at once (D0 = 0, switch factor 0 from the detection on)."""
+    if not p.spec.schedules_gain:
         return np.zeros(len(p.gains.vertices)), False, p.K_b, p.G_b, 1.0, s.D0
     d = p.derived
     mu_list, outside = _weights_fast(d, e.eff_sched, e.mass_kg)
@@ -538,6 +557,8 @@ def _schedule(s: ControllerState, e: Estimate, p: ControllerParams):
     G_sched = (p.km_mix_v * mu.dot(p.vertex_eff)).dot(K)  # Km pwm_max Mix diag(l) K
     if not e.detected:
         return mu, outside, K, G_sched, 1.0, s.D0
+    if not p.spec.smooth_switching:
+        return mu, outside, K, G_sched, 0.0, _NO_SWITCH
     D0 = s.D0
     if D0 is None:
         D0 = (s.G_prev if s.G_prev is not None else G_sched) - G_sched
@@ -556,15 +577,16 @@ def _clip_pwm(u, pwm_max: float) -> tuple:
 
 def _voltage_comp(s: ControllerState, e: Estimate, meas: Measurement, p: ControllerParams,
                   dt_s: float, u: list, saturated: bool) -> tuple[tuple, bool, float]:
-    """(u, saturated, vc_ratio): ArduPilot's voltage compensation, the command divided
-    by lift_max of the filtered voltage ratio (MOT_BAT_VOLT_MAX/MIN, MOT_THST_EXPO)."""
+    """(u, saturated, vc_ratio): ArduPilot's voltage compensation chain on the command,
+    1/lift_max in the mixer then lift_max and 1/v in the output stage, of the filtered
+    voltage ratio v (voltage.command_scale: net 1/v on this thrust-linear command)."""
     cfg = p.cfg
     pwm_max = p.af.airframe.pwm_max
     ratio = voltage.comp_ratio(cfg.voltage_comp, meas.voltage_v if e.v_valid else e.voltage_v)
     vc_ratio = voltage.lowpass(s.vc_ratio, ratio, 1.0 / (2.0 * math.pi * cfg.voltage_comp.lpf_hz),
                                dt_s)
-    lift = voltage.lift_max(cfg.voltage_comp, vc_ratio)
-    u = [v / lift for v in u]
+    scale = voltage.command_scale(cfg.voltage_comp, vc_ratio)
+    u = [v * scale for v in u]
     saturated = saturated or any(v > pwm_max for v in u)
     u = _clip_pwm(u, pwm_max)
     return u, saturated, vc_ratio

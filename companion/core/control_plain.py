@@ -116,8 +116,8 @@ def _belief_plain(p: ControllerParams, e: SimpleNamespace, oracle):
     if not p.spec.scheduled:
         return np.ones(N_MOTORS), None, p.announced_mass_kg, "announced"
     if p.spec.reads_truth:
-        eff_b, _ = voltage.effectiveness(p.af.battery, oracle.voltage_v, *p.eff_range)
-        eff_used = np.clip(eff_b * oracle.fault, p.eff_range[0], 1.0)
+        eff_b, _ = voltage.effectiveness(p.af.battery, oracle.voltage_v, 0.0, 1.0)
+        eff_used = eff_b * np.asarray(oracle.fault, dtype=float)    # unclipped truth
         return eff_used, eff_used, oracle.mass_kg, "truth"
     eff_sched = e.eff_v * (e.l_hat if e.detected else np.ones(N_MOTORS))
     if math.isfinite(e.mass_announced):
@@ -132,14 +132,17 @@ def _belief_plain(p: ControllerParams, e: SimpleNamespace, oracle):
 def _gain_plain(s: ControllerState, p: ControllerParams, e: SimpleNamespace, eff_sched,
                 mass_used: float):
     """(mu, outside, K, G, switch_factor, D0): K(delta) = sum mu_i K_i (51)-(54), its
-    wrench gain G = Km pwm_max Mix diag(l_delta) K, and the switch (50)."""
-    if not p.spec.scheduled:
+    wrench gain G = Km pwm_max Mix diag(l_delta) K, and the switch (50) (at once, D0 = 0,
+    for a kind without smooth switching)."""
+    if not p.spec.schedules_gain:
         return np.zeros(len(p.gains.vertices)), False, p.K_b, p.G_b, 1.0, s.D0
     mu, outside = _weights(p.gains, p.af, eff_sched, mass_used)
     K = scheduling.interpolate(mu, p.gains.K)
     G_sched = (p.km_mix_v * scheduling.interpolate(mu, p.vertex_eff)[None, :]) @ K
     if not e.detected:
         return mu, outside, K, G_sched, 1.0, s.D0
+    if not p.spec.smooth_switching:
+        return mu, outside, K, G_sched, 0.0, np.zeros_like(G_sched)
     D0 = s.D0 if s.D0 is not None else \
         (s.G_prev if s.G_prev is not None else G_sched) - G_sched
     factor = math.exp(-p.cfg.switching.tau_1_s * max(0.0, e.t - e.t_detect))
@@ -180,7 +183,11 @@ def control_step_plain(s: ControllerState, meas: Measurement, sp: Setpoint,
         ratio = voltage.comp_ratio(cfg.voltage_comp, meas.voltage_v if e.v_valid else e.v_filt)
         vc_ratio = voltage.lowpass(s.vc_ratio, ratio,
                                    1.0 / (2.0 * math.pi * cfg.voltage_comp.lpf_hz), dt_s)
-        u = u / voltage.lift_max(cfg.voltage_comp, vc_ratio)
+        # ArduPilot's chain: T / lift_max (mixer), then curve^-1(lift_max T_c) / v with
+        # the curve of this thrust-linear command (expo 0): net u / v
+        lift = voltage.lift_max(cfg.voltage_comp, vc_ratio)
+        u = voltage.thrust_curve_and_volt_scaling(voltage.LINEAR_ACTUATOR_EXPO, lift,
+                                                  vc_ratio, u / lift)
         saturated = saturated or bool(np.any(u > a.pwm_max))
         u = np.clip(u, 0.0, a.pwm_max)
     if not np.all(np.isfinite(u)):

@@ -7,21 +7,27 @@ about it (a new field here and the branch of the step that reads it). The names 
 command line offers (`CONTROLLERS`) follow from the table.
 
 The distinctions the step makes:
-- scheduled: the gain is the vertex interpolation K(delta) of (51)-(54) at what the
-  controller believes (voltage-derived effectiveness, mass, and once a fault is
-  detected the fault estimate), with smooth switching (50), the trim on the mass used
-  and the allocation on the effectiveness used. Not scheduled: the fixed healthy gain
-  K_b at the mass announced at start, that mass's trim and a healthy allocation (the
-  paper's baseline).
+- scheduled: the trim follows the mass the controller believes and the allocation
+  (and the Kalman filter's B) the effectiveness it believes (voltage-derived, times
+  the fault estimate). Not scheduled: the trim of the mass announced at start and a
+  healthy allocation (the paper's baseline).
+- schedules_gain: the gain is the vertex interpolation K(delta) of (51)-(54) at that
+  belief (the fault estimate joins it once a fault is detected). Otherwise the fixed
+  healthy gain K_b: the Riccati (LQR) gain of the design weights at the healthy vertex
+  and nominal mass, recorded in the gain file ("baseline").
+- smooth_switching: after the detection the gain moves from the one in use to the
+  scheduled one by (50); without it, it switches at once.
 - estimates_faults: runs the observer (16)-(17) and the adaptive law (25)-(29), detects
   a fault from the estimate (band and dwell time), and schedules on it.
 - sliding_mode: the adaptive law keeps the finite-time term of R(t) (29); without it,
   the paper's comparison law.
 - reads_truth: believes the plant's truth (OracleTruth: fault, mass, voltage) instead of
-  any estimate, and "detects" at the instant the truth departs from the healthy
-  announced vehicle (an upper bound on what estimation can give).
-- voltage_comp: scales the command by 1/lift_max from the battery voltage as
-  ArduPilot does (MOT_BAT_VOLT_MAX/MIN, MOT_THST_EXPO).
+  any estimate, unclipped (not projected on the estimator's [eff_min, 1]), and
+  "detects" at the instant the truth departs from the healthy announced vehicle (an
+  upper bound on what estimation can give).
+- voltage_comp: ArduPilot's whole compensation chain from the battery voltage
+  (1/lift_max in the mixer, then lift_max and 1/v in the output stage:
+  companion.core.voltage).
 Outside the step, `in_all` says whether `--controller all` flies the kind (the paper's
 comparison set), and `reads_truth` that a kind cannot run from a link or a log
 (LINK_CONTROLLERS are the others).
@@ -35,7 +41,9 @@ from dataclasses import dataclass
 class ControllerSpec:
     name: str
     summary: str
-    scheduled: bool          # K(delta), trim and allocation follow the belief; else K_b
+    scheduled: bool          # trim and allocation follow the belief; else healthy, announced
+    schedules_gain: bool     # K(delta) at the belief; else the fixed LQR gain K_b
+    smooth_switching: bool   # (50) after the detection; else the gain switches at once
     estimates_faults: bool   # observer (16)-(17) and adaptive law (25)-(29)
     sliding_mode: bool       # R(t)'s finite-time term in (29)
     reads_truth: bool        # schedules on the plant's truth (OracleTruth)
@@ -50,26 +58,37 @@ class ControllerSpec:
                              "estimator")
         if self.estimates_faults and not self.scheduled:
             raise ValueError(f"{self.name}: an estimate is only used by a scheduled kind")
+        if self.schedules_gain and not self.scheduled:
+            raise ValueError(f"{self.name}: schedules_gain needs scheduled (a belief)")
+        if self.smooth_switching and not self.schedules_gain:
+            raise ValueError(f"{self.name}: smooth_switching needs schedules_gain")
 
 
 CONTROLLER_SPECS: tuple[ControllerSpec, ...] = (
-    ControllerSpec("baseline", "fixed healthy gain K_b and trim, no estimation (the "
-                   "paper's comparison)", scheduled=False, estimates_faults=False,
-                   sliding_mode=False, reads_truth=False, voltage_comp=False),
-    ControllerSpec("voltage-comp", "baseline with the command scaled by 1/lift_max from "
-                   "the battery voltage, as ArduPilot does", scheduled=False,
-                   estimates_faults=False, sliding_mode=False, reads_truth=False,
-                   voltage_comp=True),
+    ControllerSpec("baseline", "fixed healthy LQR gain K_b and trim, no estimation (the "
+                   "paper's comparison)", scheduled=False, schedules_gain=False,
+                   smooth_switching=False, estimates_faults=False, sliding_mode=False,
+                   reads_truth=False, voltage_comp=False),
+    ControllerSpec("voltage-comp", "baseline with ArduPilot's voltage compensation chain "
+                   "(lift_max and the voltage ratio)", scheduled=False, schedules_gain=False,
+                   smooth_switching=False, estimates_faults=False, sliding_mode=False,
+                   reads_truth=False, voltage_comp=True),
+    ControllerSpec("alloc-only", "baseline's fixed gain K_b with lpv's estimator, "
+                   "estimate-driven trim and allocation: no gain schedule", scheduled=True,
+                   schedules_gain=False, smooth_switching=False, estimates_faults=True,
+                   sliding_mode=True, reads_truth=False, voltage_comp=False),
     ControllerSpec("lpv", "the paper's method: scheduled on voltage, mass and the fault "
-                   "estimate, with smooth switching (50)", scheduled=True,
-                   estimates_faults=True, sliding_mode=True, reads_truth=False,
-                   voltage_comp=False),
+                   "estimate, with smooth switching (50)", scheduled=True, schedules_gain=True,
+                   smooth_switching=True, estimates_faults=True, sliding_mode=True,
+                   reads_truth=False, voltage_comp=False),
     ControllerSpec("lpv-nosm", "lpv with the adaptive law without the sliding-mode term "
-                   "R(t)", scheduled=True, estimates_faults=True, sliding_mode=False,
-                   reads_truth=False, voltage_comp=False, in_all=False),
+                   "R(t)", scheduled=True, schedules_gain=True, smooth_switching=True,
+                   estimates_faults=True, sliding_mode=False, reads_truth=False,
+                   voltage_comp=False, in_all=False),
     ControllerSpec("oracle", "lpv given the true fault, mass and voltage the instant they "
-                   "change", scheduled=True, estimates_faults=False, sliding_mode=False,
-                   reads_truth=True, voltage_comp=False),
+                   "change, unclipped, the gain switched at once", scheduled=True,
+                   schedules_gain=True, smooth_switching=False, estimates_faults=False,
+                   sliding_mode=False, reads_truth=True, voltage_comp=False),
 )
 
 SPECS_BY_NAME: dict[str, ControllerSpec] = {s.name: s for s in CONTROLLER_SPECS}

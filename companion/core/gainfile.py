@@ -7,7 +7,13 @@ Input: a JSON gain file written by `gains.synth` (`lpvftc synth`). Output: a fro
 - Ko    (n_vertices, 12, n_meas): observer vertex gains of (16)-(17), Ko_i = T^-1 F_i;
 - P_obs (n_vertices, 12, 12): observer Lyapunov matrices T, used by the adaptive law (28);
 - the scheduling variables and vertices, in the canonical order of
-  `scheduling.vertex_table` (variable 0 the most significant bit, bit 0 = lo).
+  `scheduling.vertex_table` (variable 0 the most significant bit, bit 0 = lo);
+- K_baseline (4, 16): the fixed gain of the kinds that do not schedule it (baseline,
+  voltage-comp, alloc-only), the Riccati (LQR) gain of the design weights at the healthy
+  vertex and nominal mass, in the section "baseline" {"K", "kind": "lqr", "vertex":
+  {"mass_kg", "eff"}}. A file without it (written before it existed) is refused,
+  naming the file and telling to re-run `lpvftc synth`: falling back to a vertex gain
+  would silently fly another baseline than the one every result is compared with.
 
 The certificate stored beside the gains (X, Y, W, F_obs) is validated for shape and
 finiteness here and re-checked numerically by `gains.verify`.
@@ -35,7 +41,11 @@ FORMAT = "lpvftc-gains/1"
 MODES = ("paper", "common")
 
 TOP_KEYS = ("format", "mode", "config", "variables", "nominal_mass_kg", "input_scale_pwm",
-            "Q", "R", "gamma", "margin", "vertices", "observer", "solver", "check")
+            "Q", "R", "gamma", "margin", "vertices", "baseline", "observer", "solver",
+            "check")
+BASELINE_KEYS = ("K", "kind", "vertex")
+BASELINE_VERTEX_KEYS = ("mass_kg", "eff")
+BASELINE_KINDS = ("lqr",)
 VARIABLE_KEYS = ("name", "kind", "lo", "hi", "motors")
 VERTEX_KEYS = ("bits", "values", "mass_kg", "eff", "K", "Y", "X", "W", "Ko", "P_obs", "F_obs")
 # The sections of plain values: every key and the kind of its value (`_section`);
@@ -157,6 +167,12 @@ class GainSet:
     input_scale_pwm: float                  # PWM = input_scale_pwm * v
     config_hash: str
     worst_real_part: float                  # max Re eig of A_a + B_a K over the design grid
+    # The fixed gain K_b (4, 16) of the kinds that do not schedule the gain, scaled input
+    # per x_a, and the (mass kg, eff (4,)) it was designed at. A GainSet built in memory
+    # without one (tests whose vertex gains are already Riccati gains) flies the healthy
+    # vertex gain at the nominal mass instead (control.make_params).
+    K_baseline: np.ndarray | None = None
+    baseline_point: tuple | None = None
 
     def gain(self, mu: np.ndarray) -> np.ndarray:
         """K(delta) = sum_i mu_i K_i (4x16) for the weights mu over the vertices."""
@@ -204,6 +220,10 @@ def _section(doc: dict, name: str, path) -> dict:
 
 def _header(doc: dict, path) -> tuple[str, str]:
     """format, mode and the config section; returns (mode, config hash)."""
+    if isinstance(doc, dict) and "baseline" not in doc:
+        raise GainFileError(f"{path}: no 'baseline' gain (the LQR gain of the kinds that do "
+                            "not schedule it): the file predates it, re-run lpvftc synth "
+                            "with its design config")
     check_keys(doc, TOP_KEYS, path, "top level")
     if doc["format"] != FORMAT:
         raise GainFileError(f"{path}: format is {doc['format']!r}, expected {FORMAT!r}")
@@ -258,6 +278,20 @@ def _vertices(doc: dict, path, variables, nm: int) -> tuple[list, list, list, li
     return vertices, K, Ko, P
 
 
+def _baseline(doc: dict, path) -> tuple[np.ndarray, tuple]:
+    """The "baseline" section: (K_b (4, 16), (mass_kg, eff (4,)))."""
+    b = check_keys(doc["baseline"], BASELINE_KEYS, path, "baseline")
+    if b["kind"] not in BASELINE_KINDS:
+        raise GainFileError(f"{path}: baseline.kind is {b['kind']!r}, expected one of "
+                            f"{', '.join(BASELINE_KINDS)}")
+    vtx = check_keys(b["vertex"], BASELINE_VERTEX_KEYS, path, "baseline.vertex")
+    mass = as_number(vtx["mass_kg"], path, "baseline.vertex.mass_kg")
+    if mass <= 0:
+        raise GainFileError(f"{path}: baseline.vertex.mass_kg must be positive")
+    eff = as_array(vtx["eff"], (N_MOTORS,), path, "baseline.vertex.eff")
+    return as_array(b["K"], (N_MOTORS, N_AUG), path, "baseline.K"), (mass, eff)
+
+
 def _frozen_stack(mats) -> np.ndarray:
     arr = np.stack(mats)
     arr.setflags(write=False)
@@ -281,10 +315,12 @@ def parse_document(doc: dict, path) -> GainSet:
     _section(doc, "solver", path)
     worst = float(_section(doc, "check", path)["worst_real_part"])
     vertices, K, Ko, P = _vertices(doc, path, variables, len(measured))
+    K_b, point = _baseline(doc, path)
     return GainSet(path=str(path), mode=mode, variables=variables, vertices=vertices,
                    K=_frozen_stack(K), Ko=_frozen_stack(Ko), P_obs=_frozen_stack(P),
                    measured=measured, measured_idx=measured_idx, nominal_mass_kg=nominal,
-                   input_scale_pwm=scale, config_hash=config_hash_, worst_real_part=worst)
+                   input_scale_pwm=scale, config_hash=config_hash_, worst_real_part=worst,
+                   K_baseline=K_b, baseline_point=point)
 
 
 def load_gains(path) -> GainSet:
