@@ -208,6 +208,22 @@ def af_battery_eff(af_cfg, v):
     return af_cfg.battery.eff(v)
 
 
+@pytest.mark.parametrize("kind", ["baseline", "voltage-comp", "alloc-only"])
+def test_fixed_gain_kinds_plain_and_fast_agree_on_a_shipped_file(airframe_cfg,
+                                                                 controller_cfg, kind):
+    # Given the LQR baseline of a shipped file (not the in-memory LQR sets of the other
+    # plain/fast tests), a voltage below the map and a fault, the fast step is the plain.
+    gs = load_gains(GAINS / "scenario2.json")
+    p = make_params(kind, airframe_cfg, controller_cfg, gs, DT, 1.4)
+    fault = np.array([0.6, 1.0, 1.0, 1.0])
+    fast = _fly(p, airframe_cfg.airframe, fault, 150, t_fault=40, voltage_v=11.9)
+    plain = _fly(p, airframe_cfg.airframe, fault, 150, t_fault=40, voltage_v=11.9, plain=True)
+    for o, q in zip(fast, plain):
+        np.testing.assert_allclose(o.u_pwm, q.u_pwm, rtol=0, atol=1e-10)
+        np.testing.assert_array_equal(o.K, q.K)
+        np.testing.assert_allclose(o.eff_used, q.eff_used, rtol=0, atol=1e-10)
+
+
 def test_the_table_drives_controller_all():
     # `--controller all` flies the table's in_all rows in the table's order: five kinds,
     # alloc-only between voltage-comp and lpv.

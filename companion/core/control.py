@@ -15,9 +15,10 @@ Output
     StepOutput: u_pwm (4,) in [0, pwm_max] and everything worth logging.
 
 Controllers, all through this function: what each kind does is its ControllerSpec
-(companion.core.controllers, one row per kind: baseline, voltage-comp, lpv, lpv-nosm,
-oracle); the step reads the spec's fields (scheduled, estimates_faults, sliding_mode,
-reads_truth, voltage_comp), never the name.
+(companion.core.controllers, one row per kind: baseline, voltage-comp, alloc-only, lpv,
+lpv-nosm, oracle); the step reads the spec's fields (scheduled, schedules_gain,
+smooth_switching, estimates_faults, sliding_mode, reads_truth, voltage_comp), never the
+name. A kind that does not schedule the gain flies K_b, the gain file's LQR baseline.
 
 Control law, per step (PAPER-NOTES section 4 plus the pieces that make it work):
     x_a = [eps; x_hat - x_ref]                      (eps_dot = y_ref - [x, y, z, psi])
