@@ -91,9 +91,10 @@ def test_baseline_is_the_riccati_gain_of_the_design_weights(path, airframe_cfg,
 def test_alloc_only_keeps_the_gain_and_follows_the_estimate(airframe_cfg, controller_cfg):
     # Given alloc-only flying through a 30 % loss on motors 1 and 2 and a payload
     # announcement, its gain is the baseline's at every step, while the effectiveness
-    # it allocates with follows the fault estimate and the trim the announced mass.
+    # it allocates with follows the fault estimate and the trim the announced mass
+    # (scenario 2's gains: their mass range takes the announcement).
     af = airframe_cfg.airframe
-    gs = load_gains(GAINS / "scenario1.json")
+    gs = load_gains(GAINS / "scenario2.json")
     p = make_params("alloc-only", airframe_cfg, controller_cfg, gs, DT, 1.4)
     fault = np.array([0.7, 0.7, 1.0, 1.0])
     outs = _fly(p, af, fault, 320, t_fault=50, payload_step=300)
