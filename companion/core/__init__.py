@@ -10,9 +10,12 @@ or global state). Where to look:
                    update_plain (numpy, as the paper writes it) beside update_fast
 - state_estimator.py  the Kalman filter of the design model (step_plain beside the fast step)
 - allocation.py    wrench -> motor commands, box-constrained where it saturates
+- plausibility.py  what the step believes: plausibility bounds, the Kalman step behind
+                   the innovation gate, payload announcements checked
+- margins.py       delay, gain and phase margins of the sampled loop (motor lag, delay)
 - controllers.py   one ControllerSpec per controller kind: a new controller is a row here
 - control.py       control_step / estimate_step, the one step every path calls
 - control_plain.py the same step as the equations read (held equal in tests/test_plain_vs_fast.py)
 - reinit.py        the re-initialisation and applied-command rule of a live or replayed companion
-- mission.py, angles.py, gainfile.py (gain files), certificate.py (their re-check)
+- mission.py (waypoints, feasibility, rejoin), angles.py, gainfile.py (gain files), certificate.py (their re-check)
 """

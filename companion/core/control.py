@@ -49,15 +49,9 @@ from .config import AirframeConfig, ControllerConfig, N_MOTORS, N_STATES
 from .controllers import CONTROLLERS, ControllerSpec, controller_spec
 from .model import IPSI, N_INTEGRALS, frozen_new, mixer, state_matrix
 from .scheduling import var_eff_range
+from .plausibility import MEAS_LIMIT, announcement, kalman, screen
 
 __all__ = ["CONTROLLERS", "ControllerSpec"]  # re-exported: the CLI's choices (controllers.py)
-# Plausibility bounds of a measurement, per state (m, m/s, rad, rad/s): a value beyond
-# them, or not finite, is treated as not measured in this sample.
-MEAS_LIMIT = np.array([1e4, 100.0, 1e4, 100.0, 1e4, 100.0, 4.0, 50.0, 4.0, 50.0, 4.0, 50.0])
-# sum_i |y_i| / MEAS_LIMIT_i below _PLAUSIBLE_SCREEN (NaN and inf are not) keeps every
-# |y_i| below its limit, rounding included: the element-wise test is then skipped.
-_INV_LIMIT = 1.0 / MEAS_LIMIT
-_PLAUSIBLE_SCREEN = 0.99
 
 
 @dataclass(frozen=True)
@@ -351,23 +345,6 @@ _NO_SWITCH = np.zeros((N_MOTORS, N_STATES + N_INTEGRALS))   # D0 of a kind witho
 _NO_SWITCH.flags.writeable = False
 
 
-def _screen(meas: Measurement) -> tuple[np.ndarray, bool, int]:
-    """(y, complete, rejected): the measurement with implausible fields (beyond
-    MEAS_LIMIT, or infinite) set to NaN, whether every state is measured and plausible,
-    and how many fields were refused."""
-    y = np.asarray(meas.x, dtype=float)
-    rejected = 0
-    complete = np.abs(y).dot(_INV_LIMIT) < _PLAUSIBLE_SCREEN     # every state plausible
-    if not complete:
-        plausible = np.abs(y) <= MEAS_LIMIT
-        complete = np.count_nonzero(plausible) == y.size     # every state measured, plausible
-        if not complete:
-            rejected = int(np.count_nonzero(~np.isnan(y) & ~plausible))
-            if rejected:
-                y = np.where(plausible, y, np.nan)
-    return y, bool(complete), rejected
-
-
 def _motor_lag(s: ControllerState, p: ControllerParams, dt_s: float, u_applied, first: bool):
     """(u_last, inputs_known, lag, lag_mean): the command that drove the motors over the
     last period (u_applied where known, else u_prev) and the first-order motor-lag model
@@ -484,8 +461,7 @@ def _estimate(s: ControllerState, meas: Measurement, p: ControllerParams, dt_s: 
               oracle: OracleTruth | None, u_applied) -> Estimate:
     """Steps 1-6 and the scheduling point of step 7 of `control_step`: everything that
     does not depend on the command computed in this step."""
-    a = p.af.airframe
-    y, complete, rejected = _screen(meas)
+    y, complete, rejected = screen(meas)
     first = s.steps == 0
     dt_model = None if abs(dt_s - p.dt_s) < 1e-12 else dt_s
 
@@ -499,7 +475,8 @@ def _estimate(s: ControllerState, meas: Measurement, p: ControllerParams, dt_s: 
         x_hat, P = (y.copy() if complete else np.where(np.isnan(y), s.x_hat, y)), s.P
     else:
         bu = _input_accel(p.derived, s.mass_model, s.eff_model.tolist(), lag_mean)
-        x_hat, P, y, complete, gate_run, gated = _kalman(s, p, y, complete, bu, dt_model)
+        x_hat, P, y, complete, gate_run, gated = kalman(s, p, y, complete, bu, dt_model,
+                                                        _kf_matrices(p, dt_model))
 
     # 3. Voltage: validated, filtered, mapped to effectiveness.
     v_filt, v_valid, eff_v, eff_v_out = _voltage(s, meas, p, dt_s)
@@ -545,78 +522,6 @@ def _estimate(s: ControllerState, meas: Measurement, p: ControllerParams, dt_s: 
                                  mass_source, mass_est, detected, t_detect, reset, rejected,
                                  gated, refused, t, P, x_est, lag, u_last, est, mass_announced,
                                  suspect_since, eff_sched, eff_used, v_valid, gate_run))
-
-
-def _kalman(s: ControllerState, p: ControllerParams, y: np.ndarray, complete: bool, bu,
-            dt_model: float | None):
-    """Step 2, the Kalman filter behind the innovation gate: (x_hat, P, y as used,
-    complete, gate_run, refused). The common case (nominal period, every field
-    measured, steady covariance, no refusal pending, sum_i |innovation_i| / limit_i <= 1,
-    which puts every field inside the gate) is the steady step x+ = x- + K_ss (y - x-);
-    anything else goes through `_gate` (the exact test, the yaw wrapped) and the full
-    recursion. A yaw innovation beyond pi fails the sum when the yaw bound is below pi,
-    and is inside the gate once wrapped otherwise."""
-    kf = p.kf
-    if dt_model is None and complete and s.gate_run is None and s.P is kf.P_ss:
-        x_hat = state_estimator.step_steady_screened(kf, s.x_hat, bu, y)
-        if x_hat is not None:
-            return x_hat, kf.P_ss, y, True, None, 0
-    y, complete, run, n, restart = _gate(s, p, y, complete, bu, dt_model)
-    if dt_model is None and complete:
-        x_hat, P = state_estimator.step_steady(kf, s.x_hat, bu, y), kf.P_ss
-    else:
-        x_hat, P = state_estimator.step_bu(kf, s.x_hat, s.P, bu, y, dt_model,
-                                           _kf_matrices(p, dt_model))
-    if restart is not None:
-        x_hat = np.where(restart, y, x_hat)
-    return x_hat, P, y, complete, run, n
-
-
-def _gate(s: ControllerState, p: ControllerParams, y: np.ndarray, complete: bool, bu,
-          dt_model: float | None):
-    """The innovation gate of step 2 (state_estimator.gate) on the screened measurement:
-    (y with the refused fields NaN, complete, gate_run, refused count, the fields to
-    restart from the measurement or None; gate_run None when no refusal is pending). The
-    yaw innovation is wrapped."""
-    kf = p.kf
-    if dt_model is None and s.P is kf.P_ss:
-        innov = y - state_estimator.predict_steady(kf, s.x_hat, bu)
-        sd = kf.gate_sd
-    elif dt_model is None:
-        innov = y - state_estimator.predict(kf.F, kf.Gd, kf.g_d, s.x_hat, bu)
-        sd = state_estimator.innovation_sd(kf.F, s.P, kf.Q, kf.R_diag)
-    else:
-        F, Gd, Q, g_d = _kf_matrices(p, dt_model)
-        innov = y - state_estimator.predict(F, Gd, g_d, s.x_hat, bu)
-        sd = state_estimator.innovation_sd(F, s.P, Q, kf.R_diag)
-    d = innov[IPSI]
-    if d > math.pi or d < -math.pi:
-        innov[IPSI] = wrap_pi(d)
-    refuse, restart, run = state_estimator.gate(innov, sd, p.cfg.state_estimator, s.gate_run)
-    n = int(np.count_nonzero(refuse))
-    if n:
-        y, complete = np.where(refuse, np.nan, y), False
-    return y, complete, run, n, (restart if restart.any() else None)
-
-
-def announcement(p: ControllerParams, mass_now: float, payload_kg: float) -> tuple[float, str]:
-    """(announced total mass, refusal): a payload announcement is taken unless the
-    total is negative, beyond what the airframe lifts at full thrust (N Km pwm_max / g)
-    or outside the gains' mass range (their vertices'); refused, the mass stays."""
-    a = p.af.airframe
-    total = a.mass_kg + payload_kg
-    lift = N_MOTORS * a.km_n * a.pwm_max / a.gravity_m_s2
-    masses = [v.mass_kg for v in p.gains.vertices]
-    lo, hi = min(masses), max(masses)
-    if not payload_kg >= 0.0:
-        why = "a payload cannot be negative"
-    elif total > lift:
-        why = f"{total:.3g} kg is beyond the {lift:.3g} kg the airframe lifts"
-    elif not lo - 1e-9 <= total <= hi + 1e-9:
-        why = f"{total:.3g} kg is outside the gains' mass range [{lo:g}, {hi:g}] kg"
-    else:
-        return total, ""
-    return mass_now, f"payload announcement {payload_kg:g} kg refused: {why}"
 
 
 def _schedule(s: ControllerState, e: Estimate, p: ControllerParams):

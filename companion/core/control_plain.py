@@ -32,7 +32,8 @@ from . import allocation, estimator, model, scheduling, state_estimator, voltage
 from .angles import wrap_pi
 from .config import N_MOTORS
 from .control import (MEAS_LIMIT, ControllerParams, ControllerState, Measurement,
-                      OracleTruth, Setpoint, StepOutput, _weights, announcement)
+                      OracleTruth, Setpoint, StepOutput, _weights)
+from .plausibility import announcement
 from .model import IPSI, N_INTEGRALS, TRACKED
 
 
