@@ -128,8 +128,11 @@ def test_loop_latency_counts_and_rate_search(quick):
     ll = doc["loop_latency_us"]
     runs = list(ll["at_100hz"].values()) + ll["search"]
     assert "lpv" in ll["at_100hz"] and ll["search"]
-    # on loopback every sample is answered (late perhaps, under load, but answered)
-    assert all(r["missing"] == 0 for r in runs), [r["missing"] for r in runs]
+    # on loopback a sample goes unanswered only when a newer one was already queued
+    # (the companion answers the newest after a stall): at 100 Hz that is rare even under
+    # load; the rate search goes on beyond what the companion keeps up with
+    at100 = list(ll["at_100hz"].values())
+    assert all(r["missing"] <= 0.01 * r["samples"] for r in at100), [r["missing"] for r in at100]
     for r in runs:
         assert r["answered"] + r["missing"] == r["samples"]
         assert r["missed"] == r["late"] + r["missing"] and r["late"] <= r["answered"]
