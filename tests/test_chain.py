@@ -285,6 +285,19 @@ class _Relay:
         self.side_v.close()
 
 
+def _teardown(procs, relay, errs, tmp_path) -> str:
+    """Kill what still runs, close the relay and the stderr files; the tails of the
+    two processes' stderr (sitl.err, comp.err) for an assertion's message."""
+    for p in procs:
+        if p is not None and p.poll() is None:
+            p.kill()
+            p.wait(timeout=30)
+    relay.close()
+    for f in errs:
+        f.close()
+    return "".join((tmp_path / n).read_text()[-1500:] for n in ("sitl.err", "comp.err"))
+
+
 def test_kill_companion_triggers_failsafe_and_leaves_a_readable_log(tmp_path):
     """Timed by what it waits for, never by process start-up (which takes from one to
     twenty seconds on a loaded machine): the vehicle is started once the companion is
@@ -317,14 +330,7 @@ def test_kill_companion_triggers_failsafe_and_leaves_a_readable_log(tmp_path):
         sitl.send_signal(signal.SIGTERM)            # its log is closed on the way out
         sitl.wait(timeout=60)
     finally:
-        for p in (sitl, comp):
-            if p is not None and p.poll() is None:
-                p.kill()
-                p.wait(timeout=30)
-        relay.close()
-        for f in errs:
-            f.close()
-    report = "".join((tmp_path / n).read_text()[-1500:] for n in ("sitl.err", "comp.err"))
+        report = _teardown((sitl, comp), relay, errs, tmp_path)
     assert up and flying and failsafe, report
     assert sitl.returncode == 0, report
     sent = [usec for _, usec in relay.commands]

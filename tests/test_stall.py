@@ -10,7 +10,7 @@ import time
 
 from companion.logs.mcaplog import read_messages
 from sitl.sim.udp_run import free_udp_port
-from test_chain import GAINS2, PY, SCEN2, _Relay
+from test_chain import GAINS2, PY, SCEN2, _Relay, _teardown
 
 STALL_S = 2.0
 PERIOD_US = 10_000
@@ -44,14 +44,7 @@ def test_a_stalled_companion_answers_the_newest_sample_not_the_backlog(tmp_path)
         comp.send_signal(signal.SIGINT)
         comp.wait(timeout=60)
     finally:
-        for p in (sitl, comp):
-            if p is not None and p.poll() is None:
-                p.kill()
-                p.wait(timeout=30)
-        relay.close()
-        for f in errs:
-            f.close()
-    report = "".join((tmp_path / n).read_text()[-1500:] for n in ("sitl.err", "comp.err"))
+        report = _teardown((sitl, comp), relay, errs, tmp_path)
     assert up and flying and resumed, report
     after = [usec for _, usec in relay.commands[n_before:]]
     # answers to samples taken more than two periods before the stall ended: the backlog
