@@ -47,6 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
+from companion.core import state_estimator
 from companion.core.config import (ConfigError, DEFAULT_AIRFRAME, DEFAULT_CONTROLLER,
                                    load_airframe, load_controller)
 from companion.core.controllers import LINK_CONTROLLERS, SPECS_BY_NAME
@@ -364,6 +365,10 @@ def main(argv: list[str]) -> int:
     except OSError as exc:
         raise ConfigError(f"--out {args.out}: {exc.strerror or exc}") from None
     writer = OutputWriter(args.out, not args.no_plot)
+    # filterpy (the full Kalman recursion a step takes when the innovation gate refuses a
+    # field or a sample interval is irregular) imports scipy.stats, half a second: taken
+    # now, at start-up, not in the middle of the samples (and of their timing)
+    state_estimator.preload()
     t0 = time.perf_counter()
     # SIGTERM (a service manager, `timeout`) stops a replay as Ctrl-C does: the outputs
     # of an earlier run stay as they were
