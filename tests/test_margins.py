@@ -60,3 +60,43 @@ def test_motor_lag_costs_delay_margin_and_a_slower_gain_buys_it_back():
     K_slow = K_lag * 0.3
     assert margins.delay_margin(A, B, K_slow, dt) > d_lag
     assert margins.damping(A, B, K_slow, dt, 0.0) > margins.damping(A, B, K_lag, dt, 0.0)
+
+
+def test_gain_file_report_margins_are_where_the_flown_loop_loses_stability():
+    from companion.core.config import load_airframe
+    from companion.core.gainfile import load_gains
+    from companion.core.model import augmented
+    root = __import__("pathlib").Path(__file__).resolve().parents[1]
+    af = load_airframe().airframe
+    gs = load_gains(root / "gains" / "scenario2.json")
+    rows = margins.gain_report(gs, af, 0.01, 0.005)
+    assert len(rows) == len(gs.vertices) + 1 and rows[-1]["gain"] == "baseline"
+    for row, vx, K in zip(rows, gs.vertices, gs.K):
+        A, B, _ = augmented(af, vx.mass_kg, vx.eff, scaled=True)
+        Al, Bl = margins.with_motor_lag(A, B, af.omega_m_rad_s)
+        K_lag = np.hstack([K, np.zeros((4, 4))])
+        d = row["delay_margin_ms"] * 1e-3
+        assert margins.spectral_radius(margins.closed_loop(Al, Bl, K_lag, 0.01, 0.97 * d)) < 1
+        assert margins.spectral_radius(margins.closed_loop(Al, Bl, K_lag, 0.01, 1.03 * d)) > 1
+        for axis in margins.CHANNELS:
+            gm, pm = row[axis]
+            assert gm > 1 and pm > 0          # stable at 5 ms: some margin on every axis
+    # the weaker gain of a faulted vertex leaves more delay margin than the healthy one
+    healthy = [r for r, v in zip(rows, gs.vertices) if np.all(v.eff == 1.0)]
+    faulted = [r for r, v in zip(rows, gs.vertices) if np.all(v.eff < 1.0)]
+    assert min(r["delay_margin_ms"] for r in faulted) > max(r["delay_margin_ms"] for r in healthy)
+
+
+def test_verify_margins_reports_every_gain_and_refuses_a_bad_rate():
+    import subprocess
+    import sys
+    root = __import__("pathlib").Path(__file__).resolve().parents[1]
+    f = str(root / "gains" / "scenario1.json")
+    res = subprocess.run([sys.executable, "-m", "companion.cli", "verify", f, "--margins"],
+                         cwd=root, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    lines = [ln for ln in res.stdout.splitlines() if "delay margin " in ln]
+    assert len(lines) == 3 and lines[-1].strip().startswith("baseline")   # 2 vertices + K_b
+    bad = subprocess.run([sys.executable, "-m", "companion.cli", "verify", f, "--margins",
+                          "--rate-hz", "0"], cwd=root, capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1

@@ -141,12 +141,15 @@ def loop_margins(A, B, K, dt: float, delay_s: float, channel: int, mix=None,
     mix (m x m, optional): the channels are w = mix u (for example the wrench of the
     motor commands), the loop broken at w[channel]; default the inputs themselves.
     The loop gain is L = -T with T the transfer from the injected channel command to
-    the controller's output for it, the other channels closed; math.inf where L never
-    crosses -180 degrees or unity gain.
+    the controller's output for it, the other channels closed. The gain margin is the
+    upper one (the smallest gain increase that destabilises); math.inf where L never
+    crosses -180 degrees below unity gain, or never crosses unity gain.
     """
     K = np.asarray(K, float)
     B = np.asarray(B, float)
     if mix is not None:
+        # the loop broken at an axis of w = mix u: inputs and gain in those coordinates
+        # (mix acts on the last m states' inputs; with the motor lag, on the commands)
         mix = np.asarray(mix, float)
         B, K = B @ np.linalg.inv(mix), mix @ K
     F, H, _ = delayed_system(A, B, dt, delay_s)
@@ -162,11 +165,46 @@ def loop_margins(A, B, K, dt: float, delay_s: float, channel: int, mix=None,
     gm = pm = math.inf
     # phase crossings of -180 deg (mod 360) and the unity-gain crossings
     k180 = np.nonzero(np.diff(np.floor((ph + math.pi) / (2 * math.pi))) != 0)[0]
-    if k180.size:
-        gm = float(min(1.0 / mag[k] for k in k180))
+    # the upper gain margin: the smallest gain increase that reaches -1 (crossings where
+    # |L| > 1 are those a gain *decrease* would reach, the loop's integrators make them)
+    up = [1.0 / mag[k] for k in k180 if mag[k] < 1.0]
+    if up:
+        gm = float(min(up))
     k1 = np.nonzero(np.diff(np.sign(mag - 1.0)) != 0)[0]
     if k1.size:
         # 180 deg + the angle of L, wrapped to [-180, 180): negative when unstable
         pm = float(min(math.degrees((ph[k] + 2 * math.pi) % (2 * math.pi) - math.pi)
                        for k in k1))
     return gm, pm
+
+
+# --------------------------------------------------------------------------- gain files
+
+CHANNELS = ("thrust", "pitch", "roll", "yaw")       # the wrench axes, model.py's order
+
+
+def gain_report(gs, af, dt: float, delay_s: float) -> list[dict]:
+    """The sampled-loop margins of every gain of a gain file (`gainfile.GainSet`) on the
+    airframe `af` (config.Airframe), with its motor lag: per vertex (and the baseline
+    gain at its own point) the delay margin, the smallest damping at `delay_s`, and
+    each wrench axis's gain margin (factor) and phase margin (deg) at `delay_s`, the
+    loop broken there (mix = Km pwm_max Mix diag(eff): the wrench of the scaled input).
+    What this proves is the frozen loop at each point, not a time-varying schedule."""
+    from .model import augmented, mixer
+    points = [(f"vertex {tuple(round(v, 4) for v in vx.values)}", vx.mass_kg, vx.eff, K)
+              for vx, K in zip(gs.vertices, gs.K)]
+    if gs.K_baseline is not None:
+        mass, eff = gs.baseline_point
+        points.append(("baseline", mass, eff, gs.K_baseline))
+    rows = []
+    for name, mass, eff, K in points:
+        A, B, _ = augmented(af, mass, eff, scaled=True)
+        Al, Bl = with_motor_lag(A, B, af.omega_m_rad_s)
+        K_lag = np.hstack([K, np.zeros((K.shape[0], Bl.shape[1]))])
+        mix = af.km_n * af.pwm_max * mixer(af) * np.asarray(eff, float)
+        row = {"gain": name, "delay_margin_ms": 1e3 * delay_margin(Al, Bl, K_lag, dt),
+               "damping": damping(Al, Bl, K_lag, dt, delay_s)}
+        for c, axis in enumerate(CHANNELS):
+            row[axis] = loop_margins(Al, Bl, K_lag, dt, delay_s, c, mix=mix, n_freq=1500)
+        rows.append(row)
+    return rows
