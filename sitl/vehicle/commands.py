@@ -160,7 +160,13 @@ class CommandLaw:
                 return
             self.step_cmd = pwm
         else:
-            self.arrivals.append((time.monotonic(), pwm))
+            now = time.monotonic()
+            # the vehicle's clock now: the period's start plus the wall time since, scaled
+            t_now = self.t + (now - self.tick_wall) * self.opt.speed
+            if t_now - msg.time_usec * 1e-6 > self.opt.command_max_age_s + 1e-9:
+                self.count["commands_stale"] += 1      # answers a sample long gone
+                return
+            self.arrivals.append((now, pwm))
         self.count["commands_accepted"] += 1
 
     def _valid_command(self, pwm, t_cmd: float) -> None:

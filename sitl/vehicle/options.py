@@ -50,6 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "until commands return or the failsafe, the vehicle stabilises "
                          "itself (level, brake, hold altitude, last collective); 0: hold "
                          "the raw command until the failsafe")
+    ap.add_argument("--command-max-age", type=float, default=0.1,
+                    help="sim seconds: a command answering a sample older than this, by "
+                         "the vehicle's clock at its arrival, is refused (every mode)")
     ap.add_argument("--lockstep-timeout", type=float, default=0.5,
                     help="wall seconds to wait for a step's command")
     ap.add_argument("--log", type=Path, default=None, help="MCAP log file")
@@ -117,6 +120,7 @@ class Options:
     link_blackouts: tuple = ()             # ((t0, t1), ...) sim s: companion link dead
     companion_id: tuple = (1, 191)         # (system, component) whose commands are obeyed
     hold_timeout_s: float = 0.1            # sim s holding the last command, then stabilise
+    command_max_age_s: float = 0.1         # sim s: older answers refused (commands_stale)
 
 
 def parse_options(argv) -> Options:
@@ -141,7 +145,8 @@ def parse_options(argv) -> Options:
         log=a.log, duration_s=duration, wait_companion_s=a.wait_companion, signing_key=key,
         link_blackouts=tuple(parse_blackout(b) for b in a.link_blackout),
         companion_id=_mavlink_id("--companion-id", a.companion_id),
-        hold_timeout_s=_hold_timeout(a.hold_timeout))
+        hold_timeout_s=_hold_timeout(a.hold_timeout),
+        command_max_age_s=_positive("--command-max-age", a.command_max_age, 3600.0))
 
 
 def _hold_timeout(hold: float) -> float:
