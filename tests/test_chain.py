@@ -208,12 +208,13 @@ def test_lockstep_is_deterministic(tmp_path):
     assert runs[0] == runs[1]
 
 
-def _companion(port, log, *extra):
+def _companion(port, log, *extra, stderr=subprocess.PIPE):
+    """lpvftc companion (lpv, scenario 2's gains and mission) sending to `port`."""
     return subprocess.Popen([PY, "-m", "companion.cli", "companion", "--connect",
                              f"udpout:127.0.0.1:{port}", "--controller", "lpv", "--gains",
                              str(GAINS2), "--mission", str(SCEN2), "--payload-kg", "0.2",
                              "--log", str(log), *extra],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.DEVNULL, stderr=stderr, text=True)
 
 
 class _Relay:
@@ -307,11 +308,7 @@ def test_kill_companion_triggers_failsafe_and_leaves_a_readable_log(tmp_path):
     sitl_log, comp_log = tmp_path / "sitl.mcap", tmp_path / "comp.mcap"
     relay = _Relay(port)
     errs = [open(tmp_path / name, "w") for name in ("sitl.err", "comp.err")]
-    comp = subprocess.Popen([PY, "-m", "companion.cli", "companion", "--connect",
-                             f"udpout:127.0.0.1:{relay.port}", "--controller", "lpv", "--gains",
-                             str(GAINS2), "--mission", str(SCEN2), "--payload-kg", "0.2",
-                             "--wait", "600", "--log", str(comp_log)],
-                            stdout=subprocess.DEVNULL, stderr=errs[1])
+    comp = _companion(relay.port, comp_log, "--wait", "600", stderr=errs[1])
     sitl = None
     try:
         up = relay.wait(lambda: relay.from_companion > 0)

@@ -283,6 +283,17 @@ def _linear_plant(af, mass_kg, fault, dt=DT):
     return linear_plant(af, mass_kg, fault, dt)
 
 
+def _faulty_hover(af):
+    """(fault, plants, z, setpoint) of the closed loops below: the linear model healthy
+    and with `fault` (keyed by whether the fault is on), hovering at 1 m at 1.4 kg."""
+    fault = np.array([0.6, 0.75, 1.0, 0.9])
+    plants = {False: _linear_plant(af, 1.4, np.ones(4)), True: _linear_plant(af, 1.4, fault)}
+    z = np.zeros(16)
+    z[4] = 1.0
+    z[12:] = af.hover_pwm(1.4)
+    return fault, plants, z, Setpoint(np.array([0.0, 0.0, 1.0]), np.zeros(3), 0.0)
+
+
 @pytest.mark.parametrize("kind", CONTROLLERS)
 @pytest.mark.parametrize("scenario", [1, 2, 3])
 def test_control_step_is_the_plain_step(airframe_cfg, controller_cfg, lqr_gains, kind,
@@ -295,12 +306,7 @@ def test_control_step_is_the_plain_step(airframe_cfg, controller_cfg, lqr_gains,
     af = airframe_cfg.airframe
     rng = np.random.default_rng(SEED + 10 * scenario + len(kind))
     p = make_params(kind, airframe_cfg, controller_cfg, lqr_gains(scenario), DT, 1.4)
-    fault = np.array([0.6, 0.75, 1.0, 0.9])
-    plants = {False: _linear_plant(af, 1.4, np.ones(4)), True: _linear_plant(af, 1.4, fault)}
-    z = np.zeros(16)
-    z[4] = 1.0
-    z[12:] = af.hover_pwm(1.4)
-    sp_ = Setpoint(np.array([0.0, 0.0, 1.0]), np.zeros(3), 0.0)
+    fault, plants, z, sp_ = _faulty_hover(af)
     s_fast = s_ref = None
     t = 0.0
     events = set()
@@ -413,12 +419,7 @@ def test_estimate_step_is_the_estimation_part_of_control_step(airframe_cfg, cont
     af = airframe_cfg.airframe
     rng = np.random.default_rng(SEED + 40 + scenario + len(kind))
     p = make_params(kind, airframe_cfg, controller_cfg, lqr_gains(scenario), DT, 1.4)
-    fault = np.array([0.6, 0.75, 1.0, 0.9])
-    plants = {False: _linear_plant(af, 1.4, np.ones(4)), True: _linear_plant(af, 1.4, fault)}
-    z = np.zeros(16)
-    z[4] = 1.0
-    z[12:] = af.hover_pwm(1.4)
-    sp_ = Setpoint(np.array([0.0, 0.0, 1.0]), np.zeros(3), 0.0)
+    fault, plants, z, sp_ = _faulty_hover(af)
     s_full = s_est = None
     t = 0.0
     u_applied = None

@@ -10,7 +10,7 @@ import time
 
 from companion.logs.mcaplog import read_messages
 from sitl.sim.udp_run import free_udp_port
-from test_chain import GAINS2, PY, SCEN2, _Relay, _teardown
+from test_chain import PY, _companion, _Relay, _teardown
 
 STALL_S = 2.0
 PERIOD_US = 10_000
@@ -21,11 +21,8 @@ def test_a_stalled_companion_answers_the_newest_sample_not_the_backlog(tmp_path)
     comp_log = tmp_path / "comp.mcap"
     relay = _Relay(port)
     errs = [open(tmp_path / n, "w") for n in ("sitl.err", "comp.err")]
-    comp = subprocess.Popen([PY, "-m", "companion.cli", "companion", "--connect",
-                             f"udpout:127.0.0.1:{relay.port}", "--controller", "lpv", "--gains",
-                             str(GAINS2), "--mission", str(SCEN2), "--payload-kg", "0.2",
-                             "--wait", "600", "--stale-timeout", "10", "--log", str(comp_log)],
-                            stdout=subprocess.DEVNULL, stderr=errs[1])
+    comp = _companion(relay.port, comp_log, "--wait", "600", "--stale-timeout", "10",
+                      stderr=errs[1])
     sitl = None
     try:
         up = relay.wait(lambda: relay.from_companion > 0)

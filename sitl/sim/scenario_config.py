@@ -216,8 +216,9 @@ def load_scenario(path_or_number) -> Scenario:
         path = Path(path_or_number)
     doc = read_toml(path)
     # [[waypoint]] is required too: _array says so in its own words.
-    check_sections(doc, path, ("scenario", "noise", "battery"),
-                   ("waypoint", "fault", "payload", "plant", "failure"))
+    required = ("scenario", "noise", "battery")
+    check_sections(doc, path, required, ("waypoint",) + tuple(
+        s for s in mission.SIMULATOR_SECTIONS if s not in required))
     header = load_table(ScenarioHeader, doc["scenario"], f"{path}: scenario")
     noise = load_table(NoiseConfig, doc["noise"], f"{path}: noise")
     battery = load_table(BatteryProfile, doc["battery"], f"{path}: battery")
