@@ -56,6 +56,15 @@ an approximation). For scenario 2 that is LMIs of size 12, 12, 9 and 8 instead o
 size 41: about a second (0.97 s common, 1.03 s paper in BENCHMARKS.md) instead of
 17-35 s, with the same objective.
 
+Robustness (the design's optional [robustness] section): gain_regularization adds
+lambda sum_i ||Y~_i||^2 to the objective (least-norm vertex gains, see
+solve_controller), and the result must keep a delay margin of min_delay_margin_ms with
+the airframe's motor lag in the loop sampled at rate_hz, at every vertex, for the
+baseline and on a grid of K(delta) (companion.core.margins); the margins go into the
+gain file's "loop" section, which `lpvftc verify` rebuilds. The design model itself
+stays the paper's (no lag, no delay): the margin is a check on the result, not a term
+of the LMIs.
+
 Solver: cvxpy with CLARABEL. This module is never imported by `companion`.
 """
 from __future__ import annotations
@@ -77,7 +86,7 @@ import scipy.linalg
 from companion.core import model, scheduling
 from companion.core.config import ConfigError, DesignConfig, STATE_NAMES, load_design, read_toml
 from companion.core.gainfile import FORMAT, MODES, GainFileError, parse_document
-from companion.core import certificate
+from companion.core import certificate, margins
 from companion.core.certificate import xi_blocks as xi
 
 SOLVER = "CLARABEL"
@@ -280,7 +289,8 @@ def _sym_sqrt(M: np.ndarray) -> np.ndarray:
 
 def solve_controller(plants, q_diag, r_diag, gamma: float, margin: float, mode: str,
                      progress: Callable[[str], None] | None = None,
-                     decompose: bool = True) -> ControllerSolution:
+                     decompose: bool = True, regularization: float = 0.0
+                     ) -> ControllerSolution:
     """Solve (43)-(44) over the plant vertices [(A_a, B_a, G_a), ...] in `mode`.
 
     Numerics: the LMIs are solved in diagonally scaled states x~ = S^-1 x, with
@@ -302,6 +312,16 @@ def solve_controller(plants, q_diag, r_diag, gamma: float, margin: float, mode: 
     structured. Restricted to such solutions, every Xi is (after a permutation) the
     direct sum of the blocks' Xi, so Xi <= -margin I holds iff it holds on every block:
     the same optimum, in LMIs of size 12, 12, 9 and 8 instead of 41 for scenario 2.
+
+    Regularization (`regularization` = lambda >= 0): the objective gains
+    lambda sum_i ||Y~_i||_F^2 (Y~ in the scaled states and the input basis w, each
+    block's share). In mode "common" trace(W) depends on X only, so without it the Y_i
+    of vertices whose LMIs are not active are any feasible point the solver stops at;
+    for scenario 2 that left the healthy vertices with 8x the gain the faulted ones
+    need and a delay margin of 7 ms with the motor lag (31.8 ms at the faulted ones).
+    With it each vertex gets the least gain that keeps the common certificate. The
+    penalty is convex and the sign-flip argument above still holds (it is invariant
+    under the flips), so the decomposition stays exact.
     """
     if mode not in MODES:
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
@@ -319,7 +339,7 @@ def solve_controller(plants, q_diag, r_diag, gamma: float, margin: float, mode: 
         w = plants[0][2].shape[1]
         T, blocks = np.eye(m), [Block(tuple(range(n)), tuple(range(w)), tuple(range(m)))]
     nx = 1 if mode == "common" else nv
-    lmis = [_block_lmis(bi, blk, scaled, T, q, r, s, gamma, margin, nx)
+    lmis = [_block_lmis(bi, blk, scaled, T, q, r, s, gamma, margin, nx, regularization)
             for bi, blk in enumerate(blocks)]
     prob = cp.Problem(cp.Minimize(sum(b.objective for b in lmis)),
                       [c for b in lmis for c in b.constraints])
@@ -367,7 +387,7 @@ class _BlockLmis:
 
 
 def _block_lmis(bi: int, blk: Block, scaled, T, q, r, s, gamma: float, margin: float,
-                nx: int) -> _BlockLmis:
+                nx: int, regularization: float = 0.0) -> _BlockLmis:
     """(43)-(44) restricted to one block of `decouple`, in the scaled coordinates."""
     si = 1.0 / s
     nv = len(scaled)
@@ -399,6 +419,8 @@ def _block_lmis(bi: int, blk: Block, scaled, T, q, r, s, gamma: float, margin: f
             if j != i:
                 M = M + xi(*sub[i], Xb[0 if nx == 1 else j], Yb[j], Qh, Rh, gamma, cp.bmat)
             cons.append(_sym(M) << -margin_s * np.eye(size))
+    if regularization > 0:
+        objective = objective + regularization * sum(cp.sum_squares(Y) for Y in Yb)
     return _BlockLmis(Xb, Wb, Yb, cons, objective, size)
 
 
@@ -488,7 +510,9 @@ def synthesize(design: DesignConfig, mode: str,
     nv = len(vertices)
     say(f"building controller LMIs: {nv} vertices, mode {mode}, gamma = {w.gamma:g} "
         "(Riccati pre-check and state scaling first)")
-    ctrl = solve_controller(plants, w.q_diag, w.r_diag, w.gamma, w.margin, mode, say)
+    ctrl = solve_controller(plants, w.q_diag, w.r_diag, w.gamma, w.margin, mode, say,
+                            regularization=(design.loop.gain_regularization
+                                            if design.loop is not None else 0.0))
     say(f"controller LMIs {ctrl.status} in {ctrl.solve_s:.2f} s, "
         f"objective sum trace(W) = {ctrl.objective:.6g}")
 
@@ -501,6 +525,8 @@ def synthesize(design: DesignConfig, mode: str,
     say(f"grid check done: {len(points)} points, worst real part {worst:.4g}")
 
     doc = _gain_document(design, mode, vertices, ctrl, obs, worst)
+    if design.loop is not None:
+        _add_loop(doc, design, say)
     _self_check(doc, design.source)
     say("certificate re-checked with numpy: all checks pass")
     return doc
@@ -552,11 +578,33 @@ def _gain_document(design: DesignConfig, mode: str, vertices, ctrl: ControllerSo
     }
 
 
+def _add_loop(doc: dict, design: DesignConfig, say) -> None:
+    """The "loop" section: the sampled loop's margins with the motor lag at the design's
+    [robustness] rate and delay (companion.core.margins); SynthesisError when a vertex,
+    the baseline or a grid point keeps less than its min_delay_margin_ms."""
+    lp = design.loop
+    gs = parse_document(doc, design.source)
+    say(f"sampled-loop margins at {lp.rate_hz:g} Hz with the motor lag, delay "
+        f"{lp.delay_ms:g} ms ...")
+    section = certificate.loop_section(gs, design.airframe.airframe, design.airframe.battery,
+                                       lp.rate_hz, lp.delay_ms, lp.min_delay_margin_ms)
+    worst = margins.loop_worst_ms(section)
+    weakest = min(section["gains"], key=lambda r: r["delay_margin_ms"])
+    say(f"delay margin {worst:.4g} ms at worst (grid {section['worst_delay_margin_ms']:.4g} "
+        f"ms; weakest gain {weakest['gain']}, {weakest['delay_margin_ms']:.4g} ms)")
+    if worst < lp.min_delay_margin_ms:
+        raise SynthesisError(
+            f"the sampled loop keeps {worst:.3g} ms of delay margin, below "
+            f"[robustness] min_delay_margin_ms = {lp.min_delay_margin_ms:g} (weakest: "
+            f"{weakest['gain']}); raise R or lower Q")
+    doc["loop"] = section
+
+
 def _self_check(doc: dict, source: str) -> None:
     """The same numpy checks `lpvftc verify` runs: a document synthesize returns verifies."""
     try:
         gs = parse_document(doc, source)
-        rows = certificate.check_document(doc, gs, source)
+        rows = certificate.check_document(doc, gs, source, loop=True)
     except GainFileError as exc:  # pragma: no cover - a bug in _gain_document
         raise SynthesisError(f"generated document is malformed: {exc}") from None
     failed = [r for r in rows if not r.ok]

@@ -24,12 +24,16 @@ polytope, its weights and its certificate), never from the solver; section in br
 5. [observer] the continuous-time LMI (23) with decay alpha and the disk LMI rebuilt from
    P_obs = T and F_obs, T >= I, Ko = T^-1 F, and the observer poles (decay >= alpha,
    |lambda| <= radius, Euler step OBSERVER_DT_S Schur);
-6. [hash] the design file named in the gain file (relative to the gain file's folder)
+6. [loop] (`lpvftc verify` and the synthesis, with a "loop" section: the design's [robustness])
+   the sampled loop's delay margin with the motor lag, rebuilt by companion.core.margins
+   at every vertex, for the baseline and on a LOOP_GRID_POINTS grid of K(delta), is at
+   least the stated minimum, and the stated margins reproduce (to LOOP_TOL_MS);
+7. [hash] the design file named in the gain file (relative to the gain file's folder)
    still hashes to the stored hash. This one reads a second file; `certify_file(...,
    check_design=False)` leaves it out where the design files are not deployed (check 1
    still ties the stored hash to the stored documents).
 
-`check_document` (checks 1-5) is a pure function of the parsed document; `certify_file`
+`check_document` (checks 1-5, and 6 with loop=True) is a pure function of the parsed document; `certify_file`
 (every check, `lpvftc verify`) and `flight_check` (what stands against flying a file, at
 the companion's and the scenario's start) are the thin shells that read the files.
 """
@@ -41,7 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import model, scheduling
+from . import margins, model, scheduling
 from .config import Airframe, BatteryMap, ConfigError, STATE_NAMES, config_hash, load_design, load_table
 from .gainfile import GainFileError, GainSet, as_array, parse_document, read_gain_document
 
@@ -218,14 +222,17 @@ _NUMERIC_ERRORS = (np.linalg.LinAlgError, ValueError, ZeroDivisionError, Floatin
                    OverflowError)
 
 
-def check_document(doc: dict, gs: GainSet, name: str) -> list[Row]:
+def check_document(doc: dict, gs: GainSet, name: str, loop: bool = False) -> list[Row]:
     """Checks 1-5 on a parsed gain document (`gs = parse_document(doc, path)`), one Row
     each, named `name` in the file column. Pure: check 6 needs the file system
     (hash_row). Raises GainFileError when the document cannot be rebuilt at all; numbers
     the checks cannot evaluate give one failed row "certificate evaluation"."""
     try:
         with np.errstate(all="ignore"):
-            return _check_document(doc, gs, name)
+            rows = _check_document(doc, gs, name)
+            if loop and gs.loop is not None:
+                _loop_rows(rows, gs, name, *airframe_from_doc(doc, gs.path))
+            return rows
     except GainFileError:
         raise
     except _NUMERIC_ERRORS as exc:
@@ -245,6 +252,41 @@ def _check_document(doc: dict, gs: GainSet, name: str) -> list[Row]:
     _baseline_rows(rows, doc, gs, name, af)
     _observer_rows(rows, doc, gs, name, af)
     return rows
+
+
+LOOP_TOL_MS = 0.1           # stated vs rebuilt delay margin (the scan's bisection is 0.05 ms)
+
+
+def loop_grid(gs: GainSet, bat: BatteryMap) -> list:
+    """[(mass_kg, eff, K(delta))] on margins.LOOP_GRID_POINTS points per variable."""
+    out = []
+    for mass, eff in grid_points(gs.variables, bat, gs.nominal_mass_kg,
+                                 margins.LOOP_GRID_POINTS):
+        t, _ = scheduling.coordinates(gs.variables, bat, eff, mass)
+        out.append((mass, eff, scheduling.interpolate(
+            scheduling.weights_from_coordinates(t), gs.K)))
+    return out
+
+
+def loop_section(gs: GainSet, af: Airframe, bat: BatteryMap, rate_hz: float,
+                 delay_ms: float, min_delay_margin_ms: float) -> dict:
+    """The gain file's "loop" section for `gs` (margins.loop_section on loop_grid)."""
+    return margins.loop_section(gs, af, rate_hz, delay_ms, min_delay_margin_ms,
+                                loop_grid(gs, bat))
+
+
+def _loop_rows(rows: list, gs: GainSet, name: str, af, bat) -> None:
+    """6. The sampled loop keeps the stated delay margin."""
+    stated = gs.loop
+    again = loop_section(gs, af, bat, stated["rate_hz"], stated["delay_ms"],
+                         stated["min_delay_margin_ms"])
+    worst, need = margins.loop_worst_ms(again), float(stated["min_delay_margin_ms"])
+    rows.append(Row(name, f"delay margin >= {need:g} ms at {stated['rate_hz']:g} Hz",
+                    worst >= need, f"{worst:.4g} ms", "loop"))
+    claimed = margins.loop_worst_ms(stated)
+    rows.append(Row(name, "stated delay margin reproduces",
+                    abs(claimed - worst) <= LOOP_TOL_MS,
+                    f"stated {claimed:.4g} ms, rebuilt {worst:.4g} ms", "loop"))
 
 
 def lqr_gain(Aa: np.ndarray, Ba: np.ndarray, q_diag, r_diag) -> np.ndarray:
@@ -407,7 +449,7 @@ def certify_file(path, *, check_design: bool = True) -> Report:
     doc = read_gain_document(path)
     gs = parse_document(doc, path)
     name = str(path)
-    rows = check_document(doc, gs, name)
+    rows = check_document(doc, gs, name, loop=True)
     if check_design:
         rows.append(hash_row(path, doc["config"]["design_file"], gs.config_hash, name))
     return Report(path=name, rows=rows, gains=gs)

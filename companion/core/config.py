@@ -365,6 +365,22 @@ class DesignWeights:
 
 
 @dataclass(frozen=True)
+class LoopDesign:
+    """The optional [robustness] section of a design config: the least-norm choice of
+    the vertex gains (gains/synth.py solve_controller) and the sampled loop the gains
+    must hold in (companion.core.margins): the control rate, the nominal
+    sample-to-actuation delay at which damping and the gain and phase margins are
+    reported, and the smallest delay margin accepted."""
+    gain_regularization: float = spec("1", 0.0, 1e6, doc="weight of sum_i ||Y_i||^2 (scaled "
+                                      "states) in the objective: the least-norm vertex gains")
+    rate_hz: float = spec("Hz", 1.0, 10000.0, doc="control rate of the sampled loop")
+    delay_ms: float = spec("ms", 0.0, 1000.0, doc="nominal sample-to-actuation delay")
+    min_delay_margin_ms: float = spec("ms", 0.0, 1000.0,
+                                      doc="smallest delay margin accepted, every vertex, "
+                                          "the grid and the baseline")
+
+
+@dataclass(frozen=True)
 class ObserverDesign:
     decay_1_s: float = spec("1/s", 0.0, 1000.0, doc="observer decay rate alpha")
     max_eig_1_s: float = spec("1/s", 0.1, 1e4, doc="disk radius bounding observer poles")
@@ -379,13 +395,14 @@ class DesignConfig:
     airframe: AirframeConfig
     source: str
     hash: str
+    loop: LoopDesign | None = None      # [robustness], if any
 
 
 def load_design(path: Path, airframe_path: Path | None = None) -> DesignConfig:
     """Load a synthesis config. Its hash covers the design file and the airframe file."""
     path = Path(path)
     doc = read_toml(path)
-    check_sections(doc, path, ("polytope", "design", "observer"))
+    check_sections(doc, path, ("polytope", "design", "observer"), optional=("robustness",))
     poly = doc["polytope"]
     if not isinstance(poly, dict) or set(poly) != {"variable"} or not isinstance(poly["variable"], list):
         raise ConfigError(f"{path}: polytope: expected one or more [[polytope.variable]] tables")
@@ -412,4 +429,6 @@ def load_design(path: Path, airframe_path: Path | None = None) -> DesignConfig:
         weights=load_table(DesignWeights, doc["design"], f"{path}: design"),
         observer=load_table(ObserverDesign, doc["observer"], f"{path}: observer"),
         airframe=af, source=str(path),
-        hash=config_hash({"design": doc, "airframe": af.doc}))
+        hash=config_hash({"design": doc, "airframe": af.doc}),
+        loop=(load_table(LoopDesign, doc["robustness"], f"{path}: robustness")
+              if "robustness" in doc else None))

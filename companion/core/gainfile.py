@@ -43,6 +43,10 @@ MODES = ("paper", "common")
 TOP_KEYS = ("format", "mode", "config", "variables", "nominal_mass_kg", "input_scale_pwm",
             "Q", "R", "gamma", "margin", "vertices", "baseline", "observer", "solver",
             "check")
+# Optional top-level "loop": the sampled-loop margins the synthesis certified
+# (gains/synth.py, companion.core.certificate.loop_section).
+LOOP_KEYS = ("rate_hz", "delay_ms", "min_delay_margin_ms", "grid_points_per_var",
+             "worst_delay_margin_ms", "gains")
 BASELINE_KEYS = ("K", "kind", "vertex")
 BASELINE_VERTEX_KEYS = ("mass_kg", "eff")
 BASELINE_KINDS = ("lqr",)
@@ -173,6 +177,10 @@ class GainSet:
     # vertex gain at the nominal mass instead (control.make_params).
     K_baseline: np.ndarray | None = None
     baseline_point: tuple | None = None
+    # The certified sampled loop (section "loop"): rate_hz, delay_ms, min_delay_margin_ms,
+    # grid_points_per_var, worst_delay_margin_ms, gains (one row per vertex and the
+    # baseline); None in a file without one.
+    loop: dict | None = None
 
     def gain(self, mu: np.ndarray) -> np.ndarray:
         """K(delta) = sum_i mu_i K_i (4x16) for the weights mu over the vertices."""
@@ -224,7 +232,7 @@ def _header(doc: dict, path) -> tuple[str, str]:
         raise GainFileError(f"{path}: no 'baseline' gain (the LQR gain of the kinds that do "
                             "not schedule it): the file predates it, re-run lpvftc synth "
                             "with its design config")
-    check_keys(doc, TOP_KEYS, path, "top level")
+    check_keys(doc, TOP_KEYS + (("loop",) if "loop" in doc else ()), path, "top level")
     if doc["format"] != FORMAT:
         raise GainFileError(f"{path}: format is {doc['format']!r}, expected {FORMAT!r}")
     mode = doc["mode"]
@@ -316,11 +324,25 @@ def parse_document(doc: dict, path) -> GainSet:
     worst = float(_section(doc, "check", path)["worst_real_part"])
     vertices, K, Ko, P = _vertices(doc, path, variables, len(measured))
     K_b, point = _baseline(doc, path)
+    loop = _loop(doc, path)
     return GainSet(path=str(path), mode=mode, variables=variables, vertices=vertices,
                    K=_frozen_stack(K), Ko=_frozen_stack(Ko), P_obs=_frozen_stack(P),
                    measured=measured, measured_idx=measured_idx, nominal_mass_kg=nominal,
                    input_scale_pwm=scale, config_hash=config_hash_, worst_real_part=worst,
-                   K_baseline=K_b, baseline_point=point)
+                   K_baseline=K_b, baseline_point=point, loop=loop)
+
+
+def _loop(doc: dict, path) -> dict | None:
+    """The optional section "loop": its numbers finite, its rows objects."""
+    if "loop" not in doc:
+        return None
+    table = check_keys(doc["loop"], LOOP_KEYS, path, "loop")
+    for key in LOOP_KEYS[:-1]:
+        as_number(table[key], path, f"loop.{key}")
+    rows = table["gains"]
+    if not isinstance(rows, list) or not all(isinstance(r, dict) for r in rows):
+        raise GainFileError(f"{path}: loop.gains: expected a list of objects")
+    return table
 
 
 def load_gains(path) -> GainSet:

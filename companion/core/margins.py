@@ -208,3 +208,58 @@ def gain_report(gs, af, dt: float, delay_s: float) -> list[dict]:
             row[axis] = loop_margins(Al, Bl, K_lag, dt, delay_s, c, mix=mix, n_freq=1500)
         rows.append(row)
     return rows
+
+
+# --------------------------------------------------------------------------- certificate
+
+MAX_DELAY_MS = 200.0        # the delay-margin scan's end: a margin reported as 200 is >= 200
+LOOP_GRID_POINTS = 7        # points per scheduling variable of the loop's grid
+SCAN_STEP_S, SCAN_TOL_S = 2e-3, 5e-5
+
+
+def _lagged(af, mass_kg: float, eff):
+    from .model import augmented
+    A, B, _ = augmented(af, mass_kg, eff, scaled=True)
+    return with_motor_lag(A, B, af.omega_m_rad_s)
+
+
+def _with_lag_columns(K: np.ndarray) -> np.ndarray:
+    """A gain on x_a extended by zeros on the rotor states of `with_motor_lag`."""
+    return np.hstack([K, np.zeros((K.shape[0], K.shape[0]))])
+
+
+def point_delay_margin_ms(af, mass_kg: float, eff, K, dt: float) -> float:
+    """The delay margin (ms, capped at MAX_DELAY_MS) of u = K x_a at one plant point,
+    with the motor lag, at the sample time dt."""
+    Al, Bl = _lagged(af, mass_kg, eff)
+    dm = delay_margin(Al, Bl, _with_lag_columns(np.asarray(K, float)), dt,
+                      max_delay_s=MAX_DELAY_MS / 1e3, step_s=SCAN_STEP_S, tol_s=SCAN_TOL_S)
+    return min(1e3 * dm, MAX_DELAY_MS)
+
+
+def loop_section(gs, af, rate_hz: float, delay_ms: float, min_delay_margin_ms: float,
+                 grid) -> dict:
+    """The gain file's section "loop": the margins of `gain_report` per vertex and for
+    the baseline (delay margins capped at MAX_DELAY_MS, an infinite gain or phase margin
+    as null), and the smallest delay margin of the interpolated gain K(delta) over `grid`
+    = [(mass_kg, eff (4,), K (4, 16)), ...], the schedule frozen at each point. What is
+    certified is each frozen loop, not a time-varying schedule."""
+    dt = 1.0 / rate_hz
+    rows = []
+    for r in gain_report(gs, af, dt, delay_ms / 1e3):
+        row = {"gain": r["gain"], "delay_margin_ms": min(r["delay_margin_ms"], MAX_DELAY_MS),
+               "damping": r["damping"]}
+        for axis in CHANNELS:
+            row[axis] = [x if math.isfinite(x) else None for x in r[axis]]
+        rows.append(row)
+    worst = min(point_delay_margin_ms(af, mass, eff, K, dt) for mass, eff, K in grid)
+    return {"rate_hz": rate_hz, "delay_ms": delay_ms,
+            "min_delay_margin_ms": min_delay_margin_ms,
+            "grid_points_per_var": LOOP_GRID_POINTS, "worst_delay_margin_ms": worst,
+            "gains": rows}
+
+
+def loop_worst_ms(section: dict) -> float:
+    """The smallest delay margin a loop section states: vertices, baseline and grid."""
+    return min([section["worst_delay_margin_ms"]]
+               + [r["delay_margin_ms"] for r in section["gains"]])
