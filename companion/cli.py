@@ -28,10 +28,11 @@ SUBCOMMANDS = {
 # (a replay on two cores: up to 14 % more CPU, 2-4 % more wall time, with it). One
 # thread each, unless the user chose a thread count in any of the variables (OpenBLAS
 # reads OPENBLAS_NUM_THREADS first, then OMP_NUM_THREADS). `lpvftc synth` and `verify`
-# keep the default; the bench's synthesis stage runs in the bench's process, on one
-# thread (scenario 2, mode paper: 0.998 s against 1.022 s with the default, medians of 4
-# alternated runs).
-SINGLE_THREAD_BLAS = ("replay", "companion", "sitl", "scenario", "bench")
+# too: their sampled-loop margins take matrix exponentials of size 24, which on this
+# 2-core machine under load took 8.2 ms each with the default pool against 0.045 ms on
+# one thread; the synthesis itself is no slower on one thread (scenario 2, mode paper:
+# 0.998 s against 1.022 s with the default, medians of 4 alternated runs).
+SINGLE_THREAD_BLAS = ("replay", "companion", "sitl", "scenario", "bench", "synth", "verify")
 BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 

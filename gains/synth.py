@@ -151,19 +151,45 @@ def game_riccati(A, B, G, q_diag, r_diag, gamma: float):
     return P
 
 
+def design_plant(design: DesignConfig, mass_kg: float, eff):
+    """(A, B, G) of the design model at one point: the paper's (11), or with the
+    [robustness] motor_lag, model.augmented_lag (the rotor states in the mixer's
+    channels)."""
+    af = design.airframe.airframe
+    if has_rotor_states(design):
+        return model.augmented_lag(af, mass_kg, eff, scaled=True)
+    return model.augmented(af, mass_kg, eff, scaled=True)
+
+
+def has_rotor_states(design: DesignConfig) -> bool:
+    return design.loop is not None and design.loop.motor_lag
+
+
+def design_q(design: DesignConfig) -> tuple:
+    """Q of the design model: the weights of x_a, then the rotor weight per rotor state."""
+    q = tuple(design.weights.q_diag)
+    if has_rotor_states(design):
+        q = q + (design.loop.rotor_weight,) * model.N_ROTOR
+    return q
+
+
 def baseline_lqr(design: DesignConfig) -> dict:
     """The "baseline" section: the Riccati (LQR) gain of the design weights at the
     healthy vertex (effectiveness 1 on every motor) and the nominal mass, in the scaled
     input the LMIs use: with P the stabilising solution of
-    A_a'P + P A_a - P B_a R^-1 B_a' P + Q = 0, K_b = -R^-1 B_a' P (v = K_b x_a)."""
+    A'P + P A - P B R^-1 B' P + Q = 0 on the design model (design_plant), K_b = -R^-1 B'P,
+    v = K_b x_a (+ K_rotor T with rotor states, "K_rotor" in motor space)."""
     af, w = design.airframe.airframe, design.weights
     eff = np.ones(model.N_AUG - model.N_STATES)
-    Aa, Ba, _ = model.augmented(af, w.nominal_mass_kg, eff, scaled=True)
+    A, B, _ = design_plant(design, w.nominal_mass_kg, eff)
     R = np.diag(w.r_diag)
-    P = scipy.linalg.solve_continuous_are(Aa, Ba, np.diag(w.q_diag), R)
-    K = -np.linalg.solve(R, Ba.T @ P)
-    return {"K": K.tolist(), "kind": "lqr",
-            "vertex": {"mass_kg": w.nominal_mass_kg, "eff": eff.tolist()}}
+    P = scipy.linalg.solve_continuous_are(A, B, np.diag(design_q(design)), R)
+    K = -np.linalg.solve(R, B.T @ P)
+    doc = {"K": K[:, :model.N_AUG].tolist(), "kind": "lqr",
+           "vertex": {"mass_kg": w.nominal_mass_kg, "eff": eff.tolist()}}
+    if has_rotor_states(design):
+        doc["K_rotor"] = model.rotor_gain(af, K)[1].tolist()
+    return doc
 
 
 def min_gamma(A, B, G, q_diag, r_diag) -> float:
@@ -506,11 +532,11 @@ def synthesize(design: DesignConfig, mode: str,
     bat = design.airframe.battery
     w = design.weights
     vertices = scheduling.vertex_table(design.variables, bat, w.nominal_mass_kg)
-    plants = [model.augmented(af, v.mass_kg, v.eff, scaled=True) for v in vertices]
+    plants = [design_plant(design, v.mass_kg, v.eff) for v in vertices]
     nv = len(vertices)
     say(f"building controller LMIs: {nv} vertices, mode {mode}, gamma = {w.gamma:g} "
         "(Riccati pre-check and state scaling first)")
-    ctrl = solve_controller(plants, w.q_diag, w.r_diag, w.gamma, w.margin, mode, say,
+    ctrl = solve_controller(plants, design_q(design), w.r_diag, w.gamma, w.margin, mode, say,
                             regularization=(design.loop.gain_regularization
                                             if design.loop is not None else 0.0))
     say(f"controller LMIs {ctrl.status} in {ctrl.solve_s:.2f} s, "
@@ -521,7 +547,8 @@ def synthesize(design: DesignConfig, mode: str,
     say(f"grid check: {certificate.GRID_POINTS} points per variable ...")
     K = np.stack(ctrl.K)
     points = certificate.grid_points(design.variables, bat, w.nominal_mass_kg)
-    worst = certificate.closed_loop_worst(af, design.variables, bat, K, points)
+    worst = certificate.closed_loop_worst(af, design.variables, bat, K, points,
+                                          rotor_states=has_rotor_states(design))
     say(f"grid check done: {len(points)} points, worst real part {worst:.4g}")
 
     doc = _gain_document(design, mode, vertices, ctrl, obs, worst)
@@ -559,14 +586,9 @@ def _gain_document(design: DesignConfig, mode: str, vertices, ctrl: ControllerSo
         "variables": [_variable_doc(v) for v in design.variables],
         "nominal_mass_kg": w.nominal_mass_kg,
         "input_scale_pwm": af.pwm_max,
-        "Q": list(w.q_diag), "R": list(w.r_diag), "gamma": w.gamma, "margin": w.margin,
-        "vertices": [{
-            "bits": list(v.bits), "values": list(v.values), "mass_kg": v.mass_kg,
-            "eff": v.eff.tolist(),
-            "K": ctrl.K[i].tolist(), "Y": ctrl.Y[i].tolist(), "X": ctrl.X[i].tolist(),
-            "W": ctrl.W[i].tolist(),
-            "Ko": obs.Ko.tolist(), "P_obs": obs.T.tolist(), "F_obs": obs.F.tolist(),
-        } for i, v in enumerate(vertices)],
+        "Q": list(design_q(design)), "R": list(w.r_diag), "gamma": w.gamma,
+        "margin": w.margin,
+        "vertices": [_vertex_doc(design, v, ctrl, obs, i) for i, v in enumerate(vertices)],
         "baseline": baseline_lqr(design),
         "observer": {"form": OBSERVER_FORM, "measured": list(design.observer.measured),
                      "decay_1_s": design.observer.decay_1_s,
@@ -575,7 +597,22 @@ def _gain_document(design: DesignConfig, mode: str, vertices, ctrl: ControllerSo
                    "controller_solve_s": ctrl.solve_s, "observer_solve_s": obs.solve_s,
                    "objective": ctrl.objective, "cvxpy_version": cp.__version__},
         "check": {"grid_points_per_var": certificate.GRID_POINTS, "worst_real_part": worst},
-    }
+    } | ({"rotor_states": {"omega_m_rad_s": af.omega_m_rad_s, "coordinates": "mixer"}}
+         if has_rotor_states(design) else {})
+
+
+def _vertex_doc(design: DesignConfig, v, ctrl: ControllerSolution, obs: ObserverSolution,
+                i: int) -> dict:
+    """One vertex of the gain file: K on x_a (and with rotor states K_rotor on the
+    rotors' commands, model.rotor_gain), the certificate X, Y, W on the design state."""
+    K, K_rotor = model.rotor_gain(design.airframe.airframe, ctrl.K[i])
+    doc = {"bits": list(v.bits), "values": list(v.values), "mass_kg": v.mass_kg,
+           "eff": v.eff.tolist(), "K": K.tolist()}
+    if has_rotor_states(design):
+        doc["K_rotor"] = K_rotor.tolist()
+    doc |= {"Y": ctrl.Y[i].tolist(), "X": ctrl.X[i].tolist(), "W": ctrl.W[i].tolist(),
+            "Ko": obs.Ko.tolist(), "P_obs": obs.T.tolist(), "F_obs": obs.F.tolist()}
+    return doc
 
 
 def _add_loop(doc: dict, design: DesignConfig, say) -> None:

@@ -6,9 +6,16 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import numpy as np
-import pytest
-import scipy.linalg
+from companion.cli import single_thread_blas
+
+# One BLAS thread for the test process, as the subcommands get (companion.cli), set
+# before numpy is imported: small matrices on a loaded 2-core machine are many times
+# slower with OpenBLAS's pool. A thread count the user chose stands.
+single_thread_blas("scenario")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+import scipy.linalg  # noqa: E402
 
 from companion.core import model, scheduling
 from companion.core.config import STATE_NAMES, load_airframe, load_controller, load_design

@@ -129,10 +129,11 @@ def test_scenario_refuses_uncertified_gains_unless_forced(tmp_path):
 
 
 def test_small_matrix_subcommands_run_on_one_blas_thread():
-    """replay, companion, sitl, scenario and bench get one BLAS thread before numpy is
-    imported, unless the user chose a count in any of the variables (OpenBLAS reads
-    OPENBLAS_NUM_THREADS, then OMP_NUM_THREADS: setting one of them must not be undone by
-    setting the other); an empty value is no choice; synth keeps the environment."""
+    """replay, companion, sitl, scenario, bench, synth and verify get one BLAS thread
+    before numpy is imported, unless the user chose a count in any of the variables
+    (OpenBLAS reads OPENBLAS_NUM_THREADS, then OMP_NUM_THREADS: setting one of them must
+    not be undone by setting the other); an empty value is no choice; a subcommand not
+    in the list keeps the environment."""
     code = ("import os, sys, companion.cli as c; assert 'numpy' not in sys.modules; "
             "[os.environ.pop(v, None) for v in c.BLAS_THREAD_VARIABLES]; "
             "os.environ.update(dict(a.split('=') for a in sys.argv[2:])); "
@@ -142,7 +143,8 @@ def test_small_matrix_subcommands_run_on_one_blas_thread():
              (("replay", "OMP_NUM_THREADS=2"), "None '2' None"),
              (("sitl", "MKL_NUM_THREADS=3"), "None None '3'"),
              (("scenario", "OPENBLAS_NUM_THREADS=4"), "'4' None None"),
-             (("synth",), "None None None")]
+             (("synth",), "'1' '1' '1'"), (("verify", "OMP_NUM_THREADS=2"), "None '2' None"),
+             (("no-such-subcommand",), "None None None")]
     for args, want in cases:
         out = subprocess.run([sys.executable, "-c", code, *args], capture_output=True,
                              text=True, check=True).stdout.strip()

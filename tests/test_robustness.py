@@ -38,14 +38,17 @@ measured = ["x", "y", "z", "phi", "theta", "psi"]
 ROBUST = """
 [robustness]
 gain_regularization = {reg}
+motor_lag = {lag}
+rotor_weight = 0.001
 rate_hz = 100.0
 delay_ms = 5.0
 min_delay_margin_ms = {need}
 """
 
 
-def _design(tmp_path: Path, name: str, reg=None, need=5.0) -> Path:
-    text = DESIGN if reg is None else DESIGN + ROBUST.format(reg=reg, need=need)
+def _design(tmp_path: Path, name: str, reg=None, need=5.0, lag=False) -> Path:
+    text = DESIGN if reg is None else DESIGN + ROBUST.format(reg=reg, need=need,
+                                                              lag=str(lag).lower())
     path = tmp_path / f"{name}.toml"
     path.write_text(text)
     return path

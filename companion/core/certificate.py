@@ -127,18 +127,21 @@ def grid_points(variables, battery: BatteryMap, nominal_mass_kg: float,
 
 
 def closed_loop_worst(af: Airframe, variables, battery: BatteryMap, K: np.ndarray,
-                      points) -> float:
-    """max Re eig(A_a + B_a(m, eff) K(mu)) over the points, K(mu) = sum mu_i K_i.
+                      points, rotor_states: bool = False) -> float:
+    """max Re eig(A_a + B_a(m, eff) K(mu)) over the points, K(mu) = sum mu_i K_i (on the
+    design model with the motor lag, model.augmented_lag, with `rotor_states`).
 
     The closed-loop matrices are stacked and their eigenvalues taken in one call (the
     same LAPACK routine per matrix as a loop of eigvals)."""
     if not points:
         return -np.inf
-    Acl = np.empty((len(points), model.N_AUG, model.N_AUG))
+    plant = model.augmented_lag if rotor_states else model.augmented
+    n = K.shape[-1]
+    Acl = np.empty((len(points), n, n))
     for k, (mass, eff) in enumerate(points):
         t, _ = scheduling.coordinates(variables, battery, eff, mass)
         mu = scheduling.weights_from_coordinates(t)
-        Aa, Ba, _ = model.augmented(af, mass, eff, scaled=True)
+        Aa, Ba, _ = plant(af, mass, eff, scaled=True)
         Acl[k] = Aa + Ba @ scheduling.interpolate(mu, K)
     return float(np.linalg.eigvals(Acl).real.max())
 
@@ -263,8 +266,9 @@ def loop_grid(gs: GainSet, bat: BatteryMap) -> list:
     for mass, eff in grid_points(gs.variables, bat, gs.nominal_mass_kg,
                                  margins.LOOP_GRID_POINTS):
         t, _ = scheduling.coordinates(gs.variables, bat, eff, mass)
-        out.append((mass, eff, scheduling.interpolate(
-            scheduling.weights_from_coordinates(t), gs.K)))
+        mu = scheduling.weights_from_coordinates(t)
+        out.append((mass, eff, scheduling.interpolate(mu, gs.K),
+                    None if gs.K_rotor is None else scheduling.interpolate(mu, gs.K_rotor)))
     return out
 
 
@@ -298,15 +302,29 @@ def lqr_gain(Aa: np.ndarray, Ba: np.ndarray, q_diag, r_diag) -> np.ndarray:
     return -np.linalg.solve(R, Ba.T @ P)
 
 
+def design_plant(af, gs: GainSet):
+    """The design model of a gain file: model.augmented, or with rotor states
+    model.augmented_lag."""
+    return model.augmented_lag if gs.K_rotor is not None else model.augmented
+
+
+def design_gains(af, gs: GainSet) -> np.ndarray:
+    """(nv, 4, n) vertex gains on the design state (model.design_gain)."""
+    if gs.K_rotor is None:
+        return gs.K
+    return np.stack([model.design_gain(af, K, Kr) for K, Kr in zip(gs.K, gs.K_rotor)])
+
+
 def _baseline_rows(rows: list, doc: dict, gs: GainSet, name: str, af) -> None:
     """4. The baseline gain: stable where it was designed, and the LQR of the weights."""
     mass, eff = gs.baseline_point
-    Aa, Ba, _ = model.augmented(af, mass, eff, scaled=True)
-    worst = float(np.linalg.eigvals(Aa + Ba @ gs.K_baseline).real.max())
+    Aa, Ba, _ = design_plant(af, gs)(af, mass, eff, scaled=True)
+    K_b = model.design_gain(af, gs.K_baseline, gs.K_rotor_baseline)
+    worst = float(np.linalg.eigvals(Aa + Ba @ K_b).real.max())
     rows.append(Row(name, "baseline Hurwitz", worst < 0, f"max Re {_fmt(worst)}", "baseline"))
-    q = as_array(doc["Q"], (model.N_AUG,), gs.path, "Q")
+    q = as_array(doc["Q"], (Aa.shape[0],), gs.path, "Q")
     r = as_array(doc["R"], (4,), gs.path, "R")
-    err = rel_err(gs.K_baseline, lqr_gain(Aa, Ba, q, r))
+    err = rel_err(K_b, lqr_gain(Aa, Ba, q, r))
     rows.append(Row(name, "baseline = LQR(Q, R)", err <= BASELINE_TOL, f"rel err {_fmt(err)}",
                     "baseline"))
 
@@ -339,7 +357,8 @@ def _stability_rows(rows: list, gs: GainSet, name: str, af, bat) -> None:
             ("Hurwitz at vertices", [(v.mass_kg, v.eff) for v in gs.vertices]),
             (f"Hurwitz on grid {GRID_POINTS}^{len(gs.variables)}",
              grid_points(gs.variables, bat, gs.nominal_mass_kg))):
-        worst = closed_loop_worst(af, gs.variables, bat, gs.K, points)
+        worst = closed_loop_worst(af, gs.variables, bat, design_gains(af, gs), points,
+                                  rotor_states=gs.K_rotor is not None)
         rows.append(Row(name, check, worst < 0, f"max Re {_fmt(worst)}", "stability"))
 
 
@@ -347,14 +366,16 @@ def _controller_rows(rows: list, doc: dict, gs: GainSet, name: str, af) -> None:
     """3. The controller certificate: LMIs (43)-(44), X > 0 and W >= X^-1, K = Y X^-1,
     and one X in common mode."""
     path = gs.path
-    q = as_array(doc["Q"], (model.N_AUG,), path, "Q")
+    plant = design_plant(af, gs)
+    plants = [plant(af, v.mass_kg, v.eff, scaled=True) for v in gs.vertices]
+    nd = plants[0][0].shape[0]
+    q = as_array(doc["Q"], (nd,), path, "Q")
     r = as_array(doc["R"], (4,), path, "R")
     gamma, margin = float(doc["gamma"]), float(doc["margin"])
     nv = len(gs.vertices)
     verts = doc["vertices"]
     X, Y, W = ([as_array(verts[i][k], shape, path, f"vertices[{i}].{k}") for i in range(nv)]
-               for k, shape in (("X", (16, 16)), ("Y", (4, 16)), ("W", (16, 16))))
-    plants = [model.augmented(af, v.mass_kg, v.eff, scaled=True) for v in gs.vertices]
+               for k, shape in (("X", (nd, nd)), ("Y", (4, nd)), ("W", (nd, nd))))
     worst_lmi = controller_lmi_worst(plants, X, Y, q, r, gamma, margin)
     rows.append(Row(name, "controller LMIs (43)-(44)", worst_lmi <= LMI_TOL,
                     f"excess {_fmt(worst_lmi)}", "controller"))
@@ -369,7 +390,8 @@ def _controller_rows(rows: list, doc: dict, gs: GainSet, name: str, af) -> None:
     rows.append(Row(name, "X > 0, W >= X^-1", worst_x <= LMI_TOL, f"excess {_fmt(worst_x)}",
                     "controller"))
     # K' = X^-1 Y' (X symmetric).
-    worst_k = max(_solve_err(Xi, Yi.T, Ki.T) for Xi, Yi, Ki in zip(X, Y, gs.K))
+    worst_k = max(_solve_err(Xi, Yi.T, Ki.T)
+                  for Xi, Yi, Ki in zip(X, Y, design_gains(af, gs)))
     rows.append(Row(name, "K = Y X^-1", worst_k <= EQ_TOL, f"rel err {_fmt(worst_k)}",
                     "controller"))
     if gs.mode == "common":

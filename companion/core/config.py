@@ -373,6 +373,10 @@ class LoopDesign:
     reported, and the smallest delay margin accepted."""
     gain_regularization: float = spec("1", 0.0, 1e6, doc="weight of sum_i ||Y_i||^2 (scaled "
                                       "states) in the objective: the least-norm vertex gains")
+    motor_lag: bool = spec("-", doc="design on the model with the motor lag "
+                           "(model.augmented_lag): gains with rotor-state feedback")
+    rotor_weight: float = spec("1", 0.0, 1e9, doc="Q weight of each rotor state (mixer "
+                               "channels, scaled units) when motor_lag")
     rate_hz: float = spec("Hz", 1.0, 10000.0, doc="control rate of the sampled loop")
     delay_ms: float = spec("ms", 0.0, 1000.0, doc="nominal sample-to-actuation delay")
     min_delay_margin_ms: float = spec("ms", 0.0, 1000.0,

@@ -47,6 +47,11 @@ TOP_KEYS = ("format", "mode", "config", "variables", "nominal_mass_kg", "input_s
 # (gains/synth.py, companion.core.certificate.loop_section).
 LOOP_KEYS = ("rate_hz", "delay_ms", "min_delay_margin_ms", "grid_points_per_var",
              "worst_delay_margin_ms", "gains")
+# Optional top-level "rotor_states": the design model had the motor lag
+# (model.augmented_lag): Q, X, Y, W are on its 20 states, and every vertex and the
+# baseline carry "K_rotor" (4x4, motor space) beside "K" (4x16 on x_a).
+OPTIONAL_TOP_KEYS = ("loop", "rotor_states")
+ROTOR_KEYS = ("omega_m_rad_s", "coordinates")
 BASELINE_KEYS = ("K", "kind", "vertex")
 BASELINE_VERTEX_KEYS = ("mass_kg", "eff")
 BASELINE_KINDS = ("lqr",)
@@ -177,6 +182,10 @@ class GainSet:
     # vertex gain at the nominal mass instead (control.make_params).
     K_baseline: np.ndarray | None = None
     baseline_point: tuple | None = None
+    # Rotor-state feedback (files with "rotor_states"): v = K x_a + K_rotor T, T the
+    # rotors' modelled commands (ControllerState.lag, scaled); None means zeros.
+    K_rotor: np.ndarray | None = None              # (nv, 4, 4)
+    K_rotor_baseline: np.ndarray | None = None     # (4, 4)
     # The certified sampled loop (section "loop"): rate_hz, delay_ms, min_delay_margin_ms,
     # grid_points_per_var, worst_delay_margin_ms, gains (one row per vertex and the
     # baseline); None in a file without one.
@@ -232,7 +241,8 @@ def _header(doc: dict, path) -> tuple[str, str]:
         raise GainFileError(f"{path}: no 'baseline' gain (the LQR gain of the kinds that do "
                             "not schedule it): the file predates it, re-run lpvftc synth "
                             "with its design config")
-    check_keys(doc, TOP_KEYS + (("loop",) if "loop" in doc else ()), path, "top level")
+    check_keys(doc, TOP_KEYS + tuple(k for k in OPTIONAL_TOP_KEYS if k in doc), path,
+               "top level")
     if doc["format"] != FORMAT:
         raise GainFileError(f"{path}: format is {doc['format']!r}, expected {FORMAT!r}")
     mode = doc["mode"]
@@ -252,21 +262,32 @@ def _observer(doc: dict, path) -> tuple[tuple[str, ...], tuple[int, ...]]:
     return tuple(measured), tuple(STATE_NAMES.index(s) for s in measured)
 
 
-def _vertices(doc: dict, path, variables, nm: int) -> tuple[list, list, list, list]:
-    """The vertices in canonical order; returns (Vertex list, K, Ko, P_obs per vertex)."""
+def design_size(doc: dict) -> int:
+    """States of the design model: N_AUG, or N_AUG + 4 with "rotor_states"."""
+    return N_AUG + (N_MOTORS if "rotor_states" in doc else 0)
+
+
+def _vertices(doc: dict, path, variables, nm: int) -> tuple[list, list, list, list, list]:
+    """The vertices in canonical order; returns (Vertex list, K, Ko, P_obs, K_rotor per
+    vertex; K_rotor empty without "rotor_states")."""
     raw = doc["vertices"]
     n = len(variables)
     if not isinstance(raw, list):
         raise GainFileError(f"{path}: vertices: expected a list")
     if len(raw) != 2 ** n:
         raise GainFileError(f"{path}: vertices: {len(raw)} vertices, expected 2**{n} = {2 ** n}")
-    shapes = {"K": (N_MOTORS, N_AUG), "Y": (N_MOTORS, N_AUG), "X": (N_AUG, N_AUG),
-              "W": (N_AUG, N_AUG), "Ko": (N_STATES, nm), "P_obs": (N_STATES, N_STATES),
+    nd = design_size(doc)
+    shapes = {"K": (N_MOTORS, N_AUG), "Y": (N_MOTORS, nd), "X": (nd, nd),
+              "W": (nd, nd), "Ko": (N_STATES, nm), "P_obs": (N_STATES, N_STATES),
               "F_obs": (N_STATES, nm)}
-    vertices, K, Ko, P = [], [], [], []
+    keys = VERTEX_KEYS
+    if "rotor_states" in doc:
+        shapes["K_rotor"] = (N_MOTORS, N_MOTORS)
+        keys = VERTEX_KEYS + ("K_rotor",)
+    vertices, K, Ko, P, K_rotor = [], [], [], [], []
     for i, (v, bits) in enumerate(zip(raw, itertools.product((0, 1), repeat=n))):
         where = f"vertices[{i}]"
-        check_keys(v, VERTEX_KEYS, path, where)
+        check_keys(v, keys, path, where)
         if v["bits"] != list(bits):
             raise GainFileError(f"{path}: {where}.bits is {v['bits']!r}, expected {list(bits)} "
                                 "(canonical vertex order)")
@@ -283,12 +304,16 @@ def _vertices(doc: dict, path, variables, nm: int) -> tuple[list, list, list, li
         K.append(arrays["K"])
         Ko.append(arrays["Ko"])
         P.append(arrays["P_obs"])
-    return vertices, K, Ko, P
+        if "K_rotor" in arrays:
+            K_rotor.append(arrays["K_rotor"])
+    return vertices, K, Ko, P, K_rotor
 
 
-def _baseline(doc: dict, path) -> tuple[np.ndarray, tuple]:
-    """The "baseline" section: (K_b (4, 16), (mass_kg, eff (4,)))."""
-    b = check_keys(doc["baseline"], BASELINE_KEYS, path, "baseline")
+def _baseline(doc: dict, path) -> tuple[np.ndarray, tuple, np.ndarray | None]:
+    """The "baseline" section: (K_b (4, 16), (mass_kg, eff (4,)), K_rotor (4, 4) or None)."""
+    rotor = "rotor_states" in doc
+    b = check_keys(doc["baseline"], BASELINE_KEYS + (("K_rotor",) if rotor else ()), path,
+                   "baseline")
     if b["kind"] not in BASELINE_KINDS:
         raise GainFileError(f"{path}: baseline.kind is {b['kind']!r}, expected one of "
                             f"{', '.join(BASELINE_KINDS)}")
@@ -297,7 +322,9 @@ def _baseline(doc: dict, path) -> tuple[np.ndarray, tuple]:
     if mass <= 0:
         raise GainFileError(f"{path}: baseline.vertex.mass_kg must be positive")
     eff = as_array(vtx["eff"], (N_MOTORS,), path, "baseline.vertex.eff")
-    return as_array(b["K"], (N_MOTORS, N_AUG), path, "baseline.K"), (mass, eff)
+    K_rotor = (as_array(b["K_rotor"], (N_MOTORS, N_MOTORS), path, "baseline.K_rotor")
+               if rotor else None)
+    return as_array(b["K"], (N_MOTORS, N_AUG), path, "baseline.K"), (mass, eff), K_rotor
 
 
 def _frozen_stack(mats) -> np.ndarray:
@@ -315,21 +342,28 @@ def parse_document(doc: dict, path) -> GainSet:
     scale = as_number(doc["input_scale_pwm"], path, "input_scale_pwm")
     if nominal <= 0 or scale <= 0:
         raise GainFileError(f"{path}: nominal_mass_kg and input_scale_pwm must be positive")
-    as_array(doc["Q"], (N_AUG,), path, "Q")
+    if "rotor_states" in doc:
+        check_keys(doc["rotor_states"], ROTOR_KEYS, path, "rotor_states")
+        as_number(doc["rotor_states"]["omega_m_rad_s"], path, "rotor_states.omega_m_rad_s")
+        if doc["rotor_states"]["coordinates"] != "mixer":
+            raise GainFileError(f"{path}: rotor_states.coordinates: expected 'mixer'")
+    as_array(doc["Q"], (design_size(doc),), path, "Q")
     as_array(doc["R"], (N_MOTORS,), path, "R")
     as_number(doc["gamma"], path, "gamma")
     as_number(doc["margin"], path, "margin")
     measured, measured_idx = _observer(doc, path)
     _section(doc, "solver", path)
     worst = float(_section(doc, "check", path)["worst_real_part"])
-    vertices, K, Ko, P = _vertices(doc, path, variables, len(measured))
-    K_b, point = _baseline(doc, path)
+    vertices, K, Ko, P, K_rotor = _vertices(doc, path, variables, len(measured))
+    K_b, point, K_rotor_b = _baseline(doc, path)
     loop = _loop(doc, path)
     return GainSet(path=str(path), mode=mode, variables=variables, vertices=vertices,
                    K=_frozen_stack(K), Ko=_frozen_stack(Ko), P_obs=_frozen_stack(P),
                    measured=measured, measured_idx=measured_idx, nominal_mass_kg=nominal,
                    input_scale_pwm=scale, config_hash=config_hash_, worst_real_part=worst,
-                   K_baseline=K_b, baseline_point=point, loop=loop)
+                   K_baseline=K_b, baseline_point=point, loop=loop,
+                   K_rotor=_frozen_stack(K_rotor) if K_rotor else None,
+                   K_rotor_baseline=K_rotor_b)
 
 
 def _loop(doc: dict, path) -> dict | None:

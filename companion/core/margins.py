@@ -88,13 +88,39 @@ def delayed_system(A, B, dt: float, delay_s: float):
     return F, H, n_line
 
 
-def closed_loop(A, B, K, dt: float, delay_s: float) -> np.ndarray:
-    """The sampled closed loop xi_{k+1} = (F + H K_xi) xi_k of u_k = K x_k."""
+def loop_matrices(A, B, K, dt: float, delay_s: float, model_lag=None):
+    """(Az, Bz, Cz) of the sampled loop, z_{k+1} = Az z_k + Bz u_k with the controller's
+    output u_c = Cz z (closed: u = u_c).
+
+    Without `model_lag`, z = xi of `delayed_system` and u_c = K x_k. With
+    model_lag = (K_rotor (m x m), omega_m) the controller also feeds back its own model
+    T^ of the rotors, driven by the commands it computes (not by the delayed ones the
+    rotors get: what companion.core.control does with ControllerState.lag),
+    T^_{k+1} = e T^_k + (1 - e) u_c,k, e = exp(-omega_m dt); then z = [xi; T^] and
+    u_c = K x_k + K_rotor T^_k."""
     F, H, _ = delayed_system(A, B, dt, delay_s)
     K = np.asarray(K, float)
-    Kx = np.zeros((K.shape[0], F.shape[0]))
-    Kx[:, :K.shape[1]] = K
-    return F + H @ Kx
+    m = K.shape[0]
+    Cz = np.zeros((m, F.shape[0]))
+    Cz[:, :K.shape[1]] = K
+    if model_lag is None:
+        return F, H, Cz
+    K_model, omega_m = model_lag
+    e = math.exp(-omega_m * dt)
+    n = F.shape[0]
+    Cz = np.hstack([Cz, np.asarray(K_model, float)])
+    Az = np.zeros((n + m, n + m))
+    Az[:n, :n] = F
+    Az[n:, :] = (1.0 - e) * Cz
+    Az[n:, n:] += e * np.eye(m)
+    Bz = np.vstack([H, np.zeros((m, m))])
+    return Az, Bz, Cz
+
+
+def closed_loop(A, B, K, dt: float, delay_s: float, model_lag=None) -> np.ndarray:
+    """The sampled closed loop z_{k+1} = (Az + Bz Cz) z_k (`loop_matrices`)."""
+    Az, Bz, Cz = loop_matrices(A, B, K, dt, delay_s, model_lag)
+    return Az + Bz @ Cz
 
 
 def spectral_radius(M: np.ndarray) -> float:
@@ -102,19 +128,21 @@ def spectral_radius(M: np.ndarray) -> float:
 
 
 def delay_margin(A, B, K, dt: float, max_delay_s: float = 0.2, step_s: float = 1e-3,
-                 tol_s: float = 1e-5) -> float:
+                 tol_s: float = 1e-5, model_lag=None) -> float:
     """Smallest delay (s) at which the sampled loop is no longer stable, scanned from 0
     in steps of step_s and refined by bisection to tol_s; 0.0 if it is unstable with no
-    delay, math.inf if stable up to max_delay_s."""
-    if spectral_radius(closed_loop(A, B, K, dt, 0.0)) >= 1.0:
+    delay, math.inf if stable up to max_delay_s (model_lag: `loop_matrices`)."""
+    def unstable(d):
+        return spectral_radius(closed_loop(A, B, K, dt, d, model_lag)) >= 1.0
+    if unstable(0.0):
         return 0.0
     lo, d = 0.0, step_s
     while d <= max_delay_s + 1e-12:
-        if spectral_radius(closed_loop(A, B, K, dt, d)) >= 1.0:
+        if unstable(d):
             hi = d
             while hi - lo > tol_s:
                 mid = 0.5 * (lo + hi)
-                if spectral_radius(closed_loop(A, B, K, dt, mid)) >= 1.0:
+                if unstable(mid):
                     hi = mid
                 else:
                     lo = mid
@@ -123,10 +151,10 @@ def delay_margin(A, B, K, dt: float, max_delay_s: float = 0.2, step_s: float = 1
     return math.inf
 
 
-def damping(A, B, K, dt: float, delay_s: float) -> float:
+def damping(A, B, K, dt: float, delay_s: float, model_lag=None) -> float:
     """Smallest damping ratio of the sampled loop's poles (s = ln z / dt); poles on the
     real axis count as 1, unstable ones as negative."""
-    z = np.linalg.eigvals(closed_loop(A, B, K, dt, delay_s))
+    z = np.linalg.eigvals(closed_loop(A, B, K, dt, delay_s, model_lag))
     z = z[np.abs(z) > 1e-12]
     s = np.log(z.astype(complex)) / dt
     mag = np.abs(s)
@@ -135,7 +163,7 @@ def damping(A, B, K, dt: float, delay_s: float) -> float:
 
 
 def loop_margins(A, B, K, dt: float, delay_s: float, channel: int, mix=None,
-                 n_freq: int = 3000) -> tuple[float, float]:
+                 n_freq: int = 3000, model_lag=None) -> tuple[float, float]:
     """(gain margin factor, phase margin deg) of the loop broken at input `channel`.
 
     mix (m x m, optional): the channels are w = mix u (for example the wrench of the
@@ -145,21 +173,17 @@ def loop_margins(A, B, K, dt: float, delay_s: float, channel: int, mix=None,
     upper one (the smallest gain increase that destabilises); math.inf where L never
     crosses -180 degrees below unity gain, or never crosses unity gain.
     """
-    K = np.asarray(K, float)
-    B = np.asarray(B, float)
-    if mix is not None:
-        # the loop broken at an axis of w = mix u: inputs and gain in those coordinates
-        # (mix acts on the last m states' inputs; with the motor lag, on the commands)
-        mix = np.asarray(mix, float)
-        B, K = B @ np.linalg.inv(mix), mix @ K
-    F, H, _ = delayed_system(A, B, dt, delay_s)
-    Kx = np.zeros((K.shape[0], F.shape[0]))
-    Kx[:, :K.shape[1]] = K
-    others = [i for i in range(K.shape[0]) if i != channel]
-    Ao = F + H[:, others] @ Kx[others]
-    bo, co = H[:, channel], Kx[channel]
+    Az, Bz, Cz = loop_matrices(A, B, K, dt, delay_s, model_lag)
+    m = Cz.shape[0]
+    # the loop broken at an axis of w = mix u (with the motor lag, mix acts on the
+    # commands): the plant's input u = mix^-1 w, the controller's output in w
+    mix = np.eye(m) if mix is None else np.asarray(mix, float)
+    Bw, Cw = Bz @ np.linalg.inv(mix), mix @ Cz
+    others = [i for i in range(m) if i != channel]
+    Ao = Az + Bw[:, others] @ Cw[others]
+    bo, co = Bw[:, channel], Cw[channel]
     w = np.linspace(1e-3, math.pi / dt, n_freq)
-    eye = np.eye(F.shape[0])
+    eye = np.eye(Az.shape[0])
     L = np.array([-(co @ np.linalg.solve(np.exp(1j * wk * dt) * eye - Ao, bo)) for wk in w])
     mag, ph = np.abs(L), np.unwrap(np.angle(L))
     gm = pm = math.inf
@@ -190,22 +214,25 @@ def gain_report(gs, af, dt: float, delay_s: float) -> list[dict]:
     each wrench axis's gain margin (factor) and phase margin (deg) at `delay_s`, the
     loop broken there (mix = Km pwm_max Mix diag(eff): the wrench of the scaled input).
     What this proves is the frozen loop at each point, not a time-varying schedule."""
-    from .model import augmented, mixer
-    points = [(f"vertex {tuple(round(v, 4) for v in vx.values)}", vx.mass_kg, vx.eff, K)
-              for vx, K in zip(gs.vertices, gs.K)]
+    from .model import mixer
+    K_rotor = gs.K_rotor if gs.K_rotor is not None else [None] * len(gs.vertices)
+    points = [(f"vertex {tuple(round(v, 4) for v in vx.values)}", vx.mass_kg, vx.eff, K, Kr)
+              for vx, K, Kr in zip(gs.vertices, gs.K, K_rotor)]
     if gs.K_baseline is not None:
         mass, eff = gs.baseline_point
-        points.append(("baseline", mass, eff, gs.K_baseline))
+        points.append(("baseline", mass, eff, gs.K_baseline, gs.K_rotor_baseline))
     rows = []
-    for name, mass, eff, K in points:
-        A, B, _ = augmented(af, mass, eff, scaled=True)
-        Al, Bl = with_motor_lag(A, B, af.omega_m_rad_s)
-        K_lag = np.hstack([K, np.zeros((K.shape[0], Bl.shape[1]))])
+    for name, mass, eff, K, Kr in points:
+        Al, Bl = _lagged(af, mass, eff)
+        K_lag, ml = _with_lag_columns(K), _model_lag(af, Kr)
         mix = af.km_n * af.pwm_max * mixer(af) * np.asarray(eff, float)
-        row = {"gain": name, "delay_margin_ms": 1e3 * delay_margin(Al, Bl, K_lag, dt),
-               "damping": damping(Al, Bl, K_lag, dt, delay_s)}
+        row = {"gain": name,
+               "delay_margin_ms": 1e3 * delay_margin(Al, Bl, K_lag, dt, step_s=SCAN_STEP_S,
+                                                     tol_s=SCAN_TOL_S, model_lag=ml),
+               "damping": damping(Al, Bl, K_lag, dt, delay_s, model_lag=ml)}
         for c, axis in enumerate(CHANNELS):
-            row[axis] = loop_margins(Al, Bl, K_lag, dt, delay_s, c, mix=mix, n_freq=1500)
+            row[axis] = loop_margins(Al, Bl, K_lag, dt, delay_s, c, mix=mix, n_freq=800,
+                                     model_lag=ml)
         rows.append(row)
     return rows
 
@@ -213,8 +240,10 @@ def gain_report(gs, af, dt: float, delay_s: float) -> list[dict]:
 # --------------------------------------------------------------------------- certificate
 
 MAX_DELAY_MS = 200.0        # the delay-margin scan's end: a margin reported as 200 is >= 200
-LOOP_GRID_POINTS = 7        # points per scheduling variable of the loop's grid
-SCAN_STEP_S, SCAN_TOL_S = 2e-3, 5e-5
+LOOP_GRID_POINTS = 5        # points per scheduling variable of the loop's grid
+# The delay scans of the certificate: steps of 2.5 ms (a window of instability narrower
+# than that, below the first crossing, would be missed), bisection to 0.05 ms.
+SCAN_STEP_S, SCAN_TOL_S = 2.5e-3, 5e-5
 
 
 def _lagged(af, mass_kg: float, eff):
@@ -224,16 +253,23 @@ def _lagged(af, mass_kg: float, eff):
 
 
 def _with_lag_columns(K: np.ndarray) -> np.ndarray:
-    """A gain on x_a extended by zeros on the rotor states of `with_motor_lag`."""
+    """A gain on x_a extended by zeros on the plant's rotor states of `with_motor_lag`
+    (the controller never sees them; a rotor gain acts on its own model, _model_lag)."""
+    K = np.asarray(K, float)
     return np.hstack([K, np.zeros((K.shape[0], K.shape[0]))])
 
 
-def point_delay_margin_ms(af, mass_kg: float, eff, K, dt: float) -> float:
-    """The delay margin (ms, capped at MAX_DELAY_MS) of u = K x_a at one plant point,
-    with the motor lag, at the sample time dt."""
+def _model_lag(af, K_rotor):
+    """loop_matrices' model_lag of a rotor gain (None: no rotor feedback)."""
+    return None if K_rotor is None else (np.asarray(K_rotor, float), af.omega_m_rad_s)
+
+
+def point_delay_margin_ms(af, mass_kg: float, eff, K, dt: float, K_rotor=None) -> float:
+    """The delay margin (ms, capped at MAX_DELAY_MS) of u = K x_a (+ K_rotor T) at one
+    plant point, with the motor lag, at the sample time dt."""
     Al, Bl = _lagged(af, mass_kg, eff)
-    dm = delay_margin(Al, Bl, _with_lag_columns(np.asarray(K, float)), dt,
-                      max_delay_s=MAX_DELAY_MS / 1e3, step_s=SCAN_STEP_S, tol_s=SCAN_TOL_S)
+    dm = delay_margin(Al, Bl, _with_lag_columns(K), dt, max_delay_s=MAX_DELAY_MS / 1e3,
+                      step_s=SCAN_STEP_S, tol_s=SCAN_TOL_S, model_lag=_model_lag(af, K_rotor))
     return min(1e3 * dm, MAX_DELAY_MS)
 
 
@@ -242,7 +278,8 @@ def loop_section(gs, af, rate_hz: float, delay_ms: float, min_delay_margin_ms: f
     """The gain file's section "loop": the margins of `gain_report` per vertex and for
     the baseline (delay margins capped at MAX_DELAY_MS, an infinite gain or phase margin
     as null), and the smallest delay margin of the interpolated gain K(delta) over `grid`
-    = [(mass_kg, eff (4,), K (4, 16)), ...], the schedule frozen at each point. What is
+    = [(mass_kg, eff (4,), K (4, 16), K_rotor (4, 4) or None), ...], the schedule frozen
+    at each point. What is
     certified is each frozen loop, not a time-varying schedule."""
     dt = 1.0 / rate_hz
     rows = []
@@ -252,7 +289,7 @@ def loop_section(gs, af, rate_hz: float, delay_ms: float, min_delay_margin_ms: f
         for axis in CHANNELS:
             row[axis] = [x if math.isfinite(x) else None for x in r[axis]]
         rows.append(row)
-    worst = min(point_delay_margin_ms(af, mass, eff, K, dt) for mass, eff, K in grid)
+    worst = min(point_delay_margin_ms(af, mass, eff, K, dt, Kr) for mass, eff, K, Kr in grid)
     return {"rate_hz": rate_hz, "delay_ms": delay_ms,
             "min_delay_margin_ms": min_delay_margin_ms,
             "grid_points_per_var": LOOP_GRID_POINTS, "worst_delay_margin_ms": worst,

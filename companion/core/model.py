@@ -139,3 +139,48 @@ def augmented(af: Airframe, mass_kg: float, eff=1.0, *, scaled: bool = True):
     Ga[N_INTEGRALS:, :1] = gravity_vector()
     return Aa, Ba, Ga
 
+
+
+N_ROTOR = N_MOTORS          # rotor states of the design model with the motor lag
+
+
+def augmented_lag(af: Airframe, mass_kg: float, eff=1.0, *, scaled: bool = True):
+    """(A, B, G) of the design model with the motor lag (3) between the command and
+    the rotors: x_r = [x_a; r] (20 states), r = Mix T the rotors' lagged commands T
+    (scaled units, T_dot = omega_m (v - T)) in the mixer's wrench channels
+    (thrust, pitch, roll, yaw sums), so that with equal effectiveness each channel's
+    rotor state couples only to that channel:
+        x_a_dot = A_a x_a + B_a Mix^-1 r + G_a omega_a,   r_dot = -omega_m r + omega_m Mix v.
+    A gain on x_r acts as v = K[:, :16] x_a + (K[:, 16:] Mix) T: `rotor_gain` gives
+    the motor-space part."""
+    Aa, Ba, Ga = augmented(af, mass_kg, eff, scaled=scaled)
+    mix = mixer(af)
+    n, m, w = N_AUG, N_ROTOR, Ga.shape[1]
+    A = np.zeros((n + m, n + m))
+    A[:n, :n] = Aa
+    A[:n, n:] = Ba @ np.linalg.inv(mix)
+    A[n:, n:] = -af.omega_m_rad_s * np.eye(m)
+    B = np.zeros((n + m, N_MOTORS))
+    B[n:, :] = af.omega_m_rad_s * mix
+    G = np.zeros((n + m, w))
+    G[:n] = Ga
+    return A, B, G
+
+
+def rotor_gain(af: Airframe, K_design: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(K on x_a (4, 16), K_rotor on the rotors' commands T (4, 4)) of a gain on the
+    state of `augmented_lag`: v = K x_a + K_rotor T with K_rotor = K_design[:, 16:] Mix
+    (a gain on x_a alone: (K, None))."""
+    K_design = np.asarray(K_design, dtype=float)
+    if K_design.shape[1] == N_AUG:
+        return K_design, None
+    return K_design[:, :N_AUG], K_design[:, N_AUG:] @ mixer(af)
+
+
+def design_gain(af: Airframe, K: np.ndarray, K_rotor: np.ndarray | None) -> np.ndarray:
+    """The gain on the design state: K (on x_a) alone, or with K_rotor (on the rotors'
+    commands) [K, K_rotor Mix^-1] on the state of `augmented_lag` (rotor_gain's inverse)."""
+    K = np.asarray(K, dtype=float)
+    if K_rotor is None:
+        return K
+    return np.hstack([K, np.asarray(K_rotor, dtype=float) @ np.linalg.inv(mixer(af))])

@@ -13,6 +13,10 @@ Sessions:
                   the mix still says something: reported, not hidden;
     link (full)   scenario 2, lockstep over UDP: clean, 10 % loss + 20 ms jitter both
                   ways (baseline vs lpv), a 200 ms and a 1.5 s blackout (lpv);
+    real time (full, unless --no-realtime) scenario 2 over UDP at --speed 1 through the
+                  proxy with each delay of --realtime-delays (default 5, 10, 20, 30 ms)
+                  and 10 ms of jitter, beside --load busy processes (default 2):
+                  baseline vs lpv, survival (failed / failure) reported per run;
     signing (full, --signing) the process attacks of tests/test_signing.py, by pytest.
 Exit status: 0 when the mix had no crash, stall, late answer or bad command, 1
 otherwise; 2 on bad arguments.
@@ -50,6 +54,19 @@ LINK_RUNS = (
     ("blackout 200 ms", "lpv", ["--blackout", "8:0.2"]),
     ("blackout 1.5 s", "lpv", ["--blackout", "8:1.5"]),
 )
+REALTIME_DELAYS_MS = (5.0, 10.0, 20.0, 30.0)
+REALTIME_JITTER_MS = 10.0
+REALTIME_LOAD = 2                  # busy processes beside the chain
+
+
+def realtime_runs(delays_ms) -> tuple:
+    """LINK_RUNS-shaped rows of the real-time chain: --speed 1 with each delay."""
+    return tuple((f"speed 1, delay {d:g} ms, jitter {REALTIME_JITTER_MS:g} ms",
+                  "baseline,lpv", ["--speed", "1", "--delay-ms", repr(float(d)),
+                                   "--jitter-ms", repr(REALTIME_JITTER_MS)])
+                 for d in delays_ms)
+
+
 SIGNING_TESTS = ("test_unsigned_wrong_key_and_replayed_commands_are_all_rejected",
                  "test_forged_future_timestamp_does_not_lock_out_the_companion",
                  "test_companion_rejects_unsigned_and_wrongly_signed_telemetry")
@@ -82,10 +99,11 @@ def failures(s: dict) -> dict:
             "bad_commands": s["n_bad_out"], "foreign_applied": s["foreign_applied"]}
 
 
-def run_link(out: Path, seed: int) -> list[dict]:
+def run_link(out: Path, seed: int, runs=LINK_RUNS, prefix: str = "link") -> list[dict]:
+    """One row per controller of each of `runs` (name, controllers, scenario options)."""
     rows = []
-    for i, (name, controllers, extra) in enumerate(LINK_RUNS):
-        d = out / f"link_{i}"
+    for i, (name, controllers, extra) in enumerate(runs):
+        d = out / f"{prefix}_{i}"
         cmd = [sys.executable, "-m", "companion.cli", "scenario", "2", "--transport", "udp",
                "--controller", controllers, "--seed", str(seed), "--out", str(d),
                "--no-plots", *extra]
@@ -100,12 +118,25 @@ def run_link(out: Path, seed: int) -> list[dict]:
             m = metrics.get(ctrl, {})
             row = {"run": name, "controller": ctrl, "rc": res.returncode,
                    "wall_s": round(wall, 1), "crashed": m.get("crashed"),
+                   "failed": m.get("failed"), "failure": m.get("failure"),
                    "z_max_dev_after_fault_m": m.get("z_max_dev_after_fault_m"),
                    "ise_pos_m2s": m.get("ise_pos_m2s"),
                    "error": res.stderr.strip().splitlines()[-1:] if res.returncode else []}
             row.update(_link_logs(d, ctrl))
             rows.append(row)
     return rows
+
+
+def run_realtime(out: Path, seed: int, delays_ms, load: int) -> list[dict]:
+    """The real-time runs with `load` busy processes (a loaded CPU) beside the chain."""
+    busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"])
+            for _ in range(load)]
+    try:
+        return run_link(out, seed, realtime_runs(delays_ms), prefix="realtime")
+    finally:
+        for p in busy:
+            p.kill()
+            p.wait()
 
 
 def _link_logs(d: Path, ctrl: str) -> dict:
@@ -174,18 +205,11 @@ def format_table(doc: dict) -> str:
         for key in sorted(set(s["expected"]) | set(s["counted"])):
             lines.append(f"{t:9s} {key:25s} {s['expected'].get(key, 0):8d} "
                          f"{s['counted'].get(key, 0):8d}")
-    if doc.get("link"):
-        lines += ["", "link faults: scenario 2 over UDP (lockstep)",
-                  f"{'run':24s} {'controller':10s} {'crash':>5s} {'z_dev_m':>8s} "
-                  f"{'ise_m2s':>8s} {'failsafe':>8s} {'regained':>8s} {'stale':>5s} "
-                  f"{'timeouts':>8s} {'dropped':>7s} {'logs':>4s}"]
-        for r in doc["link"]:
-            lines.append(
-                f"{r['run'][:24]:24s} {r['controller']:10s} {str(r['crashed'])[:5]:>5s} "
-                f"{_f(r['z_max_dev_after_fault_m']):>8s} {_f(r['ise_pos_m2s'], 5):>8s} "
-                f"{_i(r['failsafe_entries']):>8s} {_i(r['failsafe_regained']):>8s} "
-                f"{_i(r['stale_events']):>5s} {_i(r['lockstep_timeouts']):>8s} "
-                f"{_i(r['packets_dropped']):>7s} {'ok' if r['logs_readable'] else 'NO':>4s}")
+    for key, title in (("link", "link faults: scenario 2 over UDP (lockstep)"),
+                       ("realtime", f"real time: scenario 2 over UDP at speed 1, "
+                                    f"{doc.get('load', 0)} busy processes beside it")):
+        if doc.get(key):
+            lines += _link_table(doc[key], title)
     if doc.get("signing"):
         sg = doc["signing"]
         lines += ["", f"signing attacks (tests/test_signing.py): "
@@ -196,6 +220,22 @@ def format_table(doc: dict) -> str:
         for s in probes:
             lines.append(f"  {s['target']} {s['session']}: {s['known']}")
     return "\n".join(lines)
+
+
+def _link_table(rows: list, title: str) -> list[str]:
+    lines = ["", title,
+             f"{'run':34s} {'controller':10s} {'failure':>9s} {'z_dev_m':>8s} "
+             f"{'ise_m2s':>8s} {'failsafe':>8s} {'regained':>8s} {'stale':>5s} "
+             f"{'timeouts':>8s} {'dropped':>7s} {'logs':>4s}"]
+    for r in rows:
+        failure = "-" if not r.get("failed") else str(r.get("failure") or "yes")
+        lines.append(
+            f"{r['run'][:34]:34s} {r['controller']:10s} {failure[:9]:>9s} "
+            f"{_f(r['z_max_dev_after_fault_m']):>8s} {_f(r['ise_pos_m2s'], 5):>8s} "
+            f"{_i(r['failsafe_entries']):>8s} {_i(r['failsafe_regained']):>8s} "
+            f"{_i(r['stale_events']):>5s} {_i(r['lockstep_timeouts']):>8s} "
+            f"{_i(r['packets_dropped']):>7s} {'ok' if r['logs_readable'] else 'NO':>4s}")
+    return lines
 
 
 def _f(v, nd=4) -> str:
@@ -217,6 +257,13 @@ def main(argv: list[str] | None = None) -> int:
                     help="folder for logs (default: a temporary one, removed)")
     ap.add_argument("--no-probes", action="store_true")
     ap.add_argument("--no-link", action="store_true")
+    ap.add_argument("--no-realtime", action="store_true",
+                    help="leave out the real-time runs (speed 1 with delay, loaded CPU)")
+    ap.add_argument("--realtime-delays", default=",".join(f"{d:g}" for d in REALTIME_DELAYS_MS),
+                    metavar="MS,MS", help="link delays of the real-time runs (default "
+                    "%(default)s)")
+    ap.add_argument("--load", type=int, default=REALTIME_LOAD,
+                    help="busy processes beside the real-time runs (default %(default)s)")
     ap.add_argument("--signing", action="store_true",
                     help="also run the signing attacks of tests/test_signing.py")
     ap.add_argument("--max-wall-s", type=float, default=600.0,
@@ -227,6 +274,14 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError(f"--n {n} is out of range [1, 1000000]")
     if not 1.0 <= a.max_wall_s <= 7200.0:
         raise ConfigError(f"--max-wall-s {a.max_wall_s} is out of range [1, 7200] s")
+    try:
+        delays = [float(x) for x in a.realtime_delays.split(",") if x.strip()]
+    except ValueError:
+        raise ConfigError(f"--realtime-delays {a.realtime_delays!r}: expected ms,ms,...") from None
+    if not all(0.0 <= d <= 1000.0 for d in delays):
+        raise ConfigError(f"--realtime-delays {a.realtime_delays}: each in [0, 1000] ms")
+    if not 0 <= a.load <= 16:
+        raise ConfigError(f"--load {a.load} is out of range [0, 16]")
     tmp = None
     if a.out is None:
         tmp = tempfile.TemporaryDirectory(prefix="lpvftc-campaign-")
@@ -244,6 +299,9 @@ def main(argv: list[str] | None = None) -> int:
                                max_wall_s=a.max_wall_s)
         if not a.quick and not a.no_link:
             doc["link"] = run_link(out, a.seed)
+        if not a.quick and not a.no_realtime and delays:
+            doc["load"] = a.load
+            doc["realtime"] = run_realtime(out, a.seed, delays, a.load)
         if a.signing:
             doc["signing"] = run_signing()
         doc["wall_s"] = round(time.monotonic() - t0, 1)
