@@ -100,3 +100,48 @@ def test_verify_margins_reports_every_gain_and_refuses_a_bad_rate():
     bad = subprocess.run([sys.executable, "-m", "companion.cli", "verify", f, "--margins",
                           "--rate-hz", "0"], cwd=root, capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_rotor_model_loop_matches_a_simulation_of_the_controller_and_the_queue():
+    """loop_matrices with model_lag: the controller feeds back its own first-order model
+    of the rotors, driven by the commands it computes, while the plant (with its own
+    lag) gets them through the actuation queue; propagating z must give the same plant
+    state and the same commands as simulating both sides step by step."""
+    rng = np.random.default_rng(5)
+    A0 = rng.normal(size=(2, 2)) - 2.0 * np.eye(2)
+    B0 = rng.normal(size=(2, 2))
+    om, dt = 15.0, 0.01
+    A, B = margins.with_motor_lag(A0, B0, om)
+    K = np.hstack([rng.normal(size=(2, 2)) * 0.3, np.zeros((2, 2))])
+    K_rotor = rng.normal(size=(2, 2)) * 0.3
+    e = math.exp(-om * dt)
+    for delay in (0.0, 0.006, 0.02):
+        M = margins.closed_loop(A, B, K, dt, delay, model_lag=(K_rotor, om))
+        z = np.zeros(M.shape[0])
+        z[:4] = x = rng.normal(size=4)
+        t_hat = np.zeros(2)
+        act = Actuator(np.zeros(2), delay)
+        for k in range(15):
+            u = K @ x + K_rotor @ t_hat           # the controller's command
+            act.push(k * dt, u)
+            for dur, uu in act.segments(k * dt, (k + 1) * dt):
+                E = expm(np.block([[A * dur, B * dur], [np.zeros((2, 6))]]))
+                x = E[:4, :4] @ x + E[:4, 4:] @ uu
+            t_hat = e * t_hat + (1.0 - e) * u
+            z = M @ z
+            assert np.allclose(z[:4], x, atol=1e-9), (delay, k)
+            assert np.allclose(z[-2:], t_hat, atol=1e-9), (delay, k)
+
+
+def test_rotor_feedback_buys_delay_margin_at_the_same_gain_on_the_plant_state():
+    """A rotor gain from the lag-aware Riccati design keeps the first-order loop's gain
+    on x but adds its own-model feedback: more delay margin than the lag-blind gain."""
+    import scipy.linalg
+    om, dt = 15.0, 0.01
+    A, B = margins.with_motor_lag(A1, B1, om)
+    P = scipy.linalg.solve_continuous_are(A, B, np.diag([100.0, 1e-3]), np.eye(1))
+    K_full = -B.T @ P
+    K = np.array([[K_full[0, 0], 0.0]])
+    blind = margins.delay_margin(A, B, K, dt)
+    aware = margins.delay_margin(A, B, K, dt, model_lag=(K_full[:, 1:], om))
+    assert aware > 1.2 * blind

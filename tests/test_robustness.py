@@ -137,3 +137,52 @@ def test_robustness_section_keys_are_checked(tmp_path):
     path.write_text(path.read_text().replace("delay_ms = 5.0", "delay_msec = 5.0"))
     with pytest.raises(ConfigError, match="robustness"):
         load_design(path)
+
+
+@pytest.fixture(scope="module")
+def lag_file(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("lag")
+    cfg = _design(folder, "lag", reg=0.01, need=20.0, lag=True)
+    assert synth.main(["--config", str(cfg), "--out", str(folder / "lag.json"),
+                       "--mode", "common"]) == 0
+    return folder / "lag.json"
+
+
+def test_motor_lag_design_verifies_and_carries_rotor_gains(lag_file):
+    doc = json.loads(lag_file.read_text())
+    assert doc["rotor_states"]["coordinates"] == "mixer"
+    assert len(doc["Q"]) == 20 and np.array(doc["vertices"][0]["X"]).shape == (20, 20)
+    gs = load_gains(lag_file)
+    assert gs.K.shape == (2, 4, 16) and gs.K_rotor.shape == (2, 4, 4)
+    assert gs.K_rotor_baseline.shape == (4, 4) and np.abs(gs.K_rotor).max() > 0
+    report = certificate.certify_file(lag_file)
+    assert report.ok, report.reason
+
+
+def test_lag_aware_baseline_is_the_riccati_gain_in_motor_coordinates(lag_file):
+    """Independent reference: the LQR of the lag model in motor space (rotor states T,
+    margins.with_motor_lag), with the rotor weight carried over from the mixer's
+    channels (r = Mix T: tw r'r = T' (tw Mix'Mix) T), gives the file's baseline."""
+    import scipy.linalg
+    doc = json.loads(lag_file.read_text())
+    af = load_airframe().airframe
+    A, B, _ = model.augmented(af, 1.4, np.ones(4), scaled=True)
+    Al, Bl = margins.with_motor_lag(A, B, af.omega_m_rad_s)
+    mix = model.mixer(af)
+    Q = scipy.linalg.block_diag(np.diag(doc["Q"][:16]), doc["Q"][16] * mix.T @ mix)
+    R = np.diag(doc["R"])
+    P = scipy.linalg.solve_continuous_are(Al, Bl, Q, R)
+    K = -np.linalg.solve(R, Bl.T @ P)
+    gs = load_gains(lag_file)
+    assert np.allclose(gs.K_baseline, K[:, :16], rtol=1e-6, atol=1e-9 * np.abs(K).max())
+    assert np.allclose(gs.K_rotor_baseline, K[:, 16:], rtol=1e-6, atol=1e-9 * np.abs(K).max())
+
+
+def test_tampered_rotor_gain_fails_the_certificate(lag_file, tmp_path):
+    doc = json.loads(lag_file.read_text())
+    doc["vertices"][1]["K_rotor"][0][0] *= 1.5
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(doc))
+    failed = [r.check for r in certificate.certify_file(path, check_design=False).rows
+              if not r.ok]
+    assert "K = Y X^-1" in failed
