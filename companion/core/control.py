@@ -25,9 +25,14 @@ Control law, per step (PAPER-NOTES section 4 plus the pieces that make it work):
     G   = Km pwm_max Mix diag(l_delta) K(delta)     wrench gain of the scheduled vertex
           model; after a switch G = G_sched + (G(t0) - G_sched(t0)) e^{-tau (t - t0)} (50)
     w   = [m g, 0, 0, 0] + G x_a                    hover trim scheduled on the mass
+          + G_r (lag - u_trim) / pwm_max          rotor-state feedback (gains with it)
     u   = allocate(w, eff)                          effectiveness-aware, OSQP if saturated
 so the trim is m g / (4 Km eff) per motor (u_trim of the issue) and the integrators only
-carry the residual. When G jumps (payload announcement, detection), eps is re-initialised
+carry the residual. For gains designed on the model with the motor lag, lag is the
+motor-lag model's rotor command at this sample (step 1) and u_trim = m g inv(Km Mix)[:, 0]
+/ eff the rotor command whose wrench is the trim; G_r = Km pwm_max Mix diag(l_delta)
+K_r(delta) is scheduled at once (no switch (50), no bumpless transfer). With rotor gains
+all zero (every file without rotor states) the term is skipped. When G jumps (payload announcement, detection), eps is re-initialised
 so that G x_a, and with it the command, stays continuous (bumpless transfer); eps is
 frozen while the allocation saturates (anti-windup).
 
@@ -91,6 +96,7 @@ class ControllerParams:
     vertex_eff: np.ndarray        # (nv, 4)
     K_b: np.ndarray               # (4,16) baseline gain
     G_b: np.ndarray               # (4,16) baseline wrench gain
+    G_b_rotor: np.ndarray         # (4,4) baseline rotor-state wrench gain (zeros: none)
     eff_range: tuple[float, float]
     mass_range: tuple[float, float]
     alloc_weight: np.ndarray
@@ -114,6 +120,9 @@ class Derived:
     km_rows: tuple                # (16,) Km Mix[0], then diag(1/Iy, 1/Ix, 1/Iz) Km Mix[1:],
                                   # row-major floats: B u on the rows vz, q, p, r is
                                   # diag(1/m, 1, 1, 1) km_rows (eff u) (`_input_accel`)
+    rotor: bool                   # this kind's rotor-state gains are not all zero
+    K_rotor_rows: np.ndarray      # (nv, 16) the vertex rotor gains gains.K_rotor (zeros)
+    trim_col: tuple               # (4,) inv(Km Mix)[:, 0], PWM per N of thrust (floats)
     kf_mats: dict                 # memo dt_s -> state_estimator.matrices(kf, dt_s) of the
                                   # irregular intervals met (see _kf_matrices)
     eff_v_last: list              # memo [(v_filt, voltage.effectiveness(...) of it)], the
@@ -188,6 +197,8 @@ def make_params(kind: str | ControllerSpec, af: AirframeConfig, cfg: ControllerC
     K_b, l_b = baseline_gain(gains, af)
     km_mix = a.km_n * mixer(a)
     km_mix_v = a.km_n * a.pwm_max * mixer(a)
+    K_rotor_rows, K_rotor_b = rotor_gains(gains)
+    G_b_rotor = (km_mix_v * l_b[None, :]) @ K_rotor_b
     kf = state_estimator.make_params(A, a.gravity_m_s2, cfg.state_estimator, dt_s)
     sched = []
     for v in gains.variables:
@@ -202,6 +213,8 @@ def make_params(kind: str | ControllerSpec, af: AirframeConfig, cfg: ControllerC
         km_rows=tuple(km_mix[0].tolist() + (np.array([[1.0 / a.iy_kg_m2], [1.0 / a.ix_kg_m2],
                                                       [1.0 / a.iz_kg_m2]])
                                             * km_mix[1:]).ravel().tolist()),
+        rotor=bool(np.any(K_rotor_rows if spec.schedules_gain else G_b_rotor)),
+        K_rotor_rows=K_rotor_rows, trim_col=tuple(np.linalg.inv(km_mix)[:, 0].tolist()),
         kf_mats={}, eff_v_last=[(math.nan, None)])
     return ControllerParams(
         spec=spec, af=af, cfg=cfg, gains=gains, dt_s=dt_s,
@@ -209,7 +222,7 @@ def make_params(kind: str | ControllerSpec, af: AirframeConfig, cfg: ControllerC
         kf=kf,
         est=estimator.make_params(a, cfg.estimator, dt_s, announced_mass_kg, A, Ko_full, P_obs),
         km_mix=km_mix, km_mix_v=km_mix_v, vertex_eff=vertex_eff,
-        K_b=K_b, G_b=(km_mix_v * l_b[None, :]) @ K_b,
+        K_b=K_b, G_b=(km_mix_v * l_b[None, :]) @ K_b, G_b_rotor=G_b_rotor,
         eff_range=(eff_lo, 1.0), mass_range=(min(masses + [a.mass_kg]), max(masses) * 1.5),
         alloc_weight=np.asarray(cfg.allocation.wrench_weight, dtype=float), derived=derived)
 
@@ -222,6 +235,20 @@ def baseline_gain(gains, af: AirframeConfig) -> tuple[np.ndarray, np.ndarray]:
     mu, _ = _weights(gains, af, np.ones(N_MOTORS), gains.nominal_mass_kg)
     return (scheduling.interpolate(mu, gains.K),
             scheduling.interpolate(mu, np.array([v.eff for v in gains.vertices])))
+
+
+def rotor_gains(gains) -> tuple[np.ndarray, np.ndarray]:
+    """(vertex rotor gains (nv, 16), one row per vertex, baseline rotor gain (4, 4)): the
+    gain file's rotor-state gains, zeros where it has none (None)."""
+    nv = gains.K.shape[0]
+    K_r = np.zeros((nv, N_MOTORS, N_MOTORS)) if gains.K_rotor is None else \
+        np.asarray(gains.K_rotor, dtype=float)
+    K_rb = np.zeros((N_MOTORS, N_MOTORS)) if gains.K_rotor_baseline is None else \
+        np.asarray(gains.K_rotor_baseline, dtype=float)
+    if K_r.shape != (nv, N_MOTORS, N_MOTORS) or K_rb.shape != (N_MOTORS, N_MOTORS):
+        raise ValueError(f"rotor gains of shapes {K_r.shape} and {K_rb.shape}, expected "
+                         f"({nv}, 4, 4) and (4, 4)")
+    return np.ascontiguousarray(K_r.reshape(nv, -1)), K_rb
 
 
 def _weights(gains, af: AirframeConfig, eff: np.ndarray, mass_kg: float):
@@ -576,6 +603,26 @@ def _voltage_comp(s: ControllerState, e: Estimate, meas: Measurement, p: Control
     return u, saturated, vc_ratio
 
 
+def _rotor_wrench(p: ControllerParams, e: Estimate, mu: np.ndarray, weight_n: float):
+    """G_rotor (lag - u_trim) / pwm_max (4,): the rotor-state feedback of step 8. lag is
+    the motor-lag model's rotor command after step 1 (PWM), u_trim = weight_n
+    inv(Km Mix)[:, 0] / eff_used the rotor command whose wrench Km Mix (eff_used u_trim)
+    is the trim [weight_n, 0, 0, 0] (a motor without effectiveness has no trim and no
+    rotor-state deviation: 0). G_rotor = Km pwm_max Mix diag(l_delta) K_rotor(delta), the
+    same weights mu and effectiveness as G_sched, for a kind that schedules the gain; else
+    G_b_rotor. Scheduled at once: no smooth switching (50), no bumpless transfer."""
+    d = p.derived
+    if p.spec.schedules_gain:
+        G_rotor = (p.km_mix_v * mu.dot(p.vertex_eff)).dot(
+            mu.dot(d.K_rotor_rows).reshape(N_MOTORS, N_MOTORS))
+    else:
+        G_rotor = p.G_b_rotor
+    pwm_max = p.af.airframe.pwm_max
+    dev = [(g - weight_n * c / f) / pwm_max if f > 0.0 else 0.0
+           for g, c, f in zip(e.lag.tolist(), d.trim_col, e.eff_used.tolist())]
+    return G_rotor.dot(dev)
+
+
 def _command(s: ControllerState, e: Estimate, meas: Measurement, sp: Setpoint,
              p: ControllerParams, dt_s: float) -> tuple[StepOutput, ControllerState]:
     """The rest of step 7 and step 8 of `control_step`: gain schedule, smooth switching,
@@ -615,6 +662,8 @@ def _command(s: ControllerState, e: Estimate, meas: Measurement, sp: Setpoint,
     x_a = np.array(eps_list + x_err)
     trim_mass = mass_used if cfg.switching.trim_feedforward else p.gains.nominal_mass_kg
     w = G.dot(x_a)
+    if p.derived.rotor:
+        w += _rotor_wrench(p, e, mu, trim_mass * a.gravity_m_s2)
     w[0] += trim_mass * a.gravity_m_s2
     u, saturated = allocation.allocate_pwm(p.km_mix, eff_used, w, pwm_max, p.alloc_weight)
     vc_ratio = s.vc_ratio
