@@ -190,12 +190,6 @@ class GainSet:
     # grid_points_per_var, worst_delay_margin_ms, gains (one row per vertex and the
     # baseline); None in a file without one.
     loop: dict | None = None
-    # Rotor-state (motor-lag) feedback, for gains designed on the model with the rotor
-    # states T (T_dot = omega_m (u - T), scaled input units): K_rotor (nv, 4, 4) the vertex
-    # gains on the rotor-state deviation, K_rotor_baseline (4, 4) the LQR baseline's.
-    # None means zeros (a file without rotor states).
-    K_rotor: np.ndarray | None = None
-    K_rotor_baseline: np.ndarray | None = None
 
     def gain(self, mu: np.ndarray) -> np.ndarray:
         """K(delta) = sum_i mu_i K_i (4x16) for the weights mu over the vertices."""
