@@ -122,14 +122,14 @@ def test_fast_and_plain_agree_with_a_dead_motor(airframe_cfg, controller_cfg, lq
 
 
 def _rotor_gain(p, gains, kind, mu, af_cfg):
-    """G_rotor from its definition: Km pwm_max Mix diag(l) K_rotor, l and K_rotor
+    """(G_rotor, l) from the definition: Km pwm_max Mix diag(l) K_rotor, l and K_rotor
     interpolated with mu for a kind that schedules the gain, else the baseline's."""
     if controller_spec(kind).schedules_gain:
         l_mu = sum(m * np.asarray(v.eff) for m, v in zip(mu, gains.vertices))
         K_mu = sum(m * k for m, k in zip(mu, gains.K_rotor))
     else:
         l_mu, K_mu = baseline_gain(gains, af_cfg)[1], gains.K_rotor_baseline
-    return (p.km_mix_v * l_mu[None, :]) @ K_mu
+    return (p.km_mix_v * l_mu[None, :]) @ K_mu, l_mu
 
 
 @pytest.mark.parametrize("kind", ["lpv", "baseline", "alloc-only", "oracle"])
@@ -140,7 +140,9 @@ def test_hover_at_trim_and_a_rotor_deviation(airframe_cfg, controller_cfg, lqr_g
     # Given hover on the setpoint (x_err = 0, eps = 0), the first step (the lag model
     # holds its state), when the rotors are at the trim command u_trim (Km Mix (eff u_trim)
     # = [m g, 0, 0, 0]), then the command is that of the gains without rotor feedback;
-    # with lag = u_trim + delta the wrench changes by G_rotor delta / pwm_max.
+    # with lag = u_trim + delta the wrench changes by G_rotor (eff / l) delta / pwm_max:
+    # the rotors' wrench deviation in the units of the plant (effectiveness l) the gain
+    # was designed for.
     af = airframe_cfg.airframe
     base = lqr_gains(2)
     gains = with_rotor(base)
@@ -162,7 +164,7 @@ def test_hover_at_trim_and_a_rotor_deviation(airframe_cfg, controller_cfg, lqr_g
     assert not out.saturated and not out0.saturated
     np.testing.assert_allclose(out.u_pwm, out0.u_pwm, rtol=0, atol=1e-12 * af.pwm_max)
     assert bits(s1.lag) == bits(u_trim)                 # the lag the step fed back
-    G_rotor = _rotor_gain(p, gains, kind, out.mu, airframe_cfg)
+    G_rotor, l_gain = _rotor_gain(p, gains, kind, out.mu, airframe_cfg)
     assert np.abs(G_rotor).max() > 0.0
     rng = np.random.default_rng(SEED + 1)
     for _ in range(5):
@@ -170,7 +172,7 @@ def test_hover_at_trim_and_a_rotor_deviation(airframe_cfg, controller_cfg, lqr_g
         out_d, _ = step(dataclasses.replace(s0, lag=u_trim + delta), meas, sp_, p, DT, oracle)
         assert not out_d.saturated
         dw = E @ (out_d.u_pwm - out0.u_pwm)
-        want = G_rotor @ delta / af.pwm_max
+        want = G_rotor @ (eff / l_gain * delta) / af.pwm_max
         assert np.abs(want).max() > 0.0
         np.testing.assert_allclose(dw, want, rtol=1e-9, atol=1e-12)
 

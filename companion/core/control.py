@@ -97,6 +97,7 @@ class ControllerParams:
     K_b: np.ndarray               # (4,16) baseline gain
     G_b: np.ndarray               # (4,16) baseline wrench gain
     G_b_rotor: np.ndarray         # (4,4) baseline rotor-state wrench gain (zeros: none)
+    l_b: np.ndarray               # (4,) the effectiveness the baseline gain was designed at
     eff_range: tuple[float, float]
     mass_range: tuple[float, float]
     alloc_weight: np.ndarray
@@ -222,7 +223,7 @@ def make_params(kind: str | ControllerSpec, af: AirframeConfig, cfg: ControllerC
         kf=kf,
         est=estimator.make_params(a, cfg.estimator, dt_s, announced_mass_kg, A, Ko_full, P_obs),
         km_mix=km_mix, km_mix_v=km_mix_v, vertex_eff=vertex_eff,
-        K_b=K_b, G_b=(km_mix_v * l_b[None, :]) @ K_b, G_b_rotor=G_b_rotor,
+        K_b=K_b, G_b=(km_mix_v * l_b[None, :]) @ K_b, G_b_rotor=G_b_rotor, l_b=l_b,
         eff_range=(eff_lo, 1.0), mass_range=(min(masses + [a.mass_kg]), max(masses) * 1.5),
         alloc_weight=np.asarray(cfg.allocation.wrench_weight, dtype=float), derived=derived)
 
@@ -604,22 +605,28 @@ def _voltage_comp(s: ControllerState, e: Estimate, meas: Measurement, p: Control
 
 
 def _rotor_wrench(p: ControllerParams, e: Estimate, mu: np.ndarray, weight_n: float):
-    """G_rotor (lag - u_trim) / pwm_max (4,): the rotor-state feedback of step 8. lag is
-    the motor-lag model's rotor command after step 1 (PWM), u_trim = weight_n
-    inv(Km Mix)[:, 0] / eff_used the rotor command whose wrench Km Mix (eff_used u_trim)
-    is the trim [weight_n, 0, 0, 0] (a motor without effectiveness has no trim and no
-    rotor-state deviation: 0). G_rotor = Km pwm_max Mix diag(l_delta) K_rotor(delta), the
-    same weights mu and effectiveness as G_sched, for a kind that schedules the gain; else
-    G_b_rotor. Scheduled at once: no smooth switching (50), no bumpless transfer."""
+    """G_rotor dev (4,): the rotor-state feedback of step 8. G_rotor = Km pwm_max Mix
+    diag(l) K_rotor(delta) with l = l_delta and the weights mu of G_sched for a kind that
+    schedules the gain, else G_b_rotor with the baseline's l_b. dev is the rotor state
+    about the trim in the units of the plant the gain was designed for (effectiveness
+    l): dev_i = (eff_i / l_i) (lag_i - u_trim_i) / pwm_max, lag the motor-lag model's
+    rotor command after step 1 (PWM), u_trim = weight_n inv(Km Mix)[:, 0] / eff_used the
+    command whose wrench Km Mix (eff_used u_trim) is the trim [weight_n, 0, 0, 0]; so
+    the rotors' wrench deviation, not their command's, is what the gain sees (the
+    allocation divides the command by eff_used: without the factor a gain designed at
+    l = 1 would act 1/eff times too strongly). A motor without effectiveness: 0.
+    Scheduled at once: no smooth switching (50), no bumpless transfer."""
     d = p.derived
     if p.spec.schedules_gain:
-        G_rotor = (p.km_mix_v * mu.dot(p.vertex_eff)).dot(
+        l_sched = mu.dot(p.vertex_eff)
+        G_rotor = (p.km_mix_v * l_sched).dot(
             mu.dot(d.K_rotor_rows).reshape(N_MOTORS, N_MOTORS))
     else:
-        G_rotor = p.G_b_rotor
+        l_sched, G_rotor = p.l_b, p.G_b_rotor
     pwm_max = p.af.airframe.pwm_max
-    dev = [(g - weight_n * c / f) / pwm_max if f > 0.0 else 0.0
-           for g, c, f in zip(e.lag.tolist(), d.trim_col, e.eff_used.tolist())]
+    dev = [(g * f - weight_n * c) / (pwm_max * li) if f > 0.0 else 0.0
+           for g, c, f, li in zip(e.lag.tolist(), d.trim_col, e.eff_used.tolist(),
+                                  l_sched.tolist())]
     return G_rotor.dot(dev)
 
 

@@ -18,7 +18,7 @@ ControllerSpec, companion.core.controllers):
  6. detection: the estimate outside the band for the dwell time;
  7. the scheduling point, the gain K(delta) = sum mu_i K_i (51)-(54) and its wrench
     gain, with smooth switching (50) from the gain in use at the detection instant;
- 8. u = allocate(m g e_z + G x_a + G_rotor (lag - u_trim) / pwm_max, eff),
+ 8. u = allocate(m g e_z + G x_a + G_rotor (eff / l) (lag - u_trim) / pwm_max, eff),
     x_a = [eps; x_hat - x_ref] (40), with bumpless transfer at the jumps of the schedule
     and anti-windup of the integrators (10)-(11); the rotor-state term (gains designed
     with the motor lag; skipped when its gain is zero) feeds back the motor-lag model's
@@ -166,28 +166,31 @@ def _gain_plain(s: ControllerState, p: ControllerParams, e: SimpleNamespace, eff
     return mu, outside, K, G_sched + D0 * factor, factor, D0
 
 
-def _rotor_gain_plain(p: ControllerParams, mu: np.ndarray) -> np.ndarray:
-    """G_rotor (4, 4): Km pwm_max Mix diag(l_delta) K_rotor(delta), K_rotor(delta) =
-    sum mu_i K_rotor_i, for a kind that schedules the gain (the weights and effectiveness
-    of G_sched), else the baseline's G_b_rotor; zeros for gains without rotor states."""
+def _rotor_gain_plain(p: ControllerParams, mu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(G_rotor (4, 4), l (4,)): Km pwm_max Mix diag(l) K_rotor(delta), K_rotor(delta) =
+    sum mu_i K_rotor_i and l = l_delta, for a kind that schedules the gain (the weights
+    and effectiveness of G_sched), else the baseline's G_b_rotor and l_b; zeros for
+    gains without rotor states."""
     if not p.spec.schedules_gain:
-        return p.G_b_rotor
+        return p.G_b_rotor, p.l_b
+    l_sched = scheduling.interpolate(mu, p.vertex_eff)
     if p.gains.K_rotor is None:
-        return np.zeros((N_MOTORS, N_MOTORS))
+        return np.zeros((N_MOTORS, N_MOTORS)), l_sched
     K_rotor = scheduling.interpolate(mu, np.asarray(p.gains.K_rotor, dtype=float))
-    return (p.km_mix_v * scheduling.interpolate(mu, p.vertex_eff)[None, :]) @ K_rotor
+    return (p.km_mix_v * l_sched[None, :]) @ K_rotor, l_sched
 
 
 def _rotor_deviation_plain(p: ControllerParams, lag: np.ndarray, eff_used: np.ndarray,
-                           trim_mass: float) -> np.ndarray:
-    """(lag - u_trim) / pwm_max (4,): the rotor state about the trim command u_trim, the
-    motor command of wrench Km Mix (eff_used u_trim) = [m g, 0, 0, 0], that is m g
-    inv(Km Mix)[:, 0] / eff_used; 0 for a motor without effectiveness (no trim)."""
+                           trim_mass: float, l_sched: np.ndarray) -> np.ndarray:
+    """(eff_used / l) (lag - u_trim) / pwm_max (4,): the rotor state about the trim
+    command u_trim (the motor command of wrench Km Mix (eff_used u_trim) = [m g, 0, 0, 0],
+    that is m g inv(Km Mix)[:, 0] / eff_used) in the units of the plant of effectiveness
+    l the gain was designed for; 0 for a motor without effectiveness (no trim)."""
     a = p.af.airframe
     thrust_col = np.linalg.inv(p.km_mix)[:, 0] * (trim_mass * a.gravity_m_s2)
     alive = eff_used > 0.0
     u_trim = np.divide(thrust_col, eff_used, out=np.zeros(N_MOTORS), where=alive)
-    return np.where(alive, (lag - u_trim) / a.pwm_max, 0.0)
+    return np.where(alive, (eff_used / l_sched) * (lag - u_trim) / a.pwm_max, 0.0)
 
 
 def control_step_plain(s: ControllerState, meas: Measurement, sp: Setpoint,
@@ -217,9 +220,9 @@ def control_step_plain(s: ControllerState, meas: Measurement, sp: Setpoint,
         eps = np.linalg.lstsq(G[:, :N_INTEGRALS], target, rcond=None)[0]
     trim_mass = mass_used if cfg.switching.trim_feedforward else p.gains.nominal_mass_kg
     w = G @ np.concatenate((eps, x_err))
-    G_rotor = _rotor_gain_plain(p, mu)
+    G_rotor, l_sched = _rotor_gain_plain(p, mu)
     if np.any(G_rotor):                                # rotor-state feedback
-        w = w + G_rotor @ _rotor_deviation_plain(p, e.lag, eff_used, trim_mass)
+        w = w + G_rotor @ _rotor_deviation_plain(p, e.lag, eff_used, trim_mass, l_sched)
     w[0] += trim_mass * a.gravity_m_s2                 # hover trim m g on u_z
     u, saturated = allocation.allocate_plain(p.km_mix, eff_used, w, a.pwm_max, p.alloc_weight)
     vc_ratio = s.vc_ratio
