@@ -121,7 +121,8 @@ class Derived:
                                   # row-major floats: B u on the rows vz, q, p, r is
                                   # diag(1/m, 1, 1, 1) km_rows (eff u) (`_input_accel`)
     rotor: bool                   # this kind's rotor-state gains are not all zero
-    K_rotor_rows: np.ndarray      # (nv, 16) the vertex rotor gains gains.K_rotor (zeros)
+    K_rotor_stack: np.ndarray     # (nv * 4, 4) the vertex rotor gains gains.K_rotor
+                                  # stacked (zeros for gains without rotor states)
     trim_col: tuple               # (4,) inv(Km Mix)[:, 0], PWM per N of thrust (floats)
     kf_mats: dict                 # memo dt_s -> state_estimator.matrices(kf, dt_s) of the
                                   # irregular intervals met (see _kf_matrices)
@@ -197,7 +198,7 @@ def make_params(kind: str | ControllerSpec, af: AirframeConfig, cfg: ControllerC
     K_b, l_b = baseline_gain(gains, af)
     km_mix = a.km_n * mixer(a)
     km_mix_v = a.km_n * a.pwm_max * mixer(a)
-    K_rotor_rows, K_rotor_b = rotor_gains(gains)
+    K_rotor_stack, K_rotor_b = rotor_gains(gains)
     G_b_rotor = (km_mix_v * l_b[None, :]) @ K_rotor_b
     kf = state_estimator.make_params(A, a.gravity_m_s2, cfg.state_estimator, dt_s)
     sched = []
@@ -213,8 +214,8 @@ def make_params(kind: str | ControllerSpec, af: AirframeConfig, cfg: ControllerC
         km_rows=tuple(km_mix[0].tolist() + (np.array([[1.0 / a.iy_kg_m2], [1.0 / a.ix_kg_m2],
                                                       [1.0 / a.iz_kg_m2]])
                                             * km_mix[1:]).ravel().tolist()),
-        rotor=bool(np.any(K_rotor_rows if spec.schedules_gain else G_b_rotor)),
-        K_rotor_rows=K_rotor_rows, trim_col=tuple(np.linalg.inv(km_mix)[:, 0].tolist()),
+        rotor=bool(np.any(K_rotor_stack if spec.schedules_gain else G_b_rotor)),
+        K_rotor_stack=K_rotor_stack, trim_col=tuple(np.linalg.inv(km_mix)[:, 0].tolist()),
         kf_mats={}, eff_v_last=[(math.nan, None)])
     return ControllerParams(
         spec=spec, af=af, cfg=cfg, gains=gains, dt_s=dt_s,
@@ -238,8 +239,8 @@ def baseline_gain(gains, af: AirframeConfig) -> tuple[np.ndarray, np.ndarray]:
 
 
 def rotor_gains(gains) -> tuple[np.ndarray, np.ndarray]:
-    """(vertex rotor gains (nv, 16), one row per vertex, baseline rotor gain (4, 4)): the
-    gain file's rotor-state gains, zeros where it has none (None)."""
+    """(vertex rotor gains stacked (nv * 4, 4), baseline rotor gain (4, 4)): the gain
+    file's rotor-state gains, zeros where it has none (None)."""
     nv = gains.K.shape[0]
     K_r = np.zeros((nv, N_MOTORS, N_MOTORS)) if gains.K_rotor is None else \
         np.asarray(gains.K_rotor, dtype=float)
@@ -248,7 +249,7 @@ def rotor_gains(gains) -> tuple[np.ndarray, np.ndarray]:
     if K_r.shape != (nv, N_MOTORS, N_MOTORS) or K_rb.shape != (N_MOTORS, N_MOTORS):
         raise ValueError(f"rotor gains of shapes {K_r.shape} and {K_rb.shape}, expected "
                          f"({nv}, 4, 4) and (4, 4)")
-    return np.ascontiguousarray(K_r.reshape(nv, -1)), K_rb
+    return np.ascontiguousarray(K_r.reshape(nv * N_MOTORS, N_MOTORS)), K_rb
 
 
 def _weights(gains, af: AirframeConfig, eff: np.ndarray, mass_kg: float):
@@ -611,16 +612,20 @@ def _rotor_wrench(p: ControllerParams, e: Estimate, mu: np.ndarray, weight_n: fl
     rotor-state deviation: 0). G_rotor = Km pwm_max Mix diag(l_delta) K_rotor(delta), the
     same weights mu and effectiveness as G_sched, for a kind that schedules the gain; else
     G_b_rotor. Scheduled at once: no smooth switching (50), no bumpless transfer."""
-    d = p.derived
-    if p.spec.schedules_gain:
-        G_rotor = (p.km_mix_v * mu.dot(p.vertex_eff)).dot(
-            mu.dot(d.K_rotor_rows).reshape(N_MOTORS, N_MOTORS))
-    else:
-        G_rotor = p.G_b_rotor
     pwm_max = p.af.airframe.pwm_max
-    dev = [(g - weight_n * c / f) / pwm_max if f > 0.0 else 0.0
-           for g, c, f in zip(e.lag.tolist(), d.trim_col, e.eff_used.tolist())]
-    return G_rotor.dot(dev)
+    g0, g1, g2, g3 = e.lag.tolist()
+    c0, c1, c2, c3 = p.derived.trim_col
+    f0, f1, f2, f3 = e.eff_used.tolist()
+    dev = np.array(((g0 - weight_n * c0 / f0) / pwm_max if f0 > 0.0 else 0.0,
+                    (g1 - weight_n * c1 / f1) / pwm_max if f1 > 0.0 else 0.0,
+                    (g2 - weight_n * c2 / f2) / pwm_max if f2 > 0.0 else 0.0,
+                    (g3 - weight_n * c3 / f3) / pwm_max if f3 > 0.0 else 0.0))
+    if not p.spec.schedules_gain:
+        return p.G_b_rotor.dot(dev)
+    # Km pwm_max Mix (l_delta * (K_rotor(delta) dev)), K_rotor(delta) dev = sum_i mu_i
+    # (K_rotor_i dev): the products of G_rotor dev in the cheaper order
+    return p.km_mix_v.dot(mu.dot(p.vertex_eff)
+                          * mu.dot(p.derived.K_rotor_stack.dot(dev).reshape(-1, N_MOTORS)))
 
 
 def _command(s: ControllerState, e: Estimate, meas: Measurement, sp: Setpoint,
