@@ -32,9 +32,10 @@ carry the residual. For gains designed on the model with the motor lag, lag is t
 motor-lag model's rotor command at this sample (step 1) and u_trim = m g inv(Km Mix)[:, 0]
 / eff the rotor command whose wrench is the trim; G_r = Km pwm_max Mix diag(l_delta)
 K_r(delta) is scheduled at once (no switch (50), no bumpless transfer). With rotor gains
-all zero (every file without rotor states) the term is skipped. When G jumps (payload announcement, detection), eps is re-initialised
-so that G x_a, and with it the command, stays continuous (bumpless transfer); eps is
-frozen while the allocation saturates (anti-windup).
+all zero (every file without rotor states) the term is skipped. When G jumps (payload
+announcement, detection), eps is re-initialised so that G x_a, and with it the command,
+stays continuous (bumpless transfer); eps is frozen while the allocation saturates
+(anti-windup).
 
 The plain form of this step, the same equations in numpy on the plain forms of the
 modules, is `companion.core.control_plain.control_step_plain`.
@@ -631,7 +632,8 @@ def _rotor_wrench(p: ControllerParams, e: Estimate, mu: np.ndarray, weight_n: fl
 def _command(s: ControllerState, e: Estimate, meas: Measurement, sp: Setpoint,
              p: ControllerParams, dt_s: float) -> tuple[StepOutput, ControllerState]:
     """The rest of step 7 and step 8 of `control_step`: gain schedule, smooth switching,
-    control law, allocation, voltage compensation and integrators, from the estimate."""
+    control law (with the rotor-state term of gains that have one, `_rotor_wrench`),
+    allocation, voltage compensation and integrators, from the estimate."""
     a = p.af.airframe
     cfg = p.cfg
     pwm_max = a.pwm_max
