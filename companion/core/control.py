@@ -25,16 +25,17 @@ Control law, per step (PAPER-NOTES section 4 plus the pieces that make it work):
     G   = Km pwm_max Mix diag(l_delta) K(delta)     wrench gain of the scheduled vertex
           model; after a switch G = G_sched + (G(t0) - G_sched(t0)) e^{-tau (t - t0)} (50)
     w   = [m g, 0, 0, 0] + G x_a                    hover trim scheduled on the mass
-          + G_r (lag - u_trim) / pwm_max          rotor-state feedback (gains with it)
+          + G_r (eff/l) (lag - u_trim) / pwm_max  rotor-state feedback (gains with it)
     u   = allocate(w, eff)                          effectiveness-aware, OSQP if saturated
 so the trim is m g / (4 Km eff) per motor (u_trim of the issue) and the integrators only
 carry the residual. For gains designed on the model with the motor lag, lag is the
 motor-lag model's rotor command at this sample (step 1) and u_trim = m g inv(Km Mix)[:, 0]
 / eff the rotor command whose wrench is the trim; G_r = Km pwm_max Mix diag(l_delta)
 K_r(delta) is scheduled at once (no switch (50), no bumpless transfer). With rotor gains
-all zero (every file without rotor states) the term is skipped. When G jumps (payload announcement, detection), eps is re-initialised
-so that G x_a, and with it the command, stays continuous (bumpless transfer); eps is
-frozen while the allocation saturates (anti-windup).
+all zero (every file without rotor states) the term is skipped. When G jumps (payload
+announcement, detection), eps is re-initialised so that G x_a, and with it the command,
+stays continuous (bumpless transfer); eps is frozen while the allocation saturates
+(anti-windup).
 
 The plain form of this step, the same equations in numpy on the plain forms of the
 modules, is `companion.core.control_plain.control_step_plain`.
@@ -122,7 +123,8 @@ class Derived:
                                   # row-major floats: B u on the rows vz, q, p, r is
                                   # diag(1/m, 1, 1, 1) km_rows (eff u) (`_input_accel`)
     rotor: bool                   # this kind's rotor-state gains are not all zero
-    K_rotor_rows: np.ndarray      # (nv, 16) the vertex rotor gains gains.K_rotor (zeros)
+    K_rotor_stack: np.ndarray     # (nv * 4, 4) the vertex rotor gains gains.K_rotor
+                                  # stacked (zeros for gains without rotor states)
     trim_col: tuple               # (4,) inv(Km Mix)[:, 0], PWM per N of thrust (floats)
     kf_mats: dict                 # memo dt_s -> state_estimator.matrices(kf, dt_s) of the
                                   # irregular intervals met (see _kf_matrices)
@@ -198,7 +200,7 @@ def make_params(kind: str | ControllerSpec, af: AirframeConfig, cfg: ControllerC
     K_b, l_b = baseline_gain(gains, af)
     km_mix = a.km_n * mixer(a)
     km_mix_v = a.km_n * a.pwm_max * mixer(a)
-    K_rotor_rows, K_rotor_b = rotor_gains(gains)
+    K_rotor_stack, K_rotor_b = rotor_gains(gains)
     G_b_rotor = (km_mix_v * l_b[None, :]) @ K_rotor_b
     kf = state_estimator.make_params(A, a.gravity_m_s2, cfg.state_estimator, dt_s)
     sched = []
@@ -214,8 +216,8 @@ def make_params(kind: str | ControllerSpec, af: AirframeConfig, cfg: ControllerC
         km_rows=tuple(km_mix[0].tolist() + (np.array([[1.0 / a.iy_kg_m2], [1.0 / a.ix_kg_m2],
                                                       [1.0 / a.iz_kg_m2]])
                                             * km_mix[1:]).ravel().tolist()),
-        rotor=bool(np.any(K_rotor_rows if spec.schedules_gain else G_b_rotor)),
-        K_rotor_rows=K_rotor_rows, trim_col=tuple(np.linalg.inv(km_mix)[:, 0].tolist()),
+        rotor=bool(np.any(K_rotor_stack if spec.schedules_gain else G_b_rotor)),
+        K_rotor_stack=K_rotor_stack, trim_col=tuple(np.linalg.inv(km_mix)[:, 0].tolist()),
         kf_mats={}, eff_v_last=[(math.nan, None)])
     return ControllerParams(
         spec=spec, af=af, cfg=cfg, gains=gains, dt_s=dt_s,
@@ -239,8 +241,8 @@ def baseline_gain(gains, af: AirframeConfig) -> tuple[np.ndarray, np.ndarray]:
 
 
 def rotor_gains(gains) -> tuple[np.ndarray, np.ndarray]:
-    """(vertex rotor gains (nv, 16), one row per vertex, baseline rotor gain (4, 4)): the
-    gain file's rotor-state gains, zeros where it has none (None)."""
+    """(vertex rotor gains stacked (nv * 4, 4), baseline rotor gain (4, 4)): the gain
+    file's rotor-state gains, zeros where it has none (None)."""
     nv = gains.K.shape[0]
     K_r = np.zeros((nv, N_MOTORS, N_MOTORS)) if gains.K_rotor is None else \
         np.asarray(gains.K_rotor, dtype=float)
@@ -249,7 +251,7 @@ def rotor_gains(gains) -> tuple[np.ndarray, np.ndarray]:
     if K_r.shape != (nv, N_MOTORS, N_MOTORS) or K_rb.shape != (N_MOTORS, N_MOTORS):
         raise ValueError(f"rotor gains of shapes {K_r.shape} and {K_rb.shape}, expected "
                          f"({nv}, 4, 4) and (4, 4)")
-    return np.ascontiguousarray(K_r.reshape(nv, -1)), K_rb
+    return np.ascontiguousarray(K_r.reshape(nv * N_MOTORS, N_MOTORS)), K_rb
 
 
 def _weights(gains, af: AirframeConfig, eff: np.ndarray, mass_kg: float):
@@ -611,29 +613,37 @@ def _rotor_wrench(p: ControllerParams, e: Estimate, mu: np.ndarray, weight_n: fl
     about the trim in the units of the plant the gain was designed for (effectiveness
     l): dev_i = (eff_i / l_i) (lag_i - u_trim_i) / pwm_max, lag the motor-lag model's
     rotor command after step 1 (PWM), u_trim = weight_n inv(Km Mix)[:, 0] / eff_used the
-    command whose wrench Km Mix (eff_used u_trim) is the trim [weight_n, 0, 0, 0]; so
-    the rotors' wrench deviation, not their command's, is what the gain sees (the
-    allocation divides the command by eff_used: without the factor a gain designed at
-    l = 1 would act 1/eff times too strongly). A motor without effectiveness: 0.
-    Scheduled at once: no smooth switching (50), no bumpless transfer."""
-    d = p.derived
+    command whose wrench Km Mix (eff_used u_trim) is the trim [weight_n, 0, 0, 0]. So
+    the gain sees the rotors' wrench deviation, not their command's: the allocation
+    divides the command by eff_used, and without the factor a gain designed at l = 1
+    acted 1/eff times too strongly (alloc-only tipped over at 18 ms of delay). A motor
+    without effectiveness: 0. Scheduled at once: no smooth switching (50), no bumpless
+    transfer."""
+    g0, g1, g2, g3 = e.lag.tolist()
+    c0, c1, c2, c3 = p.derived.trim_col
+    f0, f1, f2, f3 = e.eff_used.tolist()
     if p.spec.schedules_gain:
         l_sched = mu.dot(p.vertex_eff)
-        G_rotor = (p.km_mix_v * l_sched).dot(
-            mu.dot(d.K_rotor_rows).reshape(N_MOTORS, N_MOTORS))
     else:
-        l_sched, G_rotor = p.l_b, p.G_b_rotor
-    pwm_max = p.af.airframe.pwm_max
-    dev = [(g * f - weight_n * c) / (pwm_max * li) if f > 0.0 else 0.0
-           for g, c, f, li in zip(e.lag.tolist(), d.trim_col, e.eff_used.tolist(),
-                                  l_sched.tolist())]
-    return G_rotor.dot(dev)
+        l_sched = p.l_b
+    l0, l1, l2, l3 = (l_sched * p.af.airframe.pwm_max).tolist()
+    dev = np.array(((g0 * f0 - weight_n * c0) / l0 if f0 > 0.0 else 0.0,
+                    (g1 * f1 - weight_n * c1) / l1 if f1 > 0.0 else 0.0,
+                    (g2 * f2 - weight_n * c2) / l2 if f2 > 0.0 else 0.0,
+                    (g3 * f3 - weight_n * c3) / l3 if f3 > 0.0 else 0.0))
+    if not p.spec.schedules_gain:
+        return p.G_b_rotor.dot(dev)
+    # Km pwm_max Mix (l_delta * (K_rotor(delta) dev)), K_rotor(delta) dev = sum_i mu_i
+    # (K_rotor_i dev): the products of G_rotor dev in the cheaper order
+    return p.km_mix_v.dot(l_sched * mu.dot(p.derived.K_rotor_stack.dot(dev)
+                                           .reshape(-1, N_MOTORS)))
 
 
 def _command(s: ControllerState, e: Estimate, meas: Measurement, sp: Setpoint,
              p: ControllerParams, dt_s: float) -> tuple[StepOutput, ControllerState]:
     """The rest of step 7 and step 8 of `control_step`: gain schedule, smooth switching,
-    control law, allocation, voltage compensation and integrators, from the estimate."""
+    control law (with the rotor-state term of gains that have one, `_rotor_wrench`),
+    allocation, voltage compensation and integrators, from the estimate."""
     a = p.af.airframe
     cfg = p.cfg
     pwm_max = a.pwm_max
