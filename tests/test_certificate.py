@@ -55,9 +55,10 @@ def test_shipped_file_certifies(gain_copy):
 
 
 def test_check_document_is_pure(gain_copy):
-    """Checks 1-4 need the document only: the same rows for a path that does not exist."""
+    """Checks 1-6 need the document only: the same rows for a path that does not exist."""
     doc = read_gain_document(gain_copy)
-    rows = certificate.check_document(doc, parse_document(doc, "nowhere/g.json"), "g")
+    rows = certificate.check_document(doc, parse_document(doc, "nowhere/g.json"), "g",
+                                      loop=True)
     full = certificate.certify_file(gain_copy).rows
     assert [(r.check, r.ok, r.worst) for r in rows] == [(r.check, r.ok, r.worst)
                                                         for r in full[:-1]]
@@ -107,7 +108,7 @@ def test_missing_design_file_fails_only_the_design_check(gain_copy):
 
 def test_singular_lyapunov_matrix_is_a_failed_check(gain_copy):
     def change(doc):
-        doc["vertices"][1]["X"] = np.zeros((16, 16)).tolist()
+        doc["vertices"][1]["X"] = np.zeros_like(np.array(doc["vertices"][1]["X"])).tolist()
     edit(gain_copy, change)
     report = certificate.certify_file(gain_copy)
     failed = failed_checks(report)

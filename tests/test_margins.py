@@ -71,13 +71,16 @@ def test_gain_file_report_margins_are_where_the_flown_loop_loses_stability():
     gs = load_gains(root / "gains" / "scenario2.json")
     rows = margins.gain_report(gs, af, 0.01, 0.005)
     assert len(rows) == len(gs.vertices) + 1 and rows[-1]["gain"] == "baseline"
-    for row, vx, K in zip(rows, gs.vertices, gs.K):
+    assert gs.K_rotor is not None          # designed on the model with the motor lag
+    for row, vx, K, Kr in zip(rows, gs.vertices, gs.K, gs.K_rotor):
         A, B, _ = augmented(af, vx.mass_kg, vx.eff, scaled=True)
         Al, Bl = margins.with_motor_lag(A, B, af.omega_m_rad_s)
         K_lag = np.hstack([K, np.zeros((4, 4))])
+        ml = (Kr, af.omega_m_rad_s)            # the rotor gain acts on the own rotor model
         d = row["delay_margin_ms"] * 1e-3
-        assert margins.spectral_radius(margins.closed_loop(Al, Bl, K_lag, 0.01, 0.97 * d)) < 1
-        assert margins.spectral_radius(margins.closed_loop(Al, Bl, K_lag, 0.01, 1.03 * d)) > 1
+        for f, stable in ((0.97, True), (1.03, False)):
+            rho = margins.spectral_radius(margins.closed_loop(Al, Bl, K_lag, 0.01, f * d, ml))
+            assert (rho < 1) == stable, (row["gain"], f, rho)
         for axis in margins.CHANNELS:
             gm, pm = row[axis]
             assert gm > 1 and pm > 0          # stable at 5 ms: some margin on every axis
@@ -95,7 +98,8 @@ def test_verify_margins_reports_every_gain_and_refuses_a_bad_rate():
     res = subprocess.run([sys.executable, "-m", "companion.cli", "verify", f, "--margins"],
                          cwd=root, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
-    lines = [ln for ln in res.stdout.splitlines() if "delay margin " in ln]
+    lines = [ln for ln in res.stdout.splitlines() if "delay margin " in ln
+             and "PASS" not in ln and "FAIL" not in ln]
     assert len(lines) == 3 and lines[-1].strip().startswith("baseline")   # 2 vertices + K_b
     bad = subprocess.run([sys.executable, "-m", "companion.cli", "verify", f, "--margins",
                           "--rate-hz", "0"], cwd=root, capture_output=True, text=True, timeout=300)

@@ -74,15 +74,22 @@ def hamiltonian_lqr(A, B, q, r):
 def test_baseline_is_the_riccati_gain_of_the_design_weights(path, airframe_cfg,
                                                            controller_cfg):
     # Given a shipped gain file, the baseline gain it records and that the baseline step
-    # flies are the LQR gain of its Q, R at the healthy vertex and nominal mass.
+    # flies are the LQR gain of its Q, R at the healthy vertex and nominal mass, on its
+    # design model (with rotor states: model.augmented_lag, the gain split into the part
+    # on x_a and the rotor gain in motor space).
     gs = load_gains(path)
     mass, eff = gs.baseline_point
     assert mass == gs.nominal_mass_kg and np.array_equal(eff, np.ones(4))
-    Aa, Ba, _ = model.augmented(airframe_cfg.airframe, mass, eff, scaled=True)
+    plant = model.augmented_lag if gs.K_rotor is not None else model.augmented
+    Aa, Ba, _ = plant(airframe_cfg.airframe, mass, eff, scaled=True)
     import json
     doc = json.loads(Path(path).read_text())
-    K_ref = hamiltonian_lqr(Aa, Ba, doc["Q"], doc["R"])
+    K_ref, K_rotor_ref = model.rotor_gain(airframe_cfg.airframe,
+                                          hamiltonian_lqr(Aa, Ba, doc["Q"], doc["R"]))
     np.testing.assert_allclose(gs.K_baseline, K_ref, rtol=0, atol=1e-7 * np.abs(K_ref).max())
+    if K_rotor_ref is not None:
+        np.testing.assert_allclose(gs.K_rotor_baseline, K_rotor_ref, rtol=0,
+                                   atol=1e-7 * np.abs(K_rotor_ref).max())
     for kind in ("baseline", "voltage-comp", "alloc-only"):
         p = make_params(kind, airframe_cfg, controller_cfg, gs, DT, 1.6)
         assert np.array_equal(p.K_b, gs.K_baseline)
@@ -112,8 +119,9 @@ def test_alloc_only_keeps_the_gain_and_follows_the_estimate(airframe_cfg, contro
 
 def test_alloc_only_allocation_meets_the_baselines_wrench(airframe_cfg, controller_cfg):
     # Given alloc-only steps before and after the detection, whenever the allocation is
-    # not saturated, Km Mix diag(eff_used) u = [m g, 0, 0, 0] + G_b x_a exactly: the
-    # baseline's wrench, delivered by motors believed weakened.
+    # not saturated, Km Mix diag(eff_used) u = [m g, 0, 0, 0] + G_b x_a (+ the rotor
+    # term G_b_rotor (eff_used / l_b) (lag - u_trim) / pwm_max) exactly: the baseline's
+    # wrench, delivered by motors believed weakened.
     af = airframe_cfg.airframe
     gs = load_gains(GAINS / "scenario1.json")
     p = make_params("alloc-only", airframe_cfg, controller_cfg, gs, DT, 1.4)
@@ -128,7 +136,10 @@ def test_alloc_only_allocation_meets_the_baselines_wrench(airframe_cfg, controll
         if not out.saturated:
             x_err = out.x_hat - np.array([0, 0, 0, 0, 1.0, 0, 0, 0, 0, 0, 0, 0])
             w = p.G_b @ np.concatenate((s.eps, x_err))
-            w[0] += out.mass_kg * af.gravity_m_s2
+            weight = out.mass_kg * af.gravity_m_s2
+            u_trim = weight * np.linalg.inv(p.km_mix)[:, 0] / out.eff_used
+            w += p.G_b_rotor @ (out.eff_used / p.l_b * (s_new.lag - u_trim) / af.pwm_max)
+            w[0] += weight
             np.testing.assert_allclose((p.km_mix * out.eff_used[None, :]) @ out.u_pwm, w,
                                        rtol=1e-9, atol=1e-9)
             checked += 1

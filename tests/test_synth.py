@@ -109,9 +109,18 @@ def closed_loop_max_real(design, gs, mass_kg, eff):
     af, bat = design.airframe.airframe, design.airframe.battery
     t, outside = scheduling.coordinates(gs.variables, bat, eff, mass_kg)
     assert not outside
-    K = gs.gain(scheduling.weights_from_coordinates(t))
-    Aa, Ba, _ = model.augmented(af, mass_kg, eff, scaled=True)
+    Aa, Ba, K = design_loop(af, gs, mass_kg, eff, scheduling.weights_from_coordinates(t))
     return np.linalg.eigvals(Aa + Ba @ K).real.max()
+
+
+def design_loop(af, gs, mass_kg, eff, mu):
+    """(A, B, K(mu)) on the gain file's design model: with rotor states (the motor lag
+    in the design) model.augmented_lag and the gain on [x_a; rotor channels]."""
+    K = gs.gain(mu)
+    if gs.K_rotor is None:
+        return (*model.augmented(af, mass_kg, eff, scaled=True)[:2], K)
+    K_rotor = scheduling.interpolate(mu, gs.K_rotor)
+    return (*model.augmented_lag(af, mass_kg, eff)[:2], model.design_gain(af, K, K_rotor))
 
 
 def test_scenario2_closed_loop_hurwitz_on_grid(scenario2):
@@ -158,8 +167,8 @@ def test_common_mode_shares_one_lyapunov_matrix(scenario2):
             for e in np.linspace(ve.lo, ve.hi, 5):
                 eff = np.full(4, e)
                 t, _ = scheduling.coordinates(gs.variables, bat, eff, m)
-                Aa, Ba, _ = model.augmented(af, m, eff)
-                Acl = Aa + Ba @ gs.gain(scheduling.weights_from_coordinates(t))
+                Aa, Ba, K = design_loop(af, gs, m, eff, scheduling.weights_from_coordinates(t))
+                Acl = Aa + Ba @ K
                 L = Acl @ X[0] + X[0] @ Acl.T
                 assert np.linalg.eigvalsh(L).max() < 0
     else:

@@ -56,7 +56,7 @@ OBSERVER_DT_S = 0.01        # Euler step the companion integrates the observer w
 POLE_TOL = 1e-6             # relative slack on the observer pole bounds
 BASELINE_TOL = 1e-6         # relative error allowed between K_b and the re-computed LQR
 
-SECTIONS = ("consistency", "stability", "controller", "baseline", "observer", "hash")
+SECTIONS = ("consistency", "stability", "controller", "baseline", "observer", "loop", "hash")
 
 
 @dataclass(frozen=True)
