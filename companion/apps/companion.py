@@ -50,6 +50,7 @@ import numpy as np
 from companion.core.config import (ConfigError, DEFAULT_AIRFRAME, DEFAULT_CONTROLLER, load_airframe,
                      load_controller)
 from companion.core.angles import wrap_pi
+from companion.core.clock import ClockWatch, watch
 from companion.core.control import Setpoint, announcement, control_step, make_params, preload
 from companion.core.controllers import LINK_CONTROLLERS, controller_spec
 from companion.core.certificate import flight_check
@@ -94,6 +95,15 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--max-runtime", type=float, default=0.0,
                     help="exit after this many wall seconds (0: run until stopped)")
     add_key_option(ap)
+    ap.add_argument("--clock-rate", type=float, default=0.0, metavar="R",
+                    help="the rate the vehicle's clock runs at against this computer's: 1 "
+                         "for a real autopilot, S for lpvftc sitl --speed S; samples whose "
+                         "intervals disagree with their arrival beyond --clock-tolerance "
+                         "are said and integrated over the arrival clock (0: no check, as "
+                         "for a lockstep simulator; default 0)")
+    ap.add_argument("--clock-tolerance", type=float, default=0.1, metavar="FRACTION",
+                    help="relative disagreement of the clock rates tolerated over 1 s of "
+                         "samples (default 0.1)")
     ap.add_argument("--force-gains", action="store_true",
                     help="fly a gain file whose certificate fails (see lpvftc verify) or "
                          "that was designed for another airframe; a warning is logged")
@@ -131,6 +141,11 @@ class _Setup:
         if spec.reads_truth:
             raise ConfigError(f"--controller {spec.name} needs the plant's truth: it runs in "
                               "process only (lpvftc scenario --transport inproc)")
+        if not (0.0 <= args.clock_rate <= 1000.0):
+            raise ConfigError(f"--clock-rate {args.clock_rate} is out of range [0, 1000]")
+        if not (0.0 < args.clock_tolerance < 1.0):
+            raise ConfigError(f"--clock-tolerance {args.clock_tolerance} is out of range (0, 1)")
+        self.clock_rate = args.clock_rate if args.clock_rate > 0.0 else None
         if not (0.0 <= args.payload_kg < 100.0):
             raise ConfigError(f"--payload-kg {args.payload_kg} is out of range [0, 100) kg")
         self.key = load_key_option(args.signing_key)
@@ -188,6 +203,8 @@ class _Session:
         self.last_t = math.nan
         self.mission_dt = 0.0        # mission time = vehicle time + mission_dt (new time lines)
         self.last_rx_wall = time.monotonic()
+        self.last_sample_wall = math.nan   # arrival of the last sample stepped (clock.py)
+        self.clock = ClockWatch()
         self.stale = False
         self.rejoin = None         # (t0, duration, e0, de0, e_yaw0) after a re-init (mission.py)
         self.t_log = 0.0
@@ -347,6 +364,21 @@ class _Session:
             return None
         return self.asm.on_message(mtype, msg)
 
+    def _interval(self, t: float) -> float | None:
+        """The sample's interval by the vehicle's clock, checked against the arrival
+        clock when --clock-rate is given (companion.core.clock: said on a change)."""
+        dt = sample_interval(t, self.last_t)
+        now = self.last_rx_wall
+        arrival = now - self.last_sample_wall
+        self.last_sample_wall = now
+        if dt is None or self.setup.clock_rate is None:
+            return dt
+        self.clock, dt, change = watch(self.clock, dt, arrival, self.setup.clock_rate,
+                                       self.args.clock_tolerance)
+        if change:
+            self.say(change, t)
+        return dt
+
     def _sample(self, meas) -> None:
         """One step's I/O: the re-initialisation rule, the step, the command sent, the
         step's records logged."""
@@ -363,7 +395,7 @@ class _Session:
             self.stale, self.healthy = False, True
             self.say("telemetry resumed: controller state re-initialised", t)
         before = self.state
-        start = start_step(before, meas, self.last_t, sample_interval(t, self.last_t),
+        start = start_step(before, meas, self.last_t, self._interval(t),
                            self.setup.params, self.setup.dt_nom, resumed, applied)
         if start.new and before is not None and t <= self.last_t:
             self._new_time_line(t)
@@ -454,6 +486,7 @@ class _Session:
                      "rejected": asm.rejected,
                      "other_sources": sum(self.other_sources.values()),
                      "rejections": self.rejections(), "reinits": self.reinits,
+                     "clock_disagreements": self.clock.episodes,
                      "timeline_resets": asm.timeline_resets,
                      "applied_matched": self.applied_matched,
                      "applied_late": asm.applied_late}

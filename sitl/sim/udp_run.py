@@ -94,7 +94,10 @@ def run_udp(sc, scenario_arg: str, controller: str, seed: int, out: Path, gains_
                 "--airframe",
                 str(airframe), "--config", str(config), "--control-hz", str(sc.control_hz),
                 "--log", str(comp_log), "--exit-on-complete", "--wait", repr(START_WAIT_S),
-                *lockstep_stale_args(speed, link, blackouts), *(companion_args or ())]
+                *lockstep_stale_args(speed, link, blackouts),
+                # real time: the vehicle's clock runs at the speed factor (clock.py)
+                *(["--clock-rate", repr(float(speed))] if speed else []),
+                *(companion_args or ())]
     t0 = time.perf_counter()
     with open(out / f"sitl_{controller}.stderr", "w") as e1, \
             open(out / f"companion_{controller}.stderr", "w") as e2:

@@ -228,7 +228,9 @@ def _link_table(rows: list, title: str) -> list[str]:
              f"{'ise_m2s':>8s} {'failsafe':>8s} {'regained':>8s} {'stale':>5s} "
              f"{'timeouts':>8s} {'dropped':>7s} {'logs':>4s}"]
     for r in rows:
-        failure = "-" if not r.get("failed") else str(r.get("failure") or "yes")
+        f = r.get("failure")
+        failure = "-" if not r.get("failed") else (
+            f"{f['name']}@{f['t_s']:.1f}" if isinstance(f, dict) else "yes")
         lines.append(
             f"{r['run'][:34]:34s} {r['controller']:10s} {failure[:9]:>9s} "
             f"{_f(r['z_max_dev_after_fault_m']):>8s} {_f(r['ise_pos_m2s'], 5):>8s} "
