@@ -224,7 +224,7 @@ def format_table(doc: dict) -> str:
 
 def _link_table(rows: list, title: str) -> list[str]:
     lines = ["", title,
-             f"{'run':34s} {'controller':10s} {'failure':>9s} {'z_dev_m':>8s} "
+             f"{'run':34s} {'controller':10s} {'failure':>13s} {'z_dev_m':>8s} "
              f"{'ise_m2s':>8s} {'failsafe':>8s} {'regained':>8s} {'stale':>5s} "
              f"{'timeouts':>8s} {'dropped':>7s} {'logs':>4s}"]
     for r in rows:
@@ -232,7 +232,7 @@ def _link_table(rows: list, title: str) -> list[str]:
         failure = "-" if not r.get("failed") else (
             f"{f['name']}@{f['t_s']:.1f}" if isinstance(f, dict) else "yes")
         lines.append(
-            f"{r['run'][:34]:34s} {r['controller']:10s} {failure[:9]:>9s} "
+            f"{r['run'][:34]:34s} {r['controller']:10s} {failure[:13]:>13s} "
             f"{_f(r['z_max_dev_after_fault_m']):>8s} {_f(r['ise_pos_m2s'], 5):>8s} "
             f"{_i(r['failsafe_entries']):>8s} {_i(r['failsafe_regained']):>8s} "
             f"{_i(r['stale_events']):>5s} {_i(r['lockstep_timeouts']):>8s} "
