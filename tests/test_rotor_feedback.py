@@ -220,3 +220,37 @@ def test_rotor_flag_follows_the_gains_the_kind_flies(airframe_cfg, controller_cf
                 dataclasses.replace(base, K_rotor_baseline=np.zeros(4))):
         with pytest.raises(ValueError, match="rotor gains"):
             make_params("lpv", airframe_cfg, controller_cfg, bad, DT, 1.4)
+
+
+# --------------------------------------------------------------------------- (d) own model
+
+
+@pytest.mark.parametrize("step", [control_step, control_step_plain], ids=["fast", "plain"])
+def test_rotor_feedback_acts_on_the_own_command_model_not_the_reported_one(
+        airframe_cfg, controller_cfg, lqr_gains, step):
+    # Given the vehicle reporting the commands it applied two periods late (a link's
+    # delay), the estimator's lag model follows the reported commands while the rotor
+    # feedback's model follows this controller's own: lag_cmd is the motor-lag
+    # recursion of u_prev, and a controller told nothing has lag_cmd None (= lag).
+    af = airframe_cfg.airframe
+    p = make_params("lpv", airframe_cfg, controller_cfg, with_rotor(lqr_gains(2)), DT, 1.4)
+    x = np.zeros(12)
+    x[4] = 1.0
+    sp_ = Setpoint(np.array([0.0, 0.3, 1.2]), np.zeros(3), 0.0)
+    e = np.exp(-af.omega_m_rad_s * DT)
+    s_told = s_own = initial_state(p, Measurement(0.0, x))
+    sent = []
+    for k in range(30):
+        meas = Measurement(k * DT, x + 0.001 * k)
+        applied = sent[-3] if len(sent) >= 3 else None
+        prev_cmd = s_told.lag if s_told.lag_cmd is None else s_told.lag_cmd
+        out, new = step(s_told, meas, sp_, p, DT, None, applied)
+        if k > 0 and (applied is not None or s_told.lag_cmd is not None):
+            np.testing.assert_allclose(new.lag_cmd, s_told.u_prev + (prev_cmd - s_told.u_prev) * e,
+                                       rtol=0, atol=1e-12)
+        s_told = new
+        sent.append(out.u_pwm)
+        _, s_own = step(s_own, meas, sp_, p, DT)
+        assert s_own.lag_cmd is None
+    assert s_told.lag_cmd is not None
+    assert np.abs(s_told.lag_cmd - s_told.lag).max() > 1e-6 * af.pwm_max

@@ -154,6 +154,9 @@ class ControllerState:
     steps: int
     gate_run: np.ndarray | None   # (12,) innovation-gate refusals in a row per field;
                                   # None while no field has a refusal pending
+    # (4,) the rotor model the rotor-state feedback acts on, driven by the commands this
+    # controller sent (own_rotor_model); None while it is `lag` (no command reported)
+    lag_cmd: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -319,7 +322,7 @@ def initial_state(p: ControllerParams, meas: Measurement,
         eff_model=np.ones(N_MOTORS), mass_model=mass,
         v_filt=math.nan if carry is None else carry.v_filt, vc_ratio=math.nan,
         est=est, mass_announced=mass, suspect_since=np.full(N_MOTORS, math.nan),
-        t_detect=t_detect, G_prev=None, D0=None, steps=0, gate_run=None)
+        t_detect=t_detect, G_prev=None, D0=None, steps=0, gate_run=None, lag_cmd=None)
 
 
 def _input_accel(d: Derived, mass_kg: float, eff: list, u: list) -> tuple:
@@ -366,6 +369,7 @@ class Estimate(NamedTuple):
     v_valid: bool                 # this sample carried a valid voltage
     gate_run: np.ndarray | None   # (12,) innovation-gate refusals in a row per field;
                                   # None while no field has a refusal pending
+    lag_cmd: np.ndarray | None    # (4,) the own-command rotor model (own_rotor_model)
 
 
 _new_tuple = tuple.__new__     # Estimate(*fields) without its __new__'s argument handling
@@ -397,6 +401,25 @@ def _motor_lag(s: ControllerState, p: ControllerParams, dt_s: float, u_applied, 
     lag_mean = [u0 + (g0 - u0) * f, u1 + (g1 - u1) * f, u2 + (g2 - u2) * f,
                 u3 + (g3 - u3) * f]
     return u_last, inputs_known, lag, lag_mean
+
+
+def own_rotor_model(s: ControllerState, p: ControllerParams, dt_s: float, u_applied,
+                    first: bool) -> np.ndarray | None:
+    """The rotor model the rotor-state feedback acts on: the motor-lag model (3) driven
+    by the commands this controller sent (u_prev), not by the ones the vehicle reports
+    having applied. The gains are certified for feedback on this own model
+    (companion.core.margins, model_lag): fed back, the reported (delayed) rotors would
+    put the link's delay in the fast rotor loop as well (scenario 2's healthy vertices:
+    18.8 ms of delay margin instead of 30.5). None while it is `lag` itself: no
+    reported command so far, or gains without rotor feedback (nothing computed)."""
+    if not p.derived.rotor or (u_applied is None and s.lag_cmd is None):
+        return None
+    prev = s.lag if s.lag_cmd is None else s.lag_cmd
+    if first:
+        return prev
+    e = math.exp(-p.af.airframe.omega_m_rad_s * dt_s)
+    u = s.u_prev
+    return u + (prev - u) * e
 
 
 def _voltage(s: ControllerState, meas: Measurement, p: ControllerParams, dt_s: float):
@@ -551,7 +574,8 @@ def _estimate(s: ControllerState, meas: Measurement, p: ControllerParams, dt_s: 
     return _new_tuple(Estimate, (x_hat, v_filt, eff_v, eff_v_out, l_hat, eff_used, mass_used,
                                  mass_source, mass_est, detected, t_detect, reset, rejected,
                                  gated, refused, t, P, x_est, lag, u_last, est, mass_announced,
-                                 suspect_since, eff_sched, eff_used, v_valid, gate_run))
+                                 suspect_since, eff_sched, eff_used, v_valid, gate_run,
+                                 own_rotor_model(s, p, dt_s, u_applied, first)))
 
 
 def _schedule(s: ControllerState, e: Estimate, p: ControllerParams):
@@ -611,15 +635,15 @@ def _rotor_wrench(p: ControllerParams, e: Estimate, mu: np.ndarray, weight_n: fl
     diag(l) K_rotor(delta) with l = l_delta and the weights mu of G_sched for a kind that
     schedules the gain, else G_b_rotor with the baseline's l_b. dev is the rotor state
     about the trim in the units of the plant the gain was designed for (effectiveness
-    l): dev_i = (eff_i / l_i) (lag_i - u_trim_i) / pwm_max, lag the motor-lag model's
-    rotor command after step 1 (PWM), u_trim = weight_n inv(Km Mix)[:, 0] / eff_used the
+    l): dev_i = (eff_i / l_i) (lag_i - u_trim_i) / pwm_max, lag the rotor model driven
+    by this controller's own commands (own_rotor_model; PWM), u_trim = weight_n inv(Km Mix)[:, 0] / eff_used the
     command whose wrench Km Mix (eff_used u_trim) is the trim [weight_n, 0, 0, 0]. So
     the gain sees the rotors' wrench deviation, not their command's: the allocation
     divides the command by eff_used, and without the factor a gain designed at l = 1
     acted 1/eff times too strongly (alloc-only tipped over at 18 ms of delay). A motor
     without effectiveness: 0. Scheduled at once: no smooth switching (50), no bumpless
     transfer."""
-    g0, g1, g2, g3 = e.lag.tolist()
+    g0, g1, g2, g3 = (e.lag if e.lag_cmd is None else e.lag_cmd).tolist()
     c0, c1, c2, c3 = p.derived.trim_col
     f0, f1, f2, f3 = e.eff_used.tolist()
     if p.spec.schedules_gain:
@@ -710,7 +734,7 @@ def _command(s: ControllerState, e: Estimate, meas: Measurement, sp: Setpoint,
         "lag": e.lag, "eff_model": e.eff_model, "mass_model": mass_used, "v_filt": v_filt,
         "vc_ratio": vc_ratio, "est": e.est, "mass_announced": mass_announced,
         "suspect_since": e.suspect_since, "t_detect": t_detect, "G_prev": G, "D0": D0,
-        "steps": s.steps + 1, "gate_run": e.gate_run})
+        "steps": s.steps + 1, "gate_run": e.gate_run, "lag_cmd": e.lag_cmd})
     return out, new
 
 
@@ -781,5 +805,5 @@ def estimate_step(s: ControllerState, meas: Measurement, p: ControllerParams, dt
         "mass_model": e.mass_kg, "v_filt": e.voltage_v, "vc_ratio": s.vc_ratio,
         "est": e.est, "mass_announced": e.mass_announced, "suspect_since": e.suspect_since,
         "t_detect": e.t_detect, "G_prev": s.G_prev, "D0": s.D0, "steps": s.steps + 1,
-        "gate_run": e.gate_run})
+        "gate_run": e.gate_run, "lag_cmd": e.lag_cmd})
     return e, new

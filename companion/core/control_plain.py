@@ -36,7 +36,7 @@ from . import allocation, estimator, model, scheduling, state_estimator, voltage
 from .angles import wrap_pi
 from .config import N_MOTORS
 from .control import (MEAS_LIMIT, ControllerParams, ControllerState, Measurement,
-                      OracleTruth, Setpoint, StepOutput, _weights)
+                      OracleTruth, Setpoint, StepOutput, _weights, own_rotor_model)
 from .plausibility import announcement
 from .model import IPSI, N_INTEGRALS, TRACKED
 
@@ -109,7 +109,8 @@ def _estimate_plain(s: ControllerState, meas: Measurement, p: ControllerParams,
         eff_v_out=eff_v_out, mass_announced=mass_announced, est=est, reset=reset,
         mass_est=mass_est, l_hat=l_hat, x_est=x_est, suspect_since=suspect_since,
         t_detect=t_detect, detected=math.isfinite(t_detect), rejected=rejected, gated=gated,
-        refused=refused, gate_run=gate_run, t=meas.t_s)
+        refused=refused, gate_run=gate_run, t=meas.t_s,
+        lag_cmd=own_rotor_model(s, p, dt_s, u_applied, first))
 
 
 def _detect_plain(s, p: ControllerParams, t: float, l_hat: np.ndarray, estimating: bool,
@@ -222,7 +223,8 @@ def control_step_plain(s: ControllerState, meas: Measurement, sp: Setpoint,
     w = G @ np.concatenate((eps, x_err))
     G_rotor, l_sched = _rotor_gain_plain(p, mu)
     if np.any(G_rotor):                                # rotor-state feedback
-        w = w + G_rotor @ _rotor_deviation_plain(p, e.lag, eff_used, trim_mass, l_sched)
+        rotors = e.lag if e.lag_cmd is None else e.lag_cmd     # the own-command model
+        w = w + G_rotor @ _rotor_deviation_plain(p, rotors, eff_used, trim_mass, l_sched)
     w[0] += trim_mass * a.gravity_m_s2                 # hover trim m g on u_z
     u, saturated = allocation.allocate_plain(p.km_mix, eff_used, w, a.pwm_max, p.alloc_weight)
     vc_ratio = s.vc_ratio
@@ -257,5 +259,6 @@ def control_step_plain(s: ControllerState, meas: Measurement, sp: Setpoint,
         t_s=e.t, x_hat=e.x_hat, x_est=e.x_est, P=e.P, eps=eps, u_prev=u, lag=e.lag,
         eff_model=eff_used, mass_model=mass_used, v_filt=e.v_filt, vc_ratio=vc_ratio,
         est=e.est, mass_announced=e.mass_announced, suspect_since=e.suspect_since,
-        t_detect=e.t_detect, G_prev=G, D0=D0, steps=s.steps + 1, gate_run=e.gate_run)
+        t_detect=e.t_detect, G_prev=G, D0=D0, steps=s.steps + 1, gate_run=e.gate_run,
+        lag_cmd=e.lag_cmd)
     return out, new
