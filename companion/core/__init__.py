@@ -13,6 +13,8 @@ or global state). Where to look:
 - plausibility.py  what the step believes: plausibility bounds, the Kalman step behind
                    the innovation gate, payload announcements checked
 - margins.py       delay, gain and phase margins of the sampled loop (motor lag, delay)
+- rotor.py         rotor-state feedback of gains designed with the motor lag (own-command model)
+- clock.py         the vehicle's clock against the arrival clock (rate disagreement)
 - controllers.py   one ControllerSpec per controller kind: a new controller is a row here
 - control.py       control_step / estimate_step, the one step every path calls
 - control_plain.py the same step as the equations read (held equal in tests/test_plain_vs_fast.py)

@@ -36,7 +36,8 @@ from . import allocation, estimator, model, scheduling, state_estimator, voltage
 from .angles import wrap_pi
 from .config import N_MOTORS
 from .control import (MEAS_LIMIT, ControllerParams, ControllerState, Measurement,
-                      OracleTruth, Setpoint, StepOutput, _weights, own_rotor_model)
+                      OracleTruth, Setpoint, StepOutput, _weights)
+from .rotor import own_rotor_model
 from .plausibility import announcement
 from .model import IPSI, N_INTEGRALS, TRACKED
 
