@@ -26,6 +26,7 @@ class ReferenceAssembler:
         self.pos_ned = np.full(3, np.nan)
         self.vel_ned = np.full(3, np.nan)
         self.pos_t_s = -math.inf
+        self.positions_reordered = 0
         self.voltage_v = math.nan
         self.voltage_fresh = False
         self.have_battery_status = False
@@ -49,9 +50,13 @@ class ReferenceAssembler:
     def on_message(self, mtype, m):
         self.counts[mtype] = self.counts.get(mtype, 0) + 1
         if mtype == "LOCAL_POSITION_NED":
+            t_pos = m.time_boot_ms / 1000.0
+            if t_pos < self.pos_t_s and self.pos_t_s - t_pos <= MAX_SAMPLE_GAP_S:
+                self.positions_reordered += 1
+                return None
             self.pos_ned = np.array([m.x, m.y, m.z], dtype=float)
             self.vel_ned = np.array([m.vx, m.vy, m.vz], dtype=float)
-            self.pos_t_s = m.time_boot_ms / 1000.0
+            self.pos_t_s = t_pos
         elif mtype == "BATTERY_STATUS":
             mv = m.voltages[0]
             if mv == UINT16_MAX:
@@ -99,8 +104,11 @@ class ReferenceAssembler:
                 self.applied_stored = None
             self.last_att_t_s = t
             pos, vel = self.pos_ned, self.vel_ned
-            if not (0.0 <= t - self.pos_t_s <= POSITION_MAX_AGE_S):
+            age = t - self.pos_t_s
+            if not (0.0 <= age <= POSITION_MAX_AGE_S):
                 pos, vel = np.full(3, np.nan), np.full(3, np.nan)
+            elif age > 0.0:
+                pos = pos + vel * age          # carried to the attitude's time
             # the general (array) conversion: through lists
             x = frames.paper_state_from_ned(
                 list(pos), list(vel), list(np.array([m.roll, m.pitch, m.yaw], dtype=float)),
@@ -262,7 +270,7 @@ def test_assembler_is_the_plain_numpy_one(seed):
             [bits(v) for v in ref.applied_norm or ()]
     assert n_meas > 1000
     for k in ("counts", "rejected", "applied_late", "timeline_resets", "last_att_ms",
-              "last_att_t_s", "other_run", "applied_usec"):
+              "last_att_t_s", "other_run", "applied_usec", "positions_reordered"):
         assert getattr(fast, k) == getattr(ref, k), k
     assert len(fast.rejected) >= 6
 
@@ -276,3 +284,22 @@ def test_assembler_state_holds_position_as_floats():
     with pytest.raises(ValueError):
         a.on_message("LOCAL_POSITION_NED", SimpleNamespace(
             time_boot_ms=1000, x="north", y=0.0, z=0.0, vx=0.0, vy=0.0, vz=0.0))
+
+
+def test_an_older_position_is_carried_to_the_attitude_and_an_overtaken_one_dropped():
+    a = TelemetryAssembler()
+    pos = dict(x=1.0, y=2.0, z=-3.0, vx=0.5, vy=-1.0, vz=0.2)
+    a.on_message("LOCAL_POSITION_NED", SimpleNamespace(time_boot_ms=1000, **pos))
+    # an older one arriving after it (reordered on the link) is not used
+    a.on_message("LOCAL_POSITION_NED", SimpleNamespace(
+        time_boot_ms=990, x=9.0, y=9.0, z=9.0, vx=9.0, vy=9.0, vz=9.0))
+    assert a.positions_reordered == 1 and a.pos_ned == (1.0, 2.0, -3.0)
+    att = dict(roll=0.0, pitch=0.0, yaw=0.0, rollspeed=0.0, pitchspeed=0.0, yawspeed=0.0)
+    m = a.on_message("ATTITUDE", SimpleNamespace(time_boot_ms=1020, **att))
+    want = frames.paper_state_from_ned([1.0 + 0.5 * 0.02, 2.0 - 1.0 * 0.02, -3.0 + 0.2 * 0.02],
+                                       [0.5, -1.0, 0.2], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+    np.testing.assert_allclose(m.x, want, rtol=0, atol=1e-12)
+    # beyond POSITION_MAX_AGE_S: not measured
+    m = a.on_message("ATTITUDE", SimpleNamespace(
+        time_boot_ms=1000 + int(1000 * POSITION_MAX_AGE_S) + 10, **att))
+    assert np.isnan(m.x[[0, 1, 2, 3, 4, 5]]).all()

@@ -487,6 +487,7 @@ class _Session:
                      "other_sources": sum(self.other_sources.values()),
                      "rejections": self.rejections(), "reinits": self.reinits,
                      "clock_disagreements": self.clock.episodes,
+                     "positions_reordered": asm.positions_reordered,
                      "timeline_resets": asm.timeline_resets,
                      "applied_matched": self.applied_matched,
                      "applied_late": asm.applied_late}

@@ -5,7 +5,10 @@ wire units (mV, ms, us) and where the frame conversion is called.
 Messages read (from the vehicle: system 1, component 1 by default):
     ATTITUDE             roll, pitch, yaw (rad, FRD in NED), body rates (rad/s); its
                          arrival triggers a control step (it ends the vehicle's step)
-    LOCAL_POSITION_NED   x, y, z (m), vx, vy, vz (m/s), NED
+    LOCAL_POSITION_NED   x, y, z (m), vx, vy, vz (m/s), NED; used with an ATTITUDE up to
+                         POSITION_MAX_AGE_S after it, its position carried to the
+                         attitude's time at its velocity; one older than the one held
+                         (overtaken on the link) is dropped and counted
     BATTERY_STATUS       voltages[0] = pack mV (+ voltages[1] above 65534 mV)
     SYS_STATUS           voltage_battery mV, used while no BATTERY_STATUS has arrived
     NAMED_VALUE_FLOAT    "payload_kg": payload mass above the airframe's, kg
@@ -83,6 +86,7 @@ class TelemetryAssembler:
     pos_ned: tuple = (math.nan, math.nan, math.nan)     # last position (3 floats), m
     vel_ned: tuple = (math.nan, math.nan, math.nan)     # ... and velocity, m/s
     pos_t_s: float = -math.inf
+    positions_reordered: int = 0    # LOCAL_POSITION_NED older than the one held: dropped
     voltage_v: float = math.nan
     voltage_fresh: bool = False
     have_battery_status: bool = False
@@ -110,9 +114,13 @@ class TelemetryAssembler:
         if mtype == "ATTITUDE":
             return self._attitude(m)
         if mtype == "LOCAL_POSITION_NED":
+            t_pos = m.time_boot_ms / 1000.0
+            if t_pos < self.pos_t_s and self.pos_t_s - t_pos <= MAX_SAMPLE_GAP_S:
+                self.positions_reordered += 1       # overtaken by a newer one: not used
+                return None
             self.pos_ned = _floats3(m.x, m.y, m.z)
             self.vel_ned = _floats3(m.vx, m.vy, m.vz)
-            self.pos_t_s = m.time_boot_ms / 1000.0
+            self.pos_t_s = t_pos
         elif mtype == "ACTUATOR_CONTROL_TARGET":
             self._applied(m)
         elif mtype == "BATTERY_STATUS":
@@ -164,9 +172,14 @@ class TelemetryAssembler:
                 self.applied_norm = self.applied_stored
             self.applied_stored = None      # a report serves one sample at most
         self.last_att_t_s = t
-        if 0.0 <= t - self.pos_t_s <= POSITION_MAX_AGE_S:
-            n, e, d = self.pos_ned
+        age = t - self.pos_t_s
+        if 0.0 <= age <= POSITION_MAX_AGE_S:
+            # a position older than the attitude (streamed at its own rate, or overtaken
+            # on the link) is carried to the attitude's time at its own velocity
             vn, ve, vd = self.vel_ned
+            n, e, d = self.pos_ned
+            if age > 0.0:
+                n, e, d = n + vn * age, e + ve * age, d + vd * age
         else:
             n = e = d = vn = ve = vd = math.nan
         r, p, y = _floats3(m.roll, m.pitch, m.yaw)
