@@ -51,7 +51,7 @@ class ReferenceAssembler:
         self.counts[mtype] = self.counts.get(mtype, 0) + 1
         if mtype == "LOCAL_POSITION_NED":
             t_pos = m.time_boot_ms / 1000.0
-            if t_pos < self.pos_t_s and self.pos_t_s - t_pos <= MAX_SAMPLE_GAP_S:
+            if 0.0 < self.pos_t_s - t_pos <= POSITION_MAX_AGE_S:
                 self.positions_reordered += 1
                 return None
             self.pos_ned = np.array([m.x, m.y, m.z], dtype=float)
@@ -105,9 +105,9 @@ class ReferenceAssembler:
             self.last_att_t_s = t
             pos, vel = self.pos_ned, self.vel_ned
             age = t - self.pos_t_s
-            if not (0.0 <= age <= POSITION_MAX_AGE_S):
+            if not (-POSITION_MAX_AGE_S <= age <= POSITION_MAX_AGE_S):
                 pos, vel = np.full(3, np.nan), np.full(3, np.nan)
-            elif age > 0.0:
+            elif age != 0.0:
                 pos = pos + vel * age          # carried to the attitude's time
             # the general (array) conversion: through lists
             x = frames.paper_state_from_ned(
@@ -303,3 +303,6 @@ def test_an_older_position_is_carried_to_the_attitude_and_an_overtaken_one_dropp
     m = a.on_message("ATTITUDE", SimpleNamespace(
         time_boot_ms=1000 + int(1000 * POSITION_MAX_AGE_S) + 10, **att))
     assert np.isnan(m.x[[0, 1, 2, 3, 4, 5]]).all()
+    # a restarted vehicle: its positions from time 0 are a new time line, taken
+    a.on_message("LOCAL_POSITION_NED", SimpleNamespace(time_boot_ms=10, **pos))
+    assert a.positions_reordered == 1 and a.pos_t_s == 0.01

@@ -6,9 +6,10 @@ Messages read (from the vehicle: system 1, component 1 by default):
     ATTITUDE             roll, pitch, yaw (rad, FRD in NED), body rates (rad/s); its
                          arrival triggers a control step (it ends the vehicle's step)
     LOCAL_POSITION_NED   x, y, z (m), vx, vy, vz (m/s), NED; used with an ATTITUDE up to
-                         POSITION_MAX_AGE_S after it, its position carried to the
-                         attitude's time at its velocity; one older than the one held
-                         (overtaken on the link) is dropped and counted
+                         POSITION_MAX_AGE_S apart, its position carried to the
+                         attitude's time at its velocity; one up to POSITION_MAX_AGE_S
+                         older than the one held (overtaken on the link) is dropped and
+                         counted
     BATTERY_STATUS       voltages[0] = pack mV (+ voltages[1] above 65534 mV)
     SYS_STATUS           voltage_battery mV, used while no BATTERY_STATUS has arrived
     NAMED_VALUE_FLOAT    "payload_kg": payload mass above the airframe's, kg
@@ -115,8 +116,10 @@ class TelemetryAssembler:
             return self._attitude(m)
         if mtype == "LOCAL_POSITION_NED":
             t_pos = m.time_boot_ms / 1000.0
-            if t_pos < self.pos_t_s and self.pos_t_s - t_pos <= MAX_SAMPLE_GAP_S:
-                self.positions_reordered += 1       # overtaken by a newer one: not used
+            if 0.0 < self.pos_t_s - t_pos <= POSITION_MAX_AGE_S:
+                # overtaken on the link by a newer one: not used (one further back is a
+                # new time line, a restarted vehicle, and is taken)
+                self.positions_reordered += 1
                 return None
             self.pos_ned = _floats3(m.x, m.y, m.z)
             self.vel_ned = _floats3(m.vx, m.vy, m.vz)
@@ -173,12 +176,12 @@ class TelemetryAssembler:
             self.applied_stored = None      # a report serves one sample at most
         self.last_att_t_s = t
         age = t - self.pos_t_s
-        if 0.0 <= age <= POSITION_MAX_AGE_S:
-            # a position older than the attitude (streamed at its own rate, or overtaken
-            # on the link) is carried to the attitude's time at its own velocity
+        if -POSITION_MAX_AGE_S <= age <= POSITION_MAX_AGE_S:
+            # a position of another time than the attitude (streamed at its own rate, or
+            # reordered on the link) is carried to the attitude's time at its velocity
             vn, ve, vd = self.vel_ned
             n, e, d = self.pos_ned
-            if age > 0.0:
+            if age != 0.0:
                 n, e, d = n + vn * age, e + ve * age, d + vd * age
         else:
             n = e = d = vn = ve = vd = math.nan
