@@ -166,6 +166,13 @@ class CommandLaw:
             if t_now - msg.time_usec * 1e-6 > self.opt.command_max_age_s + 1e-9:
                 self.count["commands_stale"] += 1      # answers a sample long gone
                 return
+            if msg.time_usec < self.last_cmd_usec and \
+                    self.last_cmd_usec - msg.time_usec <= self.opt.command_max_age_s * 1e6:
+                # overtaken on the link by the answer to a later sample: obeying it
+                # now would step the motors back in time
+                self.count["commands_reordered"] += 1
+                return
+            self.last_cmd_usec = msg.time_usec
             self.arrivals.append((now, pwm))
         self.count["commands_accepted"] += 1
 

@@ -109,6 +109,7 @@ class Vehicle(TelemetrySender, LinkIO, CommandLaw):
         self.expect_usec: int | None = None       # lockstep: time_usec being waited for
         self.step_cmd = None                      # lockstep: this step's command
         self.arrivals: list = []                  # real time: (wall s, pwm) accepted
+        self.last_cmd_usec = -1                   # real time: the newest command's time_usec
         self.event_i = 0
         self.events = list(events(self.sc))
         self.rejected = Counter({r: 0 for r in REJECT_REASONS})
@@ -116,6 +117,7 @@ class Vehicle(TelemetrySender, LinkIO, CommandLaw):
         self.gcs_ignored: Counter = Counter()
         self.count = Counter({k: 0 for k in (
             "steps", "commands_accepted", "commands_stale", "commands_future",
+            "commands_reordered",
             "commands_while_disarmed", "lockstep_timeouts", "timesync_answered",
             "heartbeats_received", "failsafe_entries", "overruns", "impacts",
             "setup_signing_refused", "blackout_steps", "blackout_dropped")})
