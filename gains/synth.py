@@ -638,10 +638,13 @@ def _add_loop(doc: dict, design: DesignConfig, say) -> None:
 
 
 def _self_check(doc: dict, source: str) -> None:
-    """The same numpy checks `lpvftc verify` runs: a document synthesize returns verifies."""
+    """The numpy checks 1-5 of `lpvftc verify`: a document synthesize returns verifies
+    (check 6, the loop's margins, is `_add_loop`'s own computation)."""
     try:
         gs = parse_document(doc, source)
-        rows = certificate.check_document(doc, gs, source, loop=True)
+        # the "loop" section was just computed by the same function (_add_loop, which
+        # enforces its minimum): rebuilding it here would only double its cost
+        rows = certificate.check_document(doc, gs, source)
     except GainFileError as exc:  # pragma: no cover - a bug in _gain_document
         raise SynthesisError(f"generated document is malformed: {exc}") from None
     failed = [r for r in rows if not r.ok]

@@ -407,6 +407,24 @@ def bits(v):
     return v
 
 
+def noisy_sample(rng, k: int, z: np.ndarray, t: float):
+    """(dt, true voltage, Measurement) of step k of a noisy closed loop on the linear
+    model's state z: noise on every state, one state unmeasured every 37 steps and one
+    implausible every 53, a 1.7x interval every 23, no voltage every 17, a sagging
+    pack, the payload announced at step 150."""
+    volt_true = 12.4 - 0.004 * k
+    x = z[:12] + rng.normal(0, 0.005, 12)
+    if k % 37 == 5:
+        x[rng.integers(0, 12)] = np.nan
+    if k % 53 == 9:
+        x[rng.integers(0, 12)] = 1e6
+    dt = DT if k % 23 != 11 else 0.017
+    meas = Measurement(t + dt, x,
+                       volt_true + rng.normal(0, 0.02) if k % 17 != 8 else math.nan,
+                       0.3 if k == 150 else math.nan)
+    return dt, volt_true, meas
+
+
 @pytest.mark.parametrize("kind", CONTROLLERS)
 @pytest.mark.parametrize("scenario", [2, 3])
 def test_estimate_step_is_the_estimation_part_of_control_step(airframe_cfg, controller_cfg,
@@ -426,16 +444,8 @@ def test_estimate_step_is_the_estimation_part_of_control_step(airframe_cfg, cont
     seen = set()
     for k in range(240):
         faulty = k >= 60
-        volt_true = 12.4 - 0.004 * k
-        x = z[:12] + rng.normal(0, 0.005, 12)
-        if k % 37 == 5:
-            x[rng.integers(0, 12)] = np.nan
-        if k % 53 == 9:
-            x[rng.integers(0, 12)] = 1e6
-        dt = DT if k % 23 != 11 else 0.017
-        t += dt
-        meas = Measurement(t, x, volt_true + rng.normal(0, 0.02) if k % 17 != 8 else math.nan,
-                           0.3 if k == 150 else math.nan)
+        dt, volt_true, meas = noisy_sample(rng, k, z, t)
+        t = meas.t_s
         oracle = OracleTruth(fault if faulty else np.ones(4), 1.4, volt_true) \
             if controller_spec(kind).reads_truth else None
         if s_full is None:

@@ -15,7 +15,6 @@ rotor gains give the same commands bit for bit and never run the term.
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import numpy as np
 import pytest
@@ -25,7 +24,7 @@ from companion.core.control import (Measurement, OracleTruth, Setpoint, baseline
                                     control_step, initial_state, make_params)
 from companion.core.control_plain import control_step_plain
 from companion.core.controllers import CONTROLLERS, controller_spec
-from test_plain_vs_fast import DT, _faulty_hover, assert_same, bits
+from test_plain_vs_fast import DT, _faulty_hover, assert_same, bits, noisy_sample
 
 SEED = 20240612
 
@@ -54,18 +53,10 @@ def closed_loop(p, kind, step, steps=240, seed=SEED, fault=None):
     s, t, trace = None, 0.0, []
     for k in range(steps):
         faulty = k >= 60
-        volt_true = 12.4 - 0.004 * k
-        x = z[:12] + rng.normal(0, 0.005, 12)
-        if k % 37 == 5:
-            x[rng.integers(0, 12)] = np.nan
-        if k % 53 == 9:
-            x[rng.integers(0, 12)] = 1e6
-        dt = DT if k % 23 != 11 else 0.017
-        t += dt
+        dt, volt_true, meas = noisy_sample(rng, k, z, t)
+        t = meas.t_s
         if k % 41 == 20:
             sp_ = Setpoint(np.array([0.5, -0.5, 1.5]), np.zeros(3), 0.3)
-        meas = Measurement(t, x, volt_true + rng.normal(0, 0.02) if k % 17 != 8 else math.nan,
-                           0.3 if k == 150 else math.nan)
         oracle = OracleTruth(fault0 if faulty else np.ones(4), 1.4, volt_true) \
             if controller_spec(kind).reads_truth else None
         u_applied = None

@@ -302,9 +302,9 @@ def lqr_gain(Aa: np.ndarray, Ba: np.ndarray, q_diag, r_diag) -> np.ndarray:
     return -np.linalg.solve(R, Ba.T @ P)
 
 
-def design_plant(af, gs: GainSet):
-    """The design model of a gain file: model.augmented, or with rotor states
-    model.augmented_lag."""
+def design_model(gs: GainSet):
+    """The design model function of a gain file: model.augmented, or with rotor
+    states model.augmented_lag."""
     return model.augmented_lag if gs.K_rotor is not None else model.augmented
 
 
@@ -318,7 +318,7 @@ def design_gains(af, gs: GainSet) -> np.ndarray:
 def _baseline_rows(rows: list, doc: dict, gs: GainSet, name: str, af) -> None:
     """4. The baseline gain: stable where it was designed, and the LQR of the weights."""
     mass, eff = gs.baseline_point
-    Aa, Ba, _ = design_plant(af, gs)(af, mass, eff, scaled=True)
+    Aa, Ba, _ = design_model(gs)(af, mass, eff, scaled=True)
     K_b = model.design_gain(af, gs.K_baseline, gs.K_rotor_baseline)
     worst = float(np.linalg.eigvals(Aa + Ba @ K_b).real.max())
     rows.append(Row(name, "baseline Hurwitz", worst < 0, f"max Re {_fmt(worst)}", "baseline"))
@@ -366,7 +366,7 @@ def _controller_rows(rows: list, doc: dict, gs: GainSet, name: str, af) -> None:
     """3. The controller certificate: LMIs (43)-(44), X > 0 and W >= X^-1, K = Y X^-1,
     and one X in common mode."""
     path = gs.path
-    plant = design_plant(af, gs)
+    plant = design_model(gs)
     plants = [plant(af, v.mass_kg, v.eff, scaled=True) for v in gs.vertices]
     nd = plants[0][0].shape[0]
     q = as_array(doc["Q"], (nd,), path, "Q")
